@@ -1,0 +1,121 @@
+"""Transitions as arrays, and the safe loader for FERMI-style pickled replay buffers.
+
+A pickle from outside can run code when loaded naively, so the loader admits only the
+handful of globals that numpy arrays need; anything else is rejected before it runs.
+"""
+
+from __future__ import annotations
+
+import io
+import pickle
+from dataclasses import dataclass, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+FERMI_KEYS = ("obs1", "acts", "rews", "obs2", "done")
+
+_ALLOWED_GLOBALS = {
+    ("numpy", "ndarray"),
+    ("numpy", "dtype"),
+    ("numpy.core.multiarray", "_reconstruct"),
+    ("numpy._core.multiarray", "_reconstruct"),
+    ("numpy.core.multiarray", "scalar"),
+    ("numpy._core.multiarray", "scalar"),
+    ("collections", "OrderedDict"),
+}
+
+
+class UnsafePickleError(ValueError):
+    """The pickle asks for something other than numpy arrays and plain containers."""
+
+
+class InvalidBufferError(ValueError):
+    """The file is not a replay buffer of the expected shape."""
+
+
+class _RestrictedUnpickler(pickle.Unpickler):
+    def find_class(self, module: str, name: str) -> Any:
+        if (module, name) in _ALLOWED_GLOBALS:
+            return super().find_class(module, name)
+        raise UnsafePickleError(f"refusing to load {module}.{name}: only numpy arrays and plain containers are allowed")
+
+
+def restricted_loads(data: bytes) -> Any:
+    """`pickle.loads` that can only build numpy arrays, dicts, lists, tuples and scalars."""
+    try:
+        return _RestrictedUnpickler(io.BytesIO(data)).load()
+    except UnsafePickleError:
+        raise
+    except Exception as exc:  # truncated or corrupt files raise many different errors
+        raise InvalidBufferError(f"not a readable pickle: {exc}") from None
+
+
+@dataclass
+class Transitions:
+    """A batch of transitions in time order (float64 arrays, boolean flags)."""
+
+    obs: NDArray[np.float64]
+    actions: NDArray[np.float64]
+    rewards: NDArray[np.float64]
+    next_obs: NDArray[np.float64]
+    terminated: NDArray[np.bool_]
+    truncated: NDArray[np.bool_]
+
+    def __post_init__(self) -> None:
+        n = len(self.rewards)
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if len(value) != n:
+                raise InvalidBufferError(f"'{f.name}' has {len(value)} rows, 'rewards' has {n}")
+        if self.obs.ndim != 2 or self.next_obs.shape != self.obs.shape or self.actions.ndim != 2:
+            raise InvalidBufferError("obs, next_obs and actions must be 2-D arrays, obs and next_obs of equal shape")
+
+    def __len__(self) -> int:
+        return len(self.rewards)
+
+    @classmethod
+    def empty(cls, obs_dim: int, action_dim: int) -> Transitions:
+        return cls(
+            np.zeros((0, obs_dim)), np.zeros((0, action_dim)), np.zeros(0), np.zeros((0, obs_dim)),
+            np.zeros(0, dtype=bool), np.zeros(0, dtype=bool),
+        )
+
+    def concat(self, other: Transitions) -> Transitions:
+        return Transitions(*(np.concatenate([getattr(self, f.name), getattr(other, f.name)]) for f in fields(self)))
+
+    def slice(self, start: int | None = None, stop: int | None = None) -> Transitions:
+        return Transitions(*(getattr(self, f.name)[start:stop] for f in fields(self)))
+
+
+def transitions_from_fermi_dict(buffer: Any) -> Transitions:
+    """Arrays obs1/acts/rews/obs2/done (the 2020 FERMI format) as `Transitions`."""
+    if not isinstance(buffer, dict):
+        raise InvalidBufferError(f"expected a dict of arrays, got {type(buffer).__name__}")
+    missing = [key for key in FERMI_KEYS if key not in buffer]
+    if missing:
+        raise InvalidBufferError(f"missing key(s) {', '.join(missing)}; a FERMI buffer has {', '.join(FERMI_KEYS)}")
+    try:
+        arrays = {key: np.asarray(buffer[key], dtype=np.float64) for key in FERMI_KEYS}
+    except (TypeError, ValueError) as exc:
+        raise InvalidBufferError(f"buffer values must be numeric arrays: {exc}") from None
+    for key in FERMI_KEYS:
+        if not np.all(np.isfinite(arrays[key])):
+            raise InvalidBufferError(f"'{key}' contains NaN or infinite values")
+    done = arrays["done"].reshape(-1) > 0.5
+    return Transitions(
+        obs=arrays["obs1"].reshape(len(done), -1),
+        actions=arrays["acts"].reshape(len(done), -1),
+        rewards=arrays["rews"].reshape(-1),
+        next_obs=arrays["obs2"].reshape(len(done), -1),
+        terminated=done,
+        truncated=np.zeros(len(done), dtype=bool),
+    )
+
+
+def load_fermi_pickle(source: str | Path | bytes) -> Transitions:
+    """Load a FERMI-style pickled replay buffer without letting the file run code."""
+    data = source if isinstance(source, bytes) else Path(source).read_bytes()
+    return transitions_from_fermi_dict(restricted_loads(data))

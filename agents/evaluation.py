@@ -1,0 +1,142 @@
+"""The verification protocol, used everywhere (benchmarks, service, demo).
+
+- Every `eval_every` real training steps, run `n_episodes` episodes of the deterministic
+  policy from seeded random starts (max 10 steps) on a separate env; these steps are
+  neither counted as training data nor learned from.
+- `steps_to_solve` is the number of real training steps when a verification first
+  reaches 100 % success; training may stop there.
+- Success is judged on the true (noise-free) intensity when the machine knows it
+  (simulators), otherwise on the measured one; both are reported.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+from agents.base import Callback, Policy, Progress
+
+VERIFY_SEED = 10_000  # starts of the periodic verifications
+FINAL_SEED = 20_000  # starts of the final check: other seeds than any verification
+
+
+@dataclass
+class EpisodeResult:
+    length: int  # steps taken; 0 when the start already met the threshold
+    success: bool  # judged on the true intensity when known
+    measured_success: bool
+    initial_intensity: float
+    final_intensity: float
+    intensities: list[float] = field(default_factory=list)
+
+
+@dataclass
+class EvaluationResult:
+    success_rate: float
+    measured_success_rate: float
+    mean_episode_length: float
+    std_episode_length: float
+    episodes: list[EpisodeResult]
+
+    def summary(self) -> dict[str, float]:
+        return {
+            "success_rate": self.success_rate,
+            "measured_success_rate": self.measured_success_rate,
+            "mean_episode_length": self.mean_episode_length,
+            "std_episode_length": self.std_episode_length,
+        }
+
+
+def random_starts(n: int, seed: int, dim: int = 4) -> np.ndarray:
+    """Seeded uniform starts in [0, 1]^dim: the same for every algorithm of a benchmark."""
+    return np.random.default_rng(seed).uniform(0.0, 1.0, size=(n, dim))
+
+
+def _success(info: dict[str, Any]) -> tuple[bool, bool]:
+    measured = bool(info["success"])
+    return bool(info.get("true_success", measured)), measured
+
+
+def run_episode(
+    policy: Policy, env: gym.Env[Any, Any], start: Sequence[float] | None = None, max_steps: int = 10
+) -> EpisodeResult:
+    options = {"state": list(map(float, start))} if start is not None else None
+    obs, info = env.reset(options=options)
+    intensities = [float(info["intensity"])]
+    success, measured = _success(info)
+    steps = 0
+    while not measured and steps < max_steps:
+        action, _ = policy.predict(obs, deterministic=True)
+        obs, _, terminated, truncated, info = env.step(action)
+        steps += 1
+        intensities.append(float(info["intensity"]))
+        success, measured = _success(info)
+        if terminated or truncated:
+            break
+    return EpisodeResult(steps, success, measured, intensities[0], intensities[-1], intensities)
+
+
+def evaluate(
+    policy: Policy, env: gym.Env[Any, Any], n_episodes: int = 50, seed: int = VERIFY_SEED, max_steps: int = 10
+) -> EvaluationResult:
+    dim = int(np.prod(env.observation_space.shape or (4,)))
+    episodes = [run_episode(policy, env, start, max_steps) for start in random_starts(n_episodes, seed, dim)]
+    lengths = np.array([e.length for e in episodes], dtype=float)
+    return EvaluationResult(
+        success_rate=float(np.mean([e.success for e in episodes])),
+        measured_success_rate=float(np.mean([e.measured_success for e in episodes])),
+        mean_episode_length=float(lengths.mean()),
+        std_episode_length=float(lengths.std()),
+        episodes=episodes,
+    )
+
+
+class VerificationCallback:
+    """Runs the verification protocol during `learn`; records the curve and `steps_to_solve`."""
+
+    def __init__(
+        self,
+        eval_env: gym.Env[Any, Any],
+        eval_every: int = 50,
+        n_episodes: int = 50,
+        seed: int = VERIFY_SEED,
+        stop_when_solved: bool = True,
+        then: Callback | None = None,
+    ) -> None:
+        if eval_every < 1 or n_episodes < 1:
+            raise ValueError("eval_every and n_episodes must be >= 1")
+        self.eval_env = eval_env
+        self.eval_every = eval_every
+        self.n_episodes = n_episodes
+        self.seed = seed
+        self.stop_when_solved = stop_when_solved
+        self.then = then
+        self.curve: list[tuple[int, float, float]] = []  # (steps, success_rate, mean_episode_length)
+        self.steps_to_solve: int | None = None
+        self.last: EvaluationResult | None = None
+
+    def __call__(self, agent: Policy, progress: Progress) -> bool:
+        keep_going = True
+        if progress.steps % self.eval_every == 0:
+            result = evaluate(agent, self.eval_env, self.n_episodes, self.seed)
+            self.last = result
+            self.curve.append((progress.steps, result.success_rate, result.mean_episode_length))
+            progress.metrics["verify_success_rate"] = result.success_rate
+            progress.metrics["verify_mean_episode_length"] = result.mean_episode_length
+            if result.success_rate >= 1.0 and self.steps_to_solve is None:
+                self.steps_to_solve = progress.steps
+                keep_going = not self.stop_when_solved
+        if self.then is not None and not self.then(agent, progress):
+            keep_going = False
+        return keep_going
+
+    def report(self) -> dict[str, Any]:
+        return {
+            "steps_to_solve": self.steps_to_solve,
+            "learning_curve": [list(point) for point in self.curve],
+            "last_verification": asdict(self.last) if self.last else None,
+        }

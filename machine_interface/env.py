@@ -1,0 +1,126 @@
+"""A gymnasium environment over any `Machine`, seen through its `SafeMachine`.
+
+Observation: actuator read-backs normalised to [0, 1] over the window (float32).
+Action: a normalised change of the set-points, clipped to +-max_step (1/12 at FERMI),
+applied to the last *commanded* setting (the env knows what it sent; a stale read-back
+must not drag the machine back). Reward -(1 - I/I_ref); terminated when I/I_ref exceeds
+the threshold; truncated after `max_episode_steps` steps.
+"""
+
+from __future__ import annotations
+
+from typing import Any, SupportsFloat
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from numpy.typing import NDArray
+
+from machine_interface.protocol import FloatArray, ObjectiveReading
+from machine_interface.safety import SafeMachine, Window
+
+Obs = NDArray[np.float32]
+
+
+class MachineEnv(gym.Env[Obs, Obs]):
+    metadata: dict[str, Any] = {"render_modes": []}
+
+    def __init__(
+        self,
+        machine: SafeMachine,
+        window: Window,
+        *,
+        max_episode_steps: int | None = 10,
+        threshold: float = 0.95,
+        reference_intensity: float = 1.0,
+    ) -> None:
+        if max_episode_steps is not None and max_episode_steps < 1:
+            raise ValueError("max_episode_steps must be >= 1")
+        if not 0.0 < threshold:
+            raise ValueError("threshold must be positive")
+        self.machine = machine
+        self.window = window
+        self.max_episode_steps = max_episode_steps
+        self.threshold = threshold
+        self.reference_intensity = reference_intensity
+        n = len(machine.actuators)
+        self.max_action = machine.max_step / (2.0 * window.half_range)
+        high = self.max_action.astype(np.float32)
+        self.observation_space = spaces.Box(0.0, 1.0, shape=(n,), dtype=np.float32)
+        self.action_space = spaces.Box(-high, high, dtype=np.float32)
+        self._command = np.full(n, 0.5)
+        self._steps = 0
+
+    # -- gymnasium API ----------------------------------------------------------------------
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Obs, dict[str, Any]]:
+        super().reset(seed=seed)
+        if seed is not None:
+            self.machine.reseed(seed)
+        options = options or {}
+        unknown = set(options) - {"state", "from_current"}
+        if unknown:
+            raise ValueError(f"unknown reset option(s): {sorted(unknown)}; use 'state' or 'from_current'")
+        if "state" in options and options.get("from_current"):
+            raise ValueError("reset options 'state' and 'from_current' exclude each other")
+        if options.get("from_current"):
+            # A correction on a real machine starts where the machine is: write nothing.
+            self.machine.last_command = None
+            self._command = self._clip_state(self.window.to_state(self.machine.current_command()))
+        else:
+            if "state" in options:
+                start = np.asarray(options["state"], dtype=np.float64)
+                if start.shape != self._command.shape or not np.all(np.isfinite(start)):
+                    raise ValueError(f"reset state must be {self._command.size} finite numbers, got {options['state']!r}")
+            else:
+                start = self.np_random.uniform(0.0, 1.0, size=self._command.shape)
+            self.machine.move_to(self.window.to_raw(self._clip_state(start)))
+            self._command = self._clip_state(self.window.to_state(self.machine.current_command()))
+        self._steps = 0
+        reading = self.machine.read_objective()
+        obs, info = self._observe(reading)
+        return obs, info
+
+    def step(self, action: Obs) -> tuple[Obs, SupportsFloat, bool, bool, dict[str, Any]]:
+        delta = np.clip(np.asarray(action, dtype=np.float64).reshape(self._command.shape), -self.max_action, self.max_action)
+        target = self._clip_state(self._command + delta)
+        self.machine.write_actuators(self.window.to_raw(target))
+        self._command = self._clip_state(self.window.to_state(self.machine.current_command()))
+        self._steps += 1
+        reading = self.machine.read_objective()
+        obs, info = self._observe(reading)
+        intensity = info["intensity"]
+        reward = -(1.0 - intensity)
+        terminated = bool(intensity > self.threshold)
+        truncated = bool(not terminated and self.max_episode_steps is not None and self._steps >= self.max_episode_steps)
+        return obs, reward, terminated, truncated, info
+
+    # -- helpers ----------------------------------------------------------------------------
+    @property
+    def commanded_state(self) -> FloatArray:
+        """The normalised setting last sent (not the possibly stale read-back)."""
+        return self._command.copy()
+
+    @property
+    def steps(self) -> int:
+        return self._steps
+
+    def _observe(self, reading: ObjectiveReading) -> tuple[Obs, dict[str, Any]]:
+        raw = self.machine.read_actuators()
+        obs = self._clip_state(self.window.to_state(raw)).astype(np.float32)
+        intensity = reading.value / self.reference_intensity
+        info: dict[str, Any] = {
+            "intensity": intensity,
+            "success": bool(intensity > self.threshold),
+            "raw_actuators": raw.tolist(),
+            "commanded_raw": self.machine.current_command().tolist(),
+            "shots": list(reading.shots),
+        }
+        if reading.true_value is not None:
+            true_intensity = reading.true_value / self.reference_intensity
+            info["true_intensity"] = true_intensity
+            info["true_success"] = bool(true_intensity > self.threshold)
+        return obs, info
+
+    @staticmethod
+    def _clip_state(state: FloatArray) -> FloatArray:
+        return np.clip(np.asarray(state, dtype=np.float64), 0.0, 1.0)

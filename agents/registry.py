@@ -1,0 +1,53 @@
+"""Algorithms by name: how the CLI, the benchmarks and the service build and restore agents.
+
+Each entry points lazily at `module:Class` so that importing the registry stays cheap.
+An agent class has a pydantic `Config` model (`agent_cls.config_class`) whose defaults
+are the paper's; unknown or out-of-range parameters fail validation with their name.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+from pydantic import BaseModel
+
+from agents.base import Agent
+
+ALGORITHMS: dict[str, str] = {
+    # "naf": "agents.naf:NAF",            (issue 3)
+    # "naf2": "agents.naf:NAF2",          (issue 3)
+    # "ae-dyna-sac": "agents.ae_dyna:AEDynaSAC",   (issue 4)
+    # "me-trpo": "agents.ae_dyna:METRPO",          (issue 4)
+}
+
+
+class UnknownAlgorithm(ValueError):
+    pass
+
+
+def agent_class(name: str) -> type[Agent]:
+    try:
+        target = ALGORITHMS[name]
+    except KeyError:
+        raise UnknownAlgorithm(f"unknown algorithm '{name}'; known: {', '.join(sorted(ALGORITHMS)) or 'none'}") from None
+    module, _, cls = target.partition(":")
+    result: type[Agent] = getattr(importlib.import_module(module), cls)
+    return result
+
+
+def config_class(name: str) -> type[BaseModel]:
+    cls: type[BaseModel] = agent_class(name).config_class  # type: ignore[attr-defined]
+    return cls
+
+
+def make_agent(name: str, params: dict[str, Any] | None = None, seed: int | None = None) -> Agent:
+    """Build an agent; `params` are validated against its config (pydantic ValidationError names the field)."""
+    cls = agent_class(name)
+    config = config_class(name).model_validate(params or {})
+    agent: Agent = cls(config=config, seed=seed)  # type: ignore[call-arg]
+    return agent
+
+
+def load_agent(name: str, data: bytes) -> Agent:
+    return agent_class(name).load(data)

@@ -1,0 +1,209 @@
+"""SQLAlchemy 2 typed models: everything that matters lives in these tables.
+
+Arrays (observations, actions, raw actuator values, shots) are stored as little-endian
+float64 bytes: exact (no decimal round trip), compact, and a run's 100 000 transitions
+decode with one `np.frombuffer` per column instead of parsing JSON row by row.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Any, ClassVar
+
+from sqlalchemy import (
+    JSON,
+    BigInteger,
+    Boolean,
+    DateTime,
+    Float,
+    ForeignKey,
+    Index,
+    Integer,
+    LargeBinary,
+    MetaData,
+    String,
+    Text,
+    false,
+    text,
+)
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
+
+# Integer on SQLite so that the primary key is the rowid (autoincrement), BIGINT elsewhere.
+BigId = BigInteger().with_variant(Integer(), "sqlite")
+
+NAMING = {
+    "ix": "ix_%(column_0_label)s",
+    "uq": "uq_%(table_name)s_%(column_0_name)s",
+    "ck": "ck_%(table_name)s_%(constraint_name)s",
+    "fk": "fk_%(table_name)s_%(column_0_name)s_%(referred_table_name)s",
+    "pk": "pk_%(table_name)s",
+}
+
+RUN_KINDS = ("train", "verify", "correct")
+RUN_STATUSES = ("queued", "running", "paused", "succeeded", "failed", "cancelled")
+ACTIVE_STATUSES = ("queued", "running", "paused")
+SOURCES = ("real", "imported")
+
+
+def utcnow() -> dt.datetime:
+    return dt.datetime.now(dt.UTC)
+
+
+class Base(DeclarativeBase):
+    metadata = MetaData(naming_convention=NAMING)
+    type_annotation_map: ClassVar[dict[Any, Any]] = {dict[str, Any]: JSON, list[Any]: JSON}
+
+
+class Machine(Base):
+    __tablename__ = "machines"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    name: Mapped[str] = mapped_column(String(128), unique=True)
+    backend: Mapped[str] = mapped_column(String(64))
+    created_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class Dataset(Base):
+    __tablename__ = "datasets"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    name: Mapped[str] = mapped_column(String(256), unique=True)
+    machine: Mapped[str | None] = mapped_column(String(128))
+    format: Mapped[str] = mapped_column(String(16))  # pickle | npz | csv
+    n_transitions: Mapped[int] = mapped_column(Integer, default=0)
+    sha256: Mapped[str] = mapped_column(String(64))  # of the uploaded file
+    created_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class Policy(Base):
+    __tablename__ = "policies"
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    machine: Mapped[str] = mapped_column(String(128), index=True)
+    algorithm: Mapped[str] = mapped_column(String(64))
+    run_id: Mapped[int | None] = mapped_column(Integer)  # the run that made it (no FK: runs point here)
+    kind: Mapped[str] = mapped_column(String(16), default="final")  # checkpoint | final
+    steps: Mapped[int] = mapped_column(Integer, default=0)  # real training steps behind these weights
+    weights: Mapped[bytes] = mapped_column(LargeBinary)
+    sha256: Mapped[str] = mapped_column(String(64))
+    metrics: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    active: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
+    created_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+# At most one active policy per machine, enforced by the database on both backends (partial unique index).
+Index(
+    "uq_policies_active_machine", Policy.machine, unique=True,
+    sqlite_where=text("active"), postgresql_where=text("active"),
+)
+
+
+class Run(Base):
+    __tablename__ = "runs"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    kind: Mapped[str] = mapped_column(String(16))  # train | verify | correct
+    machine: Mapped[str] = mapped_column(String(128), index=True)
+    algorithm: Mapped[str] = mapped_column(String(64))  # agent name, or optimiser for corrections
+    budget: Mapped[int] = mapped_column(Integer, default=0)  # real steps (train) / episodes (verify) / steps (correct)
+    params: Mapped[dict[str, Any]] = mapped_column(default=dict)  # the algorithm's config
+    options: Mapped[dict[str, Any]] = mapped_column(default=dict)  # seed, verification settings, ...
+    dataset_id: Mapped[int | None] = mapped_column(ForeignKey("datasets.id"))
+    policy_id: Mapped[int | None] = mapped_column(ForeignKey("policies.id"))  # input of verify/correct
+    schedule_id: Mapped[int | None] = mapped_column(ForeignKey("schedules.id"))
+    status: Mapped[str] = mapped_column(String(16), default="queued", index=True)
+    cancel_requested: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
+    progress: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    metrics: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    error: Mapped[str | None] = mapped_column(Text)
+    worker: Mapped[str | None] = mapped_column(String(256))
+    created_by: Mapped[str | None] = mapped_column(String(128))  # API key name (auth issue)
+    attempts: Mapped[int] = mapped_column(Integer, default=0)
+    result_policy_id: Mapped[int | None] = mapped_column(ForeignKey("policies.id"))
+    created_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    started_at: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True))
+    finished_at: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True))
+    heartbeat_at: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True))
+
+
+class Episode(Base):
+    __tablename__ = "episodes"
+
+    id: Mapped[int] = mapped_column(BigId, primary_key=True)
+    run_id: Mapped[int] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"), index=True)
+    index: Mapped[int] = mapped_column(Integer)  # 0, 1, ... within the run
+    length: Mapped[int] = mapped_column(Integer, default=0)
+    success: Mapped[bool | None] = mapped_column(Boolean)
+    initial_intensity: Mapped[float | None] = mapped_column(Float)
+    final_intensity: Mapped[float | None] = mapped_column(Float)
+    started_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    ended_at: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True))
+
+
+class TransitionRow(Base):
+    """The replay store: one row per real (or imported) transition, in the order it happened."""
+
+    __tablename__ = "transitions"
+    __table_args__ = (
+        Index("ix_transitions_run_order", "run_id", "id"),
+        Index("ix_transitions_dataset_order", "dataset_id", "id"),
+    )
+
+    id: Mapped[int] = mapped_column(BigId, primary_key=True)
+    run_id: Mapped[int | None] = mapped_column(ForeignKey("runs.id", ondelete="CASCADE"))
+    episode_id: Mapped[int | None] = mapped_column(ForeignKey("episodes.id", ondelete="CASCADE"))
+    dataset_id: Mapped[int | None] = mapped_column(ForeignKey("datasets.id", ondelete="CASCADE"))
+    machine: Mapped[str | None] = mapped_column(String(128), index=True)
+    step: Mapped[int] = mapped_column(Integer)  # within the episode (run) or the dataset (import)
+    obs: Mapped[bytes] = mapped_column(LargeBinary)
+    action: Mapped[bytes] = mapped_column(LargeBinary)
+    reward: Mapped[float] = mapped_column(Float)
+    next_obs: Mapped[bytes] = mapped_column(LargeBinary)
+    terminated: Mapped[bool] = mapped_column(Boolean)
+    truncated: Mapped[bool] = mapped_column(Boolean)
+    raw_actuators: Mapped[bytes | None] = mapped_column(LargeBinary)
+    intensity: Mapped[float | None] = mapped_column(Float)
+    shots: Mapped[bytes | None] = mapped_column(LargeBinary)
+    source: Mapped[str] = mapped_column(String(16))  # real | imported
+    time: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class Schedule(Base):
+    __tablename__ = "schedules"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    name: Mapped[str] = mapped_column(String(128), unique=True)
+    machine: Mapped[str] = mapped_column(String(128))
+    cron: Mapped[str] = mapped_column(String(128))
+    algorithm: Mapped[str] = mapped_column(String(64))
+    budget: Mapped[int] = mapped_column(Integer)
+    params: Mapped[dict[str, Any]] = mapped_column(default=dict)
+    options: Mapped[dict[str, Any]] = mapped_column(default=dict)  # verify_episodes, seed, ...
+    enabled: Mapped[bool] = mapped_column(Boolean, default=True)
+    last_fired_at: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True))
+    next_due_at: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True))
+    created_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+
+class AuditEvent(Base):
+    """Every actuator write: when, by which run and key, from which raw setting to which."""
+
+    __tablename__ = "audit_events"
+
+    id: Mapped[int] = mapped_column(BigId, primary_key=True)
+    time: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=utcnow, index=True)
+    machine: Mapped[str] = mapped_column(String(128))
+    run_id: Mapped[int | None] = mapped_column(ForeignKey("runs.id", ondelete="SET NULL"), index=True)
+    api_key_name: Mapped[str | None] = mapped_column(String(128))
+    old_raw: Mapped[list[Any]] = mapped_column()
+    new_raw: Mapped[list[Any]] = mapped_column()
+
+
+class ApiKey(Base):
+    __tablename__ = "api_keys"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    name: Mapped[str] = mapped_column(String(128), unique=True)
+    role: Mapped[str] = mapped_column(String(16))  # viewer | operator | admin
+    key_hash: Mapped[str] = mapped_column(String(128))
+    created_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    revoked_at: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True))

@@ -1,0 +1,46 @@
+"""Service configuration from the environment (prefix BEAMTUNE_), so every process agrees.
+
+The API, the workers and the scheduler are separate processes, possibly on separate
+hosts; they share nothing but these settings, the database and Redis.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import Field
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class AuthSettings(BaseSettings):
+    """Placeholder for API keys and roles (a later issue fills `service/api/deps.py:current_principal`)."""
+
+    model_config = SettingsConfigDict(env_prefix="BEAMTUNE_AUTH_", extra="ignore")
+
+    required: bool = False
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="BEAMTUNE_", extra="ignore")
+
+    database_url: str = "sqlite:///beamtune.db"  # relative: a file in the working directory
+    redis_url: str | None = None  # unset: embedded mode, jobs run in threads of the API process
+    machines: Path | None = None  # machines file (TOML); unset: the built-in fermi-sim
+    queue_prefix: str = Field("beamtune", min_length=1)  # RQ queue names and Redis keys start with it
+    heartbeat_s: float = Field(1.0, gt=0)  # how often a running job writes its heartbeat and progress
+    stale_after_s: float = Field(10.0, gt=0)  # a running run without heartbeat for this long is failed
+    lock_lease_s: float = Field(10.0, gt=0)  # machine lock lease, renewed by the job's heartbeat
+    auth: AuthSettings = Field(default_factory=AuthSettings)
+
+    @property
+    def machine_queue(self) -> str:
+        return f"{self.queue_prefix}-machine"
+
+    @property
+    def offline_queue(self) -> str:
+        return f"{self.queue_prefix}-offline"
+
+
+def get_settings() -> Settings:
+    """Fresh settings from the current environment (cheap; tests change the environment)."""
+    return Settings()

@@ -1,0 +1,387 @@
+"""The SQL replay store: real transitions as they happen, imports, exports, audit and policies.
+
+Every real transition is committed before the next action goes to the machine, so a
+worker that dies loses at most the step in flight. Training reads a run's or a dataset's
+transitions back in one query, straight into `agents.data.Transitions` arrays.
+"""
+
+from __future__ import annotations
+
+import csv
+import datetime as dt
+import hashlib
+import io
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import fields
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from sqlalchemy import Engine, func, insert, select, update
+from sqlalchemy.orm import Session, sessionmaker
+
+from agents.data import InvalidBufferError, Transitions, load_fermi_pickle
+from machine_interface.env import MachineEnv
+from service.db.models import AuditEvent, Dataset, Episode, Policy, Run, TransitionRow, utcnow
+
+F64 = np.dtype("<f8")
+FORMATS = ("pickle", "npz", "csv")
+
+
+class RunCancelled(Exception):
+    """Raised inside a job when its run was asked to stop; the job ends the run as cancelled."""
+
+
+def pack(values: Any) -> bytes:
+    return np.ascontiguousarray(np.asarray(values, dtype=F64)).tobytes()
+
+
+def unpack(data: bytes | None) -> NDArray[np.float64]:
+    return np.frombuffer(data or b"", dtype=F64).copy()
+
+
+def _column(blobs: Sequence[bytes], n: int) -> NDArray[np.float64]:
+    """Rows of packed float64 vectors (all the same length) as one (n, d) array."""
+    flat = np.frombuffer(b"".join(blobs), dtype=F64)
+    return flat.reshape(n, -1).copy() if n else np.zeros((0, 0))
+
+
+# -- recording ---------------------------------------------------------------------------------
+class Recorder:
+    """Writes one row per real step of a `MachineEnv` and commits it before the step returns.
+
+    It wraps the env *instance's* `reset` and `step` rather than being a gymnasium wrapper
+    because the classical optimisers drive `env.unwrapped` directly; this way nothing that
+    moves the machine escapes the store. Before each action it checks the run's cancel flag.
+    """
+
+    def __init__(
+        self,
+        env: MachineEnv,
+        sessions: sessionmaker[Session],
+        run_id: int,
+        machine: str,
+        on_step: Callable[[dict[str, Any]], None] | None = None,
+    ) -> None:
+        self.env, self.sessions, self.run_id, self.machine = env, sessions, run_id, machine
+        self.on_step = on_step
+        with sessions() as session:
+            self.episode_index = session.scalar(select(func.count()).where(Episode.run_id == run_id)) or 0
+            self.steps = session.scalar(select(func.count()).where(TransitionRow.run_id == run_id)) or 0
+        self.episode_id: int | None = None
+        self.episode_steps = 0
+        self.last_obs: NDArray[np.float32] | None = None
+        self._reset, self._step = env.reset, env.step
+        env.reset = self.reset  # type: ignore[method-assign]
+        env.step = self.step  # type: ignore[method-assign]
+
+    def cancel_requested(self) -> bool:
+        with self.sessions() as session:
+            return bool(session.scalar(select(Run.cancel_requested).where(Run.id == self.run_id)))
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+        if self.cancel_requested():
+            raise RunCancelled()
+        obs, info = self._reset(seed=seed, options=options)
+        with self.sessions() as session:
+            episode = Episode(
+                run_id=self.run_id, index=self.episode_index, initial_intensity=float(info["intensity"]),
+                final_intensity=float(info["intensity"]), success=bool(info["success"]),
+            )
+            session.add(episode)
+            session.commit()
+            self.episode_id = episode.id
+        self.episode_index += 1
+        self.episode_steps = 0
+        self.last_obs = np.asarray(obs)
+        return obs, info
+
+    def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
+        if self.cancel_requested():
+            raise RunCancelled()
+        if self.last_obs is None:
+            raise RuntimeError("step() before reset()")
+        obs, reward, terminated, truncated, info = self._step(action)
+        now = utcnow()
+        row = {
+            "run_id": self.run_id, "episode_id": self.episode_id, "machine": self.machine, "step": self.episode_steps,
+            "obs": pack(self.last_obs), "action": pack(np.asarray(action).reshape(-1)), "reward": float(reward),
+            "next_obs": pack(obs), "terminated": bool(terminated), "truncated": bool(truncated),
+            "raw_actuators": pack(info["raw_actuators"]), "intensity": float(info["intensity"]),
+            "shots": pack(info.get("shots") or []), "source": "real", "time": now,
+        }
+        self.episode_steps += 1
+        with self.sessions() as session:
+            session.execute(insert(TransitionRow), [row])
+            session.execute(
+                update(Episode).where(Episode.id == self.episode_id).values(
+                    length=self.episode_steps, final_intensity=float(info["intensity"]), success=bool(info["success"]),
+                    ended_at=now if (terminated or truncated) else None,
+                )
+            )
+            session.commit()
+        self.steps += 1
+        self.last_obs = np.asarray(obs)
+        if self.on_step is not None:
+            self.on_step(info)
+        return obs, reward, terminated, truncated, info
+
+    def uninstall(self) -> None:
+        self.env.reset, self.env.step = self._reset, self._step  # type: ignore[method-assign]
+
+
+class AuditListener:
+    """A `SafeMachine` write listener: one committed audit row per actuator write."""
+
+    def __init__(
+        self, sessions: sessionmaker[Session], machine: str, run_id: int | None, api_key_name: str | None
+    ) -> None:
+        self.sessions, self.machine, self.run_id, self.api_key_name = sessions, machine, run_id, api_key_name
+
+    def __call__(self, old: NDArray[np.float64], new: NDArray[np.float64]) -> None:
+        with self.sessions() as session:
+            session.add(AuditEvent(
+                machine=self.machine, run_id=self.run_id, api_key_name=self.api_key_name,
+                old_raw=[float(v) for v in old], new_raw=[float(v) for v in new],
+            ))
+            session.commit()
+
+
+# -- loading for training ----------------------------------------------------------------------
+def load_transitions(
+    engine: Engine,
+    *,
+    run_ids: Iterable[int] | None = None,
+    dataset_ids: Iterable[int] | None = None,
+    machine: str | None = None,
+    source: str | None = None,
+) -> Transitions:
+    """All matching transitions in insertion order, as arrays, with one query."""
+    query = select(
+        TransitionRow.obs, TransitionRow.action, TransitionRow.reward, TransitionRow.next_obs,
+        TransitionRow.terminated, TransitionRow.truncated,
+    ).order_by(TransitionRow.id)
+    if run_ids is not None:
+        query = query.where(TransitionRow.run_id.in_(list(run_ids)))
+    if dataset_ids is not None:
+        query = query.where(TransitionRow.dataset_id.in_(list(dataset_ids)))
+    if machine is not None:
+        query = query.where(TransitionRow.machine == machine)
+    if source is not None:
+        query = query.where(TransitionRow.source == source)
+    with engine.connect() as connection:
+        rows = connection.execute(query).all()
+    n = len(rows)
+    if n == 0:
+        return Transitions.empty(4, 4)
+    obs, actions, rewards, next_obs, terminated, truncated = zip(*rows, strict=True)
+    return Transitions(
+        obs=_column(obs, n), actions=_column(actions, n), rewards=np.asarray(rewards, dtype=np.float64),
+        next_obs=_column(next_obs, n), terminated=np.asarray(terminated, dtype=bool),
+        truncated=np.asarray(truncated, dtype=bool),
+    )
+
+
+# -- imports -----------------------------------------------------------------------------------
+def insert_transitions(
+    engine: Engine, data: Transitions, *, dataset_id: int | None = None, machine: str | None = None,
+    source: str = "imported", run_id: int | None = None,
+) -> int:
+    """Bulk insert (PostgreSQL: binary COPY; elsewhere: executemany) in one transaction."""
+    n = len(data)
+    if n == 0:
+        return 0
+    now = utcnow()
+    obs = np.ascontiguousarray(data.obs, dtype=F64)
+    actions = np.ascontiguousarray(data.actions, dtype=F64)
+    next_obs = np.ascontiguousarray(data.next_obs, dtype=F64)
+    rewards = data.rewards.astype(float).tolist()
+    terminated = data.terminated.astype(bool).tolist()
+    truncated = data.truncated.astype(bool).tolist()
+    columns = ("run_id", "dataset_id", "machine", "step", "obs", "action", "reward", "next_obs", "terminated",
+               "truncated", "source", "time")
+    records = [
+        (run_id, dataset_id, machine, i, obs[i].tobytes(), actions[i].tobytes(), rewards[i], next_obs[i].tobytes(),
+         terminated[i], truncated[i], source, now)
+        for i in range(n)
+    ]
+    if engine.dialect.name == "postgresql":
+        raw = engine.raw_connection()
+        try:
+            cursor = raw.cursor()
+            with cursor.copy(f"COPY transitions ({', '.join(columns)}) FROM STDIN") as copy:
+                for record in records:
+                    copy.write_row(record)
+            raw.commit()
+        finally:
+            raw.close()
+    else:
+        with engine.begin() as connection:
+            connection.execute(insert(TransitionRow), [dict(zip(columns, r, strict=True)) for r in records])
+    return n
+
+
+def create_dataset(
+    engine: Engine,
+    sessions: sessionmaker[Session],
+    name: str,
+    content: bytes,
+    filename: str,
+    machine: str | None = None,
+) -> Dataset:
+    """Parse an uploaded buffer (pickle, .npz or CSV) and store it as a dataset of imported transitions."""
+    fmt = detect_format(filename)
+    data = read_buffer(content, fmt)
+    with sessions() as session:
+        dataset = Dataset(name=name, machine=machine, format=fmt, n_transitions=len(data),
+                          sha256=hashlib.sha256(content).hexdigest())
+        session.add(dataset)
+        session.commit()
+    insert_transitions(engine, data, dataset_id=dataset.id, machine=machine)
+    return dataset
+
+
+def detect_format(filename: str) -> str:
+    lower = filename.lower()
+    if lower.endswith((".pkl", ".pickle")):
+        return "pickle"
+    if lower.endswith(".npz"):
+        return "npz"
+    if lower.endswith(".csv"):
+        return "csv"
+    raise InvalidBufferError(f"cannot tell the format of '{filename}': use .pkl/.pickle, .npz or .csv")
+
+
+def read_buffer(content: bytes, fmt: str) -> Transitions:
+    if fmt == "pickle":
+        return load_fermi_pickle(content)
+    if fmt == "npz":
+        return from_npz(content)
+    if fmt == "csv":
+        return from_csv(content)
+    raise InvalidBufferError(f"unknown format '{fmt}'; one of {', '.join(FORMATS)}")
+
+
+NPZ_KEYS = tuple(f.name for f in fields(Transitions))
+
+
+def to_npz(data: Transitions) -> bytes:
+    out = io.BytesIO()
+    np.savez(out, **{key: getattr(data, key) for key in NPZ_KEYS})
+    return out.getvalue()
+
+
+def from_npz(content: bytes) -> Transitions:
+    """`.npz` with the `Transitions` field names (or the FERMI keys); never unpickles objects."""
+    try:
+        with np.load(io.BytesIO(content), allow_pickle=False) as archive:
+            arrays = {key: archive[key] for key in archive.files}
+    except ValueError as exc:
+        raise InvalidBufferError(f"not a plain-array .npz file: {exc}") from None
+    except Exception as exc:
+        raise InvalidBufferError(f"not a readable .npz file: {exc}") from None
+    if all(key in arrays for key in ("obs1", "acts", "rews", "obs2", "done")):
+        from agents.data import transitions_from_fermi_dict
+
+        return transitions_from_fermi_dict(arrays)
+    missing = [key for key in NPZ_KEYS if key not in arrays]
+    if missing:
+        raise InvalidBufferError(f".npz lacks {', '.join(missing)}; expected {', '.join(NPZ_KEYS)}")
+    return _validated(arrays)
+
+
+def _validated(arrays: dict[str, Any]) -> Transitions:
+    try:
+        out = Transitions(
+            obs=np.asarray(arrays["obs"], dtype=np.float64), actions=np.asarray(arrays["actions"], dtype=np.float64),
+            rewards=np.asarray(arrays["rewards"], dtype=np.float64).reshape(-1),
+            next_obs=np.asarray(arrays["next_obs"], dtype=np.float64),
+            terminated=np.asarray(arrays["terminated"]).astype(bool).reshape(-1),
+            truncated=np.asarray(arrays["truncated"]).astype(bool).reshape(-1),
+        )
+    except (TypeError, ValueError) as exc:
+        if isinstance(exc, InvalidBufferError):
+            raise
+        raise InvalidBufferError(f"arrays are not numeric: {exc}") from None
+    for key in ("obs", "actions", "rewards", "next_obs"):
+        if not np.all(np.isfinite(getattr(out, key))):
+            raise InvalidBufferError(f"'{key}' contains NaN or infinite values")
+    return out
+
+
+def csv_header(obs_dim: int, action_dim: int) -> list[str]:
+    return (
+        [f"obs_{i}" for i in range(obs_dim)] + [f"action_{i}" for i in range(action_dim)] + ["reward"]
+        + [f"next_obs_{i}" for i in range(obs_dim)] + ["terminated", "truncated"]
+    )
+
+
+def to_csv(data: Transitions) -> str:
+    """CSV with `repr` floats: shortest text that reads back to the identical float64."""
+    out = io.StringIO()
+    writer = csv.writer(out, lineterminator="\n")
+    obs_dim, action_dim = data.obs.shape[1], data.actions.shape[1]
+    writer.writerow(csv_header(obs_dim, action_dim))
+    for i in range(len(data)):
+        writer.writerow(
+            [repr(float(v)) for v in data.obs[i]] + [repr(float(v)) for v in data.actions[i]]
+            + [repr(float(data.rewards[i]))] + [repr(float(v)) for v in data.next_obs[i]]
+            + [int(data.terminated[i]), int(data.truncated[i])]
+        )
+    return out.getvalue()
+
+
+def from_csv(content: bytes) -> Transitions:
+    try:
+        text = content.decode("utf-8")
+    except UnicodeDecodeError:
+        raise InvalidBufferError("CSV is not UTF-8 text") from None
+    reader = csv.reader(io.StringIO(text))
+    header = next(reader, None)
+    if not header:
+        raise InvalidBufferError("CSV is empty")
+    obs_dim = sum(1 for h in header if h.startswith("obs_"))
+    action_dim = sum(1 for h in header if h.startswith("action_"))
+    expected = csv_header(obs_dim, action_dim)
+    if header != expected or obs_dim == 0 or action_dim == 0:
+        raise InvalidBufferError(f"CSV header must be {','.join(csv_header(4, 4))} (any obs/action width)")
+    try:
+        rows = np.array([[float(v) for v in row] for row in reader], dtype=np.float64).reshape(-1, len(expected))
+    except ValueError as exc:
+        raise InvalidBufferError(f"CSV has a non-numeric value or a short row: {exc}") from None
+    a, b, c = obs_dim, obs_dim + action_dim, obs_dim + action_dim + 1
+    return _validated({
+        "obs": rows[:, :a], "actions": rows[:, a:b], "rewards": rows[:, b], "next_obs": rows[:, c:c + obs_dim],
+        "terminated": rows[:, -2] > 0.5, "truncated": rows[:, -1] > 0.5,
+    })
+
+
+# -- policies ----------------------------------------------------------------------------------
+def save_policy(
+    session: Session, *, machine: str, algorithm: str, weights: bytes, run_id: int | None, kind: str, steps: int,
+    metrics: dict[str, Any] | None = None,
+) -> Policy:
+    policy = Policy(
+        machine=machine, algorithm=algorithm, weights=weights, sha256=hashlib.sha256(weights).hexdigest(),
+        run_id=run_id, kind=kind, steps=steps, metrics=metrics or {},
+    )
+    session.add(policy)
+    session.flush()
+    return policy
+
+
+def activate_policy(session: Session, policy: Policy) -> None:
+    """Make `policy` the one active policy of its machine (the partial unique index guards the rule)."""
+    current = update(Policy).where(Policy.machine == policy.machine, Policy.active.is_(True))
+    session.execute(current.values(active=False))
+    session.flush()
+    policy.active = True
+    session.flush()
+
+
+def active_policy(session: Session, machine: str) -> Policy | None:
+    return session.scalar(select(Policy).where(Policy.machine == machine, Policy.active.is_(True)))
+
+
+def iso(value: dt.datetime | None) -> str | None:
+    return value.isoformat() if value else None

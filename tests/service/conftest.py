@@ -1,0 +1,73 @@
+"""Fixtures for the service tests: real PostgreSQL and SQLite databases, migrated with Alembic.
+
+PostgreSQL runs at 127.0.0.1:5432 (trust auth); each test session creates and drops its own
+database so parallel work on the same server does not collide. Redis tests use DB 5 only.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterator
+from pathlib import Path
+
+import psycopg
+import pytest
+from sqlalchemy import Engine, text
+
+from service.db import migrate
+from service.db.engine import make_engine
+
+PG_ADMIN = os.environ.get("BEAMTUNE_TEST_PG", "postgresql://postgres@127.0.0.1:5432/test")
+PG_DB = "beamtune_test_service"
+REDIS_URL = os.environ.get("BEAMTUNE_TEST_REDIS", "redis://127.0.0.1:6379/5")
+
+
+def _pg_url(db: str) -> str:
+    base = PG_ADMIN.rsplit("/", 1)[0].replace("postgresql://", "postgresql+psycopg://")
+    return f"{base}/{db}"
+
+
+@pytest.fixture(scope="session")
+def pg_url() -> Iterator[str]:
+    with psycopg.connect(PG_ADMIN, autocommit=True) as conn:
+        conn.execute(f"DROP DATABASE IF EXISTS {PG_DB} WITH (FORCE)")
+        conn.execute(f"CREATE DATABASE {PG_DB}")
+    url = _pg_url(PG_DB)
+    migrate.upgrade(url)
+    yield url
+    with psycopg.connect(PG_ADMIN, autocommit=True) as conn:
+        conn.execute(f"DROP DATABASE IF EXISTS {PG_DB} WITH (FORCE)")
+
+
+def _truncate(engine: Engine) -> None:
+    tables = ["audit_events", "transitions", "episodes", "runs", "policies", "datasets", "schedules", "machines",
+              "api_keys"]
+    with engine.begin() as conn:
+        if engine.dialect.name == "postgresql":
+            conn.execute(text(f"TRUNCATE {', '.join(tables)} RESTART IDENTITY CASCADE"))
+        else:
+            for table in tables:
+                conn.execute(text(f"DELETE FROM {table}"))
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
+    """A migrated, empty database on each backend."""
+    if request.param == "sqlite":
+        url = f"sqlite:///{tmp_path / 'beamtune.db'}"
+        migrate.upgrade(url)
+        yield url
+        return
+    url = request.getfixturevalue("pg_url")
+    engine = make_engine(url)
+    _truncate(engine)
+    engine.dispose()
+    yield url
+
+
+@pytest.fixture
+def pg_clean(pg_url: str) -> str:
+    engine = make_engine(pg_url)
+    _truncate(engine)
+    engine.dispose()
+    return pg_url

@@ -1,0 +1,146 @@
+"""The replay store on SQLite and PostgreSQL: recording, loading, import/export, audit, migrations."""
+
+from __future__ import annotations
+
+import os
+import pickle
+from pathlib import Path
+
+import numpy as np
+import pytest
+from sqlalchemy import func, select
+
+from agents.data import InvalidBufferError, UnsafePickleError
+from machine_interface.config import get_machine_config, make_env
+from service.db import migrate
+from service.db.engine import make_engine, make_sessionmaker
+from service.db.models import AuditEvent, Episode, Policy, Run, TransitionRow
+from service.store import (
+    AuditListener,
+    Recorder,
+    RunCancelled,
+    activate_policy,
+    create_dataset,
+    from_csv,
+    from_npz,
+    load_transitions,
+    save_policy,
+    to_csv,
+    to_npz,
+)
+
+FERMI = Path("/work/shared/data/fermi2020/naf2_double_q_training_buffer.pkl")
+if not FERMI.exists():
+    FERMI = Path(__file__).resolve().parents[2] / "shared/data/fermi2020/naf2_double_q_training_buffer.pkl"
+
+
+def test_behind_database_is_refused_with_one_line(tmp_path: Path) -> None:
+    engine = make_engine(f"sqlite:///{tmp_path / 'x.db'}")
+    with pytest.raises(migrate.DatabaseBehind) as err:
+        migrate.check_current(engine)
+    assert "beamtune db upgrade" in str(err.value) and "\n" not in str(err.value)
+    migrate.upgrade(str(engine.url))
+    migrate.check_current(engine)
+
+
+def test_recorder_commits_every_step_and_loads_back(db_url: str) -> None:
+    engine = make_engine(db_url)
+    sessions = make_sessionmaker(engine)
+    with sessions() as s:
+        run = Run(kind="train", machine="fermi-sim", algorithm="test")
+        s.add(run)
+        s.commit()
+    env = make_env(get_machine_config("fermi-sim"))
+    env.machine.listeners.append(AuditListener(sessions, "fermi-sim", run.id, "tester"))
+    seen: list[int] = []
+    recorder = Recorder(env, sessions, run.id, "fermi-sim")
+    obs_log, act_log, rew_log = [], [], []
+    obs, _ = env.reset(seed=3)
+    writes_before_steps = env.machine.writes
+    rng = np.random.default_rng(0)
+    for _ in range(12):
+        action = rng.uniform(-1 / 12, 1 / 12, 4).astype(np.float32)
+        # the previous transition is already committed when the next action is chosen
+        with sessions() as s:
+            seen.append(s.scalar(select(func.count()).select_from(TransitionRow)) or 0)
+        next_obs, reward, terminated, truncated, _ = env.step(action)
+        obs_log.append(obs)
+        act_log.append(action)
+        rew_log.append(reward)
+        obs = next_obs
+        if terminated or truncated:
+            obs, _ = env.reset()
+    assert seen == list(range(12))
+    data = load_transitions(engine, run_ids=[run.id])
+    assert len(data) == 12
+    np.testing.assert_array_equal(data.obs, np.asarray(obs_log, dtype=np.float64))
+    np.testing.assert_array_equal(data.actions, np.asarray(act_log, dtype=np.float64))
+    np.testing.assert_array_equal(data.rewards, np.asarray(rew_log))
+    with sessions() as s:
+        assert s.scalar(select(func.count()).select_from(AuditEvent)) == env.machine.writes
+        assert env.machine.writes >= writes_before_steps + 12
+        assert (s.scalar(select(func.sum(Episode.length))) or 0) == 12
+        # cancel is honoured before the next action reaches the machine
+        s.get_one(Run, run.id).cancel_requested = True
+        s.commit()
+    writes = env.machine.writes
+    with pytest.raises(RunCancelled):
+        env.step(np.zeros(4, dtype=np.float32))
+    assert env.machine.writes == writes
+    recorder.uninstall()
+
+
+def test_import_export_round_trip_is_exact(db_url: str) -> None:
+    engine = make_engine(db_url)
+    sessions = make_sessionmaker(engine)
+    content = FERMI.read_bytes()
+    dataset = create_dataset(engine, sessions, "fermi2020", content, FERMI.name, machine="fermi-sim")
+    assert dataset.n_transitions == 938
+    loaded = load_transitions(engine, dataset_ids=[dataset.id])
+    with open(FERMI, "rb") as f:
+        original = pickle.load(f)  # trusted shared file, to compare against
+    np.testing.assert_array_equal(loaded.obs, original["obs1"])
+    np.testing.assert_array_equal(loaded.actions, original["acts"])
+    np.testing.assert_array_equal(loaded.rewards, original["rews"])
+    np.testing.assert_array_equal(loaded.next_obs, original["obs2"])
+    np.testing.assert_array_equal(loaded.terminated, original["done"] > 0.5)
+    for again in (from_npz(to_npz(loaded)), from_csv(to_csv(loaded).encode())):
+        for name in ("obs", "actions", "rewards", "next_obs", "terminated", "truncated"):
+            np.testing.assert_array_equal(getattr(again, name), getattr(loaded, name))
+    # an export re-imported is the same dataset again
+    second = create_dataset(engine, sessions, "again", to_csv(loaded).encode(), "again.csv")
+    np.testing.assert_array_equal(load_transitions(engine, dataset_ids=[second.id]).obs, loaded.obs)
+
+
+class _Evil:
+    def __reduce__(self):  # type: ignore[no-untyped-def]
+        return (os.system, (f"touch {self.marker}",))
+
+    marker = ""
+
+
+def test_malicious_pickle_is_rejected_and_not_run(tmp_path: Path) -> None:
+    marker = tmp_path / "pwned"
+    _Evil.marker = str(marker)
+    payload = pickle.dumps({"obs1": _Evil()})
+    engine = make_engine(f"sqlite:///{tmp_path / 'db.sqlite'}")
+    migrate.upgrade(str(engine.url))
+    with pytest.raises(UnsafePickleError):
+        create_dataset(engine, make_sessionmaker(engine), "evil", payload, "evil.pkl")
+    assert not marker.exists()
+    with pytest.raises(InvalidBufferError):
+        create_dataset(engine, make_sessionmaker(engine), "bad", b"obs_0\n1\n", "bad.csv")
+
+
+def test_one_active_policy_per_machine(db_url: str) -> None:
+    sessions = make_sessionmaker(make_engine(db_url))
+    with sessions() as s:
+        a = save_policy(s, machine="m", algorithm="x", weights=b"a", run_id=None, kind="final", steps=1)
+        b = save_policy(s, machine="m", algorithm="x", weights=b"b", run_id=None, kind="final", steps=1)
+        activate_policy(s, a)
+        activate_policy(s, b)
+        s.commit()
+        assert s.scalars(select(Policy.id).where(Policy.active.is_(True))).all() == [b.id]
+        a.active = True
+        with pytest.raises(Exception, match=r"(?i)unique"):
+            s.commit()

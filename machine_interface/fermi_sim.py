@@ -189,8 +189,8 @@ class FermiSim:
         if not opts.noise:
             return ()
         floor = DEFAULT_NOISE_FLOOR if opts.noise_floor is None else opts.noise_floor
-        # The noise is given for the median of `shots` shots; one shot is sqrt(pi/2 * n) wider.
-        per_shot = np.sqrt(floor**2 + (opts.noise * true_value) ** 2) * np.sqrt(np.pi * opts.shots / 2)
+        # The noise is given for the median of `shots` shots: std(median) ~ sqrt(pi / (2 n)) std(shot).
+        per_shot = np.sqrt(floor**2 + (opts.noise * true_value) ** 2) * np.sqrt(2 * opts.shots / np.pi)
         return tuple(float(x) for x in true_value + self._rng.normal(0.0, per_shot, size=opts.shots))
 
     def _advance_processes(self) -> None:

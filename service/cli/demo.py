@@ -1,0 +1,116 @@
+"""`beamtune demo`: the whole idea in two minutes, in-process, no servers.
+
+Trains NAF2 on the simulated FERMI (when the agent is available), verifies it with the
+protocol of agents/evaluation.py, and shows it beside the oracles and COBYLA on the same
+starts; writes a PNG of intensity against step for a few corrections.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+import torch
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from agents.evaluation import FINAL_SEED, VerificationCallback, random_starts
+from agents.optimizers import CorrectionResult, correct_with_optimizer, correct_with_policy
+from agents.oracles import StraightLineOracle, TimeOptimalOracle
+from agents.registry import ALGORITHMS, make_agent
+from machine_interface.config import FermiSimConfig, make_env
+from service.cli.app import app
+
+console = Console()
+DEMO_ALGORITHM = "naf2"
+DEMO_BUDGET = 800  # real steps; NAF2 usually verifies at 100 % well before this
+
+
+def _row(table: Table, name: str, results: list[CorrectionResult], wall_s: float) -> None:
+    steps = np.array([r.steps for r in results], dtype=float)
+    table.add_row(
+        name, f"{np.mean([r.success for r in results]):.0%}", f"{steps.mean():.2f} ± {steps.std():.2f}",
+        f"{np.median(steps):.0f}", f"{np.mean([r.final_intensity for r in results]):.3f}", f"{wall_s:.1f}",
+    )
+
+
+def _train(seed: int) -> tuple[Any, dict[str, Any]]:
+    env = make_env(FermiSimConfig(name="fermi-sim"))
+    env.reset(seed=seed)
+    verifier = VerificationCallback(make_env(FermiSimConfig(name="fermi-sim")))
+    agent = make_agent(DEMO_ALGORITHM, seed=seed)
+    with console.status(f"training {DEMO_ALGORITHM} on fermi-sim (budget {DEMO_BUDGET} real steps)"):
+        t0 = time.perf_counter()
+        agent.learn(env, DEMO_BUDGET, verifier)
+    report = verifier.report() | {"train_wall_s": time.perf_counter() - t0}
+    return agent, report
+
+
+@app.command()
+def demo(
+    starts: int = typer.Option(20, "--starts", min=1, help="Corrections per method in the comparison."),
+    seed: int = typer.Option(0, "--seed"),
+    out: Path = typer.Option(Path("demo-output"), "--out", help="Folder for the PNG."),
+) -> None:
+    """Train (if available) and compare controllers on the simulated FERMI; write a plot."""
+    torch.manual_seed(seed)
+    controllers: dict[str, Any] = {}
+    if DEMO_ALGORITHM in ALGORITHMS:
+        agent, report = _train(seed)
+        solved = report["steps_to_solve"]
+        console.print(
+            f"{DEMO_ALGORITHM}: verification reached 100 % after {solved} real steps" if solved is not None
+            else f"{DEMO_ALGORITHM}: not solved within {DEMO_BUDGET} real steps",
+            f"({report['train_wall_s']:.0f} s)",
+        )
+        controllers[DEMO_ALGORITHM] = agent
+    else:
+        console.print(f"[yellow]{DEMO_ALGORITHM} is not available in this build: showing oracles and optimisers[/]")
+    env = make_env(FermiSimConfig(name="fermi-sim"))
+    controllers["time-optimal oracle"] = TimeOptimalOracle(env)
+    controllers["straight-line oracle"] = StraightLineOracle(env)
+    controllers["cobyla"] = None
+    table = Table("controller", "success", "steps mean ± std", "median", "final I", "wall s",
+                  title=f"{starts} corrections from the same random starts (seed {FINAL_SEED + seed})")
+    traces: dict[str, list[CorrectionResult]] = {}
+    for name, controller in controllers.items():
+        t0 = time.perf_counter()
+        results = []
+        for i, start in enumerate(random_starts(starts, FINAL_SEED + seed)):
+            env.reset(options={"state": start.tolist()})
+            if controller is None:
+                results.append(correct_with_optimizer(env, "cobyla", max_evals=200, seed=seed + i))
+            else:
+                results.append(correct_with_policy(env, controller, max_steps=10, method=name))
+        _row(table, name, results, time.perf_counter() - t0)
+        traces[name] = results
+    console.print(table)
+    out.mkdir(parents=True, exist_ok=True)
+    path = out / "corrections.png"
+    _plot(traces, path)
+    console.print(f"wrote {path}")
+
+
+def _plot(traces: dict[str, list[CorrectionResult]], path: Path, n: int = 4) -> None:
+    fig, axes = plt.subplots(1, n, figsize=(4 * n, 3.4), sharey=True)
+    for i, ax in enumerate(np.atleast_1d(axes)):
+        for name, results in traces.items():
+            trace = results[i].trace
+            ax.plot([s.step for s in trace], [s.intensity for s in trace], marker="o", ms=3, label=name)
+        ax.axhline(0.95, color="grey", ls="--", lw=0.8)
+        ax.set_title(f"start {i}")
+        ax.set_xlabel("machine step")
+        ax.set_xscale("symlog", linthresh=10)
+    np.atleast_1d(axes)[0].set_ylabel("intensity I / I_ref")
+    np.atleast_1d(axes)[0].legend(fontsize=7)
+    fig.suptitle("Corrections on the simulated FERMI")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

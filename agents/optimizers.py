@@ -1,0 +1,225 @@
+"""Classical optimisers behind the "correct" contract: the fallback when no policy is trained.
+
+A correction starts from the machine's present setting and sees only the measured
+intensity. SciPy proposes settings; reaching one is done in steps of at most the max step
+per axis (1/12 of the window at FERMI), and every such step is one machine evaluation,
+exactly as for an agent. The correction stops when the measured intensity passes the
+threshold or after `max_evals` evaluations.
+
+The I = 0 plateau (a spot off a screen, ~20 % of random starts) gives a local optimiser
+nothing to follow, so an optimiser that ends or stalls without success is restarted:
+from the best setting seen when it saw any light, else from a seeded random setting.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from typing import Any, Literal
+
+import gymnasium as gym
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import minimize
+
+from agents.base import Policy
+from machine_interface.env import MachineEnv
+
+OptimizerName = Literal["cobyla", "nelder-mead", "powell"]
+OPTIMIZERS: tuple[str, ...] = ("cobyla", "nelder-mead", "powell")
+# Below this measured intensity the optimiser is on the plateau: no gradient to follow.
+PLATEAU_INTENSITY = 0.01
+
+
+@dataclass
+class CorrectionStep:
+    step: int
+    state: list[float]
+    raw: list[float]
+    intensity: float
+
+
+@dataclass
+class CorrectionResult:
+    method: str
+    success: bool
+    steps: int  # machine evaluations (writes) used
+    initial_intensity: float
+    final_intensity: float
+    best_intensity: float
+    restarts: int = 0
+    true_final_intensity: float | None = None
+    trace: list[CorrectionStep] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+class _Stop(Exception):
+    """Raised inside the objective to end the SciPy run (solved or out of evaluations)."""
+
+
+class _MachineObjective:
+    """The objective SciPy sees: -I at a proposed setting, reached in clipped steps."""
+
+    def __init__(self, env: MachineEnv, max_evals: int, on_step: Callable[[CorrectionStep], None] | None) -> None:
+        self.env = env
+        self.max_evals = max_evals
+        self.on_step = on_step
+        self.evals = 0
+        self.solved = False
+        self.last_info: dict[str, Any] = {}
+        self.trace: list[CorrectionStep] = []
+        self.best_intensity = -np.inf
+        self.best_state = env.commanded_state
+        self.calls_since_restart = 0  # proposals evaluated since the last (re)start
+
+    def record(self, info: dict[str, Any]) -> None:
+        self.last_info = info
+        intensity = float(info["intensity"])
+        step = CorrectionStep(self.evals, self.env.commanded_state.tolist(), list(info["commanded_raw"]), intensity)
+        self.trace.append(step)
+        if self.on_step is not None:
+            self.on_step(step)
+        if intensity > self.best_intensity:
+            self.best_intensity, self.best_state = intensity, self.env.commanded_state
+        if info["success"]:
+            self.solved = True
+
+    def __call__(self, x: NDArray[np.float64]) -> float:
+        goal = np.clip(np.asarray(x, dtype=np.float64), 0.0, 1.0)
+        self.calls_since_restart += 1
+        if self.calls_since_restart > goal.size + 1 and self.best_intensity <= PLATEAU_INTENSITY:
+            raise _Stop  # the first simplex saw no light: restart elsewhere instead of shrinking
+        while True:
+            if self.solved or self.evals >= self.max_evals:
+                raise _Stop
+            delta = np.clip(goal - self.env.commanded_state, -self.env.max_action, self.env.max_action)
+            _, _, _, _, info = self.env.step(delta.astype(np.float32))
+            self.evals += 1
+            self.record(info)
+            if self.solved:
+                raise _Stop
+            if np.allclose(self.env.commanded_state, goal, atol=1e-6):
+                return -float(info["intensity"])
+
+
+def _run_scipy(method: str, objective: _MachineObjective, x0: NDArray[np.float64], step: float) -> None:
+    bounds = [(0.0, 1.0)] * len(x0)
+    try:
+        if method == "cobyla":
+            minimize(objective, x0, method="COBYLA", bounds=bounds, options={"rhobeg": step, "tol": 1e-4, "maxiter": 10_000})
+        elif method == "nelder-mead":
+            simplex = np.vstack([x0] + [x0 + step * np.eye(len(x0))[i] for i in range(len(x0))])
+            minimize(
+                objective, x0, method="Nelder-Mead", bounds=bounds,
+                options={"initial_simplex": np.clip(simplex, 0.0, 1.0), "xatol": 1e-4, "fatol": 1e-4, "maxfev": 10_000},
+            )
+        elif method == "powell":
+            minimize(
+                objective, x0, method="Powell", bounds=bounds,
+                options={"direc": step * np.eye(len(x0)), "xtol": 1e-3, "ftol": 1e-4, "maxfev": 10_000},
+            )
+        else:
+            raise ValueError(f"unknown optimiser '{method}'; choose one of {', '.join(OPTIMIZERS)}")
+    except _Stop:
+        pass
+
+
+def correct_with_optimizer(
+    env: gym.Env[Any, Any],
+    method: str = "cobyla",
+    max_evals: int = 100,
+    initial_step: float | None = None,
+    seed: int | None = None,
+    on_step: Callable[[CorrectionStep], None] | None = None,
+) -> CorrectionResult:
+    """One correction from the machine's present setting (nothing is written before the first step)."""
+    if method not in OPTIMIZERS:
+        raise ValueError(f"unknown optimiser '{method}'; choose one of {', '.join(OPTIMIZERS)}")
+    if max_evals < 1:
+        raise ValueError("max_evals must be >= 1")
+    base = env.unwrapped
+    if not isinstance(base, MachineEnv):
+        raise TypeError("optimisers need a Beamtune MachineEnv")
+    saved_horizon = base.max_episode_steps
+    base.max_episode_steps = None  # the evaluation budget, not the episode horizon, ends a correction
+    try:
+        _, info = base.reset(options={"from_current": True})
+        step = float(np.min(base.max_action)) if initial_step is None else initial_step
+        objective = _MachineObjective(base, max_evals, on_step)
+        objective.record(info)
+        initial_intensity = float(info["intensity"])
+        rng = np.random.default_rng(seed)
+        restarts = -1
+        while not objective.solved and objective.evals < max_evals:
+            restarts += 1
+            evals_before = objective.evals
+            if restarts == 0:
+                x0 = base.commanded_state
+            elif objective.best_intensity > PLATEAU_INTENSITY:
+                x0 = objective.best_state  # restart where the light was, with a smaller simplex
+                step = max(step / 2.0, 1e-3)
+            else:
+                x0 = rng.uniform(0.0, 1.0, size=base.commanded_state.shape)
+            objective.calls_since_restart = 0
+            if restarts > 0 and objective.best_intensity <= PLATEAU_INTENSITY:
+                try:
+                    objective(x0)  # move to the random probe; its reading is the new start
+                except _Stop:
+                    break
+            objective.calls_since_restart = 0
+            _run_scipy(method, objective, x0, step)
+            if objective.evals == evals_before:
+                break  # the optimiser converged without asking for anything new
+    finally:
+        base.max_episode_steps = saved_horizon
+    last = objective.last_info
+    return CorrectionResult(
+        method=method,
+        success=objective.solved,
+        steps=objective.evals,
+        initial_intensity=initial_intensity,
+        final_intensity=float(last["intensity"]),
+        best_intensity=float(objective.best_intensity),
+        restarts=max(restarts, 0),
+        true_final_intensity=last.get("true_intensity"),
+        trace=objective.trace,
+    )
+
+
+def correct_with_policy(
+    env: gym.Env[Any, Any],
+    policy: Policy,
+    max_steps: int = 10,
+    method: str = "policy",
+    on_step: Callable[[CorrectionStep], None] | None = None,
+) -> CorrectionResult:
+    """One correction driven by a trained policy (or an oracle), from the present setting."""
+    base = env.unwrapped
+    if not isinstance(base, MachineEnv):
+        raise TypeError("corrections need a Beamtune MachineEnv")
+    saved_horizon = base.max_episode_steps
+    base.max_episode_steps = max_steps
+    try:
+        obs, info = base.reset(options={"from_current": True})
+        objective = _MachineObjective(base, max_steps, on_step)
+        objective.record(info)
+        initial_intensity = float(info["intensity"])
+        while not objective.solved and objective.evals < max_steps:
+            action, _ = policy.predict(obs, deterministic=True)
+            obs, _, _, _, info = base.step(action)
+            objective.evals += 1
+            objective.record(info)
+    finally:
+        base.max_episode_steps = saved_horizon
+    return CorrectionResult(
+        method=method,
+        success=objective.solved,
+        steps=objective.evals,
+        initial_intensity=initial_intensity,
+        final_intensity=float(objective.last_info["intensity"]),
+        best_intensity=float(objective.best_intensity),
+        true_final_intensity=objective.last_info.get("true_intensity"),
+        trace=objective.trace,
+    )

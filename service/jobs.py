@@ -1,0 +1,401 @@
+"""Job functions: everything a worker does, given only a run id (the parameters live in SQL).
+
+`execute_run(run_id)` is what RQ calls on a worker and what embedded mode calls in a
+thread of the API process: the same code either way. A job claims its run, keeps a
+heartbeat (and its progress) in the run row, holds the machine lock while it drives a
+machine, records every real transition through the replay store, checkpoints the agent,
+and ends the run as succeeded, failed (with the reason) or cancelled.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import os
+import socket
+import threading
+import traceback
+from collections.abc import Callable
+from typing import Any, Protocol
+
+from sqlalchemy import Engine, func, or_, select, update
+from sqlalchemy.orm import Session, sessionmaker
+
+from agents.base import Agent, Policy, Progress
+from agents.data import Transitions
+from agents.evaluation import FINAL_SEED, evaluate
+from agents.registry import load_agent, make_agent
+from machine_interface.config import get_machine_config, make_env
+from machine_interface.env import MachineEnv
+from service.db.engine import make_engine, make_sessionmaker
+from service.db.models import ACTIVE_STATUSES, Run, TransitionRow, utcnow
+from service.db.models import Policy as PolicyRow
+from service.locks import LocalMachineLock, MachineLock, RedisMachineLock, redis_client
+from service.settings import Settings, get_settings
+from service.store import AuditListener, Recorder, RunCancelled, active_policy, load_transitions, save_policy
+
+DEFAULT_CHECKPOINT_EVERY = 100  # real steps between stored checkpoints of a training run
+
+_ENGINES: dict[str, Engine] = {}
+_ENGINES_GUARD = threading.Lock()
+
+
+def engine_for(url: str) -> Engine:
+    """One engine (connection pool) per database per process."""
+    with _ENGINES_GUARD:
+        if url not in _ENGINES:
+            _ENGINES[url] = make_engine(url)
+        return _ENGINES[url]
+
+
+def worker_name() -> str:
+    return f"{socket.gethostname()}:{os.getpid()}:{threading.current_thread().name}"
+
+
+def uses_machine(run: Run) -> bool:
+    """Offline training (on a dataset) is the only kind that leaves the machine alone."""
+    return not (run.kind == "train" and run.dataset_id is not None)
+
+
+class OfflineLearner(Protocol):
+    def learn_offline(self, data: Transitions, budget: int, callback: Any = None) -> Any: ...
+
+
+# -- liveness ----------------------------------------------------------------------------------
+class Heartbeat:
+    """A thread that writes heartbeat and latest progress to the run row and renews the machine lock."""
+
+    def __init__(self, sessions: sessionmaker[Session], run_id: int, settings: Settings) -> None:
+        self.sessions, self.run_id, self.period = sessions, run_id, settings.heartbeat_s
+        self.progress: dict[str, Any] = {}
+        self.lock: MachineLock | None = None
+        self.lost = False  # the run was taken from us (reaped) or the lock lease lapsed
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name=f"heartbeat-{run_id}", daemon=True)
+
+    def __enter__(self) -> Heartbeat:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.beat()
+
+    def beat(self) -> None:
+        with self.sessions() as session:
+            result = session.execute(
+                update(Run).where(Run.id == self.run_id, Run.status == "running")
+                .values(heartbeat_at=utcnow(), progress=dict(self.progress))
+            )
+            session.commit()
+        if result.rowcount == 0:  # type: ignore[attr-defined]
+            self.lost = True
+        if self.lock is not None and not self.lock.renew():
+            self.lost = True
+
+    def _loop(self) -> None:
+        while not self._stop.wait(self.period):
+            try:
+                self.beat()
+            except Exception:  # a database hiccup must not kill the job; the next beat retries
+                traceback.print_exc()
+
+
+def reap_stale_runs(sessions: sessionmaker[Session], stale_after_s: float, now: dt.datetime | None = None) -> list[int]:
+    """Mark running runs whose heartbeat stopped as failed: their worker died (kill -9, host loss)."""
+    now = now or utcnow()
+    cutoff = now - dt.timedelta(seconds=stale_after_s)
+    with sessions() as session:
+        stale = session.scalars(
+            select(Run).where(
+                Run.status == "running",
+                or_(Run.heartbeat_at < cutoff, (Run.heartbeat_at.is_(None)) & (Run.started_at < cutoff)),
+            ).with_for_update(skip_locked=True)
+        ).all()
+        for run in stale:
+            run.status = "failed"
+            run.finished_at = now
+            last = run.heartbeat_at.isoformat() if run.heartbeat_at else "never"
+            run.error = (
+                f"worker {run.worker} stopped sending heartbeats (last at {last}); presumed dead. "
+                "Recorded transitions and checkpoints are kept; POST /runs/{id}/resume continues a training."
+            )
+        session.commit()
+        return [run.id for run in stale]
+
+
+# -- the job -----------------------------------------------------------------------------------
+def execute_run(run_id: int, database_url: str | None = None) -> str:
+    """Run one run to its end; returns its final status. RQ and embedded mode both call this."""
+    settings = get_settings()
+    if database_url:
+        settings = settings.model_copy(update={"database_url": database_url})
+    engine = engine_for(settings.database_url)
+    job = RunJob(run_id, engine, settings)
+    return job.execute()
+
+
+class RunJob:
+    def __init__(self, run_id: int, engine: Engine, settings: Settings) -> None:
+        self.run_id, self.engine, self.settings = run_id, engine, settings
+        self.sessions = make_sessionmaker(engine)
+        self.heartbeat = Heartbeat(self.sessions, run_id, settings)
+        self.agent: Agent | None = None
+        self.steps_offset = 0
+
+    # state helpers
+    def run(self) -> Run:
+        with self.sessions() as session:
+            return session.get_one(Run, self.run_id)
+
+    def cancel_requested(self) -> bool:
+        with self.sessions() as session:
+            return bool(session.scalar(select(Run.cancel_requested).where(Run.id == self.run_id)))
+
+    def set_progress(self, **values: Any) -> None:
+        """Latest progress, written to the run row by the heartbeat thread (every `heartbeat_s`)."""
+        self.heartbeat.progress = {**self.heartbeat.progress, **values, "updated_at": utcnow().isoformat()}
+
+    def claim(self) -> bool:
+        with self.sessions() as session:
+            result = session.execute(
+                update(Run).where(Run.id == self.run_id, Run.status == "queued").values(
+                    status="running", worker=worker_name(), started_at=utcnow(), heartbeat_at=utcnow(),
+                    attempts=Run.attempts + 1, error=None, finished_at=None,
+                )
+            )
+            session.commit()
+        return bool(result.rowcount)  # type: ignore[attr-defined]
+
+    def finish(self, status: str, error: str | None = None, **values: Any) -> None:
+        with self.sessions() as session:
+            session.execute(
+                update(Run).where(Run.id == self.run_id, Run.status == "running").values(
+                    status=status, error=error, finished_at=utcnow(), progress=dict(self.heartbeat.progress), **values
+                )
+            )
+            session.commit()
+
+    def execute(self) -> str:
+        if not self.claim():
+            return self.run().status  # cancelled while queued, or another worker has it
+        run = self.run()
+        lock: MachineLock | None = None
+        try:
+            with self.heartbeat:
+                if uses_machine(run):
+                    lock = self._machine_lock(run)
+                    self.set_progress(phase="waiting for the machine")
+                    lock.acquire(self.cancel_requested, self._is_stale)
+                    self.heartbeat.lock = lock
+                self.set_progress(phase="running")
+                metrics = {"train": self._train, "verify": self._verify, "correct": self._correct}[run.kind](run)
+                status = "cancelled" if self.cancel_requested() else "succeeded"
+                self.set_progress(phase="done")
+            self.finish(status, metrics=metrics)
+            return status
+        except (RunCancelled, InterruptedError):
+            self._checkpoint(run, "checkpoint")
+            self.finish("cancelled", error=None)
+            return "cancelled"
+        except Exception as exc:
+            traceback.print_exc()
+            self._checkpoint(run, "checkpoint")
+            self.finish("failed", error=f"{type(exc).__name__}: {exc}")
+            return "failed"
+        finally:
+            if lock is not None:
+                lock.release()
+
+    def _machine_lock(self, run: Run) -> MachineLock:
+        if self.settings.redis_url:
+            client = redis_client(self.settings.redis_url)
+            return RedisMachineLock(client, self.settings.queue_prefix, run.machine, run.id, self.settings.lock_lease_s)
+        return LocalMachineLock(run.machine, run.id)
+
+    def _is_stale(self, other_run_id: int) -> bool:
+        with self.sessions() as session:
+            status = session.scalar(select(Run.status).where(Run.id == other_run_id))
+        return status not in ACTIVE_STATUSES
+
+    # machine access
+    def _env(self, run: Run) -> tuple[MachineEnv, Recorder]:
+        config = get_machine_config(run.machine, self.settings.machines)
+        env = make_env(config)
+        env.machine.listeners.append(AuditListener(self.sessions, run.machine, run.id, run.created_by))
+        recorder = Recorder(env, self.sessions, run.id, run.machine, on_step=self._on_machine_step)
+        return env, recorder
+
+    def _on_machine_step(self, info: dict[str, Any]) -> None:
+        self.set_progress(intensity=float(info["intensity"]))
+        if self.heartbeat.lost:
+            raise RuntimeError("this run's heartbeat lapsed (reaped or machine lock lost); stopping")
+
+    def _checkpoint(self, run: Run, kind: str, metrics: dict[str, Any] | None = None) -> int | None:
+        if run.kind != "train" or self.agent is None:
+            return None
+        try:
+            weights = self.agent.save()
+        except Exception:
+            traceback.print_exc()
+            return None
+        steps = int(self.heartbeat.progress.get("steps", self.steps_offset))
+        with self.sessions() as session:
+            policy = save_policy(session, machine=run.machine, algorithm=run.algorithm, weights=weights, run_id=run.id,
+                                 kind=kind, steps=steps, metrics=metrics or {})
+            session.execute(update(Run).where(Run.id == run.id).values(result_policy_id=policy.id))
+            session.commit()
+            return policy.id
+
+    # kinds
+    def _train(self, run: Run) -> dict[str, Any]:
+        checkpoint_every = int(run.options.get("checkpoint_every", DEFAULT_CHECKPOINT_EVERY))
+        with self.sessions() as session:
+            last_ckpt = session.scalar(
+                select(PolicyRow).where(PolicyRow.run_id == run.id).order_by(PolicyRow.id.desc()).limit(1)
+            )
+            done = session.scalar(select(func.count()).where(TransitionRow.run_id == run.id)) or 0
+        if last_ckpt is not None:
+            self.agent = load_agent(run.algorithm, last_ckpt.weights)
+        else:
+            self.agent = make_agent(run.algorithm, run.params, seed=run.options.get("seed"))
+        agent = self.agent
+        if run.dataset_id is not None:
+            self.steps_offset = last_ckpt.steps if last_ckpt else 0
+        else:
+            self.steps_offset = int(done)
+            # transitions recorded after the checkpoint (or with none) go back into the agent's buffer
+            since = last_ckpt.steps if last_ckpt else 0
+            add = getattr(agent, "add_transitions", None)
+            if done > since and callable(add):
+                add(load_transitions(self.engine, run_ids=[run.id]).slice(since, None))
+        remaining = max(0, run.budget - self.steps_offset)
+        episodes_offset = int(run.progress.get("episodes", 0)) if self.steps_offset else 0
+
+        def callback(agent: Policy, progress: Progress) -> bool:
+            steps = self.steps_offset + progress.steps
+            self.set_progress(
+                steps=steps, budget=run.budget, episodes=episodes_offset + progress.episodes,
+                last_reward=float(progress.last_reward), **{k: float(v) for k, v in progress.metrics.items()},
+            )
+            if checkpoint_every and steps % checkpoint_every == 0 and steps < run.budget:
+                self._checkpoint(run, "checkpoint")
+            return not self.cancel_requested() and not self.heartbeat.lost
+
+        self.set_progress(steps=self.steps_offset, budget=run.budget)
+        if run.dataset_id is not None:
+            learn_offline = getattr(agent, "learn_offline", None)
+            if not callable(learn_offline):
+                raise ValueError(f"algorithm '{run.algorithm}' cannot train offline on a dataset")
+            data = load_transitions(self.engine, dataset_ids=[run.dataset_id])
+            learn_offline(data, remaining, callback)
+        else:
+            env, _ = self._env(run)
+            try:
+                if remaining:
+                    agent.learn(env, remaining, callback)
+            finally:
+                env.machine.close()
+        cancelled = self.cancel_requested()
+        policy_id = self._checkpoint(run, "checkpoint" if cancelled else "final")
+        return {"steps": int(self.heartbeat.progress.get("steps", self.steps_offset)), "policy_id": policy_id}
+
+    def _policy_for(self, run: Run) -> tuple[PolicyRow, Agent]:
+        with self.sessions() as session:
+            row = session.get(PolicyRow, run.policy_id) if run.policy_id else active_policy(session, run.machine)
+        if row is None:
+            raise ValueError(f"machine '{run.machine}' has no active policy; give a policy id")
+        return row, load_agent(row.algorithm, row.weights)
+
+    def _verify(self, run: Run) -> dict[str, Any]:
+        row, agent = self._policy_for(run)
+        env, _ = self._env(run)
+        episodes = int(run.budget or 20)
+        self.set_progress(policy_id=row.id, episodes=episodes)
+        try:
+            result = evaluate(agent, env, n_episodes=episodes, seed=int(run.options.get("seed", FINAL_SEED)))
+        finally:
+            env.machine.close()
+        summary = result.summary()
+        summary.update(policy_id=row.id, n_episodes=episodes)
+        with self.sessions() as session:
+            policy = session.get_one(PolicyRow, row.id)
+            policy.metrics = {**policy.metrics, "verification": {**summary, "run_id": run.id}}
+            session.commit()
+        self.set_progress(success_rate=summary["success_rate"], mean_episode_length=summary["mean_episode_length"])
+        return summary
+
+    def _correct(self, run: Run) -> dict[str, Any]:
+        from agents.optimizers import correct_with_optimizer, correct_with_policy
+
+        env, _ = self._env(run)
+        max_steps = int(run.budget or 100)
+        seed = run.options.get("seed")
+        try:
+            config = get_machine_config(run.machine, self.settings.machines)
+            if config.backend.startswith("fermi"):
+                # A simulator has no history: put it at a seeded random setting, as if it had drifted.
+                env.reset(seed=int(seed or 0))
+            if run.algorithm == "policy":
+                _, agent = self._policy_for(run)
+                result = correct_with_policy(env, agent, max_steps=max_steps)
+            else:
+                result = correct_with_optimizer(env, run.algorithm, max_evals=max_steps, seed=seed)
+        finally:
+            env.machine.close()
+        data = result.to_dict()
+        data["trace"] = [{"step": s["step"], "state": s["state"], "intensity": s["intensity"]} for s in data["trace"]]
+        return data
+
+
+def correction_summary(metrics: dict[str, Any]) -> dict[str, Any]:
+    keys = ("success", "steps", "initial_intensity", "final_intensity")
+    return {key: metrics.get(key) for key in keys}
+
+
+# -- dispatch ----------------------------------------------------------------------------------
+class Dispatcher(Protocol):
+    def enqueue(self, run: Run) -> None: ...
+
+
+class RQDispatcher:
+    """Workers elsewhere: Redis carries only the run id, on the machine or the offline queue."""
+
+    def __init__(self, settings: Settings) -> None:
+        from rq import Queue
+
+        assert settings.redis_url
+        self.settings = settings
+        self.redis = redis_client(settings.redis_url)
+        names = (settings.machine_queue, settings.offline_queue)
+        self.queues = {name: Queue(name, connection=self.redis) for name in names}
+
+    def enqueue(self, run: Run) -> None:
+        queue = self.settings.machine_queue if uses_machine(run) else self.settings.offline_queue
+        self.queues[queue].enqueue(
+            "service.jobs.execute_run", run.id, job_id=f"{self.settings.queue_prefix}-run-{run.id}-{run.attempts}",
+            job_timeout=-1, result_ttl=3600, failure_ttl=86400,
+        )
+
+
+class EmbeddedDispatcher:
+    """No Redis: the same job code in a thread of this process (a laptop, the demo)."""
+
+    def __init__(self, settings: Settings, on_done: Callable[[int, str], None] | None = None) -> None:
+        self.settings = settings
+        self.threads: list[threading.Thread] = []
+        self.on_done = on_done
+
+    def enqueue(self, run: Run) -> None:
+        def target() -> None:
+            status = execute_run(run.id, self.settings.database_url)
+            if self.on_done:
+                self.on_done(run.id, status)
+
+        thread = threading.Thread(target=target, name=f"run-{run.id}", daemon=True)
+        self.threads = [t for t in self.threads if t.is_alive()] + [thread]
+        thread.start()
+
+
+def make_dispatcher(settings: Settings) -> Dispatcher:
+    return RQDispatcher(settings) if settings.redis_url else EmbeddedDispatcher(settings)

@@ -1,0 +1,70 @@
+"""Job code in embedded mode (threads, no Redis) on both databases: train, verify, correct, cancel."""
+
+from __future__ import annotations
+
+from sqlalchemy import func, select
+
+from service.db.engine import make_engine, make_sessionmaker
+from service.db.models import AuditEvent, Policy, Run, TransitionRow
+from service.jobs import execute_run, reap_stale_runs
+from service.store import activate_policy
+from tests.service import toy_agent
+
+toy_agent.register()
+
+
+def _run(sessions, **values) -> int:  # type: ignore[no-untyped-def]
+    with sessions() as s:
+        run = Run(machine="fermi-sim", **values)
+        s.add(run)
+        s.commit()
+        return run.id
+
+
+def test_train_verify_correct_in_process(db_url: str) -> None:
+    sessions = make_sessionmaker(make_engine(db_url))
+    train = _run(sessions, kind="train", algorithm="quadfit", budget=80, options={"seed": 1, "checkpoint_every": 30})
+    assert execute_run(train, db_url) == "succeeded"
+    with sessions() as s:
+        run = s.get_one(Run, train)
+        assert run.progress["steps"] == 80 and run.result_policy_id
+        assert s.scalar(select(func.count()).where(TransitionRow.run_id == train)) == 80
+        kinds = s.scalars(select(Policy.kind).where(Policy.run_id == train).order_by(Policy.id)).all()
+        assert kinds == ["checkpoint", "checkpoint", "final"]
+        activate_policy(s, s.get_one(Policy, run.result_policy_id))
+        s.commit()
+    verify = _run(sessions, kind="verify", algorithm="quadfit", budget=10)
+    assert execute_run(verify, db_url) == "succeeded"
+    correct = _run(sessions, kind="correct", algorithm="policy", budget=20, options={"seed": 4})
+    assert execute_run(correct, db_url) == "succeeded"
+    with sessions() as s:
+        assert s.get_one(Run, verify).metrics["success_rate"] == 1.0
+        result = s.get_one(Run, correct).metrics
+        assert result["success"] and result["final_intensity"] > 0.95
+        steps = s.scalar(select(func.count()).where(TransitionRow.run_id == correct))
+        assert steps == result["steps"]
+        assert s.scalar(select(func.count()).select_from(AuditEvent).where(AuditEvent.run_id == correct)) >= steps
+
+
+def test_optimizer_correction_and_bad_algorithm_fail_cleanly(db_url: str) -> None:
+    sessions = make_sessionmaker(make_engine(db_url))
+    ok = _run(sessions, kind="correct", algorithm="cobyla", budget=150, options={"seed": 2})
+    bad = _run(sessions, kind="correct", algorithm="policy", budget=5)
+    assert execute_run(ok, db_url) == "succeeded"
+    assert execute_run(bad, db_url) == "failed"
+    with sessions() as s:
+        assert s.get_one(Run, ok).metrics["success"]
+        assert "no active policy" in (s.get_one(Run, bad).error or "")
+
+
+def test_reaper_fails_runs_without_heartbeat(db_url: str) -> None:
+    import datetime as dt
+
+    sessions = make_sessionmaker(make_engine(db_url))
+    old = dt.datetime.now(dt.UTC) - dt.timedelta(seconds=60)
+    stale = _run(sessions, kind="train", algorithm="quadfit", status="running", heartbeat_at=old, worker="w1")
+    fresh = _run(sessions, kind="train", algorithm="quadfit", status="running", heartbeat_at=dt.datetime.now(dt.UTC))
+    assert reap_stale_runs(sessions, stale_after_s=10) == [stale]
+    with sessions() as s:
+        assert s.get_one(Run, stale).status == "failed" and "w1" in (s.get_one(Run, stale).error or "")
+        assert s.get_one(Run, fresh).status == "running"

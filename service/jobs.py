@@ -269,6 +269,12 @@ class RunJob:
             add = getattr(agent, "add_transitions", None)
             if done > since and callable(add):
                 add(load_transitions(self.engine, run_ids=[run.id]).slice(since, None))
+            if run.options.get("use_stored_data") and last_ckpt is None and done == 0:
+                # scheduled re-training: start from everything the machine has recorded, then add fresh steps
+                stored = load_transitions(self.engine, machine=run.machine, source="real")
+                if len(stored) and callable(add):
+                    add(stored)
+                self.set_progress(stored_transitions=len(stored))
         remaining = max(0, run.budget - self.steps_offset)
         episodes_offset = int(run.progress.get("episodes", 0)) if self.steps_offset else 0
 

@@ -1,0 +1,60 @@
+"""The FastAPI application: versioned under /api/v1, OpenAPI at /docs.
+
+`create_app` refuses a database whose schema is behind the code (one line: run
+`beamtune db upgrade`). In embedded mode (no Redis) the same job code runs in threads of
+this process; in either mode a background thread fails runs whose heartbeat stopped.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
+
+from fastapi import FastAPI
+
+from service.api import errors
+from service.api.deps import AppState
+from service.api.routers import datasets, health, machines, policies, runs, schedules
+from service.db.engine import make_sessionmaker
+from service.db.migrate import check_current
+from service.jobs import engine_for, make_dispatcher, reap_stale_runs
+from service.settings import Settings, get_settings
+
+API_PREFIX = "/api/v1"
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    settings = settings or get_settings()
+    engine = engine_for(settings.database_url)
+    check_current(engine)  # raises DatabaseBehind before anything listens
+    state = AppState(settings=settings, engine=engine, sessions=make_sessionmaker(engine),
+                     dispatcher=make_dispatcher(settings))
+    stop = threading.Event()
+
+    def reaper() -> None:
+        period = min(2.0, settings.stale_after_s / 2)
+        while not stop.wait(period):
+            try:
+                reap_stale_runs(state.sessions, settings.stale_after_s)
+            except Exception as exc:  # a database hiccup must not end the reaper
+                print(f"beamtune: reaper: {exc}")
+
+    @asynccontextmanager
+    async def lifespan(_: FastAPI) -> AsyncIterator[None]:
+        thread = threading.Thread(target=reaper, name="reaper", daemon=True)
+        thread.start()
+        yield
+        stop.set()
+        thread.join(timeout=5)
+
+    app = FastAPI(
+        title="Beamtune", version="1.0", lifespan=lifespan,
+        description="Train, verify and run accelerator-tuning agents; every real transition is stored in SQL.",
+    )
+    app.state.beamtune = state
+    errors.install(app)
+    for module in (health, machines, runs, policies, datasets, schedules):
+        app.include_router(module.router, prefix=API_PREFIX)
+    app.include_router(health.router)  # /health too, for load balancers
+    return app

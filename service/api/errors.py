@@ -1,0 +1,34 @@
+"""Bad input is a 4xx with a JSON `detail`, never a 500 with a traceback."""
+
+from __future__ import annotations
+
+from fastapi import FastAPI, HTTPException, Request
+from fastapi.responses import JSONResponse
+from sqlalchemy.exc import IntegrityError
+
+from agents.data import InvalidBufferError, UnsafePickleError
+from machine_interface.errors import ConfigError
+from service.runs import RunSpecError
+
+
+def not_found(what: str, key: object) -> HTTPException:
+    return HTTPException(404, detail=f"no {what} '{key}'")
+
+
+def install(app: FastAPI) -> None:
+    @app.exception_handler(RunSpecError)
+    async def _spec(_: Request, exc: RunSpecError) -> JSONResponse:
+        return JSONResponse(status_code=422, content={"detail": exc.detail()})
+
+    @app.exception_handler(UnsafePickleError)
+    @app.exception_handler(InvalidBufferError)
+    async def _buffer(_: Request, exc: ValueError) -> JSONResponse:
+        return JSONResponse(status_code=422, content={"detail": str(exc)})
+
+    @app.exception_handler(ConfigError)
+    async def _config(_: Request, exc: ConfigError) -> JSONResponse:
+        return JSONResponse(status_code=422, content={"detail": str(exc)})
+
+    @app.exception_handler(IntegrityError)
+    async def _conflict(_: Request, exc: IntegrityError) -> JSONResponse:
+        return JSONResponse(status_code=409, content={"detail": f"conflicts with stored data: {exc.orig}"})

@@ -1,0 +1,117 @@
+"""Machines: list, live state, "correct now" and promotion of the active policy."""
+
+from __future__ import annotations
+
+import time
+from typing import Annotated
+
+from fastapi import APIRouter, HTTPException, Query, Response
+
+from machine_interface.config import open_machine
+from service.api.deps import PrincipalDep, SessionDep, StateDep
+from service.api.errors import not_found
+from service.api.schemas import (
+    CorrectionOut,
+    CorrectRequest,
+    MachineOut,
+    MachineState,
+    PolicyOut,
+    PromoteRequest,
+    RunOut,
+)
+from service.db.models import Policy, Run
+from service.jobs import correction_summary
+from service.runs import create_run, known_machines, machine_busy, submit
+from service.store import activate_policy, active_policy
+
+router = APIRouter(prefix="/machines", tags=["machines"])
+FINISHED = ("succeeded", "failed", "cancelled")
+
+
+@router.get("")
+def list_machines(state: StateDep, session: SessionDep) -> list[MachineOut]:
+    out = []
+    for name, config in sorted(known_machines(state.settings).items()):
+        busy = machine_busy(session, name)
+        policy = active_policy(session, name)
+        out.append(MachineOut(name=name, backend=config.backend, busy=busy is not None,
+                              running_run=busy.id if busy else None, active_policy=policy.id if policy else None))
+    return out
+
+
+@router.get("/{name}/state")
+def machine_state(name: str, state: StateDep) -> MachineState:
+    """Read-only: actuators (raw and normalised), intensity and beam; nothing is written."""
+    machines = known_machines(state.settings)
+    if name not in machines:
+        raise not_found("machine", name)
+    config = machines[name]
+    machine = open_machine(config)
+    try:
+        raw = machine.read_actuators()
+        reading = machine.read_objective()
+        beam = machine.beam_available()
+    finally:
+        machine.close()
+    window = config.window()
+    return MachineState(
+        name=name, state=[float(v) for v in window.to_state(raw)], raw_actuators=[float(v) for v in raw],
+        intensity=float(reading.value / config.reference_intensity), beam_available=bool(beam),
+    )
+
+
+@router.post("/{name}/correct", status_code=202, responses={200: {"model": CorrectionOut}, 409: {}})
+def correct_now(
+    name: str,
+    body: CorrectRequest,
+    state: StateDep,
+    session: SessionDep,
+    principal: PrincipalDep,
+    response: Response,
+    wait: Annotated[float, Query(ge=0, le=600, description="seconds to block for the result")] = 0,
+    queue: Annotated[bool, Query(description="false: answer 409 instead of waiting for a busy machine")] = True,
+) -> CorrectionOut:
+    if name not in known_machines(state.settings):
+        raise not_found("machine", name)
+    if not queue:
+        busy = machine_busy(session, name)
+        if busy is not None:
+            raise HTTPException(409, detail=f"machine '{name}' is busy with run {busy.id} ({busy.kind}, {busy.status})")
+    algorithm = body.optimizer if body.optimizer else ("policy" if body.policy is not None else None)
+    if body.policy is None and body.optimizer is None and active_policy(session, name) is not None:
+        algorithm = "policy"
+    run = create_run(
+        session, state.settings, kind="correct", machine=name, algorithm=algorithm, budget=body.max_steps,
+        policy=body.policy, seed=body.seed, created_by=principal.name,
+    )
+    submit(session, state.dispatcher, run)
+    deadline = time.monotonic() + wait
+    while wait and time.monotonic() < deadline:
+        session.expire_all()
+        if session.get_one(Run, run.id).status in FINISHED:
+            break
+        time.sleep(0.05)
+    session.expire_all()
+    run = session.get_one(Run, run.id)
+    done = run.status in FINISHED
+    if done:
+        response.status_code = 200
+    summary = correction_summary(run.metrics) if run.status == "succeeded" else {}
+    return CorrectionOut(run=RunOut.model_validate(run), done=done, **summary)
+
+
+@router.post("/{name}/active-policy")
+def promote(name: str, body: PromoteRequest, state: StateDep, session: SessionDep, _: PrincipalDep) -> PolicyOut:
+    if name not in known_machines(state.settings):
+        raise not_found("machine", name)
+    policy = session.get(Policy, body.policy)
+    if policy is None:
+        raise HTTPException(422, detail=[{"loc": ["body", "policy"], "msg": f"no policy with id {body.policy}",
+                                          "type": "value_error"}])
+    if policy.machine != name:
+        raise HTTPException(422, detail=[{"loc": ["body", "policy"], "type": "value_error",
+                                          "msg": f"policy {policy.id} belongs to machine '{policy.machine}'"}])
+    activate_policy(session, policy)
+    session.commit()
+    return PolicyOut.model_validate(policy)
+

@@ -1,0 +1,131 @@
+"""Runs: create (202 + id), list, get, episodes, transitions (JSON pages or CSV), cancel, resume."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+from fastapi import APIRouter, HTTPException, Query
+from fastapi.responses import PlainTextResponse
+from sqlalchemy import func, select, update
+
+from service.api.deps import PrincipalDep, SessionDep, StateDep
+from service.api.errors import not_found
+from service.api.schemas import EpisodeOut, Page, RunCreate, RunKind, RunOut, RunStatus, TransitionOut
+from service.db.models import Episode, Run, TransitionRow
+from service.runs import create_run, submit
+from service.store import load_transitions, to_csv, unpack
+
+router = APIRouter(prefix="/runs", tags=["runs"])
+Limit = Annotated[int, Query(ge=1, le=1000)]
+Offset = Annotated[int, Query(ge=0)]
+
+
+def _get(session: Any, run_id: int) -> Run:
+    run = session.get(Run, run_id)
+    if run is None:
+        raise not_found("run", run_id)
+    assert isinstance(run, Run)
+    return run
+
+
+@router.post("", status_code=202)
+def create(body: RunCreate, state: StateDep, session: SessionDep, principal: PrincipalDep) -> RunOut:
+    run = create_run(
+        session, state.settings, kind=body.kind, machine=body.machine, algorithm=body.algorithm, budget=body.budget,
+        params=body.params, dataset=body.dataset, policy=body.policy, seed=body.seed,
+        checkpoint_every=body.checkpoint_every, created_by=principal.name,
+    )
+    submit(session, state.dispatcher, run)
+    return RunOut.model_validate(run)
+
+
+@router.get("")
+def list_runs(
+    session: SessionDep,
+    kind: RunKind | None = None,
+    machine: str | None = None,
+    status: RunStatus | None = None,
+    limit: Limit = 50,
+    offset: Offset = 0,
+) -> Page[RunOut]:
+    query = select(Run)
+    if kind:
+        query = query.where(Run.kind == kind)
+    if machine:
+        query = query.where(Run.machine == machine)
+    if status:
+        query = query.where(Run.status == status)
+    total = session.scalar(select(func.count()).select_from(query.subquery())) or 0
+    rows = session.scalars(query.order_by(Run.id.desc()).limit(limit).offset(offset)).all()
+    return Page[RunOut](items=[RunOut.model_validate(r) for r in rows], total=total, limit=limit, offset=offset)
+
+
+@router.get("/{run_id}")
+def get_run(run_id: int, session: SessionDep) -> RunOut:
+    return RunOut.model_validate(_get(session, run_id))
+
+
+@router.get("/{run_id}/episodes")
+def episodes(run_id: int, session: SessionDep, limit: Limit = 100, offset: Offset = 0) -> Page[EpisodeOut]:
+    _get(session, run_id)
+    total = session.scalar(select(func.count()).where(Episode.run_id == run_id)) or 0
+    rows = session.scalars(
+        select(Episode).where(Episode.run_id == run_id).order_by(Episode.id).limit(limit).offset(offset)
+    ).all()
+    return Page[EpisodeOut](items=[EpisodeOut.model_validate(r) for r in rows], total=total, limit=limit, offset=offset)
+
+
+def transition_out(row: TransitionRow) -> TransitionOut:
+    return TransitionOut(
+        id=row.id, run_id=row.run_id, episode_id=row.episode_id, dataset_id=row.dataset_id, step=row.step,
+        obs=unpack(row.obs).tolist(), action=unpack(row.action).tolist(), reward=row.reward,
+        next_obs=unpack(row.next_obs).tolist(), terminated=row.terminated, truncated=row.truncated,
+        raw_actuators=unpack(row.raw_actuators).tolist() if row.raw_actuators is not None else None,
+        intensity=row.intensity, shots=unpack(row.shots).tolist() if row.shots is not None else None,
+        source=row.source, time=row.time,
+    )
+
+
+@router.get("/{run_id}/transitions", responses={200: {"content": {"text/csv": {}}}})
+def transitions(
+    run_id: int,
+    state: StateDep,
+    session: SessionDep,
+    limit: Limit = 100,
+    offset: Offset = 0,
+    format: Annotated[str, Query(pattern="^(json|csv)$", description="csv: all of the run's transitions")] = "json",
+) -> Any:
+    _get(session, run_id)
+    if format == "csv":
+        body = to_csv(load_transitions(state.engine, run_ids=[run_id]))
+        return PlainTextResponse(body, media_type="text/csv",
+                                 headers={"Content-Disposition": f'attachment; filename="run-{run_id}.csv"'})
+    total = session.scalar(select(func.count()).where(TransitionRow.run_id == run_id)) or 0
+    query = select(TransitionRow).where(TransitionRow.run_id == run_id).order_by(TransitionRow.id)
+    rows = session.scalars(query.limit(limit).offset(offset)).all()
+    return Page[TransitionOut](items=[transition_out(r) for r in rows], total=total, limit=limit, offset=offset)
+
+
+@router.post("/{run_id}/cancel", status_code=202)
+def cancel(run_id: int, session: SessionDep, _: PrincipalDep) -> RunOut:
+    """Queued: cancelled at once. Running: the job stops before its next machine step."""
+    run = _get(session, run_id)
+    if run.status not in ("queued", "running", "paused"):
+        raise HTTPException(409, detail=f"run {run_id} is {run.status}; only queued or running runs can be cancelled")
+    session.execute(update(Run).where(Run.id == run_id).values(cancel_requested=True))
+    session.execute(update(Run).where(Run.id == run_id, Run.status == "queued").values(status="cancelled"))
+    session.commit()
+    session.refresh(run)
+    return RunOut.model_validate(run)
+
+
+@router.post("/{run_id}/resume", status_code=202)
+def resume(run_id: int, state: StateDep, session: SessionDep, _: PrincipalDep) -> RunOut:
+    """Continue a failed or cancelled training from its last checkpoint and its stored transitions."""
+    run = _get(session, run_id)
+    if run.kind != "train" or run.status not in ("failed", "cancelled"):
+        raise HTTPException(409, detail=f"only failed or cancelled training runs resume; run {run_id} is a "
+                                        f"{run.status} {run.kind} run")
+    run.status, run.cancel_requested, run.error, run.finished_at = "queued", False, None, None
+    submit(session, state.dispatcher, run)
+    return RunOut.model_validate(run)

@@ -1,0 +1,49 @@
+"""Schedules: cron-driven re-training pipelines (train -> verify -> promote if at least as good)."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, HTTPException, Response
+from sqlalchemy import select
+
+from service.api.deps import PrincipalDep, SessionDep, StateDep
+from service.api.errors import not_found
+from service.api.schemas import ScheduleCreate, ScheduleOut
+from service.db.models import Schedule
+from service.runs import RunSpecError, known_machines, validate_params
+from service.scheduler import initial_due, valid_cron
+
+router = APIRouter(prefix="/schedules", tags=["schedules"])
+
+
+@router.post("", status_code=201)
+def create(body: ScheduleCreate, state: StateDep, session: SessionDep, _: PrincipalDep) -> ScheduleOut:
+    if not valid_cron(body.cron):
+        raise RunSpecError(("body", "cron"), f"'{body.cron}' is not a five-field cron expression")
+    if body.machine not in known_machines(state.settings):
+        raise RunSpecError(("body", "machine"), f"unknown machine '{body.machine}'")
+    params = validate_params(body.algorithm, body.params)
+    if session.scalar(select(Schedule.id).where(Schedule.name == body.name)) is not None:
+        raise HTTPException(409, detail=f"a schedule named '{body.name}' exists already")
+    schedule = Schedule(
+        name=body.name, machine=body.machine, cron=body.cron, algorithm=body.algorithm, budget=body.budget,
+        params=params, options={"verify_episodes": body.verify_episodes}, enabled=body.enabled,
+        next_due_at=initial_due(body.cron),
+    )
+    session.add(schedule)
+    session.commit()
+    return ScheduleOut.model_validate(schedule)
+
+
+@router.get("")
+def list_schedules(session: SessionDep) -> list[ScheduleOut]:
+    return [ScheduleOut.model_validate(s) for s in session.scalars(select(Schedule).order_by(Schedule.id)).all()]
+
+
+@router.delete("/{schedule_id}", status_code=204)
+def delete(schedule_id: int, session: SessionDep, _: PrincipalDep) -> Response:
+    schedule = session.get(Schedule, schedule_id)
+    if schedule is None:
+        raise not_found("schedule", schedule_id)
+    session.delete(schedule)
+    session.commit()
+    return Response(status_code=204)

@@ -1,0 +1,193 @@
+"""Pydantic schemas of the API: what goes over HTTP (never the ORM rows or the weights themselves)."""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Any, Generic, Literal, TypeVar
+
+from pydantic import BaseModel, ConfigDict, Field
+
+T = TypeVar("T")
+RunKind = Literal["train", "verify", "correct"]
+RunStatus = Literal["queued", "running", "paused", "succeeded", "failed", "cancelled"]
+
+
+class Page(BaseModel, Generic[T]):
+    items: list[T]
+    total: int
+    limit: int
+    offset: int
+
+
+class RunCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    kind: RunKind
+    machine: str = Field(min_length=1)
+    algorithm: str | None = Field(None, description="agent (train), or optimiser / 'policy' (correct)")
+    budget: int | None = Field(None, ge=1, le=10_000_000, description="steps (train, correct) or episodes (verify)")
+    params: dict[str, Any] = Field(default_factory=dict, description="the algorithm's config")
+    dataset: int | None = Field(None, description="dataset id: train offline on it")
+    policy: int | None = Field(None, description="policy id for verify / correct; default the active one")
+    seed: int | None = None
+    checkpoint_every: int | None = Field(None, ge=1)
+
+
+class CorrectRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    policy: int | None = Field(None, description="policy id; default: the optimiser, or the active policy")
+    optimizer: str | None = Field(None, description="cobyla, nelder-mead, powell")
+    max_steps: int = Field(100, ge=1, le=10_000)
+    seed: int | None = None
+
+
+class RunOut(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+    kind: str
+    machine: str
+    algorithm: str
+    budget: int
+    params: dict[str, Any]
+    options: dict[str, Any]
+    dataset_id: int | None
+    policy_id: int | None
+    schedule_id: int | None
+    status: str
+    cancel_requested: bool
+    progress: dict[str, Any]
+    metrics: dict[str, Any]
+    error: str | None
+    worker: str | None
+    attempts: int
+    created_by: str | None
+    result_policy_id: int | None
+    created_at: dt.datetime
+    started_at: dt.datetime | None
+    finished_at: dt.datetime | None
+    heartbeat_at: dt.datetime | None
+
+
+class CorrectionOut(BaseModel):
+    """The keys of `beamtune correct --local --json`, plus the run behind it."""
+
+    run: RunOut
+    done: bool
+    success: bool | None = None
+    steps: int | None = None
+    initial_intensity: float | None = None
+    final_intensity: float | None = None
+
+
+class EpisodeOut(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+    run_id: int
+    index: int
+    length: int
+    success: bool | None
+    initial_intensity: float | None
+    final_intensity: float | None
+    started_at: dt.datetime
+    ended_at: dt.datetime | None
+
+
+class TransitionOut(BaseModel):
+    id: int
+    run_id: int | None
+    episode_id: int | None
+    dataset_id: int | None
+    step: int
+    obs: list[float]
+    action: list[float]
+    reward: float
+    next_obs: list[float]
+    terminated: bool
+    truncated: bool
+    raw_actuators: list[float] | None
+    intensity: float | None
+    shots: list[float] | None
+    source: str
+    time: dt.datetime
+
+
+class PolicyOut(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+    machine: str
+    algorithm: str
+    run_id: int | None
+    kind: str
+    steps: int
+    sha256: str
+    metrics: dict[str, Any]
+    active: bool
+    created_at: dt.datetime
+
+
+class PromoteRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    policy: int
+
+
+class DatasetOut(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+    name: str
+    machine: str | None
+    format: str
+    n_transitions: int
+    sha256: str
+    created_at: dt.datetime
+
+
+class ScheduleCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    name: str = Field(min_length=1, max_length=128)
+    machine: str = Field(min_length=1)
+    cron: str = Field(description="five-field cron expression, UTC, e.g. '0 2 * * *'")
+    algorithm: str
+    budget: int = Field(ge=1, le=10_000_000)
+    params: dict[str, Any] = Field(default_factory=dict)
+    verify_episodes: int = Field(20, ge=1, le=1000)
+    enabled: bool = True
+
+
+class ScheduleOut(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+    name: str
+    machine: str
+    cron: str
+    algorithm: str
+    budget: int
+    params: dict[str, Any]
+    options: dict[str, Any]
+    enabled: bool
+    last_fired_at: dt.datetime | None
+    next_due_at: dt.datetime | None
+    created_at: dt.datetime
+
+
+class MachineOut(BaseModel):
+    name: str
+    backend: str
+    busy: bool
+    running_run: int | None
+    active_policy: int | None
+
+
+class MachineState(BaseModel):
+    name: str
+    state: list[float]
+    raw_actuators: list[float]
+    intensity: float
+    beam_available: bool

@@ -1,0 +1,141 @@
+"""Creating runs: validation shared by the API, the CLI and the scheduler (no HTTP here)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from pydantic import ValidationError
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from agents.optimizers import OPTIMIZERS
+from agents.registry import ALGORITHMS, config_class
+from machine_interface.config import load_machines
+from machine_interface.errors import ConfigError
+from service.db.models import ACTIVE_STATUSES, Dataset, Run
+from service.db.models import Policy as PolicyRow
+from service.jobs import Dispatcher, uses_machine
+from service.settings import Settings
+from service.store import active_policy
+
+DEFAULT_BUDGET = {"train": 500, "verify": 20, "correct": 100}
+
+
+class RunSpecError(ValueError):
+    """A field of a run request is wrong; `loc` names it the way FastAPI does (('body', 'params', 'lr'))."""
+
+    def __init__(self, loc: tuple[str | int, ...], msg: str) -> None:
+        super().__init__(f"{'.'.join(map(str, loc[1:]))}: {msg}")
+        self.loc, self.msg = loc, msg
+
+    def detail(self) -> list[dict[str, Any]]:
+        return [{"loc": list(self.loc), "msg": self.msg, "type": "value_error"}]
+
+
+def known_machines(settings: Settings) -> dict[str, Any]:
+    return dict(load_machines(settings.machines))
+
+
+def validate_params(algorithm: str, params: dict[str, Any]) -> dict[str, Any]:
+    """The algorithm's config validates the params; the first bad field is named in the error."""
+    if algorithm not in ALGORITHMS:
+        known = ", ".join(sorted(ALGORITHMS)) or "none installed"
+        raise RunSpecError(("body", "algorithm"), f"unknown algorithm '{algorithm}'; known: {known}")
+    try:
+        config = config_class(algorithm).model_validate(params)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        raise RunSpecError(("body", "params", *first["loc"]), first["msg"]) from None
+    dumped: dict[str, Any] = config.model_dump(mode="json", exclude_unset=True)
+    return dumped
+
+
+def create_run(
+    session: Session,
+    settings: Settings,
+    *,
+    kind: str,
+    machine: str,
+    algorithm: str | None = None,
+    budget: int | None = None,
+    params: dict[str, Any] | None = None,
+    dataset: int | None = None,
+    policy: int | None = None,
+    seed: int | None = None,
+    checkpoint_every: int | None = None,
+    created_by: str | None = None,
+    schedule_id: int | None = None,
+    extra_options: dict[str, Any] | None = None,
+) -> Run:
+    """Validate a run request and add the queued run to `session` (the caller commits and enqueues)."""
+    try:
+        machines = known_machines(settings)
+    except ConfigError as exc:
+        raise RunSpecError(("body", "machine"), str(exc)) from None
+    if machine not in machines:
+        raise RunSpecError(("body", "machine"), f"unknown machine '{machine}'; known: {', '.join(sorted(machines))}")
+    params = params or {}
+    options: dict[str, Any] = dict(extra_options or {})
+    if seed is not None:
+        options["seed"] = seed
+    if checkpoint_every is not None:
+        options["checkpoint_every"] = checkpoint_every
+    if dataset is not None:
+        if kind != "train":
+            raise RunSpecError(("body", "dataset"), "a dataset is only used by offline training (kind 'train')")
+        if session.get(Dataset, dataset) is None:
+            raise RunSpecError(("body", "dataset"), f"no dataset with id {dataset}")
+    if policy is not None:
+        row = session.get(PolicyRow, policy)
+        if row is None:
+            raise RunSpecError(("body", "policy"), f"no policy with id {policy}")
+        if row.machine != machine:
+            raise RunSpecError(("body", "policy"), f"policy {policy} belongs to machine '{row.machine}'")
+    if kind == "train":
+        if not algorithm:
+            raise RunSpecError(("body", "algorithm"), "training needs an algorithm")
+        params = validate_params(algorithm, params)
+    elif kind == "verify":
+        row = session.get(PolicyRow, policy) if policy is not None else active_policy(session, machine)
+        if row is None:
+            raise RunSpecError(("body", "policy"), f"machine '{machine}' has no active policy; give a policy id")
+        algorithm, policy = row.algorithm, row.id
+        if params:
+            raise RunSpecError(("body", "params"), "verification takes no params")
+    elif kind == "correct":
+        if policy is not None and algorithm not in (None, "policy"):
+            raise RunSpecError(("body", "algorithm"), "give either a policy or an optimiser, not both")
+        if policy is not None:
+            algorithm = "policy"
+        algorithm = algorithm or "cobyla"
+        if algorithm == "policy" and policy is None and active_policy(session, machine) is None:
+            raise RunSpecError(("body", "policy"), f"machine '{machine}' has no active policy")
+        if algorithm != "policy" and algorithm not in OPTIMIZERS:
+            known = ", ".join(OPTIMIZERS)
+            raise RunSpecError(("body", "algorithm"), f"unknown optimiser '{algorithm}'; one of {known} or 'policy'")
+        if params:
+            raise RunSpecError(("body", "params"), "corrections take no params")
+    else:
+        raise RunSpecError(("body", "kind"), f"unknown kind '{kind}'")
+    run = Run(
+        kind=kind, machine=machine, algorithm=algorithm, budget=budget or DEFAULT_BUDGET[kind], params=params,
+        options=options, dataset_id=dataset, policy_id=policy, created_by=created_by, schedule_id=schedule_id,
+    )
+    session.add(run)
+    session.flush()
+    return run
+
+
+def submit(session: Session, dispatcher: Dispatcher, run: Run) -> Run:
+    """Commit the run, then hand its id to the queue (the row exists before any worker looks)."""
+    session.commit()
+    dispatcher.enqueue(run)
+    return run
+
+
+def machine_busy(session: Session, machine: str) -> Run | None:
+    """The run that drives (or waits for) `machine` now, if any."""
+    runs = session.scalars(
+        select(Run).where(Run.machine == machine, Run.status.in_(ACTIVE_STATUSES)).order_by(Run.id)
+    ).all()
+    return next((run for run in runs if uses_machine(run)), None)

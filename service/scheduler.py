@@ -1,0 +1,152 @@
+"""Scheduled re-training: cron schedules in SQL, and the pipeline train -> verify -> promote.
+
+`tick(now)` is everything the `beamtune scheduler` loop does once; the clock is an
+argument so tests can move time. A due schedule enqueues a training run on the machine
+that starts from the machine's stored real transitions and adds fresh ones. When it
+succeeds, the new policy and the active one are verified on the same seeded starts;
+the new one is promoted only if it verifies at least as well (success rate first, then
+mean episode length).
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import threading
+from collections.abc import Callable
+from typing import Any
+
+from croniter import croniter
+from sqlalchemy import select
+from sqlalchemy.orm import Session, sessionmaker
+
+from service.db.models import Policy, Run, Schedule, utcnow
+from service.jobs import Dispatcher, reap_stale_runs
+from service.runs import create_run
+from service.settings import Settings
+from service.store import activate_policy, active_policy
+
+FINISHED = ("succeeded", "failed", "cancelled")
+
+
+def next_due(cron: str, after: dt.datetime) -> dt.datetime:
+    due: dt.datetime = croniter(cron, after).get_next(dt.datetime)
+    return due if due.tzinfo else due.replace(tzinfo=dt.UTC)
+
+
+def valid_cron(cron: str) -> bool:
+    return bool(croniter.is_valid(cron)) and len(cron.split()) == 5
+
+
+def _aware(value: dt.datetime | None) -> dt.datetime | None:
+    """SQLite hands back naive datetimes; everything here is UTC."""
+    return value.replace(tzinfo=dt.UTC) if value is not None and value.tzinfo is None else value
+
+
+def better_or_equal(new: dict[str, Any], old: dict[str, Any]) -> bool:
+    if new["success_rate"] != old["success_rate"]:
+        return bool(new["success_rate"] > old["success_rate"])
+    return bool(new["mean_episode_length"] <= old["mean_episode_length"])
+
+
+class Scheduler:
+    def __init__(self, sessions: sessionmaker[Session], dispatcher: Dispatcher, settings: Settings) -> None:
+        self.sessions, self.dispatcher, self.settings = sessions, dispatcher, settings
+
+    def tick(self, now: dt.datetime | None = None) -> dict[str, list[int]]:
+        now = now or utcnow()
+        report = {"reaped": reap_stale_runs(self.sessions, self.settings.stale_after_s, now), "fired": [],
+                  "verifying": [], "decided": []}
+        with self.sessions() as session:
+            due = session.scalars(
+                select(Schedule).where(Schedule.enabled.is_(True), Schedule.next_due_at <= now)
+                .with_for_update(skip_locked=True)
+            ).all()
+            fired: list[Run] = []
+            for schedule in due:
+                run = create_run(
+                    session, self.settings, kind="train", machine=schedule.machine, algorithm=schedule.algorithm,
+                    budget=schedule.budget, params=schedule.params, schedule_id=schedule.id,
+                    seed=schedule.options.get("seed"), created_by=f"schedule:{schedule.name}",
+                    extra_options={"use_stored_data": True},
+                )
+                schedule.last_fired_at = now
+                schedule.next_due_at = next_due(schedule.cron, now)
+                fired.append(run)
+            session.commit()
+        for run in fired:
+            self.dispatcher.enqueue(run)
+            report["fired"].append(run.id)
+        report["verifying"], report["decided"] = self._advance(now)
+        return report
+
+    def _advance(self, now: dt.datetime) -> tuple[list[int], list[int]]:
+        verifying: list[int] = []
+        decided: list[int] = []
+        to_enqueue: list[Run] = []
+        with self.sessions() as session:
+            trains = session.scalars(
+                select(Run).where(Run.kind == "train", Run.schedule_id.is_not(None), Run.status == "succeeded")
+            ).all()
+            for train in trains:
+                if "promotion" in train.metrics:
+                    continue
+                schedule = session.get(Schedule, train.schedule_id)
+                episodes = int(schedule.options.get("verify_episodes", 20)) if schedule else 20
+                verifies = [
+                    r for r in session.scalars(
+                        select(Run).where(Run.kind == "verify", Run.schedule_id == train.schedule_id)
+                    ).all() if r.options.get("pipeline_train_run") == train.id
+                ]
+                if not verifies:
+                    candidates = [("candidate", train.result_policy_id)]
+                    incumbent = active_policy(session, train.machine)
+                    if incumbent is not None and incumbent.id != train.result_policy_id:
+                        candidates.append(("incumbent", incumbent.id))
+                    for role, policy_id in candidates:
+                        run = create_run(
+                            session, self.settings, kind="verify", machine=train.machine, budget=episodes,
+                            policy=policy_id, schedule_id=train.schedule_id, created_by=train.created_by,
+                            extra_options={"pipeline_train_run": train.id, "role": role},
+                        )
+                        to_enqueue.append(run)
+                    verifying.append(train.id)
+                    continue
+                if any(r.status not in FINISHED for r in verifies):
+                    continue
+                train.metrics = {**train.metrics, "promotion": self._decide(session, train, verifies, now)}
+                decided.append(train.id)
+            session.commit()
+        for run in to_enqueue:
+            self.dispatcher.enqueue(run)
+        return verifying, decided
+
+    def _decide(self, session: Session, train: Run, verifies: list[Run], now: dt.datetime) -> dict[str, Any]:
+        by_role = {r.options.get("role"): r for r in verifies}
+        candidate = by_role.get("candidate")
+        if candidate is None or candidate.status != "succeeded":
+            return {"promoted": False, "reason": "the new policy's verification did not succeed", "at": now.isoformat()}
+        new = candidate.metrics
+        incumbent = by_role.get("incumbent")
+        old = incumbent.metrics if incumbent is not None and incumbent.status == "succeeded" else None
+        current = active_policy(session, train.machine)
+        if old is not None and current is not None and current.id != incumbent.policy_id:  # type: ignore[union-attr]
+            return {"promoted": False, "reason": "the active policy changed during the pipeline", "at": now.isoformat()}
+        promote = old is None or better_or_equal(new, old)
+        if promote:
+            activate_policy(session, session.get_one(Policy, train.result_policy_id))
+        return {
+            "promoted": promote, "new": {k: new[k] for k in ("success_rate", "mean_episode_length")},
+            "old": {k: old[k] for k in ("success_rate", "mean_episode_length")} if old else None,
+            "policy_id": train.result_policy_id, "at": now.isoformat(),
+        }
+
+
+def run_forever(scheduler: Scheduler, interval_s: float, stop: threading.Event,
+                clock: Callable[[], dt.datetime] = utcnow) -> None:
+    while not stop.is_set():
+        scheduler.tick(clock())
+        stop.wait(interval_s)
+
+
+def initial_due(cron: str, now: dt.datetime | None = None) -> dt.datetime:
+    return next_due(cron, _aware(now) or utcnow())

@@ -142,6 +142,7 @@ class RunJob:
         self.heartbeat = Heartbeat(self.sessions, run_id, settings)
         self.agent: Agent | None = None
         self.steps_offset = 0
+        self.machine_steps = 0  # real steps this attempt sent to the machine (all kinds)
 
     # state helpers
     def run(self) -> Run:
@@ -227,7 +228,8 @@ class RunJob:
         return env, recorder
 
     def _on_machine_step(self, info: dict[str, Any]) -> None:
-        self.set_progress(intensity=float(info["intensity"]))
+        self.machine_steps += 1
+        self.set_progress(intensity=float(info["intensity"]), machine_steps=self.machine_steps)
         if self.heartbeat.lost:
             raise RuntimeError("this run's heartbeat lapsed (reaped or machine lock lost); stopping")
 

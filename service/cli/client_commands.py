@@ -1,0 +1,227 @@
+"""Client commands that talk to a running Beamtune API (`--url`, env BEAMTUNE_URL).
+
+`beamtune train`, `verify`, `runs`, `policies`, `promote`, `import`, `export`. Errors from
+the server (4xx detail) or an unreachable server end with one line and exit code 2.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from service.cli.app import app
+from service.client import DEFAULT_URL, ApiError, Client
+
+console = Console()
+Url = Annotated[str, typer.Option("--url", envvar="BEAMTUNE_URL", help="Beamtune API base URL.")]
+AsJson = Annotated[bool, typer.Option("--json", help="Print JSON.")]
+Wait = Annotated[bool, typer.Option("--wait", help="Block until the run ends, with a live progress bar.")]
+
+
+@contextmanager
+def _api(url: str) -> Iterator[Client]:
+    try:
+        yield Client(url)
+    except ApiError as exc:
+        typer.echo(f"beamtune: error: {exc}", err=True)
+        raise typer.Exit(2) from None
+
+
+def _params(values: list[str]) -> dict[str, Any]:
+    """KEY=VALUE pairs; values are JSON where they parse (numbers, booleans, lists), else strings."""
+    out: dict[str, Any] = {}
+    for item in values:
+        key, sep, raw = item.partition("=")
+        if not sep or not key:
+            raise typer.BadParameter(f"'{item}' is not KEY=VALUE", param_hint="--param")
+        try:
+            out[key] = json.loads(raw)
+        except ValueError:
+            out[key] = raw
+    return out
+
+
+def _follow(client: Client, run: dict[str, Any]) -> dict[str, Any]:
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    total = max(1, int(run["budget"]))
+    with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                  TimeElapsedColumn()) as bar:
+        task = bar.add_task(f"run {run['id']} {run['kind']}", total=total)
+
+        def update(current: dict[str, Any]) -> None:
+            p = current.get("progress") or {}
+            done = p.get("steps", p.get("machine_steps", 0))
+            bar.update(task, completed=min(int(done), total), description=f"run {current['id']} {current['status']}")
+
+        return client.wait_run(run["id"], on_update=update)
+
+
+def _show_run(run: dict[str, Any], as_json: bool) -> None:
+    if as_json:
+        typer.echo(json.dumps(run))
+        return
+    console.print(f"run {run['id']}: {run['kind']} {run['algorithm']} on {run['machine']} — {run['status']}")
+    if run.get("error"):
+        console.print(f"  error: {run['error']}")
+    if run.get("metrics"):
+        console.print(f"  metrics: {json.dumps({k: v for k, v in run['metrics'].items() if k != 'trace'})}")
+
+
+def _submit(url: str, body: dict[str, Any], wait: bool, as_json: bool) -> None:
+    with _api(url) as client:
+        run = client.json("POST", "/runs", json={k: v for k, v in body.items() if v is not None})
+        if wait:
+            run = _follow(client, run) if not as_json else client.wait_run(run["id"])
+    _show_run(run, as_json)
+    if wait and run["status"] != "succeeded":
+        raise typer.Exit(1)
+
+
+@app.command()
+def train(
+    machine: Annotated[str, typer.Argument(help="Machine name.")],
+    algorithm: Annotated[str, typer.Option("--algorithm", "-a", help="e.g. naf2")] = "naf2",
+    budget: Annotated[int | None, typer.Option(min=1, help="Real training steps.")] = None,
+    param: Annotated[list[str] | None, typer.Option("--param", "-p", help="KEY=VALUE of the algorithm config.")] = None,
+    dataset: Annotated[int | None, typer.Option(help="Train offline on this dataset id.")] = None,
+    seed: Annotated[int | None, typer.Option()] = None,
+    wait: Wait = False,
+    as_json: AsJson = False,
+    url: Url = DEFAULT_URL,
+) -> None:
+    """Start a training run (online on the machine, or offline on a dataset)."""
+    _submit(url, {"kind": "train", "machine": machine, "algorithm": algorithm, "budget": budget,
+                  "params": _params(param or []), "dataset": dataset, "seed": seed}, wait, as_json)
+
+
+@app.command()
+def verify(
+    machine: Annotated[str, typer.Argument(help="Machine name.")],
+    policy: Annotated[int | None, typer.Option(help="Policy id (default: the active one).")] = None,
+    episodes: Annotated[int | None, typer.Option(min=1)] = None,
+    wait: Wait = False,
+    as_json: AsJson = False,
+    url: Url = DEFAULT_URL,
+) -> None:
+    """Verify a policy on the machine (success rate and mean episode length)."""
+    _submit(url, {"kind": "verify", "machine": machine, "policy": policy, "budget": episodes}, wait, as_json)
+
+
+@app.command()
+def runs(
+    run_id: Annotated[int | None, typer.Argument(help="Show one run.")] = None,
+    kind: Annotated[str | None, typer.Option()] = None,
+    machine: Annotated[str | None, typer.Option()] = None,
+    status: Annotated[str | None, typer.Option()] = None,
+    limit: Annotated[int, typer.Option(min=1, max=1000)] = 20,
+    cancel: Annotated[bool, typer.Option("--cancel", help="Cancel RUN_ID.")] = False,
+    resume: Annotated[bool, typer.Option("--resume", help="Resume RUN_ID (failed or cancelled training).")] = False,
+    as_json: AsJson = False,
+    url: Url = DEFAULT_URL,
+) -> None:
+    """List runs, show one, or cancel / resume one."""
+    with _api(url) as client:
+        if run_id is not None:
+            action = "cancel" if cancel else "resume" if resume else None
+            run = client.json("POST", f"/runs/{run_id}/{action}") if action else client.json("GET", f"/runs/{run_id}")
+            _show_run(run, as_json)
+            return
+        if cancel or resume:
+            raise typer.BadParameter("--cancel and --resume need a RUN_ID")
+        query = {k: v for k, v in {"kind": kind, "machine": machine, "status": status, "limit": limit}.items() if v}
+        page = client.json("GET", "/runs", params=query)
+    if as_json:
+        typer.echo(json.dumps(page))
+        return
+    table = Table("id", "kind", "machine", "algorithm", "status", "progress", "created", title=f"{page['total']} runs")
+    for r in page["items"]:
+        p = r.get("progress") or {}
+        done = p.get("steps", p.get("machine_steps", ""))
+        table.add_row(str(r["id"]), r["kind"], r["machine"], r["algorithm"], r["status"], f"{done}/{r['budget']}",
+                      r["created_at"][:19])
+    console.print(table)
+
+
+@app.command()
+def policies(
+    machine: Annotated[str | None, typer.Option()] = None,
+    limit: Annotated[int, typer.Option(min=1, max=1000)] = 20,
+    as_json: AsJson = False,
+    url: Url = DEFAULT_URL,
+) -> None:
+    """List stored policies and their verification metrics."""
+    with _api(url) as client:
+        query = {k: v for k, v in {"machine": machine, "limit": limit}.items() if v}
+        page = client.json("GET", "/policies", params=query)
+    if as_json:
+        typer.echo(json.dumps(page))
+        return
+    table = Table("id", "machine", "algorithm", "kind", "steps", "active", "verified success", "mean length")
+    for p in page["items"]:
+        v = p["metrics"].get("verification") or {}
+        active = "yes" if p["active"] else ""
+        table.add_row(str(p["id"]), p["machine"], p["algorithm"], p["kind"], str(p["steps"]), active,
+                      str(v.get("success_rate", "")), str(v.get("mean_episode_length", "")))
+    console.print(table)
+
+
+@app.command()
+def promote(
+    machine: Annotated[str, typer.Argument()],
+    policy: Annotated[int, typer.Argument(help="Policy id to make active.")],
+    url: Url = DEFAULT_URL,
+) -> None:
+    """Make a policy the machine's active policy."""
+    with _api(url) as client:
+        result = client.json("POST", f"/machines/{machine}/active-policy", json={"policy": policy})
+    typer.echo(f"policy {result['id']} is now active on {result['machine']}")
+
+
+@app.command("import")
+def import_(
+    path: Annotated[Path, typer.Argument(exists=True, dir_okay=False, help=".pkl (FERMI), .npz or .csv")],
+    name: Annotated[str | None, typer.Option(help="Dataset name (default: the file name).")] = None,
+    machine: Annotated[str | None, typer.Option()] = None,
+    as_json: AsJson = False,
+    url: Url = DEFAULT_URL,
+) -> None:
+    """Upload a replay buffer as a dataset."""
+    with _api(url) as client, path.open("rb") as f:
+        form = {k: v for k, v in {"name": name, "machine": machine}.items() if v}
+        dataset = client.json("POST", "/datasets", files={"file": (path.name, f)}, data=form)
+    if as_json:
+        typer.echo(json.dumps(dataset))
+    else:
+        typer.echo(f"dataset {dataset['id']} '{dataset['name']}': {dataset['n_transitions']} transitions")
+
+
+@app.command()
+def export(
+    out: Annotated[Path, typer.Argument(help="Output file: .npz or .csv")],
+    dataset: Annotated[int | None, typer.Option(help="Dataset id.")] = None,
+    run: Annotated[int | None, typer.Option(help="Run id (CSV only).")] = None,
+    url: Url = DEFAULT_URL,
+) -> None:
+    """Export a dataset (CSV or .npz) or a run's transitions (CSV)."""
+    fmt = out.suffix.lstrip(".").lower()
+    if fmt not in ("csv", "npz"):
+        raise typer.BadParameter("the output file must end in .csv or .npz", param_hint="OUT")
+    if (dataset is None) == (run is None):
+        raise typer.BadParameter("give exactly one of --dataset and --run")
+    with _api(url) as client:
+        if dataset is not None:
+            response = client.request("GET", f"/datasets/{dataset}/export", params={"format": fmt})
+        else:
+            if fmt != "csv":
+                raise typer.BadParameter("run transitions export as .csv", param_hint="OUT")
+            response = client.request("GET", f"/runs/{run}/transitions", params={"format": "csv"})
+    out.write_bytes(response.content)
+    typer.echo(f"wrote {out} ({len(response.content)} bytes)")

@@ -54,7 +54,8 @@ class Scheduler:
 
     def tick(self, now: dt.datetime | None = None) -> dict[str, list[int]]:
         now = now or utcnow()
-        report = {"reaped": reap_stale_runs(self.sessions, self.settings.stale_after_s, now), "fired": [],
+        # liveness is judged on the wall clock, whatever clock decides which schedules are due
+        report = {"reaped": reap_stale_runs(self.sessions, self.settings.stale_after_s), "fired": [],
                   "verifying": [], "decided": []}
         with self.sessions() as session:
             due = session.scalars(

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import datetime as dt
 import json
-import os
-import socket
 import threading
 from typing import Annotated
 
@@ -89,26 +87,14 @@ def worker(
     name: Annotated[str | None, typer.Option(help="Worker name (default host:pid).")] = None,
 ) -> None:
     """Run an RQ worker for the service's queues (jobs run in this process, one at a time)."""
-    from rq import Queue
-    from rq.worker import SimpleWorker
-
-    from service.locks import redis_client
+    from service.worker import run_worker
 
     settings = get_settings()
-    if settings.redis_url is None:
-        _fail("BEAMTUNE_REDIS_URL is not set: workers need Redis (without it, `beamtune serve` runs jobs itself)")
     _checked_engine()
-    wanted = [q.strip() for q in queues.split(",") if q.strip()]
-    names = {"machine": settings.machine_queue, "offline": settings.offline_queue}
-    unknown = [q for q in wanted if q not in names]
-    if unknown or not wanted:
-        _fail(f"unknown queue(s) {', '.join(unknown) or '(none)'}; use machine and/or offline")
-    assert settings.redis_url is not None
-    connection = redis_client(settings.redis_url)
-    rq_queues = [Queue(names[q], connection=connection) for q in wanted]
-    SimpleWorker(rq_queues, connection=connection, name=name or f"{socket.gethostname()}:{os.getpid()}").work(
-        burst=burst, logging_level="WARNING"
-    )
+    try:
+        run_worker(settings, [q.strip() for q in queues.split(",") if q.strip()], burst=burst, name=name)
+    except ValueError as exc:
+        _fail(str(exc))
 
 
 @app.command()

@@ -18,7 +18,7 @@ from service.db import migrate
 from service.db.engine import make_engine
 
 PG_ADMIN = os.environ.get("BEAMTUNE_TEST_PG", "postgresql://postgres@127.0.0.1:5432/test")
-PG_DB = "beamtune_test_service"
+PG_DB = f"beamtune_test_service_{os.getpid()}"  # own database per test session
 REDIS_URL = os.environ.get("BEAMTUNE_TEST_REDIS", "redis://127.0.0.1:6379/5")
 
 

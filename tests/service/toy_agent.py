@@ -30,6 +30,8 @@ class QuadFitConfig(BaseModel):
     explore_scale: float = Field(1.0, ge=0.0, le=1.0)
     step_delay_s: float = Field(0.0, ge=0.0, le=5.0)  # to give cancel / kill tests a window
     max_action: float = Field(1 / 12, gt=0.0)
+    # A deliberately mis-tuned knob so that a scheduled re-training can produce a worse policy.
+    target_offset: float = Field(0.0, ge=-1.0, le=1.0)
 
 
 class QuadFit(Agent):
@@ -105,8 +107,9 @@ class QuadFit(Agent):
 
     def predict(self, observation: Any, state: Any = None, episode_start: Any = None,
                 deterministic: bool = True) -> tuple[Any, None]:
-        delta = np.clip(self.target - np.asarray(observation, dtype=np.float64), -self.config.max_action,
-                        self.config.max_action)
+        goal = self.target + self.config.target_offset
+        limit = self.config.max_action
+        delta = np.clip(goal - np.asarray(observation, dtype=np.float64), -limit, limit)
         return delta.astype(np.float32), None
 
     def save(self) -> bytes:

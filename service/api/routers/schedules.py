@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 from fastapi import APIRouter, HTTPException, Response
-from sqlalchemy import select
+from sqlalchemy import select, update
 
 from service.api.deps import PrincipalDep, SessionDep, StateDep
 from service.api.errors import not_found
 from service.api.schemas import ScheduleCreate, ScheduleOut
-from service.db.models import Schedule
+from service.db.models import Run, Schedule
 from service.runs import RunSpecError, known_machines, validate_params
 from service.scheduler import initial_due, valid_cron
 
@@ -40,10 +40,12 @@ def list_schedules(session: SessionDep) -> list[ScheduleOut]:
 
 
 @router.delete("/{schedule_id}", status_code=204)
-def delete(schedule_id: int, session: SessionDep, _: PrincipalDep) -> Response:
+def delete_schedule(schedule_id: int, session: SessionDep, _: PrincipalDep) -> Response:
     schedule = session.get(Schedule, schedule_id)
     if schedule is None:
         raise not_found("schedule", schedule_id)
+    # its runs stay (history); they just no longer belong to a schedule, so no pipeline continues them
+    session.execute(update(Run).where(Run.schedule_id == schedule_id).values(schedule_id=None))
     session.delete(schedule)
     session.commit()
     return Response(status_code=204)

@@ -1,0 +1,279 @@
+"""The service as deployed: a uvicorn API, real `rq` worker processes, PostgreSQL and Redis (DB 5).
+
+Every test talks HTTP to the API; workers are `beamtune worker` subprocesses (SimpleWorker:
+the job runs in the worker process, so kill -9 of the worker kills the job). The train path
+uses the test agent `quadfit` (tests/service/toy_agent.py) until NAF2 is merged.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+import itertools
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import httpx
+import pytest
+import redis
+from sqlalchemy import select
+
+from service.db.engine import make_engine, make_sessionmaker
+from service.db.models import AuditEvent, Episode, Schedule
+from service.jobs import RQDispatcher
+from service.scheduler import Scheduler
+from service.settings import Settings
+from tests.service import toy_agent
+from tests.service.conftest import REDIS_URL
+from tests.service.test_store import FERMI
+
+toy_agent.register()
+ROOT = Path(__file__).resolve().parents[2]
+API = "/api/v1"
+FINISHED = ("succeeded", "failed", "cancelled")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class Stack:
+    def __init__(self, db_url: str, tmp: Path) -> None:
+        self.prefix = f"bt-test-{os.getpid()}"
+        self.env = {
+            **os.environ, "PYTHONPATH": str(ROOT), "BEAMTUNE_DATABASE_URL": db_url, "BEAMTUNE_REDIS_URL": REDIS_URL,
+            "BEAMTUNE_QUEUE_PREFIX": self.prefix, "BEAMTUNE_HEARTBEAT_S": "0.5", "BEAMTUNE_STALE_AFTER_S": "3",
+            "BEAMTUNE_LOCK_LEASE_S": "3", "OMP_NUM_THREADS": "1",
+        }
+        self.settings = Settings(database_url=db_url, redis_url=REDIS_URL, queue_prefix=self.prefix,
+                                 stale_after_s=3, heartbeat_s=0.5, lock_lease_s=3)
+        self.tmp = tmp
+        self.port = _free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.procs: list[subprocess.Popen[bytes]] = []
+        self.api = self._spawn("api", "serve", str(self.port))
+        self.workers = [self.start_worker() for _ in range(2)]
+        self.http = httpx.Client(base_url=self.url + API, timeout=30)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            try:
+                if len(self.http.get("/health").json()["workers"]) >= 2:
+                    break
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.2)
+        else:
+            raise RuntimeError(f"service did not start; see {tmp}")
+
+    def _spawn(self, label: str, *args: str) -> subprocess.Popen[bytes]:
+        log = (self.tmp / f"{label}-{len(self.procs)}.log").open("wb")
+        proc = subprocess.Popen([sys.executable, "-m", "tests.service.toy_cli", *args], cwd=ROOT, env=self.env,
+                                stdout=log, stderr=subprocess.STDOUT)
+        self.procs.append(proc)
+        return proc
+
+    def start_worker(self) -> subprocess.Popen[bytes]:
+        return self._spawn("worker", "worker", "machine,offline")
+
+    def close(self) -> None:
+        for proc in self.procs:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+        for proc in self.procs:
+            try:
+                proc.wait(5)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        client = redis.Redis.from_url(REDIS_URL)
+        for key in client.scan_iter(f"*{self.prefix}*"):
+            client.delete(key)
+
+    # HTTP helpers
+    def post(self, path: str, **kwargs: Any) -> httpx.Response:
+        return self.http.post(path, **kwargs)
+
+    def run(self, run_id: int) -> dict[str, Any]:
+        result: dict[str, Any] = self.http.get(f"/runs/{run_id}").json()
+        return result
+
+    def wait(self, run_id: int, timeout: float = 60, until: tuple[str, ...] = FINISHED) -> dict[str, Any]:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            run = self.run(run_id)
+            if run["status"] in until:
+                return run
+            time.sleep(0.1)
+        raise AssertionError(f"run {run_id} still {run['status']} after {timeout}s: {run}")
+
+    def transitions(self, run_id: int) -> int:
+        total: int = self.http.get(f"/runs/{run_id}/transitions", params={"limit": 1}).json()["total"]
+        return total
+
+    def train(self, budget: int, **params: Any) -> int:
+        r = self.post("/runs", json={"kind": "train", "machine": "fermi-sim", "algorithm": "quadfit",
+                                     "budget": budget, "params": params, "seed": 0, "checkpoint_every": 20})
+        assert r.status_code == 202, r.text
+        run_id: int = r.json()["id"]
+        return run_id
+
+
+@pytest.fixture(scope="module")
+def stack(pg_url: str, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
+    from tests.service.conftest import _truncate
+
+    engine = make_engine(pg_url)
+    _truncate(engine)
+    engine.dispose()
+    s = Stack(pg_url, tmp_path_factory.mktemp("stack"))
+    yield s
+    s.close()
+
+
+def test_end_to_end_train_verify_promote_correct(stack: Stack) -> None:
+    train = stack.wait(stack.train(60))
+    assert train["status"] == "succeeded", train
+    assert stack.transitions(train["id"]) == 60
+    policy = train["result_policy_id"]
+    r = stack.post("/runs", json={"kind": "verify", "machine": "fermi-sim", "policy": policy, "budget": 10})
+    verify = stack.wait(r.json()["id"])
+    assert verify["status"] == "succeeded" and verify["metrics"]["success_rate"] == 1.0, verify
+    episodes = stack.http.get(f"/runs/{verify['id']}/episodes").json()["items"]
+    assert stack.transitions(verify["id"]) == sum(e["length"] for e in episodes)
+    assert stack.post("/machines/fermi-sim/active-policy", json={"policy": policy}).status_code == 200
+    r = stack.post("/machines/fermi-sim/correct", params={"wait": 60}, json={"max_steps": 20, "seed": 7})
+    assert r.status_code == 200, r.text
+    result = r.json()
+    assert result["success"] and result["final_intensity"] > 0.95
+    assert stack.transitions(result["run"]["id"]) == result["steps"]
+    from service.client import correct_via_api
+
+    via_client = correct_via_api(stack.url, "fermi-sim", optimizer="cobyla", max_steps=150, seed=3)
+    assert via_client["success"] is True and set(via_client) >= {"success", "steps", "initial_intensity",
+                                                                 "final_intensity"}
+    assert stack.transitions(via_client["run_id"]) == via_client["steps"]
+    # every write of every run is in the audit log
+    sessions = make_sessionmaker(make_engine(stack.settings.database_url))
+    with sessions() as s:
+        for run_id in (train["id"], verify["id"], result["run"]["id"]):
+            writes = s.scalars(select(AuditEvent.id).where(AuditEvent.run_id == run_id)).all()
+            assert len(writes) >= stack.transitions(run_id)
+
+
+def test_machine_jobs_never_interleave_and_busy_correct_is_409(stack: Stack) -> None:
+    first, second = stack.train(40, step_delay_s=0.02), stack.train(40, step_delay_s=0.02)
+    stack.wait(first, until=("running",))
+    r = stack.post("/machines/fermi-sim/correct", params={"queue": "false"}, json={"max_steps": 5})
+    assert r.status_code == 409 and "busy" in r.json()["detail"]
+    assert stack.wait(first)["status"] == "succeeded"
+    assert stack.wait(second)["status"] == "succeeded"
+    sessions = make_sessionmaker(make_engine(stack.settings.database_url))
+    with sessions() as s:
+        order = s.scalars(
+            select(AuditEvent.run_id).where(AuditEvent.run_id.in_([first, second])).order_by(AuditEvent.id)
+        ).all()
+    switches = sum(1 for a, b in itertools.pairwise(order) if a != b)
+    assert switches == 1 and order[0] == first, "writes of the two machine jobs interleaved (or ran out of order)"
+    assert stack.run(first)["worker"] != stack.run(second)["worker"]  # both workers were busy, one waited
+
+
+def test_offline_jobs_run_in_parallel_on_two_workers(stack: Stack) -> None:
+    with FERMI.open("rb") as f:
+        dataset = stack.post("/datasets", files={"file": (FERMI.name, f)}, data={"name": "fermi-offline"}).json()
+    runs = []
+    for _ in range(2):
+        r = stack.post("/runs", json={"kind": "train", "machine": "fermi-sim", "algorithm": "quadfit", "budget": 15,
+                                      "dataset": dataset["id"], "params": {"step_delay_s": 0.1}})
+        runs.append(r.json()["id"])
+    done = [stack.wait(run_id) for run_id in runs]
+    assert all(d["status"] == "succeeded" for d in done), done
+    (a, b) = [(dt.datetime.fromisoformat(d["started_at"]), dt.datetime.fromisoformat(d["finished_at"])) for d in done]
+    assert a[0] < b[1] and b[0] < a[1], f"offline runs did not overlap: {a} {b}"
+    assert done[0]["worker"] != done[1]["worker"]
+    assert all(stack.transitions(d["id"]) == 0 for d in done)
+
+
+def test_cancel_kill_and_resume(stack: Stack) -> None:
+    # cancel: stops within a step, keeps what was recorded
+    run_id = stack.train(2000, step_delay_s=0.01)
+    stack.wait(run_id, until=("running",))
+    while stack.transitions(run_id) < 10:
+        time.sleep(0.05)
+    assert stack.post(f"/runs/{run_id}/cancel").status_code == 202
+    cancelled = stack.wait(run_id, timeout=15)
+    assert cancelled["status"] == "cancelled"
+    kept = stack.transitions(run_id)
+    time.sleep(0.5)
+    assert stack.transitions(run_id) == kept
+
+    # kill -9 the worker driving a training: the run is failed with a reason, its data kept, then resumed
+    budget = 150
+    run_id = stack.train(budget, step_delay_s=0.03)
+    running = stack.wait(run_id, until=("running",))
+    while stack.transitions(run_id) < 45:
+        time.sleep(0.05)
+    pid = int(running["worker"].split(":")[1])
+    victim = next(p for p in stack.procs if p.pid == pid)
+    os.kill(pid, signal.SIGKILL)
+    victim.wait(10)
+    failed = stack.wait(run_id, timeout=20)
+    assert failed["status"] == "failed" and "heartbeat" in failed["error"], failed
+    kept = stack.transitions(run_id)
+    assert kept >= 45
+    policies = stack.http.get("/policies", params={"kind": "checkpoint"}).json()["items"]
+    assert any(p["run_id"] == run_id for p in policies)
+    stack.start_worker()
+    assert stack.post(f"/runs/{run_id}/resume").status_code == 202
+    resumed = stack.wait(run_id, timeout=60)
+    assert resumed["status"] == "succeeded", resumed
+    assert resumed["attempts"] == 2 and resumed["progress"]["steps"] == budget
+    assert stack.transitions(run_id) == budget  # nothing recorded twice, nothing lost
+    with make_sessionmaker(make_engine(stack.settings.database_url))() as s:
+        assert s.scalars(select(Episode.id).where(Episode.run_id == run_id)).first() is not None
+
+
+def test_schedule_fires_and_promotes_only_a_better_policy(stack: Stack) -> None:
+    sessions = make_sessionmaker(make_engine(stack.settings.database_url))
+    scheduler = Scheduler(sessions, RQDispatcher(stack.settings), stack.settings)
+    base = {"machine": "fermi-sim", "cron": "0 2 * * *", "algorithm": "quadfit", "budget": 40, "verify_episodes": 10}
+    good = stack.post("/schedules", json={**base, "name": "nightly-good"}).json()
+    bad = stack.post("/schedules", json={**base, "name": "nightly-bad", "enabled": False,
+                                         "params": {"target_offset": 0.3}}).json()
+    assert stack.post("/schedules", json={**base, "name": "x", "params": {"bogus": 1}}).status_code == 422
+    due = dt.datetime.fromisoformat(good["next_due_at"])
+    assert scheduler.tick(due - dt.timedelta(seconds=1))["fired"] == []
+
+    def drive(now: dt.datetime) -> dict[str, Any]:
+        fired = scheduler.tick(now)["fired"]
+        assert len(fired) == 1
+        deadline = time.monotonic() + 90
+        while time.monotonic() < deadline:
+            decided = scheduler.tick(now)["decided"]
+            if decided:
+                promotion: dict[str, Any] = stack.run(decided[0])["metrics"]["promotion"]
+                return promotion
+            time.sleep(0.2)
+        raise AssertionError("pipeline did not finish")
+
+    active_before = stack.http.get("/machines").json()[0]["active_policy"]
+    first = drive(due)
+    assert first["promoted"], first
+    active = stack.http.get("/machines").json()[0]["active_policy"]
+    assert active == first["policy_id"] != active_before
+    with sessions() as s:
+        s.get_one(Schedule, good["id"]).enabled = False
+        s.get_one(Schedule, bad["id"]).enabled = True
+        s.commit()
+    later = due + dt.timedelta(days=1, minutes=1)
+    second = drive(later)
+    assert not second["promoted"] and second["new"]["success_rate"] < second["old"]["success_rate"], second
+    assert stack.http.get("/machines").json()[0]["active_policy"] == active
+    assert stack.http.delete(f"/schedules/{bad['id']}").status_code == 204

@@ -79,8 +79,12 @@ class Transitions:
     @classmethod
     def empty(cls, obs_dim: int, action_dim: int) -> Transitions:
         return cls(
-            np.zeros((0, obs_dim)), np.zeros((0, action_dim)), np.zeros(0), np.zeros((0, obs_dim)),
-            np.zeros(0, dtype=bool), np.zeros(0, dtype=bool),
+            np.zeros((0, obs_dim)),
+            np.zeros((0, action_dim)),
+            np.zeros(0),
+            np.zeros((0, obs_dim)),
+            np.zeros(0, dtype=bool),
+            np.zeros(0, dtype=bool),
         )
 
     def concat(self, other: Transitions) -> Transitions:

@@ -108,16 +108,24 @@ def _run_scipy(method: str, objective: _MachineObjective, x0: NDArray[np.float64
     bounds = [(0.0, 1.0)] * len(x0)
     try:
         if method == "cobyla":
-            minimize(objective, x0, method="COBYLA", bounds=bounds, options={"rhobeg": step, "tol": 1e-4, "maxiter": 10_000})
+            minimize(
+                objective, x0, method="COBYLA", bounds=bounds, options={"rhobeg": step, "tol": 1e-4, "maxiter": 10_000}
+            )
         elif method == "nelder-mead":
             simplex = np.vstack([x0] + [x0 + step * np.eye(len(x0))[i] for i in range(len(x0))])
             minimize(
-                objective, x0, method="Nelder-Mead", bounds=bounds,
+                objective,
+                x0,
+                method="Nelder-Mead",
+                bounds=bounds,
                 options={"initial_simplex": np.clip(simplex, 0.0, 1.0), "xatol": 1e-4, "fatol": 1e-4, "maxfev": 10_000},
             )
         elif method == "powell":
             minimize(
-                objective, x0, method="Powell", bounds=bounds,
+                objective,
+                x0,
+                method="Powell",
+                bounds=bounds,
                 options={"direc": step * np.eye(len(x0)), "xtol": 1e-3, "ftol": 1e-4, "maxfev": 10_000},
             )
         else:

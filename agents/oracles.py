@@ -24,7 +24,7 @@ REGION_MARGIN = 0.97
 
 class _SimOracle:
     def __init__(self, env: Any) -> None:
-        base = env.unwrapped
+        base = getattr(env, "unwrapped", env)
         if not isinstance(base, MachineEnv) or not isinstance(base.machine.inner, FermiSim):
             raise TypeError("oracles need a MachineEnv over the simulated FERMI (they read its optimum)")
         self.env = base
@@ -51,7 +51,9 @@ class _SimOracle:
         raise NotImplementedError
 
 
-def straight_step(s: NDArray[np.float64], goal: NDArray[np.float64], max_action: NDArray[np.float64]) -> NDArray[np.float64]:
+def straight_step(
+    s: NDArray[np.float64], goal: NDArray[np.float64], max_action: NDArray[np.float64]
+) -> NDArray[np.float64]:
     """A full step towards goal: every axis moves by its limit until it arrives."""
     return np.clip(goal - s, -max_action, max_action)
 

@@ -30,7 +30,9 @@ def agent_class(name: str) -> type[Agent]:
     try:
         target = ALGORITHMS[name]
     except KeyError:
-        raise UnknownAlgorithm(f"unknown algorithm '{name}'; known: {', '.join(sorted(ALGORITHMS)) or 'none'}") from None
+        raise UnknownAlgorithm(
+            f"unknown algorithm '{name}'; known: {', '.join(sorted(ALGORITHMS)) or 'none'}"
+        ) from None
     module, _, cls = target.partition(":")
     result: type[Agent] = getattr(importlib.import_module(module), cls)
     return result

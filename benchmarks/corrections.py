@@ -37,8 +37,11 @@ def run_method(method: str, starts: np.ndarray, max_evals: int, seed: int, noise
         else:
             result = correct_with_optimizer(env, method, max_evals=max_evals, seed=seed + i)
         steps.append(result.steps)
-        successes.append(result.true_final_intensity is not None and result.true_final_intensity > env.threshold
-                         if noise else result.success)
+        successes.append(
+            result.true_final_intensity is not None and result.true_final_intensity > env.threshold
+            if noise
+            else result.success
+        )
     wall = time.perf_counter() - t0
     solved = np.array([s for s, ok in zip(steps, successes, strict=True) if ok], dtype=float)
     all_steps = np.array([s if ok else np.inf for s, ok in zip(steps, successes, strict=True)])
@@ -55,8 +58,9 @@ def run_method(method: str, starts: np.ndarray, max_evals: int, seed: int, noise
     }
 
 
-def run(methods: Sequence[str] = METHODS, n_starts: int = 100, seed: int = 0, max_evals: int = 200,
-        noise: float = 0.0) -> dict[str, Any]:
+def run(
+    methods: Sequence[str] = METHODS, n_starts: int = 100, seed: int = 0, max_evals: int = 200, noise: float = 0.0
+) -> dict[str, Any]:
     unknown = [m for m in methods if m not in METHODS]
     if unknown:
         raise ValueError(f"unknown method(s) {', '.join(unknown)}; choose from {', '.join(METHODS)}")
@@ -64,7 +68,8 @@ def run(methods: Sequence[str] = METHODS, n_starts: int = 100, seed: int = 0, ma
     return {
         "benchmark": "corrections",
         "command": f"beamtune bench corrections --starts {n_starts} --seed {seed} --max-evals {max_evals}"
-        + (f" --noise {noise}" if noise else "") + f" --methods {','.join(methods)}",
+        + (f" --noise {noise}" if noise else "")
+        + f" --methods {','.join(methods)}",
         "n_starts": n_starts,
         "seed": seed,
         "max_evals": max_evals,

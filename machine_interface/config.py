@@ -119,7 +119,9 @@ def get_machine_config(name: str, path: str | Path | None = None) -> FermiSimCon
 
 MachineFactory = Callable[[Any], Machine]
 BACKENDS: dict[str, MachineFactory] = {
-    "fermi_sim": lambda config: FermiSim(config.sim.model_copy(update={"settle_s": max(config.settle_s, config.sim.settle_s)})),
+    "fermi_sim": lambda config: FermiSim(
+        config.sim.model_copy(update={"settle_s": max(config.settle_s, config.sim.settle_s)})
+    ),
 }
 
 

@@ -23,7 +23,7 @@ Obs = NDArray[np.float32]
 
 
 class MachineEnv(gym.Env[Obs, Obs]):
-    metadata: dict[str, Any] = {"render_modes": []}
+    metadata = {"render_modes": []}  # noqa: RUF012  (gymnasium declares it as an instance attribute)
 
     def __init__(
         self,
@@ -36,7 +36,7 @@ class MachineEnv(gym.Env[Obs, Obs]):
     ) -> None:
         if max_episode_steps is not None and max_episode_steps < 1:
             raise ValueError("max_episode_steps must be >= 1")
-        if not 0.0 < threshold:
+        if not threshold > 0.0:
             raise ValueError("threshold must be positive")
         self.machine = machine
         self.window = window
@@ -70,7 +70,9 @@ class MachineEnv(gym.Env[Obs, Obs]):
             if "state" in options:
                 start = np.asarray(options["state"], dtype=np.float64)
                 if start.shape != self._command.shape or not np.all(np.isfinite(start)):
-                    raise ValueError(f"reset state must be {self._command.size} finite numbers, got {options['state']!r}")
+                    raise ValueError(
+                        f"reset state must be {self._command.size} finite numbers, got {options['state']!r}"
+                    )
             else:
                 start = self.np_random.uniform(0.0, 1.0, size=self._command.shape)
             self.machine.move_to(self.window.to_raw(self._clip_state(start)))
@@ -81,7 +83,9 @@ class MachineEnv(gym.Env[Obs, Obs]):
         return obs, info
 
     def step(self, action: Obs) -> tuple[Obs, SupportsFloat, bool, bool, dict[str, Any]]:
-        delta = np.clip(np.asarray(action, dtype=np.float64).reshape(self._command.shape), -self.max_action, self.max_action)
+        delta = np.clip(
+            np.asarray(action, dtype=np.float64).reshape(self._command.shape), -self.max_action, self.max_action
+        )
         target = self._clip_state(self._command + delta)
         self.machine.write_actuators(self.window.to_raw(target))
         self._command = self._clip_state(self.window.to_state(self.machine.current_command()))
@@ -91,7 +95,9 @@ class MachineEnv(gym.Env[Obs, Obs]):
         intensity = info["intensity"]
         reward = -(1.0 - intensity)
         terminated = bool(intensity > self.threshold)
-        truncated = bool(not terminated and self.max_episode_steps is not None and self._steps >= self.max_episode_steps)
+        truncated = bool(
+            not terminated and self.max_episode_steps is not None and self._steps >= self.max_episode_steps
+        )
         return obs, reward, terminated, truncated, info
 
     # -- helpers ----------------------------------------------------------------------------

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import time
 from typing import Any
+
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 

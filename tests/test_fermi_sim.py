@@ -1,5 +1,7 @@
 """The simulator's physics against hand-computed values, and every option and fault."""
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -17,7 +19,9 @@ def test_intensity_is_one_at_the_reference():
 def test_intensity_matches_hand_computed_gaussian():
     offset = np.array([100.0, 0.0, 0.0, 0.0])
     d = RESPONSE_MATRIX @ offset
-    expected = np.exp(-(d[0] ** 2 + d[1] ** 2) / (2 * SPOT_SIGMA**2)) * np.exp(-(d[2] ** 2 + d[3] ** 2) / (2 * SPOT_SIGMA**2))
+    expected = np.exp(-(d[0] ** 2 + d[1] ** 2) / (2 * SPOT_SIGMA**2)) * np.exp(
+        -(d[2] ** 2 + d[3] ** 2) / (2 * SPOT_SIGMA**2)
+    )
     assert fermi_intensity(REFERENCE + offset) == pytest.approx(expected, rel=1e-12)
     assert 0.0 < expected < 1.0
 
@@ -110,7 +114,7 @@ def test_lag_does_not_change_the_intensity_of_the_commanded_state():
 def test_frozen_readings_repeat_the_last_value():
     sim = FermiSim(frozen=0.5, noise=0.03, seed=0)
     values = [sim.read_objective().value for _ in range(400)]
-    repeats = np.mean([a == b for a, b in zip(values, values[1:], strict=False)])
+    repeats = np.mean([a == b for a, b in itertools.pairwise(values)])
     assert repeats == pytest.approx(0.5, abs=0.08)
 
 
@@ -192,8 +196,13 @@ def test_random_faults_are_seeded():
 
 @pytest.mark.parametrize(
     "kwargs, field",
-    [({"noise": -0.1}, "noise"), ({"lag": 1.0}, "lag"), ({"frozen": 2}, "frozen"), ({"shots": 0}, "shots"),
-     ({"nosie": 0.1}, "nosie")],
+    [
+        ({"noise": -0.1}, "noise"),
+        ({"lag": 1.0}, "lag"),
+        ({"frozen": 2}, "frozen"),
+        ({"shots": 0}, "shots"),
+        ({"nosie": 0.1}, "nosie"),
+    ],
 )
 def test_invalid_options_name_the_field(kwargs, field):
     with pytest.raises(ValueError, match=field):

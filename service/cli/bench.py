@@ -30,12 +30,17 @@ def bench_corrections(
 ) -> None:
     """Machine evaluations to 95 % intensity: time-optimal and straight-line oracles, COBYLA, Nelder-Mead, Powell."""
     report = corrections.run([m.strip() for m in methods.split(",") if m.strip()], starts, seed, max_evals, noise)
-    table = Table("method", "success", "steps (solved) mean ± std", "median", "max", "within 50", title=report["command"])
+    table = Table(
+        "method", "success", "steps (solved) mean ± std", "median", "max", "within 50", title=report["command"]
+    )
     for r in report["results"]:
         table.add_row(
-            r["method"], f"{r['success_rate']:.0%}",
+            r["method"],
+            f"{r['success_rate']:.0%}",
             f"{_fmt(r['mean_steps_solved'])} ± {_fmt(r['std_steps_solved'])}",
-            _fmt(r["median_steps"], ".1f"), str(r["max_steps_solved"]), f"{r['within_50']:.0%}",
+            _fmt(r["median_steps"], ".1f"),
+            str(r["max_steps_solved"]),
+            f"{r['within_50']:.0%}",
         )
     console.print(table)
     if json_path is not None:

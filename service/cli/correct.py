@@ -57,7 +57,9 @@ def correct(
 
         def show(step: CorrectionStep) -> None:
             if not as_json:
-                table.add_row(str(step.step), np.array2string(np.asarray(step.state), precision=3), f"{step.intensity:.4f}")
+                table.add_row(
+                    str(step.step), np.array2string(np.asarray(step.state), precision=3), f"{step.intensity:.4f}"
+                )
 
         result = correct_with_optimizer(env, optimizer, max_evals=max_steps, seed=seed, on_step=show)
     finally:

@@ -11,12 +11,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt
 import numpy as np
-import torch
 import typer
 from rich.console import Console
 from rich.table import Table
@@ -36,8 +31,12 @@ DEMO_BUDGET = 800  # real steps; NAF2 usually verifies at 100 % well before this
 def _row(table: Table, name: str, results: list[CorrectionResult], wall_s: float) -> None:
     steps = np.array([r.steps for r in results], dtype=float)
     table.add_row(
-        name, f"{np.mean([r.success for r in results]):.0%}", f"{steps.mean():.2f} ± {steps.std():.2f}",
-        f"{np.median(steps):.0f}", f"{np.mean([r.final_intensity for r in results]):.3f}", f"{wall_s:.1f}",
+        name,
+        f"{np.mean([r.success for r in results]):.0%}",
+        f"{steps.mean():.2f} ± {steps.std():.2f}",
+        f"{np.median(steps):.0f}",
+        f"{np.mean([r.final_intensity for r in results]):.3f}",
+        f"{wall_s:.1f}",
     )
 
 
@@ -60,13 +59,16 @@ def demo(
     out: Path = typer.Option(Path("demo-output"), "--out", help="Folder for the PNG."),
 ) -> None:
     """Train (if available) and compare controllers on the simulated FERMI; write a plot."""
+    import torch  # heavy: imported only when the demo runs, to keep the CLI quick to start
+
     torch.manual_seed(seed)
     controllers: dict[str, Any] = {}
     if DEMO_ALGORITHM in ALGORITHMS:
         agent, report = _train(seed)
         solved = report["steps_to_solve"]
         console.print(
-            f"{DEMO_ALGORITHM}: verification reached 100 % after {solved} real steps" if solved is not None
+            f"{DEMO_ALGORITHM}: verification reached 100 % after {solved} real steps"
+            if solved is not None
             else f"{DEMO_ALGORITHM}: not solved within {DEMO_BUDGET} real steps",
             f"({report['train_wall_s']:.0f} s)",
         )
@@ -77,8 +79,15 @@ def demo(
     controllers["time-optimal oracle"] = TimeOptimalOracle(env)
     controllers["straight-line oracle"] = StraightLineOracle(env)
     controllers["cobyla"] = None
-    table = Table("controller", "success", "steps mean ± std", "median", "final I", "wall s",
-                  title=f"{starts} corrections from the same random starts (seed {FINAL_SEED + seed})")
+    table = Table(
+        "controller",
+        "success",
+        "steps mean ± std",
+        "median",
+        "final I",
+        "wall s",
+        title=f"{starts} corrections from the same random starts (seed {FINAL_SEED + seed})",
+    )
     traces: dict[str, list[CorrectionResult]] = {}
     for name, controller in controllers.items():
         t0 = time.perf_counter()
@@ -99,6 +108,11 @@ def demo(
 
 
 def _plot(traces: dict[str, list[CorrectionResult]], path: Path, n: int = 4) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
     fig, axes = plt.subplots(1, n, figsize=(4 * n, 3.4), sharey=True)
     for i, ax in enumerate(np.atleast_1d(axes)):
         for name, results in traces.items():

@@ -1,0 +1,69 @@
+"""The command line as a user runs it: a real subprocess, exit codes and JSON."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+
+def beamtune(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        [sys.executable, "-c", "from service.cli import main; main()", *args],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env=env,
+    )
+
+
+def test_correct_local_json():
+    out = beamtune("correct", "fermi-sim", "--local", "--optimizer", "cobyla", "--seed", "1", "--json")
+    assert out.returncode == 0, out.stderr
+    result = json.loads(out.stdout)
+    assert result["success"] is True
+    for key in ("steps", "initial_intensity", "final_intensity"):
+        assert key in result
+    assert result["final_intensity"] > 0.95
+    again = json.loads(beamtune("correct", "fermi-sim", "--local", "--seed", "1", "--json").stdout)
+    assert again == result  # seeded
+
+
+def test_correct_local_table():
+    out = beamtune("correct", "fermi-sim", "--local", "--optimizer", "nelder-mead", "--seed", "2")
+    assert out.returncode == 0, out.stderr
+    assert "intensity" in out.stdout and "success" in out.stdout
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["correct", "nope", "--local"], "unknown machine 'nope'"),
+        (["--machines", "/nonexistent.toml", "correct", "fermi-sim", "--local"], "machines file not found"),
+        (["correct", "fermi-sim", "--local", "--optimizer", "magic"], "unknown optimiser"),
+    ],
+)
+def test_bad_input_gives_one_line_and_exit_code_2(args, message):
+    out = beamtune(*args)
+    assert out.returncode == 2
+    assert message in out.stderr
+    assert "Traceback" not in out.stderr
+
+
+def test_machines_file_from_environment(tmp_path):
+    import os
+
+    path = tmp_path / "m.toml"
+    path.write_text('[[machines]]\nname = "lab-sim"\nbackend = "fermi_sim"\n')
+    out = beamtune("correct", "lab-sim", "--local", "--json", env={**os.environ, "BEAMTUNE_MACHINES": str(path)})
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["success"]
+
+
+def test_bench_corrections_writes_json(tmp_path):
+    path = tmp_path / "c.json"
+    out = beamtune("bench", "corrections", "--starts", "5", "--methods", "time-optimal,cobyla", "--json", str(path))
+    assert out.returncode == 0, out.stderr
+    report = json.loads(path.read_text())
+    assert [r["method"] for r in report["results"]] == ["time-optimal", "cobyla"]
+    assert report["results"][0]["success_rate"] == 1.0

@@ -14,7 +14,6 @@ from agents.oracles import StraightLineOracle, TimeOptimalOracle
 from machine_interface.config import FermiSimConfig, make_env
 from machine_interface.fermi_sim import FermiSimOptions
 
-SHARED = os.path.join(os.path.dirname(__file__), "..", "..", "shared", "data", "fermi2020")
 
 
 @pytest.fixture
@@ -111,8 +110,8 @@ class _Evil:
         return (os.system, ("touch /tmp/beamtune-pwned",))
 
 
-def test_real_fermi_buffer_loads_and_malicious_pickle_is_rejected(tmp_path):
-    buffer = load_fermi_pickle(os.path.join(SHARED, "naf2_double_q_training_buffer.pkl"))
+def test_real_fermi_buffer_loads_and_malicious_pickle_is_rejected(fermi_training_buffer):
+    buffer = load_fermi_pickle(fermi_training_buffer)
     assert len(buffer) == 938 and buffer.obs.shape == (938, 4)
     assert np.all(np.abs(buffer.actions) <= 1 / 12 + 1e-9)
     with pytest.raises(UnsafePickleError, match=r"posix\.system|os\.system"):

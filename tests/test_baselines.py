@@ -15,7 +15,6 @@ from machine_interface.config import FermiSimConfig, make_env
 from machine_interface.fermi_sim import FermiSimOptions
 
 
-
 @pytest.fixture
 def env():
     return make_env(FermiSimConfig(name="fermi-sim"))

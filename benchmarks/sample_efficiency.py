@@ -1,0 +1,327 @@
+"""Sample-efficiency benchmark (issue 3): real steps to a 100 % verification, on the simulated FERMI.
+
+Every algorithm runs under exactly the same protocol (agents/evaluation.py):
+- a training env (uniformly random starts, max 10 steps) and a separate verification env;
+- every `eval_every` real training steps, 50 verification episodes of the deterministic policy
+  from seeded starts (VERIFY_SEED); `steps_to_solve` is the training step count of the first
+  verification at 100 % success, where training stops;
+- the returned policy is checked on 100 fresh episodes (FINAL_SEED), success judged on the true
+  (noise-free) intensity, with the measured success reported beside it.
+
+Algorithms: every name of `agents.registry.ALGORITHMS` (built by `make_agent`), `sb3-td3` and
+`sb3-sac` (Stable-Baselines3, driven through a callback adaptor so they see the same protocol) and
+`oracle` (the time-optimal oracle, no training: the yardstick of episode length).
+
+`train_wall_s` is the wall time of `learn` minus the time spent in verifications (those are the
+protocol's cost, not the algorithm's). Everything is seeded: the same command line gives the same
+figures except wall times. Reproduce: `beamtune bench sample-efficiency --algo naf2 --json PATH`.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import statistics
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from agents.base import Policy, Progress
+from agents.evaluation import FINAL_SEED, VERIFY_SEED, VerificationCallback, evaluate
+from agents.oracles import TimeOptimalOracle
+from agents.registry import ALGORITHMS, make_agent
+from machine_interface.config import DEFAULT_MACHINE, FermiSimConfig, make_env
+from machine_interface.env import MachineEnv
+from machine_interface.fermi_sim import FermiSimOptions
+
+SB3_ALGOS = ("sb3-td3", "sb3-sac")
+EXTRA_ALGOS = (*SB3_ALGOS, "oracle")
+VERIFY_EPISODES = 50
+FINAL_EPISODES = 100
+# Offsets of the simulator seeds, so that training, verification and final-check noise never share a stream.
+_VERIFY_ENV_SEED = 1_000
+_FINAL_ENV_SEED = 2_000
+
+
+def known_algorithms() -> list[str]:
+    return sorted(ALGORITHMS) + list(EXTRA_ALGOS)
+
+
+def make_sim_env(noise: float, lag: float, seed: int) -> MachineEnv:
+    """The simulated FERMI with intensity noise `noise` (relative) and read-back lag `lag`, 10-step episodes."""
+    options = FermiSimOptions(noise=noise, lag=lag, seed=seed)
+    return make_env(FermiSimConfig(name=DEFAULT_MACHINE, sim=options), max_episode_steps=10)
+
+
+class _Recorder:
+    """Wraps the verification callback: remembers the step count and the time verifications took."""
+
+    def __init__(self, verify: VerificationCallback) -> None:
+        self.verify = verify
+        self.verify_s = 0.0
+        self.steps = 0
+        self.episodes = 0
+
+    def __call__(self, agent: Policy, progress: Progress) -> bool:
+        self.steps = progress.steps
+        self.episodes = progress.episodes
+        start = time.perf_counter()
+        keep_going = self.verify(agent, progress)
+        self.verify_s += time.perf_counter() - start
+        return keep_going
+
+
+# -- Stable-Baselines3 ----------------------------------------------------------------------------
+def _sb3_model(algo: str, env: MachineEnv, seed: int, budget: int) -> Any:
+    """TD3/SAC with settings for this short-horizon task: [64, 64], lr 1e-3, one update per step.
+
+    gamma 0.9: episodes last at most 10 steps, so a long horizon only slows the value fit.
+    TD3 explores with Gaussian noise of 0.3 of the half action range (constant, as the issue's
+    prototype found best for this task); SAC uses its automatic entropy tuning.
+    """
+    from stable_baselines3 import SAC, TD3
+    from stable_baselines3.common.noise import NormalActionNoise
+
+    common: dict[str, Any] = {
+        "learning_rate": 1e-3,
+        "buffer_size": max(budget, 1),
+        "learning_starts": 100,
+        "batch_size": 64,
+        "gamma": 0.9,
+        "train_freq": 1,
+        "gradient_steps": 1,
+        "policy_kwargs": {"net_arch": [64, 64]},
+        "seed": seed,
+        "device": "cpu",
+        "verbose": 0,
+    }
+    if algo == "sb3-td3":
+        half = np.asarray(env.max_action, dtype=np.float64)
+        noise = NormalActionNoise(mean=np.zeros_like(half), sigma=0.3 * half)
+        return TD3("MlpPolicy", env, action_noise=noise, **common)
+    return SAC("MlpPolicy", env, **common)
+
+
+def _sb3_adaptor(callback: _Recorder, budget: int) -> Any:
+    """An SB3 BaseCallback that calls our callback after every real step (False stops `learn`)."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class ProtocolCallback(BaseCallback):
+        def __init__(self) -> None:
+            super().__init__()
+            self.episodes = 0
+
+        def _on_step(self) -> bool:
+            dones = self.locals.get("dones")
+            if dones is not None:
+                self.episodes += int(np.sum(dones))
+            rewards = self.locals.get("rewards")
+            infos = self.locals.get("infos") or [{}]
+            progress = Progress(
+                steps=int(self.num_timesteps),
+                budget=budget,
+                episodes=self.episodes,
+                last_reward=float(rewards[0]) if rewards is not None else 0.0,
+                last_info=dict(infos[0]),
+            )
+            return bool(callback(self.model, progress))
+
+    return ProtocolCallback()
+
+
+# -- one seed -------------------------------------------------------------------------------------
+@dataclass
+class SeedResult:
+    seed: int
+    steps_to_solve: int | None
+    steps_used: int
+    final_success_rate: float
+    final_measured_success_rate: float
+    final_mean_episode_length: float
+    final_std_episode_length: float
+    train_wall_s: float
+    verify_wall_s: float
+    learning_curve: list[list[float]]
+    compute_s_per_real_step: float | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, Any]:
+        out = {k: v for k, v in self.__dict__.items() if k != "extra"}
+        if out["compute_s_per_real_step"] is None:
+            del out["compute_s_per_real_step"]
+        out.update(self.extra)
+        return out
+
+
+def run_seed(
+    algo: str,
+    seed: int,
+    budget: int,
+    noise: float = 0.0,
+    lag: float = 0.0,
+    eval_every: int = 50,
+    params: dict[str, Any] | None = None,
+) -> SeedResult:
+    """Train one seed of `algo` under the verification protocol and run the final check."""
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+    train_env = make_sim_env(noise, lag, seed)
+    eval_env = make_sim_env(noise, lag, seed + _VERIFY_ENV_SEED)
+    final_env = make_sim_env(noise, lag, seed + _FINAL_ENV_SEED)
+    verify = VerificationCallback(eval_env, eval_every=eval_every, n_episodes=VERIFY_EPISODES, seed=VERIFY_SEED)
+    recorder = _Recorder(verify)
+    policy: Policy
+    compute_s: float | None = None
+    start = time.perf_counter()
+    if algo == "oracle":
+        policy = TimeOptimalOracle(eval_env)
+        recorder(policy, Progress(steps=0, budget=budget, episodes=0, last_reward=0.0))
+        policy = TimeOptimalOracle(final_env)
+    elif algo in SB3_ALGOS:
+        model = _sb3_model(algo, train_env, seed, budget)
+        model.learn(total_timesteps=budget, callback=_sb3_adaptor(recorder, budget))
+        policy = model
+    elif algo in ALGORITHMS:
+        agent = make_agent(algo, params, seed=seed)
+        train_env.reset(seed=seed)
+        train_env.action_space.seed(seed)
+        agent.learn(train_env, budget, recorder)
+        policy = agent
+        raw = getattr(agent, "compute_seconds", None)
+        if isinstance(raw, float) and recorder.steps > 0:
+            compute_s = raw / recorder.steps
+    else:
+        raise ValueError(f"unknown algorithm '{algo}'; known: {', '.join(known_algorithms())}")
+    total = time.perf_counter() - start
+    final = evaluate(policy, final_env, FINAL_EPISODES, FINAL_SEED)
+    return SeedResult(
+        seed=seed,
+        steps_to_solve=verify.steps_to_solve,
+        steps_used=recorder.steps,
+        final_success_rate=final.success_rate,
+        final_measured_success_rate=final.measured_success_rate,
+        final_mean_episode_length=final.mean_episode_length,
+        final_std_episode_length=final.std_episode_length,
+        train_wall_s=round(total - recorder.verify_s, 3),
+        verify_wall_s=round(recorder.verify_s, 3),
+        learning_curve=[list(point) for point in verify.curve],
+        compute_s_per_real_step=compute_s,
+    )
+
+
+# -- a whole run ----------------------------------------------------------------------------------
+def median_steps_to_solve(steps: Sequence[int | None]) -> float | None:
+    """Median with unsolved seeds counted as infinitely slow; None unless more than half solved."""
+    values = sorted(float("inf") if s is None else float(s) for s in steps)
+    if not values:
+        return None
+    median = statistics.median(values)
+    return None if median == float("inf") else median
+
+
+def oracle_mean_episode_length(noise: float, lag: float) -> float:
+    """The time-optimal oracle on the final-check starts: the floor the agents are measured against."""
+    env = make_sim_env(noise, lag, _FINAL_ENV_SEED)
+    return evaluate(TimeOptimalOracle(env), env, FINAL_EPISODES, FINAL_SEED).mean_episode_length
+
+
+def run_benchmark(
+    algo: str,
+    seeds: Sequence[int],
+    budget: int,
+    noise: float = 0.0,
+    lag: float = 0.0,
+    eval_every: int = 50,
+    params: dict[str, Any] | None = None,
+    threads: int = 2,
+    on_seed: Callable[[str, SeedResult], None] | None = None,
+) -> dict[str, Any]:
+    """All seeds of one algorithm; returns the JSON document of the issue's contract."""
+    if budget < 1 or eval_every < 1:
+        raise ValueError("budget and eval-every must be >= 1")
+    if not seeds:
+        raise ValueError("give at least one seed")
+    if algo not in ALGORITHMS and algo not in EXTRA_ALGOS:
+        raise ValueError(f"unknown algorithm '{algo}'; known: {', '.join(known_algorithms())}")
+    if params and algo not in ALGORITHMS:
+        params = None  # parameters are for the registry's agents; SB3 and the oracle have fixed settings
+    torch.set_num_threads(threads)
+    load_before = os.getloadavg()
+    per_seed: list[SeedResult] = []
+    for seed in seeds:
+        result = run_seed(algo, seed, budget, noise, lag, eval_every, params)
+        per_seed.append(result)
+        if on_seed is not None:
+            on_seed(algo, result)
+    solved = [r.steps_to_solve for r in per_seed]
+    return {
+        "algo": algo,
+        "noise": noise,
+        "lag": lag,
+        "budget": budget,
+        "eval_every": eval_every,
+        "seeds": list(seeds),
+        "params": params or {},
+        "median_steps_to_solve": median_steps_to_solve(solved),
+        "solved_fraction": sum(s is not None for s in solved) / len(solved),
+        "median_final_success_rate": statistics.median(r.final_success_rate for r in per_seed),
+        "min_final_success_rate": min(r.final_success_rate for r in per_seed),
+        "median_final_measured_success_rate": statistics.median(r.final_measured_success_rate for r in per_seed),
+        "median_final_mean_episode_length": statistics.median(r.final_mean_episode_length for r in per_seed),
+        "median_train_wall_s": statistics.median(r.train_wall_s for r in per_seed),
+        "oracle_mean_episode_length": oracle_mean_episode_length(noise, lag),
+        "torch_version": torch.__version__,
+        "torch_threads": torch.get_num_threads(),
+        "python_version": platform.python_version(),
+        "load_average_before": list(load_before),
+        "load_average_after": list(os.getloadavg()),
+        "per_seed": [r.as_dict() for r in per_seed],
+    }
+
+
+def plot_learning_curves(runs: Sequence[dict[str, Any]], path: str | Path) -> None:
+    """One PNG for all algorithms of a run: verification success and episode length against real steps."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax_success, ax_length) = plt.subplots(1, 2, figsize=(12, 4.5))
+    colours = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for i, run in enumerate(runs):
+        colour = colours[i % len(colours)]
+        for j, seed in enumerate(run["per_seed"]):
+            curve = np.asarray(seed["learning_curve"], dtype=float).reshape(-1, 3)
+            label = run["algo"] if j == 0 else None
+            marker = "o" if len(curve) == 1 else None
+            ax_success.plot(curve[:, 0], curve[:, 1], color=colour, alpha=0.7, label=label, marker=marker)
+            ax_length.plot(curve[:, 0], curve[:, 2], color=colour, alpha=0.7, label=label, marker=marker)
+    if runs:
+        ax_length.axhline(runs[0]["oracle_mean_episode_length"], color="k", ls="--", lw=1, label="time-optimal oracle")
+        title = f"noise {runs[0]['noise']}, lag {runs[0]['lag']}, seeds {runs[0]['seeds']}"
+        fig.suptitle(f"Sample efficiency on the simulated FERMI ({title})")
+    ax_success.set(xlabel="real training steps", ylabel="verification success rate", ylim=(-0.02, 1.02))
+    ax_length.set(xlabel="real training steps", ylabel="mean verification episode length")
+    for ax in (ax_success, ax_length):
+        ax.grid(alpha=0.3)
+        ax.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def write_json(runs: Sequence[dict[str, Any]], path: str | Path) -> None:
+    """One algorithm: its document; several: {"runs": [...]}."""
+    document: dict[str, Any] = dict(runs[0]) if len(runs) == 1 else {"runs": list(runs)}
+    args = sys.argv[1:]
+    document["command"] = " ".join(["beamtune", *args[args.index("bench") :]]) if "bench" in args else None
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    Path(path).write_text(json.dumps(document, indent=2) + "\n")

@@ -15,8 +15,8 @@ from pydantic import BaseModel
 from agents.base import Agent
 
 ALGORITHMS: dict[str, str] = {
-    # "naf": "agents.naf:NAF",            (issue 3)
-    # "naf2": "agents.naf:NAF2",          (issue 3)
+    "naf": "agents.naf:NAF",
+    "naf2": "agents.naf:NAF2",
     # "ae-dyna-sac": "agents.ae_dyna:AEDynaSAC",   (issue 4)
     # "me-trpo": "agents.ae_dyna:METRPO",          (issue 4)
 }

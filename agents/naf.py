@@ -1,0 +1,458 @@
+"""NAF and NAF2: Q-learning with a quadratic advantage, so that max_a Q(s, a) = V(s) is analytic.
+
+Q(s, a) = V(s) - 1/2 (a - mu(s))^T P(s) (a - mu(s)),  P = L L^T,  L lower-triangular with an
+exponentiated diagonal (Gu et al. 2016). One network: a shared tanh body and three heads V, mu, L.
+- NAF: one network, soft (Polyak) target, TD target y = r + gamma (1 - terminated) V_targ(s').
+- NAF2 (Hirlaender & Bruchon, §III.A and appendix A): twin networks, y = r + gamma (1 - terminated)
+  min_i V_targ,i(s'), both regressed to y; the policy is mu of network 1; target smoothing: clipped
+  Gaussian noise on the replayed actions.
+Truncation is not termination: a truncated transition still bootstraps.
+
+Actions are handled in units of the half action range (the net sees and emits [-1, 1]^n); the env
+gets them scaled back. Transitions can be added before or between `learn` calls (`add_transitions`,
+`pretrain`), so a buffer recorded on the machine (agents.data.Transitions) starts the training.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import time
+from typing import Any, ClassVar, Literal, Self
+
+import gymnasium as gym
+import numpy as np
+import torch
+from gymnasium import spaces
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field
+from torch import nn
+
+from agents.base import Agent, Callback, Progress
+from agents.data import Transitions
+
+CHECKPOINT_FORMAT = 1
+
+
+class NAFConfig(BaseModel):
+    """NAF hyper-parameters. Defaults: tuned on the simulated FERMI (see benchmarks/README.md)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    hidden_sizes: list[int] = Field(default_factory=lambda: [100, 100], min_length=1, description="tanh body")
+    learning_rate: float = Field(1e-3, gt=0, le=1)
+    polyak: float = Field(0.995, ge=0, lt=1, description="target <- polyak * target + (1 - polyak) * online")
+    gamma: float = Field(0.99, ge=0, le=1, description="discount")
+    batch_size: int = Field(100, ge=1)
+    gradient_steps: int = Field(10, ge=1, description="gradient steps per real environment step")
+    warmup_steps: int = Field(50, ge=0, description="real steps with uniformly random actions before learning")
+    buffer_size: int = Field(100_000, ge=1)
+    reward_scale: float = Field(1.0, gt=0, description="rewards are multiplied by this before learning")
+    # Exploration, in units of the half action range.
+    noise_sigma: float = Field(0.5, ge=0, description="Gaussian exploration noise (initial for decays)")
+    noise_final: float = Field(0.5, ge=0, description="noise at the end of a decay")
+    noise_schedule: Literal["constant", "linear", "episode"] = Field(
+        "constant", description="constant; linear from noise_sigma to noise_final over noise_decay_steps; "
+        "episode: noise_sigma / (episode + 1), floored at noise_final"
+    )
+    noise_decay_steps: int = Field(1000, ge=1)
+    # Parameterisation of mu (units of the half action range): tanh squashes into the box;
+    # 'linear' leaves mu free and the action is clipped to the box when acting.
+    mu_head: Literal["tanh", "linear"] = "tanh"
+    mu_scale: float = Field(1.0, gt=0, description="mu = mu_scale * tanh(.) for mu_head='tanh'")
+    log_diag_clamp: float = Field(5.0, gt=0, description="bound on log of L's diagonal, for stability")
+    grad_clip: float | None = Field(None, gt=0, description="max gradient norm; None: no clipping")
+
+    def noise_at(self, steps: int, episodes: int) -> float:
+        if self.noise_schedule == "constant":
+            return self.noise_sigma
+        if self.noise_schedule == "linear":
+            frac = min(1.0, steps / self.noise_decay_steps)
+            return self.noise_sigma + frac * (self.noise_final - self.noise_sigma)
+        return max(self.noise_final, self.noise_sigma / (episodes + 1))
+
+
+class NAF2Config(NAFConfig):
+    """NAF2 adds the twin network (always on) and target smoothing on the replayed actions."""
+
+    smoothing_sigma: float = Field(0.2, ge=0, description="smoothing noise std, units of the half action range")
+    smoothing_clip: float = Field(0.5, ge=0, description="the smoothing noise is clipped to +-this")
+
+
+class EnsembleLinear(nn.Module):
+    """`members` independent linear layers evaluated in one batched matmul (the twins of NAF2)."""
+
+    def __init__(self, members: int, in_features: int, out_features: int) -> None:
+        super().__init__()
+        bound = 1.0 / np.sqrt(in_features)  # nn.Linear's default initialisation, per member
+        self.weight = nn.Parameter(torch.empty(members, in_features, out_features).uniform_(-bound, bound))
+        self.bias = nn.Parameter(torch.empty(members, 1, out_features).uniform_(-bound, bound))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.baddbmm(self.bias, x, self.weight)
+
+
+class NAFNetwork(nn.Module):
+    """`members` NAF networks side by side: a shared tanh body each; heads V(s), mu(s), entries of L(s).
+
+    Inputs are (batch, obs) (the same states for every member) or (members, batch, obs);
+    outputs carry a leading member axis. Member 0 is the policy network.
+    """
+
+    def __init__(self, obs_dim: int, act_dim: int, config: NAFConfig, members: int = 1) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        width = obs_dim
+        for size in config.hidden_sizes:
+            layers += [EnsembleLinear(members, width, size), nn.Tanh()]
+            width = size
+        self.body = nn.Sequential(*layers)
+        self.n_entries = act_dim * (act_dim + 1) // 2
+        self.heads = EnsembleLinear(members, width, 1 + act_dim + self.n_entries)  # V | mu | L entries
+        self.members = members
+        self.act_dim = act_dim
+        self.mu_kind = config.mu_head
+        self.mu_scale = config.mu_scale
+        self.log_diag_clamp = config.log_diag_clamp
+        self.rows, self.cols = torch.tril_indices(act_dim, act_dim)
+        self.diag = (self.rows == self.cols).nonzero().squeeze(-1)
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """V (members, batch), mu (members, batch, n), L (members, batch, n, n)."""
+        if obs.dim() == 2:
+            obs = obs.unsqueeze(0).expand(self.members, -1, -1)
+        out = self.heads(self.body(obs))
+        n = self.act_dim
+        v = out[..., 0]
+        raw_mu = out[..., 1 : 1 + n]
+        mu = self.mu_scale * torch.tanh(raw_mu) if self.mu_kind == "tanh" else raw_mu
+        entries = out[..., 1 + n :]
+        # exponentiate the diagonal entries so that P = L L^T is positive definite
+        log_diag = entries[..., self.diag].clamp(-self.log_diag_clamp, self.log_diag_clamp)
+        entries = entries.index_copy(-1, self.diag, torch.exp(log_diag))
+        l_matrix = entries.new_zeros(*entries.shape[:-1], n, n)
+        l_matrix[..., self.rows, self.cols] = entries
+        return v, mu, l_matrix
+
+    def q_value(self, obs: torch.Tensor, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Q(s, a) and V(s) per member; the advantage -1/2 |L^T (a - mu)|^2 = -1/2 (a-mu)^T P (a-mu)."""
+        v, mu, l_matrix = self(obs)
+        diff = (action - mu).unsqueeze(-1)
+        advantage = -0.5 * (l_matrix.transpose(-2, -1) @ diff).squeeze(-1).pow(2).sum(-1)
+        return v + advantage, v
+
+    def p_matrix(self, obs: torch.Tensor) -> torch.Tensor:
+        _, _, l_matrix = self(obs)
+        return l_matrix @ l_matrix.transpose(-2, -1)
+
+
+class _ReplayBuffer:
+    """Ring buffer of float32 tensors; actions stored in units of the half action range."""
+
+    def __init__(self, obs_dim: int, act_dim: int, size: int) -> None:
+        self.size = size
+        self.obs = torch.zeros(size, obs_dim)
+        self.actions = torch.zeros(size, act_dim)
+        self.rewards = torch.zeros(size)
+        self.next_obs = torch.zeros(size, obs_dim)
+        self.terminated = torch.zeros(size)
+        self.count = 0  # transitions ever added
+        self.pos = 0
+
+    def __len__(self) -> int:
+        return min(self.count, self.size)
+
+    def add(
+        self, obs: NDArray[Any], action: NDArray[Any], reward: float, next_obs: NDArray[Any], terminated: bool
+    ) -> None:
+        i = self.pos
+        self.obs[i] = torch.as_tensor(obs, dtype=torch.float32)
+        self.actions[i] = torch.as_tensor(action, dtype=torch.float32)
+        self.rewards[i] = float(reward)
+        self.next_obs[i] = torch.as_tensor(next_obs, dtype=torch.float32)
+        self.terminated[i] = float(terminated)
+        self.pos = (self.pos + 1) % self.size
+        self.count += 1
+
+    def sample(self, batch_size: int, rng: np.random.Generator) -> tuple[torch.Tensor, ...]:
+        idx = torch.as_tensor(rng.integers(0, len(self), size=batch_size))
+        return self.obs[idx], self.actions[idx], self.rewards[idx], self.next_obs[idx], self.terminated[idx]
+
+    def state(self) -> dict[str, Any]:
+        n = len(self)
+        return {
+            "size": self.size, "count": self.count, "pos": self.pos, "obs": self.obs[:n].clone(),
+            "actions": self.actions[:n].clone(), "rewards": self.rewards[:n].clone(),
+            "next_obs": self.next_obs[:n].clone(), "terminated": self.terminated[:n].clone(),
+        }
+
+    def restore(self, state: dict[str, Any]) -> None:
+        n = state["obs"].shape[0]
+        for name in ("obs", "actions", "rewards", "next_obs", "terminated"):
+            getattr(self, name)[:n] = state[name]
+        self.count, self.pos = int(state["count"]), int(state["pos"])
+
+
+class NAF(Agent):
+    """Single-network NAF (Gu et al. 2016) behind the SB3-style agent interface."""
+
+    algorithm: ClassVar[str] = "naf"  # type: ignore[misc]
+    config_class: ClassVar[type[NAFConfig]] = NAFConfig
+    twin: ClassVar[bool] = False
+
+    def __init__(self, config: NAFConfig | None = None, seed: int | None = None) -> None:
+        self.config = config if config is not None else self.config_class()
+        if not isinstance(self.config, self.config_class):
+            wanted, got = self.config_class.__name__, type(self.config).__name__
+            raise TypeError(f"{type(self).__name__} needs a {wanted}, got {got}")
+        self.seed = seed
+        self.rng = np.random.default_rng(seed)
+        self.torch_gen = torch.Generator().manual_seed(seed if seed is not None else int(self.rng.integers(2**31)))
+        self.obs_dim: int | None = None
+        self.action_high: NDArray[np.float64] | None = None
+        self.network: NAFNetwork | None = None  # online networks (two for NAF2), member 0 acts
+        self.target: NAFNetwork | None = None
+        self.optimizer: torch.optim.Optimizer | None = None
+        self.buffer: _ReplayBuffer | None = None
+        self.steps = 0  # real environment steps trained on (online)
+        self.episodes = 0
+        self.updates = 0
+        self.compute_seconds = 0.0  # time spent in action selection and gradient steps
+        self._seeded_env = False
+
+    # -- set-up ---------------------------------------------------------------------------------
+    @property
+    def is_setup(self) -> bool:
+        return self.network is not None
+
+    def setup(self, observation_space: gym.Space[Any], action_space: gym.Space[Any]) -> None:
+        """Build the networks for these spaces (done by `learn`; call it yourself to pretrain first)."""
+        if not isinstance(action_space, spaces.Box) or not isinstance(observation_space, spaces.Box):
+            raise TypeError("NAF needs Box observation and action spaces")
+        high = np.asarray(action_space.high, dtype=np.float64).reshape(-1)
+        if not np.allclose(np.asarray(action_space.low, dtype=np.float64).reshape(-1), -high) or np.any(high <= 0):
+            raise ValueError("NAF needs a symmetric action box (low = -high)")
+        obs_dim = int(np.prod(observation_space.shape))
+        if self.is_setup:
+            if obs_dim != self.obs_dim or self.action_high is None or not np.allclose(high, self.action_high):
+                raise ValueError("the env's spaces differ from those the agent was built for")
+            return
+        self.obs_dim, self.action_high = obs_dim, high
+        act_dim = high.size
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(int(self.rng.integers(2**31)))
+            members = 2 if self.twin else 1
+            self.network = NAFNetwork(obs_dim, act_dim, self.config, members)
+            self.target = NAFNetwork(obs_dim, act_dim, self.config, members)
+            self.target.load_state_dict(self.network.state_dict())
+            self.target.requires_grad_(False)
+            # One Adam over both twins equals one Adam each (Adam is element-wise).
+            self.optimizer = torch.optim.Adam(self.network.parameters(), lr=self.config.learning_rate)
+        self.buffer = _ReplayBuffer(obs_dim, act_dim, self.config.buffer_size)
+
+    def _require_setup(self) -> tuple[_ReplayBuffer, NDArray[np.float64]]:
+        if self.buffer is None or self.action_high is None:
+            raise RuntimeError("the agent has no networks yet: call learn(env, ...) or setup(obs_space, action_space)")
+        return self.buffer, self.action_high
+
+    def _nets(self) -> tuple[NAFNetwork, NAFNetwork, torch.optim.Optimizer]:
+        if self.network is None or self.target is None or self.optimizer is None:
+            raise RuntimeError("the agent has no networks yet: call learn(env, ...) or setup(obs_space, action_space)")
+        return self.network, self.target, self.optimizer
+
+    # -- acting ---------------------------------------------------------------------------------
+    def _mu(self, observation: NDArray[Any]) -> NDArray[np.float64]:
+        obs = torch.as_tensor(np.asarray(observation, dtype=np.float32)).reshape(-1, self.obs_dim or 1)
+        network, _, _ = self._nets()
+        with torch.no_grad():
+            _, mu, _ = network(obs)
+        return np.clip(mu[0].numpy().astype(np.float64), -1.0, 1.0)
+
+    def predict(
+        self,
+        observation: NDArray[np.float32],
+        state: Any = None,
+        episode_start: Any = None,
+        deterministic: bool = True,
+    ) -> tuple[NDArray[np.float32], Any]:
+        _, high = self._require_setup()
+        obs = np.asarray(observation, dtype=np.float32)
+        mu = self._mu(obs)
+        if not deterministic:
+            sigma = self.config.noise_at(self.steps, self.episodes)
+            mu = np.clip(mu + sigma * self.rng.standard_normal(mu.shape), -1.0, 1.0)
+        action = (mu * high).astype(np.float32)
+        return (action[0] if obs.ndim == 1 else action), None
+
+    # -- learning -------------------------------------------------------------------------------
+    def _td_target(self, rewards: torch.Tensor, next_obs: torch.Tensor, terminated: torch.Tensor) -> torch.Tensor:
+        """r + gamma (1 - terminated) min_i V_targ,i(s'): the min is over the twins (a no-op for NAF)."""
+        _, target, _ = self._nets()
+        with torch.no_grad():
+            next_v = target(next_obs)[0].min(dim=0).values
+            return self.config.reward_scale * rewards + self.config.gamma * (1.0 - terminated) * next_v
+
+    def _replayed_actions(self, actions: torch.Tensor) -> torch.Tensor:
+        """NAF: the actions as stored. NAF2 overrides this with target smoothing."""
+        return actions
+
+    def update(self) -> dict[str, float]:
+        """One gradient step of every network on one minibatch, then the Polyak update of the targets."""
+        buffer, _ = self._require_setup()
+        network, target_net, optimizer = self._nets()
+        obs, actions, rewards, next_obs, terminated = buffer.sample(self.config.batch_size, self.rng)
+        target = self._td_target(rewards, next_obs, terminated)
+        q, _ = network.q_value(obs, self._replayed_actions(actions))
+        loss = (q - target).pow(2).mean(dim=-1).sum()  # each twin regresses to the same target
+        optimizer.zero_grad()
+        loss.backward()
+        if self.config.grad_clip is not None:
+            nn.utils.clip_grad_norm_(network.parameters(), self.config.grad_clip)
+        optimizer.step()
+        with torch.no_grad():
+            for p, p_targ in zip(network.parameters(), target_net.parameters(), strict=True):
+                p_targ.lerp_(p, 1.0 - self.config.polyak)
+        self.updates += 1
+        return {"loss": float(loss.detach()) / network.members, "target_mean": float(target.mean())}
+
+    def add_transitions(self, transitions: Transitions) -> None:
+        """Put recorded transitions (actions in env units) into the replay buffer."""
+        buffer, high = self._require_setup()
+        if transitions.obs.shape[1] != self.obs_dim or transitions.actions.shape[1] != high.size:
+            raise ValueError(
+                f"transitions have obs dim {transitions.obs.shape[1]} and action dim {transitions.actions.shape[1]}; "
+                f"the agent has {self.obs_dim} and {high.size}"
+            )
+        scaled = np.clip(transitions.actions / high, -1.0, 1.0)
+        for i in range(len(transitions)):
+            buffer.add(transitions.obs[i], scaled[i], float(transitions.rewards[i]), transitions.next_obs[i],
+                       bool(transitions.terminated[i]))
+
+    def pretrain(self, transitions: Transitions | None = None, gradient_steps: int = 1000) -> dict[str, float]:
+        """Offline training: add `transitions` (if given), then `gradient_steps` updates on the buffer."""
+        buffer, _ = self._require_setup()
+        if transitions is not None:
+            self.add_transitions(transitions)
+        if len(buffer) == 0:
+            raise ValueError("pretraining needs transitions: the replay buffer is empty")
+        metrics: dict[str, float] = {}
+        start = time.perf_counter()
+        for _ in range(gradient_steps):
+            metrics = self.update()
+        self.compute_seconds += time.perf_counter() - start
+        return metrics
+
+    def learn(self, env: gym.Env[Any, Any], budget: int, callback: Callback | None = None) -> Self:
+        """Online training for at most `budget` real steps; the callback runs after every step."""
+        if budget < 0:
+            raise ValueError("budget must be >= 0")
+        self.setup(env.observation_space, env.action_space)
+        buffer, high = self._require_setup()
+        if self.seed is not None and not self._seeded_env:
+            obs, _ = env.reset(seed=self.seed)
+            env.action_space.seed(self.seed)
+            self._seeded_env = True
+        else:
+            obs, _ = env.reset()
+        start_steps = self.steps
+        metrics: dict[str, float] = {}
+        while self.steps - start_steps < budget:
+            tick = time.perf_counter()
+            if self.steps < self.config.warmup_steps:
+                action = self.rng.uniform(-1.0, 1.0, size=high.size)
+            else:
+                mu = self._mu(obs)[0]
+                sigma = self.config.noise_at(self.steps, self.episodes)
+                action = np.clip(mu + sigma * self.rng.standard_normal(high.size), -1.0, 1.0)
+            self.compute_seconds += time.perf_counter() - tick
+            next_obs, reward, terminated, truncated, info = env.step((action * high).astype(np.float32))
+            buffer.add(obs, action, float(reward), next_obs, bool(terminated))
+            self.steps += 1
+            tick = time.perf_counter()
+            if self.steps >= self.config.warmup_steps and len(buffer) >= 1:
+                for _ in range(self.config.gradient_steps):
+                    metrics = self.update()
+            self.compute_seconds += time.perf_counter() - tick
+            if terminated or truncated:
+                self.episodes += 1
+                obs, _ = env.reset()
+            else:
+                obs = next_obs
+            if callback is not None:
+                metrics["noise_sigma"] = self.config.noise_at(self.steps, self.episodes)
+                progress = Progress(
+                    steps=self.steps - start_steps, budget=budget, episodes=self.episodes,
+                    last_reward=float(reward), last_info=dict(info), metrics=dict(metrics),
+                )
+                if not callback(self, progress):
+                    break
+        return self
+
+    # -- checkpoints ----------------------------------------------------------------------------
+    def save(self) -> bytes:
+        """Config, networks, targets, optimisers, replay buffer and RNG states, as bytes."""
+        state: dict[str, Any] = {
+            "format": CHECKPOINT_FORMAT,
+            "algorithm": self.algorithm,
+            "config": self.config.model_dump_json(),
+            "seed": self.seed,
+            "counters": [self.steps, self.episodes, self.updates],
+            "rng": json.dumps(self.rng.bit_generator.state),
+            "torch_gen": self.torch_gen.get_state(),
+        }
+        if self.is_setup:
+            buffer, high = self._require_setup()
+            state.update(
+                obs_dim=self.obs_dim,
+                action_high=torch.as_tensor(high),
+                network=self._nets()[0].state_dict(),
+                target=self._nets()[1].state_dict(),
+                optimizer=self._nets()[2].state_dict(),
+                buffer=buffer.state(),
+            )
+        out = io.BytesIO()
+        torch.save(state, out)
+        return out.getvalue()
+
+    @classmethod
+    def load(cls, data: bytes) -> Self:
+        """Restore an agent saved by `save` (tensors and plain data only: weights_only loading)."""
+        try:
+            state = torch.load(io.BytesIO(data), weights_only=True)
+        except Exception as exc:
+            raise ValueError(f"not a {cls.algorithm} checkpoint: {exc}") from None
+        if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+            raise ValueError(f"not a {cls.algorithm} checkpoint (unknown format)")
+        if state["algorithm"] != cls.algorithm:
+            raise ValueError(f"checkpoint is for '{state['algorithm']}', not '{cls.algorithm}'")
+        agent = cls(config=cls.config_class.model_validate_json(state["config"]), seed=state["seed"])
+        agent.steps, agent.episodes, agent.updates = (int(x) for x in state["counters"])
+        agent._seeded_env = True
+        if "network" in state:
+            high = state["action_high"].numpy()
+            obs_dim = int(state["obs_dim"])
+            agent.setup(spaces.Box(0.0, 1.0, shape=(obs_dim,)), spaces.Box(-high, high, dtype=np.float64))
+            network, target, optimizer = agent._nets()
+            network.load_state_dict(state["network"])
+            target.load_state_dict(state["target"])
+            optimizer.load_state_dict(state["optimizer"])
+            assert agent.buffer is not None
+            agent.buffer.restore(state["buffer"])
+        agent.rng.bit_generator.state = json.loads(state["rng"])
+        agent.torch_gen.set_state(state["torch_gen"])
+        return agent
+
+
+class NAF2(NAF):
+    """NAF2: twin networks with a min target, policy from network 1, target smoothing."""
+
+    algorithm: ClassVar[str] = "naf2"  # type: ignore[misc]
+    config_class: ClassVar[type[NAFConfig]] = NAF2Config
+    twin: ClassVar[bool] = True
+
+    def _replayed_actions(self, actions: torch.Tensor) -> torch.Tensor:
+        config = self.config
+        assert isinstance(config, NAF2Config)
+        noise = torch.randn(actions.shape, generator=self.torch_gen) * config.smoothing_sigma
+        noise = noise.clamp(-config.smoothing_clip, config.smoothing_clip)
+        return (actions + noise).clamp(-1.0, 1.0)

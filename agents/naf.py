@@ -99,8 +99,19 @@ class NAFNetwork(nn.Module):
     outputs carry a leading member axis. Member 0 is the policy network.
     """
 
-    def __init__(self, obs_dim: int, act_dim: int, config: NAFConfig, members: int = 1) -> None:
+    def __init__(
+        self, obs_dim: int, act_dim: int, config: NAFConfig, members: int = 1,
+        obs_low: NDArray[Any] | None = None, obs_high: NDArray[Any] | None = None,
+    ) -> None:
         super().__init__()
+        # Bounded observations are mapped to [-1, 1], where the tanh body is most sensitive.
+        low = np.zeros(obs_dim) if obs_low is None else np.asarray(obs_low, dtype=np.float64)
+        high = np.ones(obs_dim) if obs_high is None else np.asarray(obs_high, dtype=np.float64)
+        bounded = np.isfinite(low) & np.isfinite(high) & (high > low)
+        scale = np.where(bounded, 2.0 / np.where(bounded, high - low, 1.0), 1.0)
+        shift = np.where(bounded, -1.0 - low * scale, 0.0)
+        self.register_buffer("obs_scale", torch.as_tensor(scale, dtype=torch.float32))
+        self.register_buffer("obs_shift", torch.as_tensor(shift, dtype=torch.float32))
         layers: list[nn.Module] = []
         width = obs_dim
         for size in config.hidden_sizes:
@@ -119,6 +130,7 @@ class NAFNetwork(nn.Module):
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """V (members, batch), mu (members, batch, n), L (members, batch, n, n)."""
+        obs = obs * self.obs_scale + self.obs_shift
         if obs.dim() == 2:
             obs = obs.unsqueeze(0).expand(self.members, -1, -1)
         out = self.heads(self.body(obs))
@@ -219,6 +231,8 @@ class NAF(Agent):
         self.updates = 0
         self.compute_seconds = 0.0  # time spent in action selection and gradient steps
         self._seeded_env = False
+        self._params: list[nn.Parameter] = []
+        self._target_params: list[nn.Parameter] = []
 
     # -- set-up ---------------------------------------------------------------------------------
     @property
@@ -242,12 +256,15 @@ class NAF(Agent):
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(int(self.rng.integers(2**31)))
             members = 2 if self.twin else 1
-            self.network = NAFNetwork(obs_dim, act_dim, self.config, members)
-            self.target = NAFNetwork(obs_dim, act_dim, self.config, members)
+            bounds = (np.asarray(observation_space.low).reshape(-1), np.asarray(observation_space.high).reshape(-1))
+            self.network = NAFNetwork(obs_dim, act_dim, self.config, members, *bounds)
+            self.target = NAFNetwork(obs_dim, act_dim, self.config, members, *bounds)
             self.target.load_state_dict(self.network.state_dict())
             self.target.requires_grad_(False)
             # One Adam over both twins equals one Adam each (Adam is element-wise).
-            self.optimizer = torch.optim.Adam(self.network.parameters(), lr=self.config.learning_rate)
+            self.optimizer = torch.optim.Adam(self.network.parameters(), lr=self.config.learning_rate, foreach=True)
+            self._params = list(self.network.parameters())
+            self._target_params = list(self.target.parameters())
         self.buffer = _ReplayBuffer(obs_dim, act_dim, self.config.buffer_size)
 
     def _require_setup(self) -> tuple[_ReplayBuffer, NDArray[np.float64]]:
@@ -299,7 +316,7 @@ class NAF(Agent):
     def update(self) -> dict[str, float]:
         """One gradient step of every network on one minibatch, then the Polyak update of the targets."""
         buffer, _ = self._require_setup()
-        network, target_net, optimizer = self._nets()
+        network, _, optimizer = self._nets()
         obs, actions, rewards, next_obs, terminated = buffer.sample(self.config.batch_size, self.rng)
         target = self._td_target(rewards, next_obs, terminated)
         q, _ = network.q_value(obs, self._replayed_actions(actions))
@@ -307,11 +324,10 @@ class NAF(Agent):
         optimizer.zero_grad()
         loss.backward()
         if self.config.grad_clip is not None:
-            nn.utils.clip_grad_norm_(network.parameters(), self.config.grad_clip)
+            nn.utils.clip_grad_norm_(self._params, self.config.grad_clip)
         optimizer.step()
         with torch.no_grad():
-            for p, p_targ in zip(network.parameters(), target_net.parameters(), strict=True):
-                p_targ.lerp_(p, 1.0 - self.config.polyak)
+            torch._foreach_lerp_(self._target_params, self._params, 1.0 - self.config.polyak)
         self.updates += 1
         return {"loss": float(loss.detach()) / network.members, "target_mean": float(target.mean())}
 

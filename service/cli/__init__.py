@@ -5,7 +5,14 @@ from __future__ import annotations
 import sys
 
 from machine_interface.errors import ConfigError, MachineError
-from service.cli import bench, client_commands, correct, demo, service_commands  # noqa: F401  (registers commands)
+from service.cli import (  # noqa: F401  (registers commands)
+    bench,
+    bench_sample_efficiency,
+    client_commands,
+    correct,
+    demo,
+    service_commands,
+)
 from service.cli.app import app
 
 

@@ -27,8 +27,8 @@ from agents.registry import load_agent, make_agent
 from machine_interface.config import get_machine_config, make_env
 from machine_interface.env import MachineEnv
 from service.db.engine import make_engine, make_sessionmaker
-from service.db.models import ACTIVE_STATUSES, Run, TransitionRow, utcnow
 from service.db.models import Policy as PolicyRow
+from service.db.models import Run, TransitionRow, utcnow
 from service.locks import LocalMachineLock, MachineLock, RedisMachineLock, redis_client
 from service.settings import Settings, get_settings
 from service.store import AuditListener, Recorder, RunCancelled, active_policy, load_transitions, save_policy
@@ -187,7 +187,7 @@ class RunJob:
                 if uses_machine(run):
                     lock = self._machine_lock(run)
                     self.set_progress(phase="waiting for the machine")
-                    lock.acquire(self.cancel_requested, self._is_stale)
+                    lock.acquire(self.cancel_requested, lambda: self._my_turn(run))
                     self.heartbeat.lock = lock
                 self.set_progress(phase="running")
                 metrics = {"train": self._train, "verify": self._verify, "correct": self._correct}[run.kind](run)
@@ -214,10 +214,13 @@ class RunJob:
             return RedisMachineLock(client, self.settings.queue_prefix, run.machine, run.id, self.settings.lock_lease_s)
         return LocalMachineLock(run.machine, run.id)
 
-    def _is_stale(self, other_run_id: int) -> bool:
+    def _my_turn(self, run: Run) -> bool:
+        """No earlier machine run of this machine is still queued or running (creation order, across workers)."""
         with self.sessions() as session:
-            status = session.scalar(select(Run.status).where(Run.id == other_run_id))
-        return status not in ACTIVE_STATUSES
+            earlier = session.scalars(
+                select(Run).where(Run.machine == run.machine, Run.id < run.id, Run.status.in_(("queued", "running")))
+            ).all()
+        return not any(uses_machine(other) for other in earlier)
 
     # machine access
     def _env(self, run: Run) -> tuple[MachineEnv, Recorder]:
@@ -262,51 +265,70 @@ class RunJob:
         else:
             self.agent = make_agent(run.algorithm, run.params, seed=run.options.get("seed"))
         agent = self.agent
-        if run.dataset_id is not None:
-            self.steps_offset = last_ckpt.steps if last_ckpt else 0
-        else:
-            self.steps_offset = int(done)
-            # transitions recorded after the checkpoint (or with none) go back into the agent's buffer
-            since = last_ckpt.steps if last_ckpt else 0
+        offline = run.dataset_id is not None
+        # Online: the machine's env. Offline: the same env only tells the agent its spaces (nothing is written).
+        env, _ = self._env(run) if not offline else (make_env(get_machine_config(run.machine, self.settings.machines)),
+                                                     None)
+        try:
+            setup = getattr(agent, "setup", None)
+            if callable(setup) and not getattr(agent, "is_setup", True):
+                setup(env.observation_space, env.action_space)
             add = getattr(agent, "add_transitions", None)
-            if done > since and callable(add):
-                add(load_transitions(self.engine, run_ids=[run.id]).slice(since, None))
-            if run.options.get("use_stored_data") and last_ckpt is None and done == 0:
-                # scheduled re-training: start from everything the machine has recorded, then add fresh steps
-                stored = load_transitions(self.engine, machine=run.machine, source="real")
-                if len(stored) and callable(add):
-                    add(stored)
-                self.set_progress(stored_transitions=len(stored))
-        remaining = max(0, run.budget - self.steps_offset)
-        episodes_offset = int(run.progress.get("episodes", 0)) if self.steps_offset else 0
+            if offline:
+                self.steps_offset = last_ckpt.steps if last_ckpt else 0
+            else:
+                self.steps_offset = int(done)
+                # transitions recorded after the last checkpoint (all, without one) go back into the agent's buffer
+                since = last_ckpt.steps if last_ckpt else 0
+                if done > since and callable(add):
+                    add(load_transitions(self.engine, run_ids=[run.id]).slice(since, None))
+                if run.options.get("use_stored_data") and last_ckpt is None and done == 0:
+                    # scheduled re-training: start from everything the machine has recorded, then add fresh steps
+                    stored = load_transitions(self.engine, machine=run.machine, source="real")
+                    if len(stored) and callable(add):
+                        add(stored)
+                    self.set_progress(stored_transitions=len(stored))
+            remaining = max(0, run.budget - self.steps_offset)
+            episodes_offset = int(run.progress.get("episodes", 0)) if self.steps_offset else 0
 
-        def callback(agent: Policy, progress: Progress) -> bool:
-            steps = self.steps_offset + progress.steps
-            self.set_progress(
-                steps=steps, budget=run.budget, episodes=episodes_offset + progress.episodes,
-                last_reward=float(progress.last_reward), **{k: float(v) for k, v in progress.metrics.items()},
-            )
-            if checkpoint_every and steps % checkpoint_every == 0 and steps < run.budget:
-                self._checkpoint(run, "checkpoint")
-            return not self.cancel_requested() and not self.heartbeat.lost
+            def callback(agent: Policy, progress: Progress) -> bool:
+                steps = self.steps_offset + progress.steps
+                self.set_progress(
+                    steps=steps, budget=run.budget, episodes=episodes_offset + progress.episodes,
+                    last_reward=float(progress.last_reward), **{k: float(v) for k, v in progress.metrics.items()},
+                )
+                if checkpoint_every and steps % checkpoint_every == 0 and steps < run.budget:
+                    self._checkpoint(run, "checkpoint")
+                return not self.cancel_requested() and not self.heartbeat.lost
 
-        self.set_progress(steps=self.steps_offset, budget=run.budget)
-        if run.dataset_id is not None:
-            learn_offline = getattr(agent, "learn_offline", None)
-            if not callable(learn_offline):
-                raise ValueError(f"algorithm '{run.algorithm}' cannot train offline on a dataset")
-            data = load_transitions(self.engine, dataset_ids=[run.dataset_id])
-            learn_offline(data, remaining, callback)
-        else:
-            env, _ = self._env(run)
-            try:
-                if remaining:
-                    agent.learn(env, remaining, callback)
-            finally:
-                env.machine.close()
+            self.set_progress(steps=self.steps_offset, budget=run.budget)
+            if offline:
+                data = load_transitions(self.engine, dataset_ids=[run.dataset_id])  # type: ignore[list-item]
+                self._learn_offline(run, agent, data, remaining, callback)
+            elif remaining:
+                agent.learn(env, remaining, callback)
+        finally:
+            env.machine.close()
         cancelled = self.cancel_requested()
         policy_id = self._checkpoint(run, "checkpoint" if cancelled else "final")
         return {"steps": int(self.heartbeat.progress.get("steps", self.steps_offset)), "policy_id": policy_id}
+
+    def _learn_offline(self, run: Run, agent: Agent, data: Transitions, budget: int, callback: Any) -> None:
+        """`budget` gradient steps on stored data: `learn_offline` if the agent has it, else NAF's `pretrain`."""
+        learn_offline = getattr(agent, "learn_offline", None)
+        if callable(learn_offline):
+            learn_offline(data, budget, callback)
+            return
+        pretrain = getattr(agent, "pretrain", None)
+        if not callable(pretrain):
+            raise ValueError(f"algorithm '{run.algorithm}' cannot train offline on a dataset")
+        chunk, done, first = 50, 0, True
+        while done < budget:
+            n = min(chunk, budget - done)
+            metrics = pretrain(data if first else None, gradient_steps=n)
+            first, done = False, done + n
+            if not callback(agent, Progress(done, budget, 0, 0.0, {}, dict(metrics or {}))):
+                break
 
     def _policy_for(self, run: Run) -> tuple[PolicyRow, Agent]:
         with self.sessions() as session:

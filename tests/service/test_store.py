@@ -29,9 +29,7 @@ from service.store import (
     to_npz,
 )
 
-FERMI = Path("/work/shared/data/fermi2020/naf2_double_q_training_buffer.pkl")
-if not FERMI.exists():
-    FERMI = Path(__file__).resolve().parents[2] / "shared/data/fermi2020/naf2_double_q_training_buffer.pkl"
+FERMI = Path(__file__).resolve().parents[2] / "data/fermi2020/naf2_double_q_training_buffer.pkl"
 
 
 def test_behind_database_is_refused_with_one_line(tmp_path: Path) -> None:

@@ -84,9 +84,9 @@ class Stack:
         return self._spawn("worker", "worker", "machine,offline")
 
     def close(self) -> None:
-        for proc in self.procs:
+        for proc in self.procs:  # idle workers have nothing to finish: kill them; let the API shut down
             if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
+                proc.send_signal(signal.SIGTERM if proc is self.api else signal.SIGKILL)
         for proc in self.procs:
             try:
                 proc.wait(5)
@@ -96,6 +96,9 @@ class Stack:
         client = redis.Redis.from_url(REDIS_URL)
         for key in client.scan_iter(f"*{self.prefix}*"):
             client.delete(key)
+        for member in client.smembers("rq:workers"):  # type: ignore[union-attr]
+            if self.prefix in member.decode():
+                client.srem("rq:workers", member)
 
     # HTTP helpers
     def post(self, path: str, **kwargs: Any) -> httpx.Response:
@@ -277,3 +280,43 @@ def test_schedule_fires_and_promotes_only_a_better_policy(stack: Stack) -> None:
     assert not second["promoted"] and second["new"]["success_rate"] < second["old"]["success_rate"], second
     assert stack.http.get("/machines").json()[0]["active_policy"] == active
     assert stack.http.delete(f"/schedules/{bad['id']}").status_code == 204
+
+
+def test_naf2_end_to_end_online_and_offline(stack: Stack) -> None:
+    """NAF2 through the deployed service: online training on fermi-sim, verification, promotion,
+    a correction, then offline training on the shared FERMI buffers (export equals import)."""
+    small = {"hidden_sizes": [32, 32], "gradient_steps": 2, "batch_size": 32, "warmup_steps": 20}
+    r = stack.post("/runs", json={"kind": "train", "machine": "fermi-sim", "algorithm": "naf2", "budget": 40,
+                                  "params": small, "seed": 0, "checkpoint_every": 20})
+    assert r.status_code == 202, r.text
+    train = stack.wait(r.json()["id"], timeout=90)
+    assert train["status"] == "succeeded", train
+    assert stack.transitions(train["id"]) == 40 and train["progress"]["steps"] == 40
+    bad = stack.post("/runs", json={"kind": "train", "machine": "fermi-sim", "algorithm": "naf2",
+                                    "params": {"gamma": 2}})
+    assert bad.status_code == 422 and bad.json()["detail"][0]["loc"] == ["body", "params", "gamma"]
+    policy = train["result_policy_id"]
+    verify = stack.wait(stack.post("/runs", json={"kind": "verify", "machine": "fermi-sim", "policy": policy,
+                                                  "budget": 3}).json()["id"])
+    assert verify["status"] == "succeeded" and 0 <= verify["metrics"]["success_rate"] <= 1
+    assert stack.post("/machines/fermi-sim/active-policy", json={"policy": policy}).json()["active"]
+    r = stack.post("/machines/fermi-sim/correct", params={"wait": 60},
+                   json={"optimizer": "cobyla", "max_steps": 150, "seed": 1})
+    assert r.status_code == 200 and r.json()["success"], r.text
+    # offline on the real 2020 buffers
+    with FERMI.open("rb") as f:
+        dataset = stack.post("/datasets", files={"file": (FERMI.name, f)}, data={"name": "fermi-naf2"}).json()
+    r = stack.post("/runs", json={"kind": "train", "machine": "fermi-sim", "algorithm": "naf2", "budget": 60,
+                                  "params": small, "dataset": dataset["id"]})
+    offline = stack.wait(r.json()["id"], timeout=90)
+    assert offline["status"] == "succeeded" and offline["progress"]["steps"] == 60, offline
+    assert stack.transitions(offline["id"]) == 0
+    import pickle
+
+    from service.store import from_npz
+
+    exported = from_npz(stack.http.get(f"/datasets/{dataset['id']}/export").content)
+    with FERMI.open("rb") as f:
+        original = pickle.load(f)  # the trusted file shipped with the repository
+    for ours, theirs in (("obs", "obs1"), ("actions", "acts"), ("rewards", "rews"), ("next_obs", "obs2")):
+        assert (getattr(exported, ours) == original[theirs]).all()

@@ -25,7 +25,9 @@ def main(argv: list[str]) -> None:
     elif argv[0] == "worker":
         from service.worker import run_worker
 
-        run_worker(settings, argv[1].split(","))
+        import os
+
+        run_worker(settings, argv[1].split(","), name=f"{settings.queue_prefix}:{os.getpid()}")
     else:
         raise SystemExit(f"usage: toy_cli serve PORT | worker QUEUES, not {argv}")
 

@@ -23,9 +23,9 @@ def main(argv: list[str]) -> None:
 
         uvicorn.run(create_app(settings), host="127.0.0.1", port=int(argv[1]), log_level="warning", access_log=False)
     elif argv[0] == "worker":
-        from service.worker import run_worker
-
         import os
+
+        from service.worker import run_worker
 
         run_worker(settings, argv[1].split(","), name=f"{settings.queue_prefix}:{os.getpid()}")
     else:

@@ -143,6 +143,7 @@ class RunJob:
         self.agent: Agent | None = None
         self.steps_offset = 0
         self.machine_steps = 0  # real steps this attempt sent to the machine (all kinds)
+        self.recorders: list[Recorder] = []
 
     # state helpers
     def run(self) -> Run:
@@ -205,6 +206,8 @@ class RunJob:
             self.finish("failed", error=f"{type(exc).__name__}: {exc}")
             return "failed"
         finally:
+            for recorder in self.recorders:
+                recorder.uninstall()
             if lock is not None:
                 lock.release()
 
@@ -228,6 +231,7 @@ class RunJob:
         env = make_env(config)
         env.machine.listeners.append(AuditListener(self.sessions, run.machine, run.id, run.created_by))
         recorder = Recorder(env, self.sessions, run.id, run.machine, on_step=self._on_machine_step)
+        self.recorders.append(recorder)
         return env, recorder
 
     def _on_machine_step(self, info: dict[str, Any]) -> None:

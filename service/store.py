@@ -65,6 +65,9 @@ class Recorder:
     ) -> None:
         self.env, self.sessions, self.run_id, self.machine = env, sessions, run_id, machine
         self.on_step = on_step
+        engine: Engine = sessions.kw["bind"]
+        # One connection for the recorder's life: a step costs its statements and one commit, no pool round trips.
+        self.connection = engine.connect()
         with sessions() as session:
             self.episode_index = session.scalar(select(func.count()).where(Episode.run_id == run_id)) or 0
             self.steps = session.scalar(select(func.count()).where(TransitionRow.run_id == run_id)) or 0
@@ -76,21 +79,21 @@ class Recorder:
         env.step = self.step  # type: ignore[method-assign]
 
     def cancel_requested(self) -> bool:
-        with self.sessions() as session:
-            return bool(session.scalar(select(Run.cancel_requested).where(Run.id == self.run_id)))
+        flag = self.connection.scalar(select(Run.cancel_requested).where(Run.id == self.run_id))
+        self.connection.commit()
+        return bool(flag)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
         if self.cancel_requested():
             raise RunCancelled()
         obs, info = self._reset(seed=seed, options=options)
-        with self.sessions() as session:
-            episode = Episode(
+        self.episode_id = self.connection.scalar(
+            insert(Episode).values(
                 run_id=self.run_id, index=self.episode_index, initial_intensity=float(info["intensity"]),
-                final_intensity=float(info["intensity"]), success=bool(info["success"]),
-            )
-            session.add(episode)
-            session.commit()
-            self.episode_id = episode.id
+                final_intensity=float(info["intensity"]), success=bool(info["success"]), started_at=utcnow(),
+            ).returning(Episode.id)
+        )
+        self.connection.commit()
         self.episode_index += 1
         self.episode_steps = 0
         self.last_obs = np.asarray(obs)
@@ -111,15 +114,14 @@ class Recorder:
             "shots": pack(info.get("shots") or []), "source": "real", "time": now,
         }
         self.episode_steps += 1
-        with self.sessions() as session:
-            session.execute(insert(TransitionRow), [row])
-            session.execute(
-                update(Episode).where(Episode.id == self.episode_id).values(
-                    length=self.episode_steps, final_intensity=float(info["intensity"]), success=bool(info["success"]),
-                    ended_at=now if (terminated or truncated) else None,
-                )
+        self.connection.execute(insert(TransitionRow), [row])
+        self.connection.execute(
+            update(Episode).where(Episode.id == self.episode_id).values(
+                length=self.episode_steps, final_intensity=float(info["intensity"]), success=bool(info["success"]),
+                ended_at=now if (terminated or truncated) else None,
             )
-            session.commit()
+        )
+        self.connection.commit()
         self.steps += 1
         self.last_obs = np.asarray(obs)
         if self.on_step is not None:
@@ -128,6 +130,7 @@ class Recorder:
 
     def uninstall(self) -> None:
         self.env.reset, self.env.step = self._reset, self._step  # type: ignore[method-assign]
+        self.connection.close()
 
 
 class AuditListener:

@@ -66,17 +66,19 @@ def bench_online(url: str, n: int, seed: int) -> dict[str, Any]:
         session.add(run)
         session.commit()
     data = seeded_transitions(n, seed)
-    connection = engine.connect()  # as the recorder does: one connection, one commit per transition
-    start = time.perf_counter()
-    for i in range(n):
-        row = {"run_id": run.id, "machine": "bench", "step": i, "obs": pack(data.obs[i]),
-               "action": pack(data.actions[i]), "reward": float(data.rewards[i]), "next_obs": pack(data.next_obs[i]),
-               "terminated": bool(data.terminated[i]), "truncated": False, "raw_actuators": pack(data.obs[i]),
-               "intensity": 1.0 + float(data.rewards[i]), "shots": pack([]), "source": "real", "time": utcnow()}
-        connection.execute(insert(TransitionRow), [row])
-        connection.commit()
-    elapsed = time.perf_counter() - start
-    connection.close()
+    result: dict[str, Any] = {"transitions": n}
+    for durable in (True, False):
+        connection = engine.connect()  # as the recorder does: one connection, one commit per transition
+        if not durable:
+            connection.exec_driver_sql("SET synchronous_commit TO off")
+            connection.commit()
+        start = time.perf_counter()
+        _insert_one_by_one(connection, run.id, data)
+        elapsed = time.perf_counter() - start
+        connection.close()
+        key = "durable" if durable else "async_flush"
+        result[f"{key}_seconds"], result[f"{key}_per_s"] = elapsed, n / elapsed
+    result["per_s"] = result["durable_per_s"]
     # the recorder's whole path on the simulated machine
     env = make_env(get_machine_config("fermi-sim"))
     with sessions() as session:
@@ -95,8 +97,19 @@ def bench_online(url: str, n: int, seed: int) -> dict[str, Any]:
     recorder_elapsed = time.perf_counter() - start
     recorder.uninstall()
     engine.dispose()
-    return {"transitions": n, "seconds": elapsed, "per_s": n / elapsed, "recorder_steps": steps,
-            "recorder_seconds": recorder_elapsed, "recorder_steps_per_s": steps / recorder_elapsed}
+    result.update(recorder_steps=steps, recorder_seconds=recorder_elapsed,
+                  recorder_steps_per_s=steps / recorder_elapsed)
+    return result
+
+
+def _insert_one_by_one(connection: Any, run_id: int, data: Transitions) -> None:
+    for i in range(len(data)):
+        row = {"run_id": run_id, "machine": "bench", "step": i, "obs": pack(data.obs[i]),
+               "action": pack(data.actions[i]), "reward": float(data.rewards[i]), "next_obs": pack(data.next_obs[i]),
+               "terminated": bool(data.terminated[i]), "truncated": False, "raw_actuators": pack(data.obs[i]),
+               "intensity": 1.0 + float(data.rewards[i]), "shots": pack([]), "source": "real", "time": utcnow()}
+        connection.execute(insert(TransitionRow), [row])
+        connection.commit()
 
 
 def bench_bulk_and_load(url: str, n: int, seed: int) -> dict[str, Any]:
@@ -203,6 +216,7 @@ def run(admin_url: str, *, online: int = 2000, bulk: int = 100_000, clients: int
         report["load_avg_after"] = os.getloadavg()
         report["met"] = {
             "online_per_s": report["online"]["per_s"] >= TARGETS["online_per_s"],
+            "online_async_flush_per_s": report["online"]["async_flush_per_s"] >= TARGETS["online_per_s"],
             "bulk_per_s": report["bulk"]["bulk_per_s"] >= TARGETS["bulk_per_s"],
             "load_100k_s": report["bulk"]["load_median_s"] <= TARGETS["load_100k_s"],
             "api_req_per_s": report["api"]["req_per_s"] >= TARGETS["api_req_per_s"],

@@ -230,7 +230,8 @@ class RunJob:
         config = get_machine_config(run.machine, self.settings.machines)
         env = make_env(config)
         env.machine.listeners.append(AuditListener(self.sessions, run.machine, run.id, run.created_by))
-        recorder = Recorder(env, self.sessions, run.id, run.machine, on_step=self._on_machine_step)
+        recorder = Recorder(env, self.sessions, run.id, run.machine, on_step=self._on_machine_step,
+                            durable=self.settings.durable_commits)
         self.recorders.append(recorder)
         return env, recorder
 

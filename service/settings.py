@@ -30,6 +30,9 @@ class Settings(BaseSettings):
     heartbeat_s: float = Field(1.0, gt=0)  # how often a running job writes its heartbeat and progress
     stale_after_s: float = Field(10.0, gt=0)  # a running run without heartbeat for this long is failed
     lock_lease_s: float = Field(10.0, gt=0)  # machine lock lease, renewed by the job's heartbeat
+    # True: each transition's commit waits for the disk flush (PostgreSQL synchronous_commit=on);
+    # False: the commit is visible and atomic at once, the flush follows within ~0.6 s (server crash window).
+    durable_commits: bool = True
     auth: AuthSettings = Field(default_factory=AuthSettings)
 
     @property

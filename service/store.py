@@ -62,12 +62,18 @@ class Recorder:
         run_id: int,
         machine: str,
         on_step: Callable[[dict[str, Any]], None] | None = None,
+        durable: bool = True,
     ) -> None:
         self.env, self.sessions, self.run_id, self.machine = env, sessions, run_id, machine
         self.on_step = on_step
         engine: Engine = sessions.kw["bind"]
         # One connection for the recorder's life: a step costs its statements and one commit, no pool round trips.
         self.connection = engine.connect()
+        if not durable and engine.dialect.name == "postgresql":
+            # Commits stay atomic and visible before the next action; only the disk flush is deferred
+            # (a PostgreSQL *server* crash may lose the last ~0.6 s; a worker crash loses nothing).
+            self.connection.exec_driver_sql("SET synchronous_commit TO off")
+            self.connection.commit()
         with sessions() as session:
             self.episode_index = session.scalar(select(func.count()).where(Episode.run_id == run_id)) or 0
             self.steps = session.scalar(select(func.count()).where(TransitionRow.run_id == run_id)) or 0
@@ -172,8 +178,19 @@ def load_transitions(
         query = query.where(TransitionRow.machine == machine)
     if source is not None:
         query = query.where(TransitionRow.source == source)
-    with engine.connect() as connection:
-        rows = connection.execute(query).all()
+    if engine.dialect.name == "postgresql":
+        # psycopg's binary protocol hands bytea over as-is (no hex text to decode): ~2x faster for 100k rows.
+        compiled = query.compile(dialect=engine.dialect, compile_kwargs={"render_postcompile": True})
+        raw = engine.raw_connection()
+        try:
+            cursor = raw.cursor(binary=True)
+            cursor.execute(str(compiled), compiled.params)
+            rows = cursor.fetchall()
+        finally:
+            raw.close()
+    else:
+        with engine.connect() as connection:
+            rows = list(connection.execute(query).all())
     n = len(rows)
     if n == 0:
         return Transitions.empty(4, 4)

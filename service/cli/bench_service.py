@@ -33,6 +33,8 @@ def bench_service(
     rows = [
         ("online inserts (1 commit each)", f"{report['online']['per_s']:.0f}/s", f">= {TARGETS['online_per_s']}/s",
          "online_per_s"),
+        ("  same, flush deferred (durable_commits=false)", f"{report['online']['async_flush_per_s']:.0f}/s",
+         f">= {TARGETS['online_per_s']}/s", "online_async_flush_per_s"),
         ("bulk import", f"{report['bulk']['bulk_per_s']:.0f}/s", f">= {TARGETS['bulk_per_s']}/s", "bulk_per_s"),
         (f"load {report['bulk']['transitions']}", f"{report['bulk']['load_median_s']:.3f} s",
          f"<= {TARGETS['load_100k_s']} s", "load_100k_s"),

@@ -142,3 +142,21 @@ def test_one_active_policy_per_machine(db_url: str) -> None:
         a.active = True
         with pytest.raises(Exception, match=r"(?i)unique"):
             s.commit()
+
+
+def test_recorder_with_deferred_flush_still_commits_each_step(pg_clean: str) -> None:
+    engine = make_engine(pg_clean)
+    sessions = make_sessionmaker(engine)
+    with sessions() as s:
+        run = Run(kind="train", machine="fermi-sim", algorithm="test")
+        s.add(run)
+        s.commit()
+    env = make_env(get_machine_config("fermi-sim"))
+    recorder = Recorder(env, sessions, run.id, "fermi-sim", durable=False)
+    assert recorder.connection.exec_driver_sql("SHOW synchronous_commit").scalar() == "off"
+    env.reset(seed=0)
+    for i in range(3):
+        env.step(np.zeros(4, dtype=np.float32))
+        with sessions() as s:  # visible to another connection at once
+            assert s.scalar(select(func.count()).where(TransitionRow.run_id == run.id)) == i + 1
+    recorder.uninstall()

@@ -61,8 +61,10 @@ def list_runs(
 
 
 @router.get("/{run_id}")
-def get_run(run_id: int, session: SessionDep) -> RunOut:
-    return RunOut.model_validate(_get(session, run_id))
+def get_run(run_id: int, state: StateDep) -> RunOut:
+    """The status poll: one primary-key read on a short-lived session (no per-request session dependency)."""
+    with state.sessions() as session:
+        return RunOut.model_validate(_get(session, run_id))
 
 
 @router.get("/{run_id}/episodes")

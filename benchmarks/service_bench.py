@@ -140,24 +140,36 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-async def _poll(base: str, path: str, clients: int, seconds: float) -> tuple[list[float], int]:
-    latencies: list[float] = []
+async def _client(host: str, port: int, path: str, deadline: float, latencies: list[float]) -> int:
+    """One poller on its own keep-alive connection: a bare HTTP/1.1 GET loop.
+
+    A minimal client on purpose: client and server share the machine's two cores, and a
+    general-purpose async client (httpx) spent more CPU per request than the server did.
+    """
+    reader, writer = await asyncio.open_connection(host, port)
+    request = f"GET {path} HTTP/1.1\r\nHost: {host}\r\nAccept: application/json\r\n\r\n".encode()
     errors = 0
-    limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
-    async with httpx.AsyncClient(base_url=base, limits=limits, timeout=10) as client:
-        deadline = time.perf_counter() + seconds
+    try:
+        while time.perf_counter() < deadline:
+            t = time.perf_counter()
+            writer.write(request)
+            head = await reader.readuntil(b"\r\n\r\n")
+            length = next(int(line.split(b":", 1)[1]) for line in head.split(b"\r\n")
+                          if line.lower().startswith(b"content-length:"))
+            await reader.readexactly(length)
+            latencies.append(time.perf_counter() - t)
+            if not head.startswith(b"HTTP/1.1 200"):
+                errors += 1
+    finally:
+        writer.close()
+    return errors
 
-        async def one() -> None:
-            nonlocal errors
-            while time.perf_counter() < deadline:
-                t = time.perf_counter()
-                response = await client.get(path)
-                latencies.append(time.perf_counter() - t)
-                if response.status_code != 200:
-                    errors += 1
 
-        await asyncio.gather(*(one() for _ in range(clients)))
-    return latencies, errors
+async def _poll(host: str, port: int, path: str, clients: int, seconds: float) -> tuple[list[float], int]:
+    latencies: list[float] = []
+    deadline = time.perf_counter() + seconds
+    errors = await asyncio.gather(*(_client(host, port, path, deadline, latencies) for _ in range(clients)))
+    return latencies, sum(errors)
 
 
 def bench_api(url: str, clients: int, seconds: float) -> dict[str, Any]:
@@ -184,9 +196,9 @@ def bench_api(url: str, clients: int, seconds: float) -> dict[str, Any]:
                     break
             except httpx.HTTPError:
                 time.sleep(0.1)
-        asyncio.run(_poll(base, path, clients, 1.0))  # warm-up
+        asyncio.run(_poll("127.0.0.1", port, path, clients, 1.0))  # warm-up
         start = time.perf_counter()
-        latencies, errors = asyncio.run(_poll(base, path, clients, seconds))
+        latencies, errors = asyncio.run(_poll("127.0.0.1", port, path, clients, seconds))
         elapsed = time.perf_counter() - start
     finally:
         server.terminate()
@@ -194,7 +206,8 @@ def bench_api(url: str, clients: int, seconds: float) -> dict[str, Any]:
     ms = np.asarray(latencies) * 1000
     return {"clients": clients, "seconds": elapsed, "requests": len(latencies), "errors": errors,
             "req_per_s": len(latencies) / elapsed, "p50_ms": float(np.percentile(ms, 50)),
-            "p99_ms": float(np.percentile(ms, 99)), "uvicorn_workers": 1, "client_in_same_machine": True}
+            "p99_ms": float(np.percentile(ms, 99)), "uvicorn_workers": 1,
+            "client": "bare asyncio HTTP/1.1 keep-alive, one connection per client", "client_in_same_machine": True}
 
 
 def run(admin_url: str, *, online: int = 2000, bulk: int = 100_000, clients: int = 50, seconds: float = 10.0,

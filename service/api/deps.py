@@ -31,7 +31,8 @@ class Principal:
     role: str
 
 
-def get_state(request: Request) -> AppState:
+async def get_state(request: Request) -> AppState:
+    """`async` on purpose: FastAPI runs plain `def` dependencies in its thread pool, a hop per request."""
     state: AppState = request.app.state.beamtune
     return state
 
@@ -41,7 +42,7 @@ def get_session(state: Annotated[AppState, Depends(get_state)]) -> Iterator[Sess
         yield session
 
 
-def current_principal(request: Request) -> Principal:
+async def current_principal(request: Request) -> Principal:
     """The hook for authentication (API keys and roles, a later issue): for now everyone is an anonymous admin."""
     return Principal(name="anonymous", role="admin")
 

@@ -320,3 +320,39 @@ def test_naf2_end_to_end_online_and_offline(stack: Stack) -> None:
         original = pickle.load(f)  # the trusted file shipped with the repository
     for ours, theirs in (("obs", "obs1"), ("actions", "acts"), ("rewards", "rews"), ("next_obs", "obs2")):
         assert (getattr(exported, ours) == original[theirs]).all()
+
+
+def test_cli_client_commands(stack: Stack, tmp_path: Path) -> None:
+    import json
+
+    from typer.testing import CliRunner
+
+    from service.cli import app
+
+    runner = CliRunner()
+    env = {"BEAMTUNE_URL": stack.url}
+    result = runner.invoke(app, ["train", "fermi-sim", "-a", "quadfit", "--budget", "30", "--wait", "--json"], env=env)
+    assert result.exit_code == 0, result.output
+    run = json.loads(result.output)
+    assert run["status"] == "succeeded" and stack.transitions(run["id"]) == 30
+    result = runner.invoke(app, ["promote", "fermi-sim", str(run["result_policy_id"])], env=env)
+    assert result.exit_code == 0 and "now active" in result.output
+    result = runner.invoke(app, ["policies", "--json"], env=env)
+    assert any(p["active"] and p["id"] == run["result_policy_id"] for p in json.loads(result.output)["items"])
+    result = runner.invoke(app, ["runs", "--kind", "train", "--json"], env=env)
+    assert json.loads(result.output)["items"][0]["id"] == run["id"]
+    result = runner.invoke(app, ["import", str(FERMI), "--name", "cli-import", "--json"], env=env)
+    assert result.exit_code == 0, result.output
+    dataset = json.loads(result.output)
+    out = tmp_path / "export.npz"
+    assert runner.invoke(app, ["export", str(out), "--dataset", str(dataset["id"])], env=env).exit_code == 0
+    from service.store import from_npz, load_fermi_pickle
+
+    assert (from_npz(out.read_bytes()).obs == load_fermi_pickle(FERMI).obs).all()
+    # bad input: one line, exit 2, no traceback
+    result = runner.invoke(app, ["train", "fermi-sim", "-a", "quadfit", "-p", "explore_scale=9"], env=env)
+    assert result.exit_code == 2 and "params.explore_scale" in result.output and "Traceback" not in result.output
+    from service.client import correct_via_api
+
+    answer = correct_via_api(stack.url, "fermi-sim", optimizer=None, policy=None, max_steps=20, seed=2, progress=True)
+    assert answer["success"] and answer["method"] == "policy"

@@ -251,6 +251,7 @@ def test_schedule_fires_and_promotes_only_a_better_policy(stack: Stack) -> None:
     bad = stack.post("/schedules", json={**base, "name": "nightly-bad", "enabled": False,
                                          "params": {"target_offset": 0.3}}).json()
     assert stack.post("/schedules", json={**base, "name": "x", "params": {"bogus": 1}}).status_code == 422
+    assert [s["name"] for s in stack.http.get("/schedules").json()] == ["nightly-good", "nightly-bad"]
     due = dt.datetime.fromisoformat(good["next_due_at"])
     assert scheduler.tick(due - dt.timedelta(seconds=1))["fired"] == []
 

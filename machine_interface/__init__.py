@@ -13,7 +13,7 @@ from machine_interface.errors import (
 )
 from machine_interface.fermi_sim import FermiSim, FermiSimOptions
 from machine_interface.protocol import ActuatorSpec, Machine, ObjectiveReading
-from machine_interface.safety import SafeMachine, Window
+from machine_interface.safety import RunAborted, SafeMachine, SafetyPolicy, Window
 
 FERMI_ENV_ID = "beamtune/FermiSeedLaser-v0"
 
@@ -33,7 +33,9 @@ __all__ = [
     "MachineError",
     "ObjectiveReading",
     "ReadTimeout",
+    "RunAborted",
     "SafeMachine",
+    "SafetyPolicy",
     "Window",
     "WriteRejected",
 ]

@@ -18,16 +18,16 @@ from machine_interface.env import MachineEnv
 from machine_interface.errors import ConfigError
 from machine_interface.fermi_sim import HALF_RANGE, MAX_STEP, RAW_MAX, RAW_MIN, REFERENCE, FermiSim, FermiSimOptions
 from machine_interface.protocol import Machine
-from machine_interface.safety import SafeMachine, Window
+from machine_interface.safety import OnAbort, SafeMachine, SafetyPolicy, Window, WindowMode, run_window
 
 MACHINES_ENV_VAR = "BEAMTUNE_MACHINES"
 DEFAULT_MACHINE = "fermi-sim"
 
 
 class MachineConfigBase(BaseModel):
-    """Keys every backend shares: the window, the limits and the episode definition."""
+    """Keys every backend shares: the window, the limits, the episode and the safety layer."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", populate_by_name=True)
 
     name: str = Field(min_length=1, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
     backend: str
@@ -39,6 +39,19 @@ class MachineConfigBase(BaseModel):
     max_episode_steps: int = Field(10, ge=1)
     threshold: float = Field(0.95, gt=0)
     reference_intensity: float = Field(1.0, gt=0)
+    # The safety layer (machine_interface.safety.SafetyPolicy), in the machines file as `window = ...`.
+    window_mode: WindowMode = Field(
+        "reference", alias="window", description="centre on 'reference' or on the setting at the run's start"
+    )
+    on_abort: OnAbort = "restore_start"
+    floor: float | None = Field(None, ge=0, lt=1)
+    beam_wait_timeout_s: float = Field(600.0, ge=0)
+    beam_poll_s: float = Field(1.0, ge=0)
+    beam_settle_s: float = Field(0.0, ge=0)
+    readback_tolerance: float = Field(2.0, ge=0)
+    readback_retries: int = Field(3, ge=0)
+    readback_wait_s: float = Field(0.25, ge=0)
+    dial_in_tolerance: float = Field(0.05, ge=0)
 
     @model_validator(mode="after")
     def _consistent(self) -> MachineConfigBase:
@@ -54,12 +67,30 @@ class MachineConfigBase(BaseModel):
     def window(self) -> Window:
         return Window(self.reference, self.half_range)
 
+    def safety_policy(self) -> SafetyPolicy:
+        return SafetyPolicy(
+            on_abort=self.on_abort,
+            floor=self.floor,
+            beam_wait_timeout_s=self.beam_wait_timeout_s,
+            beam_poll_s=self.beam_poll_s,
+            beam_settle_s=self.beam_settle_s,
+            readback_tolerance=self.readback_tolerance,
+            readback_retries=self.readback_retries,
+            readback_wait_s=self.readback_wait_s,
+            dial_in_tolerance=self.dial_in_tolerance,
+        )
+
 
 class FermiSimConfig(MachineConfigBase):
     """The simulated FERMI; `[machines.sim]` takes any `FermiSimOptions` field."""
 
     backend: Literal["fermi_sim"] = "fermi_sim"
     sim: FermiSimOptions = Field(default_factory=FermiSimOptions)
+    # A simulated read-back stays stale until the next write and a simulated beam returns
+    # after polls, not seconds: re-reading or waiting would only cost time (and random draws).
+    readback_retries: int = Field(0, ge=0)
+    readback_wait_s: float = Field(0.0, ge=0)
+    beam_poll_s: float = Field(0.0, ge=0)
 
 
 MachineConfig = Annotated[FermiSimConfig, Field(discriminator="backend")]
@@ -128,13 +159,14 @@ def open_machine(config: MachineConfigBase) -> SafeMachine:
     factory = BACKENDS.get(config.backend)
     if factory is None:
         raise ConfigError(f"machine '{config.name}': backend '{config.backend}' is not available")
-    return SafeMachine(factory(config), limits=config.limits, max_step=config.max_step)
+    return SafeMachine(factory(config), limits=config.limits, max_step=config.max_step, policy=config.safety_policy())
 
 
 def make_env(config: MachineConfigBase, *, max_episode_steps: int | None = None) -> MachineEnv:
+    machine = open_machine(config)
     return MachineEnv(
-        open_machine(config),
-        config.window(),
+        machine,
+        run_window(machine, config.window_mode, config.reference, config.half_range),
         max_episode_steps=max_episode_steps or config.max_episode_steps,
         threshold=config.threshold,
         reference_intensity=config.reference_intensity,

@@ -76,8 +76,10 @@ class MachineEnv(gym.Env[Obs, Obs]):
             self.machine.move_to(self.window.to_raw(self._clip_state(start)))
             self._command = self._clip_state(self.window.to_state(self.machine.current_command()))
         self._steps = 0
+        pauses = self.machine.pauses
         reading = self.machine.read_objective()
         obs, info = self._observe(reading)
+        info["paused"] = self.machine.pauses != pauses
         return obs, info
 
     def step(self, action: Obs) -> tuple[Obs, SupportsFloat, bool, bool, dict[str, Any]]:
@@ -86,8 +88,14 @@ class MachineEnv(gym.Env[Obs, Obs]):
         self.machine.write_actuators(self.window.to_raw(target))
         self._command = self._clip_state(self.window.to_state(self.machine.current_command()))
         self._steps += 1
-        reading = self.machine.read_objective()
+        pauses, stale = self.machine.pauses, self.machine.readback.stale
+        reading = self.machine.read_objective()  # pauses while the beam is off; RunAborted ends the step
         obs, info = self._observe(reading)
+        # A step interrupted by a beam pause is measured again after the settle time, but its
+        # transition is not trusted for learning; the service and agents honour `learnable`.
+        info["paused"] = self.machine.pauses != pauses
+        info["learnable"] = not info["paused"]
+        info["readback_stale"] = self.machine.readback.stale != stale
         intensity = info["intensity"]
         reward = -(1.0 - intensity)
         terminated = bool(intensity > self.threshold)

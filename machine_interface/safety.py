@@ -1,20 +1,112 @@
-"""The one place that decides what may be written to a machine.
+"""The one place that decides what may be written to a machine, and what a run may do.
 
 Every consumer (the gymnasium env, the classical optimisers, the service) reaches a
 machine only through `SafeMachine`: set-points are clipped to the hard raw limits and
 to the maximal step per write, and large moves are ramped in steps of at most that size.
+
+On top of that, for every backend alike (`SafetyPolicy` holds the settings):
+- a *run* saves the setting it started from; on cancel, failure or abort the machine is
+  restored to it, sent to the best setting seen, or held (`on_abort`);
+- beam unavailable pauses the run (state "paused" with the reason), polls until the beam
+  returns, waits the settle time and measures again; after a timeout the run aborts;
+- an intensity below a floor (a fraction of the run's starting intensity) aborts;
+- a read-back that differs from the command (stale) is re-read after a wait, up to a
+  limit, and every such event is counted;
+- at the end of a correction, `dial_in()` returns to the best setting if the final one
+  is worse by more than a tolerance, and measures once more.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+import contextlib
+import time
+from collections.abc import Callable, Iterator, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Literal
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
 
-from machine_interface.errors import LimitViolation
+from machine_interface.errors import BeamUnavailable, LimitViolation, MachineError
 from machine_interface.protocol import ActuatorSpec, FloatArray, Machine, ObjectiveReading
 
 WriteListener = Callable[[FloatArray, FloatArray], None]
+StateListener = Callable[[str, "str | None"], None]
+WindowMode = Literal["reference", "current"]
+OnAbort = Literal["restore_start", "go_to_best", "hold"]
+
+
+class RunAborted(MachineError):
+    """A critical constraint ended the run; `on_abort` has already been applied."""
+
+
+class SafetyPolicy(BaseModel):
+    """What the safety layer does beyond limits: pauses, aborts, read-back checks."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    on_abort: OnAbort = Field("restore_start", description="what an aborted, cancelled or failed run leaves behind")
+    floor: float | None = Field(None, ge=0, lt=1, description="abort when I < floor * the run's starting I")
+    beam_wait_timeout_s: float = Field(600.0, ge=0, description="abort when the beam stays off this long")
+    beam_poll_s: float = Field(1.0, ge=0, description="interval of beam-availability polls while paused")
+    beam_settle_s: float = Field(0.0, ge=0, description="wait after the beam is back before measuring")
+    readback_tolerance: float = Field(2.0, ge=0, description="raw counts a read-back may differ from the command")
+    readback_retries: int = Field(3, ge=0, description="re-reads of a stale read-back before accepting it")
+    readback_wait_s: float = Field(0.25, ge=0, description="wait before each re-read of a stale read-back")
+    dial_in_tolerance: float = Field(0.05, ge=0, description="go back to the best setting if final I is lower by more")
+
+
+@dataclass
+class RunRecord:
+    """What the safety layer knows about the run in progress (or the last one)."""
+
+    start_setting: FloatArray
+    start_intensity: float | None = None
+    best_intensity: float = -np.inf
+    best_setting: FloatArray | None = None
+    state: str = "running"  # running | paused | aborted | finished
+    reason: str | None = None
+    pauses: int = 0
+    aborted_with: str | None = None
+    restore_error: str | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "start_setting": self.start_setting.tolist(),
+            "start_intensity": self.start_intensity,
+            "best_intensity": None if self.best_setting is None else float(self.best_intensity),
+            "best_setting": None if self.best_setting is None else self.best_setting.tolist(),
+            "state": self.state,
+            "reason": self.reason,
+            "pauses": self.pauses,
+            "aborted_with": self.aborted_with,
+            "restore_error": self.restore_error,
+        }
+
+
+@dataclass
+class ReadbackStats:
+    """How often a read-back disagreed with the command (stale), and how it ended."""
+
+    checks: int = 0
+    stale: int = 0  # checks whose first read-back was stale
+    rereads: int = 0
+    unresolved: int = 0  # still stale after every re-read
+
+    def to_dict(self) -> dict[str, Any]:
+        fraction = self.stale / self.checks if self.checks else 0.0
+        return {"checks": self.checks, "stale": self.stale, "rereads": self.rereads,
+                "unresolved": self.unresolved, "stale_fraction": fraction}
+
+
+@dataclass
+class DialInReport:
+    """The end of a correction: did it go back to the best setting, and what it measured there."""
+
+    moved_to_best: bool
+    final_intensity: float
+    best_intensity: float
+    final_setting: list[float] = field(default_factory=list)
 
 
 class Window:
@@ -51,8 +143,10 @@ class SafeMachine:
         machine: Machine,
         limits: Sequence[tuple[float, float]] | None = None,
         max_step: float | Sequence[float] | None = None,
+        policy: SafetyPolicy | None = None,
     ) -> None:
         self.inner = machine
+        self.policy = policy if policy is not None else SafetyPolicy()
         specs = machine.actuators
         lower = np.array([spec.lower for spec in specs], dtype=np.float64)
         upper = np.array([spec.upper for spec in specs], dtype=np.float64)
@@ -74,6 +168,12 @@ class SafeMachine:
         self.last_command: FloatArray | None = None
         self.writes = 0
         self.clipped_writes = 0  # requests that asked for more than the limits allow
+        self.state_listeners: list[StateListener] = []
+        self.run_record: RunRecord | None = None
+        self.readback = ReadbackStats()
+        self.pauses = 0  # beam pauses over the machine's life; the env compares it per step
+        self._checked_command: FloatArray | None = None  # command whose read-back was already checked
+        self._restoring = False
 
     @property
     def actuators(self) -> tuple[ActuatorSpec, ...]:
@@ -101,12 +201,15 @@ class SafeMachine:
         return np.clip(current + step, self.lower, self.upper)
 
     def write_actuators(self, values: FloatArray) -> None:
+        if not self._restoring and (self.run_record is None or self.run_record.state in ("aborted", "finished")):
+            self.begin_run()  # every run saves where it started, even one nobody announced
         target = self.safe_target(values)
         if not np.allclose(target, values):
             self.clipped_writes += 1
         old = self.current_command()
         self.inner.write_actuators(target)
         self.last_command = target
+        self._checked_command = None
         self.writes += 1
         for listener in self.listeners:
             listener(old, target)
@@ -130,13 +233,181 @@ class SafeMachine:
         return self.last_command.copy()
 
     def read_actuators(self) -> FloatArray:
-        return self.inner.read_actuators()
+        """The read-back; the first one after a write is checked against the command."""
+        raw = self.inner.read_actuators()
+        command = self.last_command
+        if command is None or self._checked_command is command:
+            return raw
+        self._checked_command = command
+        self.readback.checks += 1
+        if self._agrees(raw, command):
+            return raw
+        self.readback.stale += 1
+        for _ in range(self.policy.readback_retries):
+            if self.policy.readback_wait_s:
+                time.sleep(self.policy.readback_wait_s)
+            self.readback.rereads += 1
+            raw = self.inner.read_actuators()
+            if self._agrees(raw, command):
+                return raw
+        self.readback.unresolved += 1
+        return raw
+
+    def check_readback(self) -> bool:
+        """Read back now and say whether it agrees with the last command (after the re-reads)."""
+        self._checked_command = None
+        raw = self.read_actuators()
+        return self.last_command is None or self._agrees(raw, self.last_command)
+
+    def _agrees(self, raw: FloatArray, command: FloatArray) -> bool:
+        return bool(np.all(np.abs(np.asarray(raw, dtype=np.float64) - command) <= self.policy.readback_tolerance))
 
     def read_objective(self) -> ObjectiveReading:
-        return self.inner.read_objective()
+        """A measurement of the commanded setting; pauses while the beam is off, aborts below the floor."""
+        run = self.run_record
+        deadline: float | None = None
+        while True:
+            try:
+                reading = self.inner.read_objective()
+                break
+            except BeamUnavailable as exc:
+                if run is None or run.state in ("aborted", "finished"):
+                    raise
+                if deadline is None:
+                    deadline = time.monotonic() + self.policy.beam_wait_timeout_s
+                self._wait_for_beam(run, str(exc) or "beam unavailable", deadline)
+        if run is not None and run.state == "running":
+            self._track(run, reading)
+        return reading
+
+    # -- runs: start setting, best setting, pauses and aborts -----------------------------
+    def begin_run(self) -> RunRecord:
+        """Save the present setting as the one to return to; reset the best seen."""
+        self.run_record = RunRecord(start_setting=self.current_command())
+        return self.run_record
+
+    def end_run(self) -> None:
+        if self.run_record is not None and self.run_record.state != "aborted":
+            self._set_state(self.run_record, "finished", None)
+
+    @contextlib.contextmanager
+    def run(self) -> Iterator[RunRecord]:
+        """`with machine.run():` — any exception or cancel inside applies `on_abort`, then propagates."""
+        record = self.begin_run()
+        try:
+            yield record
+        except BaseException as exc:
+            if record.state != "aborted":
+                self.abort(f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__)
+            raise
+        else:
+            self.end_run()
+
+    def abort(self, reason: str, on_abort: OnAbort | None = None) -> RunRecord | None:
+        """Apply `on_abort` (restore the start, go to the best, or hold) and mark the run aborted.
+
+        A failing restore (the control system is gone) is recorded, not raised: the caller
+        is already handling the first failure.
+        """
+        run = self.run_record
+        if run is None or run.state in ("aborted", "finished"):
+            return run
+        action = on_abort or self.policy.on_abort
+        self._set_state(run, "aborted", reason)
+        run.aborted_with = action
+        goal = None
+        if action == "restore_start":
+            goal = run.start_setting
+        elif action == "go_to_best":
+            goal = run.best_setting if run.best_setting is not None else run.start_setting
+        if goal is not None:
+            self._restoring = True
+            try:
+                self.move_to(goal)
+            except Exception as exc:  # the restore may meet the same dead server
+                run.restore_error = f"{type(exc).__name__}: {exc}"
+            finally:
+                self._restoring = False
+        return run
+
+    def dial_in(self, final: ObjectiveReading | None = None, tolerance: float | None = None) -> DialInReport:
+        """End of a correction: if the final intensity (`final`, else measured now) is below the best
+        seen by more than `tolerance`, go to the best setting; then measure once more and report."""
+        run = self.run_record
+        tolerance = self.policy.dial_in_tolerance if tolerance is None else tolerance
+        if final is None:
+            final = self.read_objective()
+        best = float(final.value)
+        moved = False
+        if run is not None and run.best_setting is not None:
+            best = float(run.best_intensity)
+            if final.value < best - tolerance:
+                self.move_to(run.best_setting)
+                moved = True
+        remeasured = self.read_objective()
+        return DialInReport(moved, float(remeasured.value), best, self.current_command().tolist())
+
+    def _track(self, run: RunRecord, reading: ObjectiveReading) -> None:
+        value = float(reading.value)
+        if run.start_intensity is None:
+            run.start_intensity = value
+        if value > run.best_intensity:
+            run.best_intensity, run.best_setting = value, self.current_command()
+        floor = self.policy.floor
+        if floor is not None and run.start_intensity > 0 and value < floor * run.start_intensity:
+            reason = f"intensity {value:.4g} fell below the floor {floor:g} x start {run.start_intensity:.4g}"
+            self.abort(reason)
+            raise RunAborted(reason)
+
+    def _wait_for_beam(self, run: RunRecord, reason: str, deadline: float) -> None:
+        """Pause until the beam is back (then settle), or abort once `deadline` has passed."""
+        if run.state != "paused":
+            run.pauses += 1
+            self.pauses += 1
+            self._set_state(run, "paused", reason)
+        while True:
+            try:
+                available = self.inner.beam_available()
+            except MachineError:
+                available = False
+            if available:
+                break
+            if time.monotonic() >= deadline:
+                message = f"{reason}: no beam for {self.policy.beam_wait_timeout_s:g} s"
+                self.abort(message)
+                raise RunAborted(message)
+            if self.policy.beam_poll_s:
+                time.sleep(self.policy.beam_poll_s)
+        if self.policy.beam_settle_s:
+            time.sleep(self.policy.beam_settle_s)
+        self._set_state(run, "running", None)
+
+    def _set_state(self, run: RunRecord, state: str, reason: str | None) -> None:
+        run.state, run.reason = state, reason
+        for listener in self.state_listeners:
+            listener(state, reason)
+
+    def report(self) -> dict[str, Any]:
+        """Counters for a job's result: writes, clipped requests, pauses, stale read-backs, the run."""
+        return {
+            "writes": self.writes,
+            "clipped_writes": self.clipped_writes,
+            "pauses": self.pauses,
+            "readback": self.readback.to_dict(),
+            "run": None if self.run_record is None else self.run_record.to_dict(),
+        }
 
     def beam_available(self) -> bool:
         return self.inner.beam_available()
 
     def close(self) -> None:
         self.inner.close()
+
+
+def run_window(machine: SafeMachine, mode: WindowMode, reference: Sequence[float], half_range: float) -> Window:
+    """The normalised window of a run: around the configured reference or the present setting."""
+    if mode == "reference":
+        return Window(reference, half_range)
+    if mode == "current":
+        return Window(machine.current_command().tolist(), half_range)
+    raise ValueError(f"unknown window mode '{mode}'; use 'reference' or 'current'")

@@ -93,7 +93,112 @@ class FermiSimConfig(MachineConfigBase):
     beam_poll_s: float = Field(0.0, ge=0)
 
 
-MachineConfig = Annotated[FermiSimConfig, Field(discriminator="backend")]
+# -- TANGO (machine_interface.tango_backend) -------------------------------------------------
+
+class TangoActuator(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    device: str = Field(min_length=1, description="any name PyTango accepts, incl. tango://host:port/a/b/c#dbase=no")
+    attribute: str = Field(min_length=1)
+
+
+class TangoObjective(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    device: str = Field(min_length=1)
+    command: str | None = Field(None, min_length=1, description="returns the last `shots` shots; the median is used")
+    shots: int = Field(25, ge=1)
+    attribute: str | None = Field(None, min_length=1, description="a scalar attribute, instead of a command")
+
+    @model_validator(mode="after")
+    def _one_source(self) -> TangoObjective:
+        if (self.command is None) == (self.attribute is None):
+            raise ValueError("give exactly one of 'command' and 'attribute'")
+        return self
+
+
+class TangoBeam(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    device: str = Field(min_length=1)
+    attribute: str = Field(min_length=1)
+    threshold: float = Field(description="below it the beam is unavailable")
+    wait_after_return_s: float = Field(60.0, ge=0, description="settle time once the beam is back")
+
+
+class TangoConfig(MachineConfigBase):
+    backend: Literal["tango"] = "tango"
+    actuators: list[TangoActuator] = Field(min_length=1)
+    objective: TangoObjective
+    beam: TangoBeam | None = None
+    timeout_s: float = Field(3.0, gt=0, description="per call; a slower answer is a ReadTimeout")
+    reconnect_attempts: int = Field(3, ge=0, description="fresh proxies tried when the server has gone away")
+    reconnect_wait_s: float = Field(1.0, ge=0)
+
+    @model_validator(mode="after")
+    def _one_actuator_per_axis(self) -> TangoConfig:
+        if len(self.actuators) != len(self.reference):
+            raise ValueError(f"{len(self.actuators)} actuators for {len(self.reference)} reference values")
+        return self
+
+    def safety_policy(self) -> SafetyPolicy:
+        policy = super().safety_policy()
+        if self.beam is not None:
+            settle = max(policy.beam_settle_s, self.beam.wait_after_return_s)
+            policy = policy.model_copy(update={"beam_settle_s": settle})
+        return policy
+
+
+
+# -- EPICS Channel Access (machine_interface.epics_backend) --------------------------------
+
+
+class EpicsActuator(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    setpoint: str = Field(min_length=1)
+    readback: str | None = Field(None, min_length=1, description="the set-point is read back if absent")
+
+
+class EpicsObjective(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    pv: str = Field(min_length=1, description="a scalar, or a waveform of shots (the median is used)")
+
+
+class EpicsBeam(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    pv: str = Field(min_length=1)
+    threshold: float = Field(description="below it the beam is unavailable")
+    wait_after_return_s: float = Field(0.0, ge=0, description="settle time once the beam is back")
+
+
+class EpicsConfig(MachineConfigBase):
+    backend: Literal["epics"] = "epics"
+    actuators: list[EpicsActuator] = Field(min_length=1)
+    objective: EpicsObjective
+    beam: EpicsBeam | None = None
+    timeout_s: float = Field(2.0, gt=0, description="per read or write; a slower answer is a ReadTimeout")
+    reconnect_attempts: int = Field(3, ge=0, description="retries while caproto searches for a lost IOC")
+    reconnect_wait_s: float = Field(1.0, ge=0)
+
+    @model_validator(mode="after")
+    def _one_actuator_per_axis(self) -> EpicsConfig:
+        if len(self.actuators) != len(self.reference):
+            raise ValueError(f"{len(self.actuators)} actuators for {len(self.reference)} reference values")
+        return self
+
+    def safety_policy(self) -> SafetyPolicy:
+        policy = super().safety_policy()
+        if self.beam is not None:
+            settle = max(policy.beam_settle_s, self.beam.wait_after_return_s)
+            policy = policy.model_copy(update={"beam_settle_s": settle})
+        return policy
+
+
+AnyMachineConfig = FermiSimConfig | TangoConfig | EpicsConfig
+MachineConfig = Annotated[AnyMachineConfig, Field(discriminator="backend")]
 
 
 class MachinesFile(BaseModel):
@@ -110,7 +215,7 @@ class MachinesFile(BaseModel):
         return self
 
 
-def default_machines() -> dict[str, FermiSimConfig]:
+def default_machines() -> dict[str, AnyMachineConfig]:
     return {DEFAULT_MACHINE: FermiSimConfig(name=DEFAULT_MACHINE)}
 
 
@@ -121,7 +226,7 @@ def _format_validation_error(path: Path, error: ValidationError) -> str:
     return f"{path}: {where}: {first['msg']}{more}"
 
 
-def load_machines(path: str | Path | None = None) -> dict[str, FermiSimConfig]:
+def load_machines(path: str | Path | None = None) -> dict[str, AnyMachineConfig]:
     """Read the machines file (argument, then $BEAMTUNE_MACHINES, then the built-in default)."""
     if path is None:
         path = os.environ.get(MACHINES_ENV_VAR) or None
@@ -141,7 +246,7 @@ def load_machines(path: str | Path | None = None) -> dict[str, FermiSimConfig]:
     return {m.name: m for m in parsed.machines}
 
 
-def get_machine_config(name: str, path: str | Path | None = None) -> FermiSimConfig:
+def get_machine_config(name: str, path: str | Path | None = None) -> AnyMachineConfig:
     machines = load_machines(path)
     if name not in machines:
         raise ConfigError(f"unknown machine '{name}'; known: {', '.join(sorted(machines))}")
@@ -149,8 +254,24 @@ def get_machine_config(name: str, path: str | Path | None = None) -> FermiSimCon
 
 
 MachineFactory = Callable[[Any], Machine]
+
+
+def _open_tango(config: TangoConfig) -> Machine:
+    from machine_interface.tango_backend import TangoMachine  # needs PyTango only when used
+
+    return TangoMachine(config)
+
+
+def _open_epics(config: EpicsConfig) -> Machine:
+    from machine_interface.epics_backend import EpicsMachine  # needs caproto only when used
+
+    return EpicsMachine(config)
+
+
 BACKENDS: dict[str, MachineFactory] = {
     "fermi_sim": lambda config: FermiSim(config.sim.model_copy(update={"settle_s": max(config.settle_s, config.sim.settle_s)})),
+    "tango": _open_tango,
+    "epics": _open_epics,
 }
 
 

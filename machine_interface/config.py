@@ -269,7 +269,9 @@ def _open_epics(config: EpicsConfig) -> Machine:
 
 
 BACKENDS: dict[str, MachineFactory] = {
-    "fermi_sim": lambda config: FermiSim(config.sim.model_copy(update={"settle_s": max(config.settle_s, config.sim.settle_s)})),
+    "fermi_sim": lambda config: FermiSim(
+        config.sim.model_copy(update={"settle_s": max(config.settle_s, config.sim.settle_s)})
+    ),
     "tango": _open_tango,
     "epics": _open_epics,
 }

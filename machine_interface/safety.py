@@ -67,7 +67,7 @@ class RunRecord:
     state: str = "running"  # running | paused | aborted | finished
     reason: str | None = None
     pauses: int = 0
-    aborted_with: str | None = None
+    aborted_with: OnAbort | None = None
     restore_error: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
@@ -306,15 +306,22 @@ class SafeMachine:
     def abort(self, reason: str, on_abort: OnAbort | None = None) -> RunRecord | None:
         """Apply `on_abort` (restore the start, go to the best, or hold) and mark the run aborted.
 
-        A failing restore (the control system is gone) is recorded, not raised: the caller
-        is already handling the first failure.
+        A failing restore (the control system is gone) is recorded in `restore_error`, not
+        raised: the caller is already handling the first failure. Calling `abort()` again
+        on such a run retries the restore.
         """
         run = self.run_record
-        if run is None or run.state in ("aborted", "finished"):
+        if run is None or run.state == "finished":
             return run
-        action = on_abort or self.policy.on_abort
-        self._set_state(run, "aborted", reason)
-        run.aborted_with = action
+        if run.state == "aborted":
+            if run.restore_error is None or run.aborted_with is None:
+                return run
+            action: OnAbort = run.aborted_with
+            run.restore_error = None  # the restore failed before: try it again (the server may be back)
+        else:
+            action = on_abort or self.policy.on_abort
+            self._set_state(run, "aborted", reason)
+            run.aborted_with = action
         goal = None
         if action == "restore_start":
             goal = run.start_setting

@@ -180,9 +180,10 @@ def toml_file(path: Path, entries: list[dict[str, Any]]) -> Path:
     lines: list[str] = []
     for entry in entries:
         lines.append("[[machines]]")
-        tables = {
-            k: v for k, v in entry.items() if isinstance(v, dict) or (isinstance(v, list) and v and isinstance(v[0], dict))
-        }
+        def is_table(v: Any) -> bool:
+            return isinstance(v, dict) or (isinstance(v, list) and bool(v) and isinstance(v[0], dict))
+
+        tables = {k: v for k, v in entry.items() if is_table(v)}
         for key, v in entry.items():
             if key not in tables:
                 lines.append(f"{key} = {value(v)}")

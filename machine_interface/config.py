@@ -17,11 +17,13 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from machine_interface.env import MachineEnv
 from machine_interface.errors import ConfigError
 from machine_interface.fermi_sim import HALF_RANGE, MAX_STEP, RAW_MAX, RAW_MIN, REFERENCE, FermiSim, FermiSimOptions
+from machine_interface.fermi_twin import FermiTwin, FermiTwinOptions
 from machine_interface.protocol import Machine
 from machine_interface.safety import OnAbort, SafeMachine, SafetyPolicy, Window, WindowMode, run_window
 
 MACHINES_ENV_VAR = "BEAMTUNE_MACHINES"
 DEFAULT_MACHINE = "fermi-sim"
+TWIN_MACHINE = "fermi-2020-twin"
 
 
 class MachineConfigBase(BaseModel):
@@ -197,7 +199,21 @@ class EpicsConfig(MachineConfigBase):
         return policy
 
 
-AnyMachineConfig = FermiSimConfig | TangoConfig | EpicsConfig
+# -- the FERMI twin fitted to real data (machine_interface.fermi_twin) -----------------------
+
+
+class FermiTwinConfig(MachineConfigBase):
+    """The twin; `[machines.twin] params = "FILE.json"` points it at a fit of a lab's own data."""
+
+    backend: Literal["fermi_twin"] = "fermi_twin"
+    twin: FermiTwinOptions = Field(default_factory=FermiTwinOptions)
+    # Like the simulator, a twin's stale read-back lasts until the next write: count, do not wait.
+    readback_retries: int = Field(0, ge=0)
+    readback_wait_s: float = Field(0.0, ge=0)
+    beam_poll_s: float = Field(0.0, ge=0)
+
+
+AnyMachineConfig = FermiSimConfig | TangoConfig | EpicsConfig | FermiTwinConfig
 MachineConfig = Annotated[AnyMachineConfig, Field(discriminator="backend")]
 
 
@@ -216,7 +232,7 @@ class MachinesFile(BaseModel):
 
 
 def default_machines() -> dict[str, AnyMachineConfig]:
-    return {DEFAULT_MACHINE: FermiSimConfig(name=DEFAULT_MACHINE)}
+    return {DEFAULT_MACHINE: FermiSimConfig(name=DEFAULT_MACHINE), TWIN_MACHINE: FermiTwinConfig(name=TWIN_MACHINE)}
 
 
 def _format_validation_error(path: Path, error: ValidationError) -> str:
@@ -274,6 +290,9 @@ BACKENDS: dict[str, MachineFactory] = {
     ),
     "tango": _open_tango,
     "epics": _open_epics,
+    "fermi_twin": lambda config: FermiTwin(
+        config.twin.model_copy(update={"settle_s": max(config.settle_s, config.twin.settle_s)})
+    ),
 }
 
 
@@ -301,4 +320,12 @@ def make_fermi_sim_env(max_episode_steps: int | None = None, **sim_options: Any)
     config = FermiSimConfig(name=DEFAULT_MACHINE, sim=FermiSimOptions(**sim_options))
     env = make_env(config)
     env.max_episode_steps = max_episode_steps  # gymnasium's TimeLimit truncates when made by id
+    return env
+
+
+def make_fermi_twin_env(max_episode_steps: int | None = None, **twin_options: Any) -> MachineEnv:
+    """Entry point of `beamtune/FermiSeedLaserTwin-v0`: keyword arguments are `FermiTwinOptions`."""
+    config = FermiTwinConfig(name=TWIN_MACHINE, twin=FermiTwinOptions(**twin_options))
+    env = make_env(config)
+    env.max_episode_steps = max_episode_steps
     return env

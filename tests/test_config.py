@@ -9,8 +9,9 @@ from machine_interface.config import get_machine_config, load_machines, make_env
 def test_default_is_the_simulated_fermi(monkeypatch):
     monkeypatch.delenv("BEAMTUNE_MACHINES", raising=False)
     machines = load_machines()
-    assert list(machines) == ["fermi-sim"]
+    assert list(machines) == ["fermi-sim", "fermi-2020-twin"]
     assert machines["fermi-sim"].backend == "fermi_sim"
+    assert machines["fermi-2020-twin"].backend == "fermi_twin"
 
 
 def test_machines_file_from_argument_and_environment(tmp_path, monkeypatch):
@@ -27,7 +28,7 @@ def test_machines_file_from_argument_and_environment(tmp_path, monkeypatch):
 
 
 def test_unknown_machine_names_the_known_ones():
-    with pytest.raises(ConfigError, match="unknown machine 'nope'; known: fermi-sim"):
+    with pytest.raises(ConfigError, match="unknown machine 'nope'; known: fermi-2020-twin, fermi-sim"):
         get_machine_config("nope")
 
 

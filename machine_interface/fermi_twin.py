@@ -123,6 +123,12 @@ def r_squared(prediction: FloatArray, target: FloatArray) -> float:
     return 1.0 - float(np.sum((target - prediction) ** 2)) / total if total > 0 else float("nan")
 
 
+def _robust_std(values: FloatArray) -> float:
+    if values.size < 2:
+        return 0.0
+    return float(1.4826 * np.median(np.abs(values - np.median(values))))
+
+
 def _measure_imperfections(obs: FloatArray, actions: FloatArray, next_obs: FloatArray,
                            intensity: FloatArray, predicted: FloatArray) -> dict[str, float]:
     command = np.clip(obs + actions, 0.0, 1.0)
@@ -139,9 +145,11 @@ def _measure_imperfections(obs: FloatArray, actions: FloatArray, next_obs: Float
         "lag_persistence": float(after_stale.mean()) if after_stale.size else 0.0,
         "frozen": float(np.mean(intensity[1:] == intensity[:-1])) if len(intensity) > 1 else 0.0,
         "readback_noise": float(np.std(next_obs[fresh] - command[fresh])) if fresh.any() else 0.0,
-        # Residuals include what the model misses: an upper bound on the sensor's noise.
-        "noise": float(np.std(relative)) if relative.size > 1 else 0.0,
-        "noise_floor": float(np.std(intensity[far])) if far.sum() > 1 else 0.0,
+        # Residuals also hold what the model misses (drift, misfit): a robust width (MAD) is
+        # closer to the sensor's own noise than the standard deviation, reported beside it.
+        "noise": _robust_std(relative),
+        "noise_residual_std": float(np.std(relative)) if relative.size > 1 else 0.0,
+        "noise_floor": _robust_std(intensity[far]),
         "pedestal": float(np.mean(intensity[far])) if far.any() else 0.0,
     }
 
@@ -170,7 +178,8 @@ def fit_twin(
     amp, beta, center, matrix = _unpack(theta, n)
     predicted = twin_intensity(states, amp, beta, center, matrix)
     imperfections = _measure_imperfections(obs, actions, next_obs, intensity, predicted)
-    params = TwinParams(amp=amp, beta=beta, center=center.tolist(), A=matrix.tolist(), shots=shots, **imperfections)
+    replayed = {k: v for k, v in imperfections.items() if k in TwinParams.model_fields}
+    params = TwinParams(amp=amp, beta=beta, center=center.tolist(), A=matrix.tolist(), shots=shots, **replayed)
     widths, directions = params.sigmas()
     report: dict[str, Any] = {
         "sources": list(sources),

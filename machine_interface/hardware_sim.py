@@ -51,6 +51,7 @@ class SimulatedHardware:
         self._charge_override: float | None = None
         self.writes = 0
         self.stale_writes = 0
+        self._persist()
 
     @classmethod
     def from_environment(cls) -> SimulatedHardware:
@@ -69,8 +70,11 @@ class SimulatedHardware:
                 self.stale_writes += 1
             else:
                 self._stale_left[axis] = 0
-            if self.state_file is not None:
-                self.state_file.write_text(json.dumps({"setpoints": self.setpoints.tolist()}))
+            self._persist()
+
+    def _persist(self) -> None:
+        if self.state_file is not None:
+            self.state_file.write_text(json.dumps({"setpoints": self.setpoints.tolist()}))
 
     def setpoint(self, axis: int) -> float:
         return float(self.setpoints[axis])

@@ -120,3 +120,11 @@ def test_twin_fit_bad_input_is_one_line(tmp_path: Path, content: bytes | None, m
         path.write_bytes(content)
     out = beamtune("twin", "fit", str(path), "--out", str(tmp_path / "p.json"))
     assert out.returncode == 2 and message in out.stderr and "Traceback" not in out.stderr
+
+
+def test_example_machines_file_is_valid() -> None:
+    from machine_interface.config import load_machines
+
+    machines = load_machines(REPO / "machines.example.toml")
+    assert {m.backend for m in machines.values()} == {"tango", "epics", "fermi_twin"}
+    assert machines["fermi-tango"].safety_policy().beam_settle_s == 60.0

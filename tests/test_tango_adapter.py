@@ -78,6 +78,13 @@ def test_limits_hold_under_a_hostile_agent(server: TangoServer) -> None:
         assert np.all(np.abs(now - before) <= 500 + 1)
         before = now
     assert machine.clipped_writes == 15
+    env = make_env(config(server, limits=[[130000, 132000]] * 4))
+    env.reset(options={"from_current": True})
+    for _ in range(5):  # an agent asking for steps a million times the allowed one
+        before = np.asarray(server.setpoints())
+        env.step(np.full(4, 1e6, dtype=np.float32))
+        now = np.asarray(server.setpoints())
+        assert np.all(now <= 132000) and np.all(np.abs(now - before) <= 500 + 1)
     with pytest.raises(LimitViolation):  # the adapter itself refuses what bypasses the safety layer
         machine.inner.write_actuators(np.full(4, 1e12))
     assert np.all(np.asarray(server.setpoints()) <= 132000)

@@ -24,7 +24,7 @@ twin_app = typer.Typer(help="The FERMI twin fitted to real data.", no_args_is_he
 app.add_typer(twin_app, name="twin")
 
 
-def load_transitions(paths: Sequence[Path]) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+def load_transitions(paths: Sequence[str | Path]) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
     """obs, actions, next_obs and intensity (1 + reward) of FERMI-style buffers, in time order.
 
     Buffers may overlap (the 2020 verification buffer holds the training buffer): a
@@ -32,7 +32,7 @@ def load_transitions(paths: Sequence[Path]) -> tuple[FloatArray, FloatArray, Flo
     """
     seen: set[bytes] = set()
     rows: list[tuple[FloatArray, FloatArray, FloatArray, float]] = []
-    for path in paths:
+    for path in map(Path, paths):
         if not path.is_file():
             raise ValueError(f"no such data file: {path}")
         data = load_fermi_pickle(path)
@@ -61,7 +61,10 @@ def fit(
     params, fit_report = fit_twin(
         obs, actions, next_obs, intensity, seed=seed, shots=shots, sources=[p.name for p in data]
     )
-    fit_report["command"] = "beamtune twin fit " + " ".join(str(p) for p in data) + f" --out {out} --seed {seed}"
+    command = ["beamtune twin fit", *map(str, data), f"--out {out}", f"--seed {seed}", f"--shots {shots}"]
+    if report is not None:
+        command.append(f"--report {report}")
+    fit_report["command"] = " ".join(command)
     fit_report["load_average"] = list(os.getloadavg())
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"params": params.model_dump(), "report": fit_report}, indent=2) + "\n")

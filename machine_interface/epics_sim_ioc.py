@@ -4,8 +4,9 @@
 PVs (prefix `FERMI:` by default): `TT{1,2}:{TIP,TILT}:SP` set-points and `...:RB`
 read-backs (which may lag, see `SimulatedHardware`), `I0` (median of 25 shots),
 `I0:SHOTS` (waveform of the last 25 shots), `CHARGE` (bunch charge, pC),
-`CHARGE:DROP` (write seconds: the beam is off that long) and `STALE` (write n: the
-next n writes leave stale read-backs).
+`CHARGE:DROP` (write seconds: the beam is off that long), `STALE` (write n: the
+next n writes leave stale read-backs) and `I0:DELAY` (write seconds: `I0:SHOTS`
+answers that late).
 
 Run bound to loopback on a chosen port:
 `EPICS_CA_SERVER_PORT=5999 EPICS_CAS_INTF_ADDR_LIST=127.0.0.1 python -m machine_interface.epics_sim_ioc`
@@ -14,6 +15,7 @@ Run bound to loopback on a chosen port:
 from __future__ import annotations
 
 import argparse
+import asyncio
 import logging
 from typing import Any
 
@@ -58,6 +60,7 @@ class FermiIOC(PVGroup):
     charge = pvproperty(name="CHARGE", value=0.0, read_only=True)
     drop = pvproperty(name="CHARGE:DROP", value=0.0)
     stale = pvproperty(name="STALE", value=0)
+    delay = pvproperty(name="I0:DELAY", value=0.0)
 
     @i0.getter
     async def i0(self, instance: Any) -> float:
@@ -65,7 +68,14 @@ class FermiIOC(PVGroup):
 
     @shots.getter
     async def shots(self, instance: Any) -> list[float]:
+        if HW.delay_s:
+            await asyncio.sleep(HW.delay_s)  # a hung monitor answers late
         return HW.shots(SHOTS)
+
+    @delay.putter
+    async def delay(self, instance: Any, value: float) -> float:
+        HW.delay_s = float(value)
+        return float(value)
 
     @charge.getter
     async def charge(self, instance: Any) -> float:

@@ -49,6 +49,7 @@ class SimulatedHardware:
         self._forced_stale = np.zeros(AXES, dtype=int)
         self._drop_until = 0.0
         self._charge_override: float | None = None
+        self.delay_s = 0.0  # the intensity monitor answers this late (a hung device)
         self.writes = 0
         self.stale_writes = 0
         self._persist()

@@ -375,8 +375,8 @@ class SafeMachine:
         while True:
             try:
                 available = self.inner.beam_available()
-            except MachineError:
-                available = False
+            except BeamUnavailable:
+                available = False  # other errors (a dead server) are not a beam pause: they propagate
             if available:
                 break
             if time.monotonic() >= deadline:

@@ -13,6 +13,7 @@ in-process through `tango.test_context.MultiDeviceTestContext(devices_info())`.
 from __future__ import annotations
 
 import sys
+import time
 from typing import Any
 
 import numpy as np
@@ -66,7 +67,14 @@ class TipTiltMirror(Device):
 class IntensityMonitor(Device):
     @command(dtype_in=int, dtype_out=(float,))
     def GetShots(self, n: int) -> list[float]:
+        if hardware().delay_s:
+            time.sleep(hardware().delay_s)
         return hardware().shots(max(int(n), 1))
+
+    @command(dtype_in=float)
+    def SetDelay(self, seconds: float) -> None:
+        """Make GetShots answer late, as a hung monitor does."""
+        hardware().delay_s = float(seconds)
 
     @attribute(dtype=float)
     def intensity(self) -> float:
@@ -102,8 +110,6 @@ def main() -> None:
     port = int(sys.argv[1]) if len(sys.argv) > 1 else 0
     with MultiDeviceTestContext(devices_info(), port=port, host="127.0.0.1") as context:
         print(context.get_device_access("sim/fermi/tt1"), flush=True)
-        import time
-
         while True:
             time.sleep(3600)
 

@@ -127,3 +127,25 @@ def test_missing_pv_times_out_with_its_name(ioc: EpicsIOC) -> None:
     with pytest.raises(ReadTimeout, match="FERMI:NO:SUCH:PV"):
         machine.read_objective()
     machine.close()
+
+
+def test_hung_monitor_times_out_and_scalar_pv_without_readback(ioc: EpicsIOC) -> None:
+    machine = open_machine(config(ioc, timeout_s=0.3, reconnect_attempts=0))
+    control = open_machine(config(ioc)).inner
+    control._write("FERMI:I0:DELAY", 1.0)
+    try:
+        with pytest.raises(ReadTimeout, match="FERMI:I0:SHOTS read"):
+            machine.read_objective()
+    finally:
+        control._write("FERMI:I0:DELAY", 0.0)
+    entry = ioc.machine_entry()
+    entry["objective"] = {"pv": "FERMI:I0"}
+    entry["actuators"] = [{"setpoint": a["setpoint"]} for a in entry["actuators"]]  # set-points read back
+    scalar = open_machine(EpicsConfig.model_validate(entry))
+    scalar.move_to(REFERENCE)
+    np.testing.assert_allclose(scalar.read_actuators(), REFERENCE)
+    reading = scalar.read_objective()
+    assert reading.value == pytest.approx(1.0) and reading.shots == ()
+    for m in (machine, scalar):
+        m.close()
+    control.close()

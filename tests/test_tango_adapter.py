@@ -195,3 +195,19 @@ def test_unreachable_device_times_out_with_its_name(server: TangoServer) -> None
     machine = open_machine(TangoConfig.model_validate(entry))
     with pytest.raises(ReadTimeout, match="sim/fermi/nothing"):
         machine.read_objective()
+
+
+def test_hung_monitor_times_out_with_its_name_and_scalar_objective(server: TangoServer) -> None:
+    machine = open_machine(config(server, timeout_s=0.3))
+    server.proxy("i0").SetDelay(1.0)
+    try:
+        with pytest.raises(ReadTimeout, match=r"sim/fermi/i0.* command GetShots: no answer within 0.3 s"):
+            machine.read_objective()
+    finally:
+        server.proxy("i0").SetDelay(0.0)
+    entry = server.machine_entry()
+    entry["objective"] = {"device": server.device("i0"), "attribute": "intensity"}
+    scalar = open_machine(TangoConfig.model_validate(entry))
+    scalar.move_to(REFERENCE)
+    reading = scalar.read_objective()
+    assert reading.value == pytest.approx(1.0) and reading.shots == ()

@@ -5,6 +5,11 @@ Action: a normalised change of the set-points, clipped to +-max_step (1/12 at FE
 applied to the last *commanded* setting (the env knows what it sent; a stale read-back
 must not drag the machine back). Reward -(1 - I/I_ref); terminated when I/I_ref exceeds
 the threshold; truncated after `max_episode_steps` steps.
+
+The safety layer may pause a step while the beam is off (info["paused"], and
+info["learnable"] False: store or learn from such a transition only if you must) or end
+it with `RunAborted` (no transition at all); info["readback_stale"] says whether the
+read-back after this step's write disagreed with the command.
 """
 
 from __future__ import annotations

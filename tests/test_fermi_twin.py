@@ -20,7 +20,7 @@ from machine_interface.fermi_twin import DEFAULT_PARAMS, FermiTwin, FermiTwinOpt
 from tests.control_systems import REPO, toml_file
 
 
-def synthetic(seed: int = 0, n: int = 700) -> tuple[TwinParams, tuple[np.ndarray, ...]]:
+def synthetic(seed: int = 0, n: int = 400) -> tuple[TwinParams, tuple[np.ndarray, ...]]:
     """A known twin: two stiff directions (sigma 0.1, 0.15) and two flat ones, rotated."""
     rng = np.random.default_rng(seed)
     rotation, _ = np.linalg.qr(rng.normal(size=(4, 4)))
@@ -114,12 +114,21 @@ def test_twin_fit_command_and_a_machines_entry_pointing_at_its_file(tmp_path: Pa
 
 
 @pytest.mark.parametrize("content, message", [(None, "no such data file"), (b"\x80\x04cos\nsystem\n.", "refusing")])
-def test_twin_fit_bad_input_is_one_line(tmp_path: Path, content: bytes | None, message: str) -> None:
+def test_twin_fit_bad_input_is_one_line(
+    tmp_path: Path, content: bytes | None, message: str, monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    from service.cli import main
+
     path = tmp_path / "bad.pkl"
     if content is not None:
         path.write_bytes(content)
-    out = beamtune("twin", "fit", str(path), "--out", str(tmp_path / "p.json"))
-    assert out.returncode == 2 and message in out.stderr and "Traceback" not in out.stderr
+    monkeypatch.setattr(sys, "argv", ["beamtune", "twin", "fit", str(path), "--out", str(tmp_path / "p.json")])
+    with pytest.raises(SystemExit) as exit_info:
+        main()
+    err = capsys.readouterr().err
+    assert exit_info.value.code == 2 and message in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "p.json").exists()
 
 
 def test_example_machines_file_is_valid() -> None:

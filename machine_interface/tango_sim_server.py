@@ -12,7 +12,9 @@ in-process through `tango.test_context.MultiDeviceTestContext(devices_info())`.
 
 from __future__ import annotations
 
+import signal
 import sys
+import threading
 import time
 from typing import Any
 
@@ -108,10 +110,13 @@ def main() -> None:
     from tango.test_context import MultiDeviceTestContext
 
     port = int(sys.argv[1]) if len(sys.argv) > 1 else 0
+    # cppTango takes over SIGTERM in a device server; stop cleanly on it (and on Ctrl-C) instead.
+    stop = threading.Event()
     with MultiDeviceTestContext(devices_info(), port=port, host="127.0.0.1") as context:
+        for signum in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(signum, lambda *_: stop.set())
         print(context.get_device_access("sim/fermi/tt1"), flush=True)
-        while True:
-            time.sleep(3600)
+        stop.wait()
 
 
 if __name__ == "__main__":

@@ -24,6 +24,7 @@ from scipy.optimize import minimize
 
 from agents.base import Policy
 from machine_interface.env import MachineEnv
+from machine_interface.protocol import ObjectiveReading
 
 OptimizerName = Literal["cobyla", "nelder-mead", "powell"]
 OPTIMIZERS: tuple[str, ...] = ("cobyla", "nelder-mead", "powell")
@@ -49,6 +50,8 @@ class CorrectionResult:
     best_intensity: float
     restarts: int = 0
     true_final_intensity: float | None = None
+    dialed_in: bool = False  # went back to the best setting seen because the last one was worse
+    final_setting: list[float] = field(default_factory=list)  # raw set-points left on the machine
     trace: list[CorrectionStep] = field(default_factory=list)
 
     def to_dict(self) -> dict[str, Any]:
@@ -134,6 +137,56 @@ def _run_scipy(method: str, objective: _MachineObjective, x0: NDArray[np.float64
         pass
 
 
+def _machine_env(env: gym.Env[Any, Any]) -> MachineEnv:
+    base = env.unwrapped
+    if not isinstance(base, MachineEnv):
+        raise TypeError("corrections need a Beamtune MachineEnv")
+    return base
+
+
+Drive = Callable[[MachineEnv, _MachineObjective, NDArray[np.float32]], int]
+
+
+def _run_correction(
+    env: gym.Env[Any, Any],
+    method: str,
+    horizon: int | None,
+    max_evals: int,
+    on_step: Callable[[CorrectionStep], None] | None,
+    drive: Drive,
+) -> CorrectionResult:
+    """The frame every correction shares: start where the machine is, inside a safety-layer run
+    (so a failure or cancel applies `on_abort`), and dial in to the best setting at the end."""
+    base = _machine_env(env)
+    saved_horizon = base.max_episode_steps
+    base.max_episode_steps = horizon
+    try:
+        with base.machine.run():
+            obs, info = base.reset(options={"from_current": True})
+            objective = _MachineObjective(base, max_evals, on_step)
+            objective.record(info)
+            initial_intensity = float(info["intensity"])
+            restarts = drive(base, objective, obs)
+            last = objective.last_info
+            final = ObjectiveReading(value=float(last["intensity"]) * base.reference_intensity)
+            dial = base.machine.dial_in(final)
+    finally:
+        base.max_episode_steps = saved_horizon
+    return CorrectionResult(
+        method=method,
+        success=objective.solved,
+        steps=objective.evals,
+        initial_intensity=initial_intensity,
+        final_intensity=dial.final_intensity / base.reference_intensity,
+        best_intensity=float(objective.best_intensity),
+        restarts=restarts,
+        true_final_intensity=last.get("true_intensity"),
+        dialed_in=dial.moved_to_best,
+        final_setting=dial.final_setting,
+        trace=objective.trace,
+    )
+
+
 def correct_with_optimizer(
     env: gym.Env[Any, Any],
     method: str = "cobyla",
@@ -147,17 +200,9 @@ def correct_with_optimizer(
         raise ValueError(f"unknown optimiser '{method}'; choose one of {', '.join(OPTIMIZERS)}")
     if max_evals < 1:
         raise ValueError("max_evals must be >= 1")
-    base = env.unwrapped
-    if not isinstance(base, MachineEnv):
-        raise TypeError("optimisers need a Beamtune MachineEnv")
-    saved_horizon = base.max_episode_steps
-    base.max_episode_steps = None  # the evaluation budget, not the episode horizon, ends a correction
-    try:
-        _, info = base.reset(options={"from_current": True})
+
+    def drive(base: MachineEnv, objective: _MachineObjective, obs: NDArray[np.float32]) -> int:
         step = float(np.min(base.max_action)) if initial_step is None else initial_step
-        objective = _MachineObjective(base, max_evals, on_step)
-        objective.record(info)
-        initial_intensity = float(info["intensity"])
         rng = np.random.default_rng(seed)
         restarts = -1
         while not objective.solved and objective.evals < max_evals:
@@ -180,20 +225,10 @@ def correct_with_optimizer(
             _run_scipy(method, objective, x0, step)
             if objective.evals == evals_before:
                 break  # the optimiser converged without asking for anything new
-    finally:
-        base.max_episode_steps = saved_horizon
-    last = objective.last_info
-    return CorrectionResult(
-        method=method,
-        success=objective.solved,
-        steps=objective.evals,
-        initial_intensity=initial_intensity,
-        final_intensity=float(last["intensity"]),
-        best_intensity=float(objective.best_intensity),
-        restarts=max(restarts, 0),
-        true_final_intensity=last.get("true_intensity"),
-        trace=objective.trace,
-    )
+        return max(restarts, 0)
+
+    # the evaluation budget, not the episode horizon, ends a correction
+    return _run_correction(env, method, None, max_evals, on_step, drive)
 
 
 def correct_with_policy(
@@ -204,30 +239,13 @@ def correct_with_policy(
     on_step: Callable[[CorrectionStep], None] | None = None,
 ) -> CorrectionResult:
     """One correction driven by a trained policy (or an oracle), from the present setting."""
-    base = env.unwrapped
-    if not isinstance(base, MachineEnv):
-        raise TypeError("corrections need a Beamtune MachineEnv")
-    saved_horizon = base.max_episode_steps
-    base.max_episode_steps = max_steps
-    try:
-        obs, info = base.reset(options={"from_current": True})
-        objective = _MachineObjective(base, max_steps, on_step)
-        objective.record(info)
-        initial_intensity = float(info["intensity"])
+
+    def drive(base: MachineEnv, objective: _MachineObjective, obs: NDArray[np.float32]) -> int:
         while not objective.solved and objective.evals < max_steps:
             action, _ = policy.predict(obs, deterministic=True)
             obs, _, _, _, info = base.step(action)
             objective.evals += 1
             objective.record(info)
-    finally:
-        base.max_episode_steps = saved_horizon
-    return CorrectionResult(
-        method=method,
-        success=objective.solved,
-        steps=objective.evals,
-        initial_intensity=initial_intensity,
-        final_intensity=float(objective.last_info["intensity"]),
-        best_intensity=float(objective.best_intensity),
-        true_final_intensity=objective.last_info.get("true_intensity"),
-        trace=objective.trace,
-    )
+        return 0
+
+    return _run_correction(env, method, max_steps, max_steps, on_step, drive)

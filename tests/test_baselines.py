@@ -120,3 +120,42 @@ def test_real_fermi_buffer_loads_and_malicious_pickle_is_rejected(fermi_training
         load_fermi_pickle(pickle.dumps({"obs1": np.zeros((2, 4))}))
     with pytest.raises(InvalidBufferError, match="readable"):
         load_fermi_pickle(b"not a pickle")
+
+
+class _ScriptedPolicy:
+    def __init__(self, actions):
+        self.actions = list(actions)
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        return np.asarray(self.actions.pop(0), dtype=np.float32), None
+
+
+def test_correction_dials_in_to_the_best_setting_seen(env):
+    env.reset(options={"state": [0.5 - 3 / 12, 0.5, 0.5, 0.5]})
+    step = 1 / 12
+    policy = _ScriptedPolicy([[step, 0, 0, 0], [step, 0, 0, 0], [-step, 0, 0, 0], [-step, 0, 0, 0]])
+    result = correct_with_policy(env, policy, max_steps=4)
+    best = max(s.intensity for s in result.trace)
+    assert not result.success and result.dialed_in
+    assert result.final_intensity == pytest.approx(best)
+    assert result.final_intensity > result.trace[-1].intensity
+    np.testing.assert_allclose(env.machine.inner.setting, result.final_setting, atol=1)
+
+
+class _Exploding:
+    def __init__(self):
+        self.calls = 0
+
+    def predict(self, observation, state=None, episode_start=None, deterministic=True):
+        self.calls += 1
+        if self.calls == 3:
+            raise RuntimeError("policy crashed")
+        return np.full(4, 1 / 12, dtype=np.float32), None
+
+
+def test_failed_correction_restores_the_start_setting(env):
+    env.reset(options={"state": [0.3, 0.3, 0.3, 0.3]})
+    start = env.machine.inner.setting
+    with pytest.raises(RuntimeError, match="policy crashed"):
+        correct_with_policy(env, _Exploding(), max_steps=10)
+    np.testing.assert_allclose(env.machine.inner.setting, start)

@@ -5,6 +5,11 @@ Action: a normalised change of the set-points, clipped to +-max_step (1/12 at FE
 applied to the last *commanded* setting (the env knows what it sent; a stale read-back
 must not drag the machine back). Reward -(1 - I/I_ref); terminated when I/I_ref exceeds
 the threshold; truncated after `max_episode_steps` steps.
+
+The safety layer may pause a step while the beam is off (info["paused"], and
+info["learnable"] False: store or learn from such a transition only if you must) or end
+it with `RunAborted` (no transition at all); info["readback_stale"] says whether the
+read-back after this step's write disagreed with the command.
 """
 
 from __future__ import annotations
@@ -78,8 +83,10 @@ class MachineEnv(gym.Env[Obs, Obs]):
             self.machine.move_to(self.window.to_raw(self._clip_state(start)))
             self._command = self._clip_state(self.window.to_state(self.machine.current_command()))
         self._steps = 0
+        pauses = self.machine.pauses
         reading = self.machine.read_objective()
         obs, info = self._observe(reading)
+        info["paused"] = self.machine.pauses != pauses
         return obs, info
 
     def step(self, action: Obs) -> tuple[Obs, SupportsFloat, bool, bool, dict[str, Any]]:
@@ -90,8 +97,14 @@ class MachineEnv(gym.Env[Obs, Obs]):
         self.machine.write_actuators(self.window.to_raw(target))
         self._command = self._clip_state(self.window.to_state(self.machine.current_command()))
         self._steps += 1
-        reading = self.machine.read_objective()
+        pauses, stale = self.machine.pauses, self.machine.readback.stale
+        reading = self.machine.read_objective()  # pauses while the beam is off; RunAborted ends the step
         obs, info = self._observe(reading)
+        # A step interrupted by a beam pause is measured again after the settle time, but its
+        # transition is not trusted for learning; the service and agents honour `learnable`.
+        info["paused"] = self.machine.pauses != pauses
+        info["learnable"] = not info["paused"]
+        info["readback_stale"] = self.machine.readback.stale != stale
         intensity = info["intensity"]
         reward = -(1.0 - intensity)
         terminated = bool(intensity > self.threshold)

@@ -13,6 +13,7 @@ from service.cli import (  # noqa: F401  (registers commands)
     correct,
     demo,
     service_commands,
+    twin,
 )
 from service.cli.app import app
 

@@ -117,6 +117,11 @@ class Stack:
             time.sleep(0.1)
         raise AssertionError(f"run {run_id} still {run['status']} after {timeout}s: {run}")
 
+    def active_policy(self, machine: str) -> int | None:
+        machines = {m["name"]: m for m in self.http.get("/machines").json()}
+        active: int | None = machines[machine]["active_policy"]
+        return active
+
     def transitions(self, run_id: int) -> int:
         total: int = self.http.get(f"/runs/{run_id}/transitions", params={"limit": 1}).json()["total"]
         return total
@@ -267,10 +272,10 @@ def test_schedule_fires_and_promotes_only_a_better_policy(stack: Stack) -> None:
             time.sleep(0.2)
         raise AssertionError("pipeline did not finish")
 
-    active_before = stack.http.get("/machines").json()[0]["active_policy"]
+    active_before = stack.active_policy("fermi-sim")
     first = drive(due)
     assert first["promoted"], first
-    active = stack.http.get("/machines").json()[0]["active_policy"]
+    active = stack.active_policy("fermi-sim")
     assert active == first["policy_id"] != active_before
     with sessions() as s:
         s.get_one(Schedule, good["id"]).enabled = False
@@ -279,7 +284,7 @@ def test_schedule_fires_and_promotes_only_a_better_policy(stack: Stack) -> None:
     later = due + dt.timedelta(days=1, minutes=1)
     second = drive(later)
     assert not second["promoted"] and second["new"]["success_rate"] < second["old"]["success_rate"], second
-    assert stack.http.get("/machines").json()[0]["active_policy"] == active
+    assert stack.active_policy("fermi-sim") == active
     assert stack.http.delete(f"/schedules/{bad['id']}").status_code == 204
 
 

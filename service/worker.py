@@ -10,8 +10,9 @@ from __future__ import annotations
 import os
 import socket
 
+from service.db.engine import make_sessionmaker
 from service.db.migrate import check_current
-from service.jobs import engine_for
+from service.jobs import engine_for, reap_stale_runs
 from service.locks import redis_client
 from service.settings import Settings
 
@@ -27,7 +28,11 @@ def run_worker(settings: Settings, queues: list[str], burst: bool = False, name:
     unknown = [q for q in queues if q not in QUEUE_KINDS]
     if unknown or not queues:
         raise ValueError(f"unknown queue(s) {', '.join(unknown) or '(none)'}; use machine and/or offline")
-    check_current(engine_for(settings.database_url))
+    engine = engine_for(settings.database_url)
+    check_current(engine)
+    # A worker that starts after a crash reports the runs its predecessor left behind (the API and the
+    # scheduler reap continuously; this covers a deployment that runs neither right now).
+    reap_stale_runs(make_sessionmaker(engine), settings.stale_after_s)
     names = {"machine": settings.machine_queue, "offline": settings.offline_queue}
     connection = redis_client(settings.redis_url)
     rq_queues = [Queue(names[q], connection=connection) for q in queues]

@@ -52,15 +52,15 @@ def test_train_verify_promote_correct_embedded(client: TestClient) -> None:
     state = client.get(f"{API}/machines/fermi-sim/state").json()
     assert len(state["raw_actuators"]) == 4 and 0 <= state["intensity"] <= 1.5
     r = client.post(f"{API}/runs", json={"kind": "train", "machine": "fermi-sim", "algorithm": "quadfit",
-                                          "budget": 60, "seed": 0})
+                                          "budget": 100, "seed": 0})
     assert r.status_code == 202, r.text
     train = wait_run(client, r.json()["id"])
-    assert train["status"] == "succeeded" and train["progress"]["steps"] == 60, train
+    assert train["status"] == "succeeded" and train["progress"]["steps"] == 100, train
     policy = train["result_policy_id"]
     tr = client.get(f"{API}/runs/{train['id']}/transitions", params={"limit": 7, "offset": 50}).json()
-    assert tr["total"] == 60 and len(tr["items"]) == 7 and len(tr["items"][0]["raw_actuators"]) == 4
+    assert tr["total"] == 100 and len(tr["items"]) == 7 and len(tr["items"][0]["raw_actuators"]) == 4
     csv_text = client.get(f"{API}/runs/{train['id']}/transitions", params={"format": "csv"}).text
-    assert len(csv_text.strip().splitlines()) == 61
+    assert len(csv_text.strip().splitlines()) == 101
     assert client.get(f"{API}/runs/{train['id']}/episodes").json()["total"] >= 1
     r = client.post(f"{API}/runs", json={"kind": "verify", "machine": "fermi-sim", "policy": policy, "budget": 10})
     verify = wait_run(client, r.json()["id"])

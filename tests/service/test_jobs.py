@@ -23,12 +23,12 @@ def _run(sessions, **values) -> int:  # type: ignore[no-untyped-def]
 
 def test_train_verify_correct_in_process(db_url: str) -> None:
     sessions = make_sessionmaker(make_engine(db_url))
-    train = _run(sessions, kind="train", algorithm="quadfit", budget=80, options={"seed": 1, "checkpoint_every": 30})
+    train = _run(sessions, kind="train", algorithm="quadfit", budget=100, options={"seed": 0, "checkpoint_every": 40})
     assert execute_run(train, db_url) == "succeeded"
     with sessions() as s:
         run = s.get_one(Run, train)
-        assert run.progress["steps"] == 80 and run.result_policy_id
-        assert s.scalar(select(func.count()).where(TransitionRow.run_id == train)) == 80
+        assert run.progress["steps"] == 100 and run.result_policy_id
+        assert s.scalar(select(func.count()).where(TransitionRow.run_id == train)) == 100
         kinds = s.scalars(select(Policy.kind).where(Policy.run_id == train).order_by(Policy.id)).all()
         assert kinds == ["checkpoint", "checkpoint", "final"]
         activate_policy(s, s.get_one(Policy, run.result_policy_id))

@@ -147,9 +147,9 @@ def stack(pg_url: str, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Sta
 
 
 def test_end_to_end_train_verify_promote_correct(stack: Stack) -> None:
-    train = stack.wait(stack.train(60))
+    train = stack.wait(stack.train(100))
     assert train["status"] == "succeeded", train
-    assert stack.transitions(train["id"]) == 60
+    assert stack.transitions(train["id"]) == 100
     policy = train["result_policy_id"]
     r = stack.post("/runs", json={"kind": "verify", "machine": "fermi-sim", "policy": policy, "budget": 10})
     verify = stack.wait(r.json()["id"])
@@ -337,10 +337,11 @@ def test_cli_client_commands(stack: Stack, tmp_path: Path) -> None:
 
     runner = CliRunner()
     env = {"BEAMTUNE_URL": stack.url}
-    result = runner.invoke(app, ["train", "fermi-sim", "-a", "quadfit", "--budget", "30", "--wait", "--json"], env=env)
+    result = runner.invoke(app, ["train", "fermi-sim", "-a", "quadfit", "--budget", "100", "--seed", "0", "--wait",
+                                 "--json"], env=env)
     assert result.exit_code == 0, result.output
     run = json.loads(result.output)
-    assert run["status"] == "succeeded" and stack.transitions(run["id"]) == 30
+    assert run["status"] == "succeeded" and stack.transitions(run["id"]) == 100
     result = runner.invoke(app, ["promote", "fermi-sim", str(run["result_policy_id"])], env=env)
     assert result.exit_code == 0 and "now active" in result.output
     result = runner.invoke(app, ["policies", "--json"], env=env)

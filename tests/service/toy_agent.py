@@ -78,7 +78,7 @@ class QuadFit(Agent):
 
     # Agent interface
     def learn(self, env: gym.Env[Any, Any], budget: int, callback: Callback | None = None) -> Self:
-        env.reset()
+        env.reset(seed=int(self.rng.integers(2**31)))  # exploration reproducible from the agent's seed
         episodes = 0
         for step in range(1, budget + 1):
             time.sleep(self.config.step_delay_s)

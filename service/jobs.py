@@ -286,10 +286,10 @@ class RunJob:
                 # transitions recorded after the last checkpoint (all, without one) go back into the agent's buffer
                 since = last_ckpt.steps if last_ckpt else 0
                 if done > since and callable(add):
-                    add(load_transitions(self.engine, run_ids=[run.id]).slice(since, None))
+                    add(self._run_tail(run.id, since))
                 if run.options.get("use_stored_data") and last_ckpt is None and done == 0:
                     # scheduled re-training: start from everything the machine has recorded, then add fresh steps
-                    stored = load_transitions(self.engine, machine=run.machine, source="real")
+                    stored = load_transitions(self.engine, machine=run.machine, source="real", learnable_only=True)
                     if len(stored) and callable(add):
                         add(stored)
                     self.set_progress(stored_transitions=len(stored))
@@ -317,6 +317,17 @@ class RunJob:
         cancelled = self.cancel_requested()
         policy_id = self._checkpoint(run, "checkpoint" if cancelled else "final")
         return {"steps": int(self.heartbeat.progress.get("steps", self.steps_offset)), "policy_id": policy_id}
+
+    def _run_tail(self, run_id: int, skip: int) -> Transitions:
+        """The run's learnable transitions after its first `skip` (those the checkpoint already holds)."""
+        last_id = None
+        if skip:
+            with self.sessions() as session:
+                last_id = session.scalar(
+                    select(TransitionRow.id).where(TransitionRow.run_id == run_id).order_by(TransitionRow.id)
+                    .offset(skip - 1).limit(1)
+                )
+        return load_transitions(self.engine, run_ids=[run_id], learnable_only=True, after_id=last_id)
 
     def _learn_offline(self, run: Run, agent: Agent, data: Transitions, budget: int, callback: Any) -> None:
         """`budget` gradient steps on stored data: `learn_offline` if the agent has it, else NAF's `pretrain`."""

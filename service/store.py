@@ -118,6 +118,7 @@ class Recorder:
             "next_obs": pack(obs), "terminated": bool(terminated), "truncated": bool(truncated),
             "raw_actuators": pack(info["raw_actuators"]), "intensity": float(info["intensity"]),
             "shots": pack(info.get("shots") or []), "source": "real", "time": now,
+            "learnable": bool(info.get("learnable", True)),
         }
         self.episode_steps += 1
         self.connection.execute(insert(TransitionRow), [row])
@@ -164,8 +165,13 @@ def load_transitions(
     dataset_ids: Iterable[int] | None = None,
     machine: str | None = None,
     source: str | None = None,
+    learnable_only: bool = False,
+    after_id: int | None = None,
 ) -> Transitions:
-    """All matching transitions in insertion order, as arrays, with one query."""
+    """All matching transitions in insertion order, as arrays, with one query.
+
+    `learnable_only` leaves out steps the safety layer paused (beam off): training uses it.
+    """
     query = select(
         TransitionRow.obs, TransitionRow.action, TransitionRow.reward, TransitionRow.next_obs,
         TransitionRow.terminated, TransitionRow.truncated,
@@ -178,6 +184,10 @@ def load_transitions(
         query = query.where(TransitionRow.machine == machine)
     if source is not None:
         query = query.where(TransitionRow.source == source)
+    if learnable_only:
+        query = query.where(TransitionRow.learnable.is_(True))
+    if after_id is not None:
+        query = query.where(TransitionRow.id > after_id)
     if engine.dialect.name == "postgresql":
         # psycopg's binary protocol hands bytea over as-is (no hex text to decode): ~2x faster for 100k rows.
         compiled = query.compile(dialect=engine.dialect, compile_kwargs={"render_postcompile": True})

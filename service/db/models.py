@@ -25,6 +25,7 @@ from sqlalchemy import (
     Text,
     false,
     text,
+    true,
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column
 
@@ -164,6 +165,8 @@ class TransitionRow(Base):
     intensity: Mapped[float | None] = mapped_column(Float)
     shots: Mapped[bytes | None] = mapped_column(LargeBinary)
     source: Mapped[str] = mapped_column(String(16))  # real | imported
+    # False when the safety layer paused the step (beam off): kept for the record, not learned from.
+    learnable: Mapped[bool] = mapped_column(Boolean, default=True, server_default=true())
     time: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
 
 

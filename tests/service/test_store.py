@@ -37,6 +37,9 @@ def test_behind_database_is_refused_with_one_line(tmp_path: Path) -> None:
     with pytest.raises(migrate.DatabaseBehind) as err:
         migrate.check_current(engine)
     assert "beamtune db upgrade" in str(err.value) and "\n" not in str(err.value)
+    migrate.upgrade(str(engine.url), "0001")
+    with pytest.raises(migrate.DatabaseBehind, match="at revision 0001"):
+        migrate.check_current(engine)
     migrate.upgrade(str(engine.url))
     migrate.check_current(engine)
 
@@ -160,3 +163,24 @@ def test_recorder_with_deferred_flush_still_commits_each_step(pg_clean: str) -> 
         with sessions() as s:  # visible to another connection at once
             assert s.scalar(select(func.count()).where(TransitionRow.run_id == run.id)) == i + 1
     recorder.uninstall()
+
+
+def test_paused_steps_are_stored_but_not_learned_from(db_url: str) -> None:
+    engine = make_engine(db_url)
+    sessions = make_sessionmaker(engine)
+    with sessions() as s:
+        run = Run(kind="train", machine="fermi-sim", algorithm="test")
+        s.add(run)
+        s.commit()
+    config = get_machine_config("fermi-sim").model_copy(update={"beam_poll_s": 0.0})
+    env = make_env(config)
+    recorder = Recorder(env, sessions, run.id, "fermi-sim")
+    env.reset(seed=1)
+    env.step(np.zeros(4, dtype=np.float32))
+    env.machine.inner.inject_beam_loss(2)  # the simulator's beam goes off; the safety layer pauses the step
+    _, _, _, _, info = env.step(np.zeros(4, dtype=np.float32))
+    assert info["paused"] and not info["learnable"]
+    env.step(np.zeros(4, dtype=np.float32))
+    recorder.uninstall()
+    assert len(load_transitions(engine, run_ids=[run.id])) == 3
+    assert len(load_transitions(engine, run_ids=[run.id], learnable_only=True)) == 2

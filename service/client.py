@@ -6,6 +6,7 @@
 
 from __future__ import annotations
 
+import os
 import time
 from typing import Any
 
@@ -33,9 +34,12 @@ def _detail(response: httpx.Response) -> str:
 
 
 class Client:
-    def __init__(self, url: str = DEFAULT_URL, timeout: float = 30.0) -> None:
+    def __init__(self, url: str = DEFAULT_URL, timeout: float = 30.0, key: str | None = None) -> None:
+        """`key`: the API key (default env BEAMTUNE_API_KEY), sent as X-API-Key."""
         self.url = url.rstrip("/")
-        self.http = httpx.Client(base_url=self.url, timeout=timeout)
+        key = key or os.environ.get("BEAMTUNE_API_KEY")
+        headers = {"X-API-Key": key} if key else {}
+        self.http = httpx.Client(base_url=self.url, timeout=timeout, headers=headers)
 
     def request(self, method: str, path: str, **kwargs: Any) -> httpx.Response:
         try:

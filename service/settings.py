@@ -13,11 +13,11 @@ from pydantic_settings import BaseSettings, SettingsConfigDict
 
 
 class AuthSettings(BaseSettings):
-    """Placeholder for API keys and roles (a later issue fills `service/api/deps.py:current_principal`)."""
+    """API keys (service/auth.py). On by default; off only by BEAMTUNE_AUTH_DISABLED=1, which logs a warning."""
 
     model_config = SettingsConfigDict(env_prefix="BEAMTUNE_AUTH_", extra="ignore")
 
-    required: bool = False
+    disabled: bool = False  # true: every caller is an anonymous admin (a laptop, never a control room)
 
 
 class Settings(BaseSettings):

@@ -7,21 +7,23 @@ this process; in either mode a background thread fails runs whose heartbeat stop
 
 from __future__ import annotations
 
+import logging
 import threading
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
-from fastapi import FastAPI
+from fastapi import Depends, FastAPI
 
 from service.api import errors
-from service.api.deps import AppState
-from service.api.routers import datasets, health, machines, policies, runs, schedules
+from service.api.deps import AppState, current_principal
+from service.api.routers import datasets, health, keys, machines, policies, runs, schedules
 from service.db.engine import make_sessionmaker
 from service.db.migrate import check_current
 from service.jobs import engine_for, make_dispatcher, reap_stale_runs
 from service.settings import Settings, get_settings
 
 API_PREFIX = "/api/v1"
+log = logging.getLogger("beamtune.api")
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
@@ -54,7 +56,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.beamtune = state
     errors.install(app)
-    for module in (health, machines, runs, policies, datasets, schedules):
-        app.include_router(module.router, prefix=API_PREFIX)
+    if settings.auth.disabled:
+        log.warning("authentication is DISABLED (BEAMTUNE_AUTH_DISABLED): every caller is an anonymous admin")
+    protected = [Depends(current_principal)]  # every route but /health needs a key (roles: deps.required_role)
+    app.include_router(health.router, prefix=API_PREFIX)
+    for module in (machines, runs, policies, datasets, schedules, keys):
+        app.include_router(module.router, prefix=API_PREFIX, dependencies=protected)
     app.include_router(health.router)  # /health too, for load balancers
     return app

@@ -6,10 +6,11 @@ from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Annotated
 
-from fastapi import Depends, Request
+from fastapi import Depends, HTTPException, Request
 from sqlalchemy import Engine
 from sqlalchemy.orm import Session, sessionmaker
 
+from service import auth
 from service.jobs import Dispatcher
 from service.settings import Settings
 
@@ -41,9 +42,58 @@ def get_session(state: Annotated[AppState, Depends(get_state)]) -> Iterator[Sess
         yield session
 
 
+ADMIN_PREFIXES = ("/api/v1/keys", "/api/v1/schedules")
+
+
+def required_role(method: str, path: str) -> str:
+    """The least role a route needs: reads are viewer; keys, schedules and promotion admin; other writes operator.
+
+    One table instead of a decorator per route, so a new route is protected by default
+    (a new write is operator until listed here).
+    """
+    if path.startswith(ADMIN_PREFIXES) and (method not in ("GET", "HEAD") or path.startswith("/api/v1/keys")):
+        return "admin"
+    if method in ("GET", "HEAD", "OPTIONS"):
+        return "viewer"
+    if path.endswith("/active-policy"):
+        return "admin"
+    return "operator"
+
+
+def presented_key(request: Request) -> str | None:
+    key = request.headers.get("x-api-key")
+    if key:
+        return key.strip()
+    scheme, _, token = request.headers.get("authorization", "").partition(" ")
+    if scheme.lower() == "bearer" and token.strip():
+        return token.strip()
+    return None
+
+
+UNAUTHORIZED = {"WWW-Authenticate": 'Bearer realm="beamtune", X-API-Key'}
+
+
 def current_principal(request: Request) -> Principal:
-    """The hook for authentication (API keys and roles, a later issue): for now everyone is an anonymous admin."""
-    return Principal(name="anonymous", role="admin")
+    """The caller's key, checked against the role the route needs: 401 without a valid key, 403 if too weak."""
+    state = get_state(request)
+    if state.settings.auth.disabled:
+        return Principal(name="anonymous", role="admin")
+    token = presented_key(request)
+    if token is None:
+        raise HTTPException(401, detail="an API key is required (X-API-Key header or Authorization: Bearer)",
+                            headers=UNAUTHORIZED)
+    with state.sessions() as session:
+        row = auth.authenticate(session, token)
+        if row is None:
+            raise HTTPException(401, detail="unknown or revoked API key", headers=UNAUTHORIZED)
+        principal = Principal(name=row.name, role=row.role)
+    path = request.url.path  # the concrete path: a route's own template lacks its router prefixes
+    needed = required_role(request.method, path)
+    if not auth.allows(principal.role, needed):
+        raise HTTPException(403, detail=f"key '{principal.name}' has role {principal.role}; "
+                                        f"{request.method} {path} needs {needed}")
+    request.state.principal = principal
+    return principal
 
 
 StateDep = Annotated[AppState, Depends(get_state)]

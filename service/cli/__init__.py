@@ -11,6 +11,7 @@ from service.cli import (  # noqa: F401  (registers commands)
     client_commands,
     correct,
     demo,
+    keys,
     service_commands,
 )
 from service.cli.app import app

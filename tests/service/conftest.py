@@ -71,3 +71,12 @@ def pg_clean(pg_url: str) -> str:
     _truncate(engine)
     engine.dispose()
     return pg_url
+
+
+@pytest.fixture(scope="package", autouse=True)
+def _auth_off_for_service_tests() -> Iterator[None]:
+    """These tests are about jobs and storage, not keys: run them with the explicit auth-off setting
+    (tests/ux/test_auth.py covers keys and roles). Package scope so the module-scoped stacks see it too."""
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("BEAMTUNE_AUTH_DISABLED", "1")
+        yield

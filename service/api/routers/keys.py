@@ -1,0 +1,57 @@
+"""API keys over HTTP (admin only): list, create (the token is in the answer, once), revoke."""
+
+from __future__ import annotations
+
+import datetime as dt
+from typing import Literal
+
+from fastapi import APIRouter, HTTPException
+from pydantic import BaseModel, ConfigDict, Field
+
+from service import auth
+from service.api.deps import SessionDep
+
+router = APIRouter(prefix="/keys", tags=["keys"])
+
+
+class KeyCreate(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    name: str = Field(pattern=auth.NAME_PATTERN.pattern)
+    role: Literal["viewer", "operator", "admin"]
+
+
+class KeyOut(BaseModel):
+    model_config = ConfigDict(from_attributes=True)
+
+    id: int
+    name: str
+    role: str
+    created_at: dt.datetime
+    revoked_at: dt.datetime | None
+
+
+class KeyCreated(KeyOut):
+    key: str = Field(description="the token; shown only in this answer, only its sha256 is stored")
+
+
+@router.get("")
+def list_keys(session: SessionDep) -> list[KeyOut]:
+    return [KeyOut.model_validate(k) for k in auth.list_keys(session)]
+
+
+@router.post("", status_code=201)
+def create_key(body: KeyCreate, session: SessionDep) -> KeyCreated:
+    try:
+        row, token = auth.create_key(session, body.name, body.role)
+    except auth.KeyError_ as exc:
+        raise HTTPException(409, detail=str(exc)) from None
+    return KeyCreated(**KeyOut.model_validate(row).model_dump(), key=token)
+
+
+@router.delete("/{name}")
+def revoke_key(name: str, session: SessionDep) -> KeyOut:
+    try:
+        return KeyOut.model_validate(auth.revoke_key(session, name))
+    except auth.KeyError_ as exc:
+        raise HTTPException(404, detail=str(exc)) from None

@@ -1,0 +1,101 @@
+"""API keys and roles: 401 without a valid key, 403 for a weak role, hashes only, audit names the key."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+
+import pytest
+from fastapi.testclient import TestClient
+from sqlalchemy import select
+from typer.testing import CliRunner
+
+from service.api.app import create_app
+from service.cli.app import app as cli
+from service.db.engine import make_engine, make_sessionmaker
+from service.db.models import ApiKey, AuditEvent
+from service.settings import AuthSettings, Settings
+
+API = "/api/v1"
+
+
+def hdr(token: str) -> dict[str, str]:
+    return {"X-API-Key": token}
+
+
+def test_missing_unknown_and_bearer(api: TestClient, keys: dict[str, str]) -> None:
+    assert api.get("/health").status_code == 200  # the one open endpoint
+    r = api.get(f"{API}/runs")
+    assert r.status_code == 401 and "API key is required" in r.json()["detail"]
+    r = api.get(f"{API}/runs", headers=hdr("bt_not-a-key"))
+    assert r.status_code == 401 and "unknown" in r.json()["detail"]
+    assert api.get(f"{API}/runs", headers={"Authorization": f"Bearer {keys['viewer']}"}).status_code == 200
+    assert api.get(f"{API}/runs", headers=hdr(keys["viewer"])).status_code == 200
+
+
+def test_roles(api: TestClient, keys: dict[str, str]) -> None:
+    body = {"kind": "correct", "machine": "fermi-sim", "algorithm": "cobyla", "budget": 3, "seed": 1}
+    r = api.post(f"{API}/runs", json=body, headers=hdr(keys["viewer"]))
+    assert r.status_code == 403 and "needs operator" in r.json()["detail"]
+    r = api.post(f"{API}/runs", json=body, headers=hdr(keys["operator"]))
+    assert r.status_code == 202, r.text
+    r = api.post(f"{API}/machines/fermi-sim/active-policy", json={"policy": 1}, headers=hdr(keys["operator"]))
+    assert r.status_code == 403 and "needs admin" in r.json()["detail"]
+    r = api.post(f"{API}/machines/fermi-sim/active-policy", json={"policy": 999}, headers=hdr(keys["admin"]))
+    assert r.status_code == 422  # admin gets through to validation
+    assert api.get(f"{API}/keys", headers=hdr(keys["operator"])).status_code == 403
+    sched = {"name": "n", "machine": "fermi-sim", "cron": "0 3 * * *", "algorithm": "naf2", "budget": 10}
+    assert api.post(f"{API}/schedules", json=sched, headers=hdr(keys["operator"])).status_code == 403
+    assert api.get(f"{API}/schedules", headers=hdr(keys["viewer"])).status_code == 200
+
+
+def test_keys_over_http_and_revocation(api: TestClient, keys: dict[str, str]) -> None:
+    r = api.post(f"{API}/keys", json={"name": "script", "role": "viewer"}, headers=hdr(keys["admin"]))
+    assert r.status_code == 201, r.text
+    token = r.json()["key"]
+    listed = api.get(f"{API}/keys", headers=hdr(keys["admin"])).json()
+    assert "script" in [k["name"] for k in listed] and all("key" not in k for k in listed)
+    assert api.get(f"{API}/runs", headers=hdr(token)).status_code == 200
+    assert api.delete(f"{API}/keys/script", headers=hdr(keys["admin"])).status_code == 200
+    assert api.get(f"{API}/runs", headers=hdr(token)).status_code == 401
+    assert api.post(f"{API}/keys", json={"name": "x", "role": "god"}, headers=hdr(keys["admin"])).status_code == 422
+
+
+def test_audit_names_the_key(api: TestClient, keys: dict[str, str], sqlite_url: str) -> None:
+    r = api.post(f"{API}/machines/fermi-sim/correct", params={"wait": 60},
+                 json={"optimizer": "cobyla", "max_steps": 5, "seed": 3}, headers=hdr(keys["operator"]))
+    assert r.status_code == 200, r.text
+    assert r.json()["run"]["created_by"] == "operator"
+    with make_sessionmaker(make_engine(sqlite_url))() as session:
+        names = set(session.scalars(select(AuditEvent.api_key_name)).all())
+    assert names == {"operator"}
+
+
+def test_cli_keys_store_only_a_hash(sqlite_url: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("BEAMTUNE_DATABASE_URL", sqlite_url)
+    runner = CliRunner()
+    out = runner.invoke(cli, ["keys", "create", "alice", "--role", "operator", "--json"])
+    assert out.exit_code == 0, out.output
+    token = json.loads(out.stdout)["key"]
+    with make_sessionmaker(make_engine(sqlite_url))() as session:
+        row = session.scalars(select(ApiKey)).one()
+    assert row.key_hash == hashlib.sha256(token.encode()).hexdigest() and token not in row.key_hash
+    bad = runner.invoke(cli, ["keys", "create", "bob", "--role", "root"])
+    assert bad.exit_code == 2 and "unknown role" in bad.output
+    dup = runner.invoke(cli, ["keys", "create", "alice", "--role", "viewer"])
+    assert dup.exit_code == 2 and "exists already" in dup.output
+    listed = runner.invoke(cli, ["keys", "list", "--json"])
+    assert [k["name"] for k in json.loads(listed.stdout)] == ["alice"]
+    assert runner.invoke(cli, ["keys", "revoke", "alice"]).exit_code == 0
+    assert json.loads(runner.invoke(cli, ["keys", "list", "--json"]).stdout)[0]["revoked_at"]
+    assert runner.invoke(cli, ["keys", "revoke", "nobody"]).exit_code == 2
+
+
+def test_auth_off_only_explicitly_with_warning(sqlite_url: str, caplog: pytest.LogCaptureFixture) -> None:
+    with caplog.at_level(logging.WARNING, logger="beamtune.api"):
+        app = create_app(Settings(database_url=sqlite_url, auth=AuthSettings(disabled=True)))
+    assert "DISABLED" in caplog.text
+    with TestClient(app) as client:
+        assert client.get(f"{API}/runs").status_code == 200
+    assert AuthSettings.model_fields["disabled"].default is False

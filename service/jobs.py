@@ -10,6 +10,7 @@ and ends the run as succeeded, failed (with the reason) or cancelled.
 from __future__ import annotations
 
 import datetime as dt
+import logging
 import os
 import socket
 import threading
@@ -30,9 +31,11 @@ from service.db.engine import make_engine, make_sessionmaker
 from service.db.models import ACTIVE_STATUSES, Run, TransitionRow, utcnow
 from service.db.models import Policy as PolicyRow
 from service.locks import LocalMachineLock, MachineLock, RedisMachineLock, redis_client
+from service.logs import job_context
 from service.settings import Settings, get_settings
 from service.store import AuditListener, Recorder, RunCancelled, active_policy, load_transitions, save_policy
 
+log = logging.getLogger("beamtune.jobs")
 DEFAULT_CHECKPOINT_EVERY = 100  # real steps between stored checkpoints of a training run
 
 _ENGINES: dict[str, Engine] = {}
@@ -132,7 +135,14 @@ def execute_run(run_id: int, database_url: str | None = None) -> str:
         settings = settings.model_copy(update={"database_url": database_url})
     engine = engine_for(settings.database_url)
     job = RunJob(run_id, engine, settings)
-    return job.execute()
+    with job.sessions() as session:
+        row = session.get(Run, run_id)
+        machine, kind = (row.machine, row.kind) if row is not None else (None, None)
+    with job_context(run_id, machine):
+        log.info("run started", extra={"kind": kind, "worker": worker_name()})
+        status = job.execute()
+        log.info("run ended: %s", status, extra={"kind": kind, "status": status})
+        return status
 
 
 class RunJob:

@@ -12,6 +12,7 @@ from service.cli import (  # noqa: F401  (registers commands)
     correct,
     demo,
     keys,
+    plot,
     service_commands,
 )
 from service.cli.app import app

@@ -29,7 +29,14 @@ def _global_options(
     machines: Path | None = typer.Option(
         None, "--machines", envvar="BEAMTUNE_MACHINES", help="Machines file (TOML); default: the built-in fermi-sim."
     ),
+    log_json: bool = typer.Option(
+        False, "--log-json", envvar="BEAMTUNE_LOG_JSON", help="Log one JSON object per line (run id, machine)."
+    ),
+    log_level: str = typer.Option("INFO", "--log-level", envvar="BEAMTUNE_LOG_LEVEL", help="Root log level."),
 ) -> None:
+    from service import logs
+
+    logs.configure(json_lines=log_json, level=log_level)
     ctx.obj = CliState(machines=machines)
 
 

@@ -63,7 +63,8 @@ def list_(as_json: AsJson = False) -> None:
         return
     table = Table("name", "role", "created", "revoked")
     for item in items:
-        table.add_row(str(item["name"]), str(item["role"]), str(item["created_at"])[:19], str(item["revoked_at"] or "")[:19])
+        created, revoked_at = str(item["created_at"])[:19], str(item["revoked_at"] or "")[:19]
+        table.add_row(str(item["name"]), str(item["role"]), created, revoked_at)
     Console().print(table)
 
 

@@ -1,0 +1,139 @@
+"""The live views: a run's series (JSON), its figure (PNG), its server-sent events; advisory actions.
+
+Nothing here writes: the advice endpoint reads the machine and asks the active policy what it
+would do, without sending anything to the actuators.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+from fastapi import APIRouter, Query
+from fastapi.responses import Response, StreamingResponse
+from pydantic import BaseModel
+from sqlalchemy import func, select
+from sqlalchemy.orm import Session, sessionmaker
+
+from machine_interface.config import open_machine
+from service import series
+from service.api.deps import SessionDep, StateDep
+from service.api.errors import not_found
+from service.api.schemas import RunOut
+from service.db.models import Episode, Run
+from service.plots import run_figure_png
+from service.runs import known_machines
+from service.store import active_policy
+
+router = APIRouter(tags=["live"])
+FINISHED = ("succeeded", "failed", "cancelled")
+
+
+def _run(session: Session, run_id: int) -> Run:
+    run = session.get(Run, run_id)
+    if run is None:
+        raise not_found("run", run_id)
+    return run
+
+
+@router.get("/runs/{run_id}/series")
+def run_series(run_id: int, session: SessionDep) -> dict[str, Any]:
+    """Intensity per real step and the episode table (with real steps and rolling success rate)."""
+    return series.run_series(session, _run(session, run_id))
+
+
+@router.get("/runs/{run_id}/plot.png", response_class=Response, responses={200: {"content": {"image/png": {}}}})
+def run_plot(run_id: int, session: SessionDep) -> Response:
+    """Learning curve (training) or intensity trace (correction, verification), as `beamtune runs plot` saves."""
+    run = _run(session, run_id)
+    png = run_figure_png(RunOut.model_validate(run).model_dump(mode="json"), series.run_series(session, run))
+    return Response(png, media_type="image/png")
+
+
+def _sse(event: str, data: Any) -> str:
+    return f"event: {event}\ndata: {json.dumps(data, default=str)}\n\n"
+
+
+def event_stream(sessions: sessionmaker[Session], run_id: int, interval: float) -> Iterator[str]:
+    """`run` (status, progress) every tick; `points` and `episodes` when new; `end` when the run ends."""
+    last_id, steps, episodes_seen = 0, 0, None
+    while True:
+        with sessions() as session:
+            run = session.get(Run, run_id)
+            if run is None:
+                yield _sse("end", {"status": "deleted"})
+                return
+            out = RunOut.model_validate(run).model_dump(mode="json")
+            new = series.points(session, run_id, last_id, steps)
+            stamp = session.execute(select(func.count(), func.max(Episode.length), func.max(Episode.id))
+                                    .where(Episode.run_id == run_id)).one()
+            episodes = series.episodes(session, run_id) if tuple(stamp) != episodes_seen else None
+            episodes_seen = tuple(stamp)
+        yield _sse("run", out)
+        if new:
+            last_id, steps = new[-1]["id"], new[-1]["step"]
+            yield _sse("points", new)
+        if episodes is not None:
+            yield _sse("episodes", episodes)
+        if out["status"] in FINISHED:
+            yield _sse("end", {"status": out["status"]})
+            return
+        time.sleep(interval)
+
+
+@router.get("/runs/{run_id}/events", response_class=StreamingResponse,
+            responses={200: {"content": {"text/event-stream": {}}}})
+def run_events(
+    run_id: int, state: StateDep, session: SessionDep,
+    interval: float = Query(0.5, ge=0.1, le=10, description="seconds between database reads"),
+) -> StreamingResponse:
+    """Server-sent events for a run's live view; the stream ends with `end` when the run does."""
+    _run(session, run_id)
+    return StreamingResponse(event_stream(state.sessions, run_id, interval), media_type="text/event-stream",
+                             headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
+
+
+class Advice(BaseModel):
+    machine: str
+    policy: int | None
+    algorithm: str | None = None
+    message: str
+    state: list[float] | None = None
+    intensity: float | None = None
+    action: list[float] | None = None
+    proposed_raw: list[float] | None = None
+    current_raw: list[float] | None = None
+
+
+@router.get("/machines/{name}/advice")
+def advice(name: str, state: StateDep, session: SessionDep) -> Advice:
+    """What the active policy would do from the present setting (read-only: nothing is written)."""
+    from agents.registry import load_agent
+
+    machines = known_machines(state.settings)
+    if name not in machines:
+        raise not_found("machine", name)
+    policy = active_policy(session, name)
+    if policy is None:
+        return Advice(machine=name, policy=None, message=f"machine '{name}' has no active policy")
+    config = machines[name]
+    agent = load_agent(policy.algorithm, policy.weights)
+    machine = open_machine(config)
+    try:
+        raw = machine.read_actuators()
+        intensity = float(machine.read_objective().value / config.reference_intensity)
+    finally:
+        machine.close()
+    window = config.window()
+    obs = np.clip(window.to_state(raw), 0, 1).astype(np.float32)
+    action, _ = agent.predict(obs, deterministic=True)
+    action = np.clip(np.asarray(action, dtype=np.float64), -1 / 12, 1 / 12)
+    proposed = raw + window.delta_to_raw(action)
+    return Advice(
+        machine=name, policy=policy.id, algorithm=policy.algorithm, state=obs.tolist(), intensity=intensity,
+        action=action.tolist(), current_raw=[float(v) for v in raw], proposed_raw=[float(v) for v in proposed],
+        message="advisory only: nothing was sent to the machine",
+    )

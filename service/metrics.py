@@ -1,0 +1,105 @@
+"""Prometheus metrics (`GET /metrics`): read from SQL at scrape time, so every API replica agrees.
+
+Runs by kind and status, real machine steps, corrections and their success, the latest
+intensity per machine, queue depth (RQ, or queued runs in embedded mode), request latency.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Awaitable, Callable, Iterator
+from typing import Any
+
+from prometheus_client import CollectorRegistry, Histogram
+from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
+from prometheus_client.exposition import CONTENT_TYPE_LATEST, generate_latest
+from sqlalchemy import func, select
+from starlette.requests import Request
+from starlette.responses import Response
+
+from service.db.models import Run, TransitionRow
+
+
+class ServiceCollector:
+    def __init__(self, state: Any) -> None:
+        self.state = state  # service.api.deps.AppState
+
+    def collect(self) -> Iterator[Metric]:
+        runs = GaugeMetricFamily("beamtune_runs", "Runs by kind and status", labels=["kind", "status"])
+        steps = CounterMetricFamily("beamtune_machine_steps", "Real transitions recorded per machine",
+                                    labels=["machine"])
+        corrections = CounterMetricFamily("beamtune_corrections", "Finished corrections by machine and outcome",
+                                          labels=["machine", "outcome"])
+        intensity = GaugeMetricFamily("beamtune_intensity", "Latest recorded intensity / reference per machine",
+                                      labels=["machine"])
+        queue = GaugeMetricFamily("beamtune_queue_depth", "Jobs waiting per queue", labels=["queue"])
+        with self.state.sessions() as session:
+            for kind, status, n in session.execute(select(Run.kind, Run.status, func.count()).group_by(Run.kind,
+                                                                                                       Run.status)):
+                runs.add_metric([kind, status], n)
+            for machine, n in session.execute(select(Run.machine, func.count(TransitionRow.id))
+                                              .join(Run, Run.id == TransitionRow.run_id)
+                                              .where(TransitionRow.source == "real").group_by(Run.machine)):
+                steps.add_metric([machine], n)
+            outcomes: dict[tuple[str, str], int] = {}
+            for machine, status, metrics in session.execute(
+                select(Run.machine, Run.status, Run.metrics).where(Run.kind == "correct",
+                                                                   Run.status.in_(("succeeded", "failed")))
+            ):
+                outcome = "success" if status == "succeeded" and (metrics or {}).get("success") else (
+                    "no_success" if status == "succeeded" else "failed")
+                outcomes[(machine, outcome)] = outcomes.get((machine, outcome), 0) + 1
+            for (machine, outcome), n in sorted(outcomes.items()):
+                corrections.add_metric([machine, outcome], n)
+            last = (select(Run.machine, func.max(TransitionRow.id).label("id"))
+                    .join(Run, Run.id == TransitionRow.run_id).where(TransitionRow.intensity.is_not(None))
+                    .group_by(Run.machine).subquery())
+            for machine, value in session.execute(select(last.c.machine, TransitionRow.intensity)
+                                                  .join(TransitionRow, TransitionRow.id == last.c.id)):
+                intensity.add_metric([machine], float(value))
+            queued = session.scalar(select(func.count()).where(Run.status == "queued")) or 0
+        settings = self.state.settings
+        if settings.redis_url:
+            from rq import Queue
+
+            from service.locks import redis_client
+
+            client = redis_client(settings.redis_url, socket_timeout=2)
+            for name in (settings.machine_queue, settings.offline_queue):
+                queue.add_metric([name], len(Queue(name, connection=client)))
+        else:
+            queue.add_metric(["embedded"], queued)
+        yield from (runs, steps, corrections, intensity, queue)
+
+
+def install(app: Any, state: Any) -> CollectorRegistry:
+    """A registry per app (tests make many apps), the latency middleware and the /metrics route."""
+    from fastapi import Depends
+
+    from service.api.deps import current_principal
+
+    registry = CollectorRegistry()
+    registry.register(ServiceCollector(state))
+    latency = Histogram("beamtune_http_request_duration_seconds", "API request latency", ["method", "route", "status"],
+                        registry=registry, buckets=(0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10))
+
+    @app.middleware("http")
+    async def _time(request: Request, call_next: Callable[[Request], Awaitable[Response]]) -> Response:
+        start = time.perf_counter()
+        response = await call_next(request)
+        route = request.scope.get("route")
+        template = getattr(route, "path_format", None) or "unmatched"  # templates, not raw paths: bounded labels
+        if request.url.path.startswith("/api/v1/") and not template.startswith("/api/v1"):
+            template = "/api/v1" + template  # an included router's route knows only its own part
+        if template.endswith("/events"):
+            return response  # a stream's duration is the run's, not a latency
+        latency.labels(request.method, template, str(response.status_code)).observe(time.perf_counter() - start)
+        return response
+
+    @app.get("/metrics", tags=["health"], response_class=Response, dependencies=[Depends(current_principal)],
+             responses={200: {"content": {CONTENT_TYPE_LATEST: {}}}})
+    def metrics() -> Response:
+        """Prometheus exposition format (needs a viewer key: scrape with `authorization: bearer`)."""
+        return Response(generate_latest(registry), media_type=CONTENT_TYPE_LATEST)
+
+    return registry

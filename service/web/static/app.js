@@ -127,7 +127,7 @@ function onPoints(points) {
 
 function onEpisodes(episodes) {
   const body = $("#episodes tbody"); body.replaceChildren();
-  for (const e of episodes) {
+  for (const e of episodes.filter((x) => x.length > 0)) {  // a reset without steps is no episode to show
     body.append(Object.assign(el("tr"), {}));
     body.lastChild.append(el("td", e.index), el("td", e.length), el("td", e.success === null ? "–" : e.success ? "yes" : "no"),
       el("td", fmt(e.initial_intensity)), el("td", fmt(e.final_intensity)), el("td", e.real_steps));

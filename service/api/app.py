@@ -15,7 +15,7 @@ from contextlib import asynccontextmanager
 from fastapi import Depends, FastAPI
 
 from service import metrics
-from service.api import errors, web
+from service.api import errors, robust, web
 from service.api.deps import AppState, current_principal
 from service.api.routers import datasets, health, keys, live, machines, policies, runs, schedules
 from service.db.engine import make_sessionmaker
@@ -66,4 +66,5 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(health.router)  # /health too, for load balancers
     metrics.install(app, state)
     web.install(app)
+    robust.install(app)
     return app

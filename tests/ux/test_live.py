@@ -113,3 +113,11 @@ def test_json_logs_carry_run_and_machine(capsys: pytest.CaptureFixture[str]) -> 
     lines = [json.loads(x) for x in capsys.readouterr().err.strip().splitlines()]
     assert lines[0]["run_id"] == 7 and lines[0]["machine"] == "fermi-sim" and lines[0]["message"] == "step 3"
     assert lines[0]["intensity"] == 0.5 and lines[1]["run_id"] is None
+
+
+def test_fuzz_findings_stay_fixed(api: TestClient, keys: dict[str, str]) -> None:
+    """Found by schemathesis: a 10**30 offset was a 500 (driver OverflowError); key dates lacked the UTC offset."""
+    h = {"X-API-Key": keys["admin"]}
+    r = api.get(f"{API}/runs", params={"offset": 10**30}, headers=h)
+    assert r.status_code == 422 and "out of range" in r.json()["detail"][0]["msg"]
+    assert api.get(f"{API}/keys", headers=h).json()[0]["created_at"].endswith("+00:00")

@@ -6,7 +6,7 @@ import datetime as dt
 from typing import Literal
 
 from fastapi import APIRouter, HTTPException
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from service import auth
 from service.api.deps import SessionDep
@@ -29,6 +29,12 @@ class KeyOut(BaseModel):
     role: str
     created_at: dt.datetime
     revoked_at: dt.datetime | None
+
+    @field_validator("created_at", "revoked_at")
+    @classmethod
+    def _utc(cls, value: dt.datetime | None) -> dt.datetime | None:
+        """SQLite returns naive datetimes; they were stored in UTC, and RFC 3339 needs the offset."""
+        return value.replace(tzinfo=dt.UTC) if value is not None and value.tzinfo is None else value
 
 
 class KeyCreated(KeyOut):

@@ -120,4 +120,4 @@ def test_fuzz_findings_stay_fixed(api: TestClient, keys: dict[str, str]) -> None
     h = {"X-API-Key": keys["admin"]}
     r = api.get(f"{API}/runs", params={"offset": 10**30}, headers=h)
     assert r.status_code == 422 and "out of range" in r.json()["detail"][0]["msg"]
-    assert api.get(f"{API}/keys", headers=h).json()[0]["created_at"].endswith("+00:00")
+    assert api.get(f"{API}/keys", headers=h).json()[0]["created_at"].endswith(("Z", "+00:00"))

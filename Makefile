@@ -4,7 +4,7 @@ PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 
-.PHONY: install demo test lint lock bench-corrections
+.PHONY: install demo test lint lock bench-corrections coi-venv
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -27,3 +27,13 @@ lock: install
 
 bench-corrections: install
 	$(BIN)/beamtune bench corrections --json benchmarks/results/corrections.json
+
+# A separate environment for the cernml-coi bridge test: cernml-coi 0.9.6 needs gymnasium<1
+# (and gymnasium 0.29 needs numpy<2), which the main install cannot have. Beamtune's packages
+# come in through PYTHONPATH; torch is not needed there.
+COI_VENV := .venv-coi
+$(COI_VENV)/bin/python:
+	$(PY) -m venv $(COI_VENV)
+	$(COI_VENV)/bin/python -m pip install -q "gymnasium==0.29.1" "numpy<2" "cernml-coi==0.9.6" "pydantic>=2.6" pytest
+
+coi-venv: $(COI_VENV)/bin/python

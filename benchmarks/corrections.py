@@ -24,6 +24,7 @@ from machine_interface.fermi_sim import FermiSimOptions
 
 ORACLES = {"time-optimal": TimeOptimalOracle, "straight-line": StraightLineOracle}
 METHODS: tuple[str, ...] = (*ORACLES, *OPTIMIZERS)
+EXTRA = ("xopt-bo",)  # opt-in: Xopt's Bayesian optimisation (agents/xopt_bridge.py; needs `pip install xopt`)
 
 
 def run_method(method: str, starts: np.ndarray, max_evals: int, seed: int, noise: float = 0.0) -> dict[str, Any]:
@@ -34,6 +35,10 @@ def run_method(method: str, starts: np.ndarray, max_evals: int, seed: int, noise
         env.reset(options={"state": start.tolist()})
         if method in ORACLES:
             result = correct_with_policy(env, ORACLES[method](env), max_steps=max_evals, method=method)
+        elif method == "xopt-bo":
+            from agents.xopt_bridge import correct_with_xopt
+
+            result = correct_with_xopt(env, max_evals=max_evals, seed=seed + i)
         else:
             result = correct_with_optimizer(env, method, max_evals=max_evals, seed=seed + i)
         steps.append(result.steps)
@@ -61,9 +66,9 @@ def run_method(method: str, starts: np.ndarray, max_evals: int, seed: int, noise
 def run(
     methods: Sequence[str] = METHODS, n_starts: int = 100, seed: int = 0, max_evals: int = 200, noise: float = 0.0
 ) -> dict[str, Any]:
-    unknown = [m for m in methods if m not in METHODS]
+    unknown = [m for m in methods if m not in (*METHODS, *EXTRA)]
     if unknown:
-        raise ValueError(f"unknown method(s) {', '.join(unknown)}; choose from {', '.join(METHODS)}")
+        raise ValueError(f"unknown method(s) {', '.join(unknown)}; choose from {', '.join((*METHODS, *EXTRA))}")
     starts = random_starts(n_starts, seed)
     return {
         "benchmark": "corrections",

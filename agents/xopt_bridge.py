@@ -1,0 +1,113 @@
+"""Xopt over a Beamtune machine: an evaluator function, and Xopt's Bayesian optimisation as a correction.
+
+The protocol is the one every correction follows (agents/optimizers.py): each machine
+evaluation is one write of at most `max_action` (1/12 of the window) per axis, and the run
+stops as soon as the intensity exceeds the threshold. Xopt's `max_travel_distances` keeps
+each BO proposal within one such step of the last point, so a proposal is reached by exactly
+one write and every row of Xopt's data is a real reading at the setting it names.
+Needs the optional dependency `xopt` (pip install xopt; botorch, gpytorch, pandas).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+
+from agents.optimizers import CorrectionResult, CorrectionStep
+from machine_interface.env import MachineEnv
+
+OBJECTIVE = "intensity"
+
+
+def variable_names(env: MachineEnv) -> list[str]:
+    return [f"x{i}" for i in range(env.commanded_state.size)]
+
+
+class MachineEvaluator:
+    """An Xopt evaluator function: {x0..xn} in [0, 1] (normalised window) -> {"intensity": I/I_ref}.
+
+    Each call is one clipped write toward the requested setting; `reached_x*` report where the
+    machine actually went (the same as asked when the request is within one step).
+    """
+
+    def __init__(self, env: MachineEnv, max_evals: int = 100,
+                 on_step: Callable[[CorrectionStep], None] | None = None) -> None:
+        self.env, self.max_evals, self.on_step = env, max_evals, on_step
+        self.names = variable_names(env)
+        self.evals = 0
+        self.solved = False
+        self.trace: list[CorrectionStep] = []
+        self.best_intensity = -np.inf
+        self.last_info: dict[str, Any] = {}
+
+    def record(self, info: dict[str, Any]) -> None:
+        self.last_info = info
+        intensity = float(info["intensity"])
+        step = CorrectionStep(self.evals, self.env.commanded_state.tolist(), list(info["commanded_raw"]), intensity)
+        self.trace.append(step)
+        if self.on_step is not None:
+            self.on_step(step)
+        self.best_intensity = max(self.best_intensity, intensity)
+        self.solved = self.solved or bool(info["success"])
+
+    def __call__(self, inputs: dict[str, Any]) -> dict[str, float]:
+        if self.solved or self.evals >= self.max_evals:
+            raise RuntimeError("correction over: solved or out of evaluations")
+        goal = np.clip(np.array([float(inputs[n]) for n in self.names]), 0.0, 1.0)
+        delta = np.clip(goal - self.env.commanded_state, -self.env.max_action, self.env.max_action)
+        _, _, _, _, info = self.env.step(delta.astype(np.float32))
+        self.evals += 1
+        self.record(info)
+        reached = self.env.commanded_state
+        return {OBJECTIVE: float(info["intensity"]), **{f"reached_{n}": float(v) for n, v in zip(self.names, reached,
+                                                                                                   strict=True)}}
+
+
+def correct_with_xopt(
+    env: Any,
+    max_evals: int = 100,
+    seed: int | None = None,
+    beta: float = 2.0,
+    on_step: Callable[[CorrectionStep], None] | None = None,
+) -> CorrectionResult:
+    """One correction by Xopt's upper-confidence-bound BO, from the machine's present setting."""
+    import pandas as pd
+    import torch
+    from xopt import VOCS, Evaluator, Xopt
+    from xopt.generators.bayesian import UpperConfidenceBoundGenerator
+
+    base = env.unwrapped
+    if not isinstance(base, MachineEnv):
+        raise TypeError("Xopt corrections need a Beamtune MachineEnv")
+    if seed is not None:
+        torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    saved_horizon = base.max_episode_steps
+    base.max_episode_steps = None  # the evaluation budget ends a correction, not the episode horizon
+    try:
+        _, info = base.reset(options={"from_current": True})
+        evaluator = MachineEvaluator(base, max_evals, on_step)
+        evaluator.record(info)
+        initial = float(info["intensity"])
+        names = evaluator.names
+        step = float(np.min(base.max_action))
+        vocs = VOCS(variables={n: [0.0, 1.0] for n in names}, objectives={OBJECTIVE: "MAXIMIZE"})
+        generator = UpperConfidenceBoundGenerator(vocs=vocs, beta=beta, max_travel_distances=[step] * len(names))
+        optimizer = Xopt(evaluator=Evaluator(function=evaluator), generator=generator)
+        here = base.commanded_state
+        optimizer.add_data(pd.DataFrame([{**dict(zip(names, here, strict=True)), OBJECTIVE: initial}]))
+        while not evaluator.solved and evaluator.evals < min(2, max_evals):  # two probes: a GP needs a slope
+            probe = np.clip(base.commanded_state + rng.uniform(-step, step, size=here.size), 0.0, 1.0)
+            optimizer.evaluate_data(pd.DataFrame([dict(zip(names, probe, strict=True))]))
+        while not evaluator.solved and evaluator.evals < max_evals:
+            optimizer.step()
+    finally:
+        base.max_episode_steps = saved_horizon
+    last = evaluator.last_info
+    return CorrectionResult(
+        method="xopt-bo", success=evaluator.solved, steps=evaluator.evals, initial_intensity=initial,
+        final_intensity=float(last["intensity"]), best_intensity=float(evaluator.best_intensity),
+        true_final_intensity=last.get("true_intensity"), trace=evaluator.trace,
+    )

@@ -17,7 +17,7 @@ from machine_interface.fermi_sim import FermiSimOptions
 warnings.simplefilter("ignore")  # the checker warns about optional render modes
 env = CoiOptEnv(make_env(FermiSimConfig(name="fermi-sim", sim=FermiSimOptions(seed=0))))
 optimum = env.base.window.to_state(env.base.machine.inner.optimum_raw)
-env.reset(options={"state": np.clip(optimum + [0.15, -0.1, 0.12, -0.08], 0, 1).tolist()})
+env.reset(options={"state": np.clip(optimum + np.array([0.15, -0.1, 0.12, -0.08]), 0, 1).tolist()})
 coi.check(env, warn=True)
 x0 = env.get_initial_params()
 assert env.optimization_space.contains(x0)

@@ -75,7 +75,7 @@ def test_xopt_evaluator_and_bo_correction() -> None:
     env.reset(options={"state": _near_optimum(env, [0.3, 0, 0, 0])})
     evaluator = MachineEvaluator(base, max_evals=5)
     start = base.commanded_state.copy()
-    out = evaluator({f"x{i}": v for i, v in enumerate(start + [0.3, 0, 0, 0])})
+    out = evaluator({f"x{i}": v for i, v in enumerate(start + np.array([0.3, 0, 0, 0]))})
     assert evaluator.evals == 1 and out["reached_x0"] == pytest.approx(start[0] + 1 / 12)  # one clipped step
     env.reset(options={"state": _near_optimum(env, [0.06, -0.05, 0.04, 0.05])})
     result = correct_with_xopt(env, max_evals=25, seed=0)

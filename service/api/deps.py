@@ -32,7 +32,8 @@ class Principal:
     role: str
 
 
-def get_state(request: Request) -> AppState:
+async def get_state(request: Request) -> AppState:
+    """`async` on purpose: FastAPI runs plain `def` dependencies in its thread pool, a hop per request."""
     state: AppState = request.app.state.beamtune
     return state
 
@@ -74,8 +75,10 @@ UNAUTHORIZED = {"WWW-Authenticate": 'Bearer realm="beamtune", X-API-Key'}
 
 
 def current_principal(request: Request) -> Principal:
-    """The caller's key, checked against the role the route needs: 401 without a valid key, 403 if too weak."""
-    state = get_state(request)
+    """The caller's key, checked against the role the route needs: 401 without a valid key, 403 if too weak.
+
+    A plain `def` (FastAPI runs it in its thread pool) because it reads the keys table."""
+    state: AppState = request.app.state.beamtune
     if state.settings.auth.disabled:
         return Principal(name="anonymous", role="admin")
     token = presented_key(request)

@@ -84,9 +84,9 @@ class Stack:
         return self._spawn("worker", "worker", "machine,offline")
 
     def close(self) -> None:
-        for proc in self.procs:
+        for proc in self.procs:  # idle workers have nothing to finish: kill them; let the API shut down
             if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
+                proc.send_signal(signal.SIGTERM if proc is self.api else signal.SIGKILL)
         for proc in self.procs:
             try:
                 proc.wait(5)
@@ -96,6 +96,9 @@ class Stack:
         client = redis.Redis.from_url(REDIS_URL)
         for key in client.scan_iter(f"*{self.prefix}*"):
             client.delete(key)
+        for member in client.smembers("rq:workers"):  # type: ignore[union-attr]
+            if self.prefix in member.decode():
+                client.srem("rq:workers", member)
 
     # HTTP helpers
     def post(self, path: str, **kwargs: Any) -> httpx.Response:
@@ -277,3 +280,79 @@ def test_schedule_fires_and_promotes_only_a_better_policy(stack: Stack) -> None:
     assert not second["promoted"] and second["new"]["success_rate"] < second["old"]["success_rate"], second
     assert stack.http.get("/machines").json()[0]["active_policy"] == active
     assert stack.http.delete(f"/schedules/{bad['id']}").status_code == 204
+
+
+def test_naf2_end_to_end_online_and_offline(stack: Stack) -> None:
+    """NAF2 through the deployed service: online training on fermi-sim, verification, promotion,
+    a correction, then offline training on the shared FERMI buffers (export equals import)."""
+    small = {"hidden_sizes": [32, 32], "gradient_steps": 2, "batch_size": 32, "warmup_steps": 20}
+    r = stack.post("/runs", json={"kind": "train", "machine": "fermi-sim", "algorithm": "naf2", "budget": 40,
+                                  "params": small, "seed": 0, "checkpoint_every": 20})
+    assert r.status_code == 202, r.text
+    train = stack.wait(r.json()["id"], timeout=90)
+    assert train["status"] == "succeeded", train
+    assert stack.transitions(train["id"]) == 40 and train["progress"]["steps"] == 40
+    bad = stack.post("/runs", json={"kind": "train", "machine": "fermi-sim", "algorithm": "naf2",
+                                    "params": {"gamma": 2}})
+    assert bad.status_code == 422 and bad.json()["detail"][0]["loc"] == ["body", "params", "gamma"]
+    policy = train["result_policy_id"]
+    verify = stack.wait(stack.post("/runs", json={"kind": "verify", "machine": "fermi-sim", "policy": policy,
+                                                  "budget": 3}).json()["id"])
+    assert verify["status"] == "succeeded" and 0 <= verify["metrics"]["success_rate"] <= 1
+    assert stack.post("/machines/fermi-sim/active-policy", json={"policy": policy}).json()["active"]
+    r = stack.post("/machines/fermi-sim/correct", params={"wait": 60},
+                   json={"optimizer": "cobyla", "max_steps": 150, "seed": 1})
+    assert r.status_code == 200 and r.json()["success"], r.text
+    # offline on the real 2020 buffers
+    with FERMI.open("rb") as f:
+        dataset = stack.post("/datasets", files={"file": (FERMI.name, f)}, data={"name": "fermi-naf2"}).json()
+    r = stack.post("/runs", json={"kind": "train", "machine": "fermi-sim", "algorithm": "naf2", "budget": 60,
+                                  "params": small, "dataset": dataset["id"]})
+    offline = stack.wait(r.json()["id"], timeout=90)
+    assert offline["status"] == "succeeded" and offline["progress"]["steps"] == 60, offline
+    assert stack.transitions(offline["id"]) == 0
+    import pickle
+
+    from service.store import from_npz
+
+    exported = from_npz(stack.http.get(f"/datasets/{dataset['id']}/export").content)
+    with FERMI.open("rb") as f:
+        original = pickle.load(f)  # the trusted file shipped with the repository
+    for ours, theirs in (("obs", "obs1"), ("actions", "acts"), ("rewards", "rews"), ("next_obs", "obs2")):
+        assert (getattr(exported, ours) == original[theirs]).all()
+
+
+def test_cli_client_commands(stack: Stack, tmp_path: Path) -> None:
+    import json
+
+    from typer.testing import CliRunner
+
+    from service.cli import app
+
+    runner = CliRunner()
+    env = {"BEAMTUNE_URL": stack.url}
+    result = runner.invoke(app, ["train", "fermi-sim", "-a", "quadfit", "--budget", "30", "--wait", "--json"], env=env)
+    assert result.exit_code == 0, result.output
+    run = json.loads(result.output)
+    assert run["status"] == "succeeded" and stack.transitions(run["id"]) == 30
+    result = runner.invoke(app, ["promote", "fermi-sim", str(run["result_policy_id"])], env=env)
+    assert result.exit_code == 0 and "now active" in result.output
+    result = runner.invoke(app, ["policies", "--json"], env=env)
+    assert any(p["active"] and p["id"] == run["result_policy_id"] for p in json.loads(result.output)["items"])
+    result = runner.invoke(app, ["runs", "--kind", "train", "--json"], env=env)
+    assert json.loads(result.output)["items"][0]["id"] == run["id"]
+    result = runner.invoke(app, ["import", str(FERMI), "--name", "cli-import", "--json"], env=env)
+    assert result.exit_code == 0, result.output
+    dataset = json.loads(result.output)
+    out = tmp_path / "export.npz"
+    assert runner.invoke(app, ["export", str(out), "--dataset", str(dataset["id"])], env=env).exit_code == 0
+    from service.store import from_npz, load_fermi_pickle
+
+    assert (from_npz(out.read_bytes()).obs == load_fermi_pickle(FERMI).obs).all()
+    # bad input: one line, exit 2, no traceback
+    result = runner.invoke(app, ["train", "fermi-sim", "-a", "quadfit", "-p", "explore_scale=9"], env=env)
+    assert result.exit_code == 2 and "params.explore_scale" in result.output and "Traceback" not in result.output
+    from service.client import correct_via_api
+
+    answer = correct_via_api(stack.url, "fermi-sim", optimizer=None, policy=None, max_steps=20, seed=2, progress=True)
+    assert answer["success"] and answer["method"] == "policy"

@@ -17,17 +17,19 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from machine_interface.env import MachineEnv
 from machine_interface.errors import ConfigError
 from machine_interface.fermi_sim import HALF_RANGE, MAX_STEP, RAW_MAX, RAW_MIN, REFERENCE, FermiSim, FermiSimOptions
+from machine_interface.fermi_twin import FermiTwin, FermiTwinOptions
 from machine_interface.protocol import Machine
-from machine_interface.safety import SafeMachine, Window
+from machine_interface.safety import OnAbort, SafeMachine, SafetyPolicy, Window, WindowMode, run_window
 
 MACHINES_ENV_VAR = "BEAMTUNE_MACHINES"
 DEFAULT_MACHINE = "fermi-sim"
+TWIN_MACHINE = "fermi-2020-twin"
 
 
 class MachineConfigBase(BaseModel):
-    """Keys every backend shares: the window, the limits and the episode definition."""
+    """Keys every backend shares: the window, the limits, the episode and the safety layer."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", populate_by_name=True)
 
     name: str = Field(min_length=1, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
     backend: str
@@ -39,6 +41,19 @@ class MachineConfigBase(BaseModel):
     max_episode_steps: int = Field(10, ge=1)
     threshold: float = Field(0.95, gt=0)
     reference_intensity: float = Field(1.0, gt=0)
+    # The safety layer (machine_interface.safety.SafetyPolicy), in the machines file as `window = ...`.
+    window_mode: WindowMode = Field(
+        "reference", alias="window", description="centre on 'reference' or on the setting at the run's start"
+    )
+    on_abort: OnAbort = "restore_start"
+    floor: float | None = Field(None, ge=0, lt=1)
+    beam_wait_timeout_s: float = Field(600.0, ge=0)
+    beam_poll_s: float = Field(1.0, ge=0)
+    beam_settle_s: float = Field(0.0, ge=0)
+    readback_tolerance: float = Field(2.0, ge=0)
+    readback_retries: int = Field(3, ge=0)
+    readback_wait_s: float = Field(0.25, ge=0)
+    dial_in_tolerance: float = Field(0.05, ge=0)
 
     @model_validator(mode="after")
     def _consistent(self) -> MachineConfigBase:
@@ -54,15 +69,152 @@ class MachineConfigBase(BaseModel):
     def window(self) -> Window:
         return Window(self.reference, self.half_range)
 
+    def safety_policy(self) -> SafetyPolicy:
+        return SafetyPolicy(
+            on_abort=self.on_abort,
+            floor=self.floor,
+            beam_wait_timeout_s=self.beam_wait_timeout_s,
+            beam_poll_s=self.beam_poll_s,
+            beam_settle_s=self.beam_settle_s,
+            readback_tolerance=self.readback_tolerance,
+            readback_retries=self.readback_retries,
+            readback_wait_s=self.readback_wait_s,
+            dial_in_tolerance=self.dial_in_tolerance,
+        )
+
 
 class FermiSimConfig(MachineConfigBase):
     """The simulated FERMI; `[machines.sim]` takes any `FermiSimOptions` field."""
 
     backend: Literal["fermi_sim"] = "fermi_sim"
     sim: FermiSimOptions = Field(default_factory=FermiSimOptions)
+    # A simulated read-back stays stale until the next write and a simulated beam returns
+    # after polls, not seconds: re-reading or waiting would only cost time (and random draws).
+    readback_retries: int = Field(0, ge=0)
+    readback_wait_s: float = Field(0.0, ge=0)
+    beam_poll_s: float = Field(0.0, ge=0)
 
 
-MachineConfig = Annotated[FermiSimConfig, Field(discriminator="backend")]
+# -- TANGO (machine_interface.tango_backend) -------------------------------------------------
+
+class TangoActuator(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    device: str = Field(min_length=1, description="any name PyTango accepts, incl. tango://host:port/a/b/c#dbase=no")
+    attribute: str = Field(min_length=1)
+
+
+class TangoObjective(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    device: str = Field(min_length=1)
+    command: str | None = Field(None, min_length=1, description="returns the last `shots` shots; the median is used")
+    shots: int = Field(25, ge=1)
+    attribute: str | None = Field(None, min_length=1, description="a scalar attribute, instead of a command")
+
+    @model_validator(mode="after")
+    def _one_source(self) -> TangoObjective:
+        if (self.command is None) == (self.attribute is None):
+            raise ValueError("give exactly one of 'command' and 'attribute'")
+        return self
+
+
+class TangoBeam(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    device: str = Field(min_length=1)
+    attribute: str = Field(min_length=1)
+    threshold: float = Field(description="below it the beam is unavailable")
+    wait_after_return_s: float = Field(60.0, ge=0, description="settle time once the beam is back")
+
+
+class TangoConfig(MachineConfigBase):
+    backend: Literal["tango"] = "tango"
+    actuators: list[TangoActuator] = Field(min_length=1)
+    objective: TangoObjective
+    beam: TangoBeam | None = None
+    timeout_s: float = Field(3.0, gt=0, description="per call; a slower answer is a ReadTimeout")
+    reconnect_attempts: int = Field(3, ge=0, description="fresh proxies tried when the server has gone away")
+    reconnect_wait_s: float = Field(1.0, ge=0)
+
+    @model_validator(mode="after")
+    def _one_actuator_per_axis(self) -> TangoConfig:
+        if len(self.actuators) != len(self.reference):
+            raise ValueError(f"{len(self.actuators)} actuators for {len(self.reference)} reference values")
+        return self
+
+    def safety_policy(self) -> SafetyPolicy:
+        policy = super().safety_policy()
+        if self.beam is not None:
+            settle = max(policy.beam_settle_s, self.beam.wait_after_return_s)
+            policy = policy.model_copy(update={"beam_settle_s": settle})
+        return policy
+
+
+
+# -- EPICS Channel Access (machine_interface.epics_backend) --------------------------------
+
+
+class EpicsActuator(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    setpoint: str = Field(min_length=1)
+    readback: str | None = Field(None, min_length=1, description="the set-point is read back if absent")
+
+
+class EpicsObjective(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    pv: str = Field(min_length=1, description="a scalar, or a waveform of shots (the median is used)")
+
+
+class EpicsBeam(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    pv: str = Field(min_length=1)
+    threshold: float = Field(description="below it the beam is unavailable")
+    wait_after_return_s: float = Field(0.0, ge=0, description="settle time once the beam is back")
+
+
+class EpicsConfig(MachineConfigBase):
+    backend: Literal["epics"] = "epics"
+    actuators: list[EpicsActuator] = Field(min_length=1)
+    objective: EpicsObjective
+    beam: EpicsBeam | None = None
+    timeout_s: float = Field(2.0, gt=0, description="per read or write; a slower answer is a ReadTimeout")
+    reconnect_attempts: int = Field(3, ge=0, description="retries while caproto searches for a lost IOC")
+    reconnect_wait_s: float = Field(1.0, ge=0)
+
+    @model_validator(mode="after")
+    def _one_actuator_per_axis(self) -> EpicsConfig:
+        if len(self.actuators) != len(self.reference):
+            raise ValueError(f"{len(self.actuators)} actuators for {len(self.reference)} reference values")
+        return self
+
+    def safety_policy(self) -> SafetyPolicy:
+        policy = super().safety_policy()
+        if self.beam is not None:
+            settle = max(policy.beam_settle_s, self.beam.wait_after_return_s)
+            policy = policy.model_copy(update={"beam_settle_s": settle})
+        return policy
+
+
+# -- the FERMI twin fitted to real data (machine_interface.fermi_twin) -----------------------
+
+
+class FermiTwinConfig(MachineConfigBase):
+    """The twin; `[machines.twin] params = "FILE.json"` points it at a fit of a lab's own data."""
+
+    backend: Literal["fermi_twin"] = "fermi_twin"
+    twin: FermiTwinOptions = Field(default_factory=FermiTwinOptions)
+    # Like the simulator, a twin's stale read-back lasts until the next write: count, do not wait.
+    readback_retries: int = Field(0, ge=0)
+    readback_wait_s: float = Field(0.0, ge=0)
+    beam_poll_s: float = Field(0.0, ge=0)
+
+
+AnyMachineConfig = FermiSimConfig | TangoConfig | EpicsConfig | FermiTwinConfig
+MachineConfig = Annotated[AnyMachineConfig, Field(discriminator="backend")]
 
 
 class MachinesFile(BaseModel):
@@ -79,8 +231,8 @@ class MachinesFile(BaseModel):
         return self
 
 
-def default_machines() -> dict[str, FermiSimConfig]:
-    return {DEFAULT_MACHINE: FermiSimConfig(name=DEFAULT_MACHINE)}
+def default_machines() -> dict[str, AnyMachineConfig]:
+    return {DEFAULT_MACHINE: FermiSimConfig(name=DEFAULT_MACHINE), TWIN_MACHINE: FermiTwinConfig(name=TWIN_MACHINE)}
 
 
 def _format_validation_error(path: Path, error: ValidationError) -> str:
@@ -90,7 +242,7 @@ def _format_validation_error(path: Path, error: ValidationError) -> str:
     return f"{path}: {where}: {first['msg']}{more}"
 
 
-def load_machines(path: str | Path | None = None) -> dict[str, FermiSimConfig]:
+def load_machines(path: str | Path | None = None) -> dict[str, AnyMachineConfig]:
     """Read the machines file (argument, then $BEAMTUNE_MACHINES, then the built-in default)."""
     if path is None:
         path = os.environ.get(MACHINES_ENV_VAR) or None
@@ -110,7 +262,7 @@ def load_machines(path: str | Path | None = None) -> dict[str, FermiSimConfig]:
     return {m.name: m for m in parsed.machines}
 
 
-def get_machine_config(name: str, path: str | Path | None = None) -> FermiSimConfig:
+def get_machine_config(name: str, path: str | Path | None = None) -> AnyMachineConfig:
     machines = load_machines(path)
     if name not in machines:
         raise ConfigError(f"unknown machine '{name}'; known: {', '.join(sorted(machines))}")
@@ -118,9 +270,28 @@ def get_machine_config(name: str, path: str | Path | None = None) -> FermiSimCon
 
 
 MachineFactory = Callable[[Any], Machine]
+
+
+def _open_tango(config: TangoConfig) -> Machine:
+    from machine_interface.tango_backend import TangoMachine  # needs PyTango only when used
+
+    return TangoMachine(config)
+
+
+def _open_epics(config: EpicsConfig) -> Machine:
+    from machine_interface.epics_backend import EpicsMachine  # needs caproto only when used
+
+    return EpicsMachine(config)
+
+
 BACKENDS: dict[str, MachineFactory] = {
     "fermi_sim": lambda config: FermiSim(
         config.sim.model_copy(update={"settle_s": max(config.settle_s, config.sim.settle_s)})
+    ),
+    "tango": _open_tango,
+    "epics": _open_epics,
+    "fermi_twin": lambda config: FermiTwin(
+        config.twin.model_copy(update={"settle_s": max(config.settle_s, config.twin.settle_s)})
     ),
 }
 
@@ -130,13 +301,14 @@ def open_machine(config: MachineConfigBase) -> SafeMachine:
     factory = BACKENDS.get(config.backend)
     if factory is None:
         raise ConfigError(f"machine '{config.name}': backend '{config.backend}' is not available")
-    return SafeMachine(factory(config), limits=config.limits, max_step=config.max_step)
+    return SafeMachine(factory(config), limits=config.limits, max_step=config.max_step, policy=config.safety_policy())
 
 
 def make_env(config: MachineConfigBase, *, max_episode_steps: int | None = None) -> MachineEnv:
+    machine = open_machine(config)
     return MachineEnv(
-        open_machine(config),
-        config.window(),
+        machine,
+        run_window(machine, config.window_mode, config.reference, config.half_range),
         max_episode_steps=max_episode_steps or config.max_episode_steps,
         threshold=config.threshold,
         reference_intensity=config.reference_intensity,
@@ -148,4 +320,12 @@ def make_fermi_sim_env(max_episode_steps: int | None = None, **sim_options: Any)
     config = FermiSimConfig(name=DEFAULT_MACHINE, sim=FermiSimOptions(**sim_options))
     env = make_env(config)
     env.max_episode_steps = max_episode_steps  # gymnasium's TimeLimit truncates when made by id
+    return env
+
+
+def make_fermi_twin_env(max_episode_steps: int | None = None, **twin_options: Any) -> MachineEnv:
+    """Entry point of `beamtune/FermiSeedLaserTwin-v0`: keyword arguments are `FermiTwinOptions`."""
+    config = FermiTwinConfig(name=TWIN_MACHINE, twin=FermiTwinOptions(**twin_options))
+    env = make_env(config)
+    env.max_episode_steps = max_episode_steps
     return env

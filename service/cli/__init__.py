@@ -15,6 +15,7 @@ from service.cli import (  # noqa: F401  (registers commands)
     keys,
     plot,
     service_commands,
+    twin,
 )
 from service.cli.app import app
 

@@ -24,7 +24,7 @@ from numpy.typing import NDArray
 from machine_interface.env import MachineEnv
 
 
-class CoiOptEnv(gym.Wrapper):  # type: ignore[type-arg]
+class CoiOptEnv(gym.Wrapper):
     """An `OptEnv` (gymnasium env + single-objective optimisation problem) over a Beamtune MachineEnv."""
 
     objective_name = "1 - intensity / reference"

@@ -48,7 +48,7 @@ def test_refuses_database_behind(tmp_path: Path) -> None:
 def test_train_verify_promote_correct_embedded(client: TestClient) -> None:
     health = client.get("/health").json()
     assert health["database"]["ok"] and health["redis"]["mode"] == "embedded"
-    assert [m["name"] for m in client.get(f"{API}/machines").json()] == ["fermi-sim"]
+    assert "fermi-sim" in [m["name"] for m in client.get(f"{API}/machines").json()]  # main adds the twin
     state = client.get(f"{API}/machines/fermi-sim/state").json()
     assert len(state["raw_actuators"]) == 4 and 0 <= state["intensity"] <= 1.5
     r = client.post(f"{API}/runs", json={"kind": "train", "machine": "fermi-sim", "algorithm": "quadfit",

@@ -12,6 +12,8 @@ from service.cli import (  # noqa: F401  (registers commands)
     client_commands,
     correct,
     demo,
+    keys,
+    plot,
     service_commands,
     twin,
 )

@@ -19,7 +19,8 @@ lint: install
 	$(BIN)/ruff check machine_interface agents service benchmarks tests
 	$(BIN)/mypy
 
-test: lint
+# The suite includes the cernml-coi bridge check, which runs in its own small venv (see below).
+test: lint coi-venv
 	$(BIN)/python -m pytest -q
 
 lock: install

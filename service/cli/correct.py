@@ -13,6 +13,7 @@ from rich.table import Table
 from agents.optimizers import OPTIMIZERS, CorrectionResult, CorrectionStep, correct_with_optimizer
 from machine_interface.config import get_machine_config, make_env
 from service.cli.app import app, machines_path
+from service.client import DEFAULT_URL, ApiError, correct_via_api
 
 console = Console()
 
@@ -37,16 +38,24 @@ def correct(
     ctx: typer.Context,
     machine: str = typer.Argument(..., help="Machine name from the machines file, e.g. fermi-sim."),
     local: bool = typer.Option(False, "--local", help="Run in this process, without a server."),
-    optimizer: str = typer.Option("cobyla", "--optimizer", help=f"One of: {', '.join(OPTIMIZERS)}."),
+    optimizer: str | None = typer.Option(
+        None, "--optimizer", help=f"One of: {', '.join(OPTIMIZERS)}. Through the API the default is the active policy."
+    ),
+    policy: int | None = typer.Option(None, "--policy", help="Policy id to correct with (API only)."),
     max_steps: int = typer.Option(100, "--max-steps", min=1, help="Maximal machine evaluations."),
     seed: int = typer.Option(0, "--seed", help="Seed of the simulator's random start and of restarts."),
+    wait: bool = typer.Option(False, "--wait", help="Through the API: block with a live progress bar until done."),
+    url: str = typer.Option(DEFAULT_URL, "--url", envvar="BEAMTUNE_URL", help="Beamtune API base URL."),
     as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
 ) -> None:
-    """Correct a machine from its present setting."""
-    if not local:
-        raise typer.BadParameter("only --local is available until the service lands", param_hint="--local")
-    if optimizer not in OPTIMIZERS:
+    """Correct a machine from its present setting: through the service, or in-process with --local."""
+    if optimizer is not None and optimizer not in OPTIMIZERS:
         raise typer.BadParameter(f"unknown optimiser '{optimizer}'; choose one of {', '.join(OPTIMIZERS)}")
+    if not local:
+        _correct_via_service(url, machine, optimizer, policy, max_steps, seed, wait, as_json)
+        return
+    if policy is not None:
+        raise typer.BadParameter("--policy needs the service (policies live in its database)", param_hint="--policy")
     config = get_machine_config(machine, machines_path(ctx))
     env = make_env(config)
     try:
@@ -57,11 +66,10 @@ def correct(
 
         def show(step: CorrectionStep) -> None:
             if not as_json:
-                table.add_row(
-                    str(step.step), np.array2string(np.asarray(step.state), precision=3), f"{step.intensity:.4f}"
-                )
+                state = np.array2string(np.asarray(step.state), precision=3)
+                table.add_row(str(step.step), state, f"{step.intensity:.4f}")
 
-        result = correct_with_optimizer(env, optimizer, max_evals=max_steps, seed=seed, on_step=show)
+        result = correct_with_optimizer(env, optimizer or "cobyla", max_evals=max_steps, seed=seed, on_step=show)
     finally:
         env.machine.close()
     if as_json:
@@ -71,3 +79,33 @@ def correct(
         print_result(result)
     if not result.success:
         raise typer.Exit(1)
+
+
+def _correct_via_service(
+    url: str, machine: str, optimizer: str | None, policy: int | None, max_steps: int, seed: int, wait: bool,
+    as_json: bool,
+) -> None:
+    """The control-room button in one line: ask the API to correct now, optionally wait for it."""
+    try:
+        result = correct_via_api(url, machine, optimizer=optimizer, policy=policy, max_steps=max_steps, wait=wait,
+                                 seed=seed, progress=wait and not as_json)
+    except ApiError as exc:
+        typer.echo(f"beamtune: error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    if as_json:
+        typer.echo(json.dumps(result))
+    elif not wait:
+        console.print(f"correction queued as run {result.get('run_id')} ({result.get('status')})")
+    else:
+        verdict = "[green]success[/]" if result.get("success") else f"[red]{result.get('status')}[/]"
+        console.print(
+            f"run {result.get('run_id')} {result.get('method')}: {verdict} in {result.get('steps')} steps, intensity "
+            f"{_num(result.get('initial_intensity'))} -> {_num(result.get('final_intensity'))}"
+            + (f" ({result['error']})" if result.get("error") else "")
+        )
+    if wait and not result.get("success"):
+        raise typer.Exit(1)
+
+
+def _num(value: Any) -> str:
+    return "-" if value is None else f"{float(value):.3f}"

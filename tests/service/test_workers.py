@@ -363,3 +363,13 @@ def test_cli_client_commands(stack: Stack, tmp_path: Path) -> None:
 
     answer = correct_via_api(stack.url, "fermi-sim", optimizer=None, policy=None, max_steps=20, seed=2, progress=True)
     assert answer["success"] and answer["method"] == "policy"
+    # `beamtune correct NAME --wait --json` is the control-room button: same keys as the --local form
+    result = runner.invoke(app, ["correct", "fermi-sim", "--optimizer", "cobyla", "--max-steps", "200", "--seed", "3",
+                                 "--wait", "--json"], env=env)
+    assert result.exit_code == 0, result.output
+    remote = json.loads(result.output)
+    local = json.loads(runner.invoke(app, ["correct", "fermi-sim", "--local", "--seed", "3", "--json"]).output)
+    assert {"success", "steps", "initial_intensity", "final_intensity"} <= remote.keys() & local.keys()
+    assert remote["success"] and remote["final_intensity"] > 0.95
+    result = runner.invoke(app, ["correct", "no-such-machine", "--wait"], env=env)
+    assert result.exit_code == 2 and "no-such-machine" in result.output and "Traceback" not in result.output

@@ -48,6 +48,9 @@ class NAFConfig(BaseModel):
     warmup_steps: int = Field(50, ge=0, description="real steps with uniformly random actions before learning")
     buffer_size: int = Field(100_000, ge=1)
     reward_scale: float = Field(1.0, gt=0, description="rewards are multiplied by this before learning")
+    reward_power: float = Field(
+        1.0, gt=0, le=1, description="learn from sign(r) |r|^p: p < 1 sharpens the differences near r = 0"
+    )
     # Exploration, in units of the half action range.
     noise_sigma: float = Field(0.5, ge=0, description="Gaussian exploration noise (initial for decays)")
     noise_final: float = Field(0.5, ge=0, description="noise at the end of a decay")
@@ -307,6 +310,8 @@ class NAF(Agent):
         _, target, _ = self._nets()
         with torch.no_grad():
             next_v = target(next_obs)[0].min(dim=0).values
+            if self.config.reward_power != 1.0:
+                rewards = torch.sign(rewards) * rewards.abs().pow(self.config.reward_power)
             return self.config.reward_scale * rewards + self.config.gamma * (1.0 - terminated) * next_v
 
     def _replayed_actions(self, actions: torch.Tensor) -> torch.Tensor:

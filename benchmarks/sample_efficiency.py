@@ -57,7 +57,10 @@ def known_algorithms() -> list[str]:
 def make_sim_env(noise: float, lag: float, seed: int) -> MachineEnv:
     """The simulated FERMI with intensity noise `noise` (relative) and read-back lag `lag`, 10-step episodes."""
     options = FermiSimOptions(noise=noise, lag=lag, seed=seed)
-    return make_env(FermiSimConfig(name=DEFAULT_MACHINE, sim=options), max_episode_steps=10)
+    env = make_env(FermiSimConfig(name=DEFAULT_MACHINE, sim=options), max_episode_steps=10)
+    env.reset(seed=seed)  # seeds the random starts as well as the simulator's noise
+    env.action_space.seed(seed)
+    return env
 
 
 class _Recorder:
@@ -190,8 +193,6 @@ def run_seed(
         policy = model
     elif algo in ALGORITHMS:
         agent = make_agent(algo, params, seed=seed)
-        train_env.reset(seed=seed)
-        train_env.action_space.seed(seed)
         agent.learn(train_env, budget, recorder)
         policy = agent
         raw = getattr(agent, "compute_seconds", None)

@@ -1,0 +1,200 @@
+"""NAF / NAF2: the quadratic Q, the twin target, smoothing, training, checkpoints, configs, and the benchmark."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from pydantic import ValidationError
+from typer.testing import CliRunner
+
+from agents.data import Transitions, load_fermi_pickle
+from agents.evaluation import evaluate
+from agents.naf import NAF, NAF2, NAF2Config, NAFConfig, NAFNetwork
+from agents.registry import load_agent, make_agent
+from benchmarks.sample_efficiency import make_sim_env, run_benchmark
+
+FAST = {"hidden_sizes": [32, 32], "warmup_steps": 10, "gradient_steps": 2, "batch_size": 32}
+
+
+@pytest.fixture(autouse=True)
+def _one_thread() -> None:
+    torch.set_num_threads(1)
+
+
+def _setup(agent: NAF) -> NAF:
+    env = make_sim_env(0.0, 0.0, seed=0)
+    agent.setup(env.observation_space, env.action_space)
+    return agent
+
+
+def test_p_is_positive_definite_and_shapes() -> None:
+    torch.manual_seed(0)
+    net = NAFNetwork(4, 4, NAFConfig(), members=2)
+    obs = torch.rand(64, 4)
+    v, mu, l_matrix = net(obs)
+    assert v.shape == (2, 64) and mu.shape == (2, 64, 4) and l_matrix.shape == (2, 64, 4, 4)
+    assert torch.all(torch.triu(l_matrix, diagonal=1) == 0), "L must be lower-triangular"
+    assert torch.all(torch.diagonal(l_matrix, dim1=-2, dim2=-1) > 0), "L's diagonal is exponentiated"
+    p = net.p_matrix(obs)
+    assert torch.allclose(p, p.transpose(-2, -1))
+    assert torch.all(torch.linalg.eigvalsh(p.double()) > 0)
+
+
+def test_maximum_of_q_is_at_mu() -> None:
+    torch.manual_seed(1)
+    net = NAFNetwork(4, 4, NAFConfig(mu_head="linear"), members=1)
+    obs = torch.rand(32, 4)
+    v, mu, _ = net(obs)
+    q_at_mu, v_again = net.q_value(obs, mu[0])
+    assert torch.allclose(q_at_mu, v, atol=1e-6) and torch.allclose(v_again, v)
+    for _ in range(5):
+        q_off, _ = net.q_value(obs, mu[0] + 0.1 * torch.randn(32, 4))
+        assert torch.all(q_off < q_at_mu)
+
+
+def test_twin_target_takes_the_min() -> None:
+    agent = _setup(NAF2(NAF2Config(gamma=0.9), seed=0))
+    _, target, _ = agent._nets()
+    with torch.no_grad():  # make the twins disagree by a known offset
+        target.heads.bias[0, 0, 0] += 3.0
+        target.heads.bias[1, 0, 0] -= 3.0
+    next_obs = torch.rand(16, 4)
+    rewards = -torch.rand(16)
+    terminated = (torch.arange(16) % 4 == 0).float()
+    y = agent._td_target(rewards, next_obs, terminated)
+    v_each = target(next_obs)[0]
+    assert torch.all(v_each[1] < v_each[0])
+    expected = rewards + 0.9 * (1 - terminated) * torch.minimum(v_each[0], v_each[1])
+    assert torch.allclose(y, expected)
+    assert torch.allclose(y[terminated == 1], rewards[terminated == 1]), "no bootstrap past termination"
+
+
+def test_smoothing_noise_is_clipped_and_only_in_naf2() -> None:
+    agent = _setup(NAF2(NAF2Config(smoothing_sigma=10.0, smoothing_clip=0.1), seed=0))
+    actions = torch.zeros(1000, 4)
+    smoothed = agent._replayed_actions(actions)
+    assert smoothed.abs().max() <= 0.1 + 1e-7
+    assert smoothed.abs().min() > 0.0 and smoothed.std() > 0.05  # noise is there, clipped at +-0.1
+    edge = agent._replayed_actions(torch.ones(100, 4))
+    assert edge.max() <= 1.0, "smoothed actions stay in the action box"
+    naf = _setup(NAF(NAFConfig(), seed=0))
+    assert torch.equal(naf._replayed_actions(actions), actions)
+
+
+def test_short_training_improves_success() -> None:
+    eval_env = make_sim_env(0.0, 0.0, seed=1)
+    agent = NAF2(NAF2Config(), seed=0)
+    _setup(agent)
+    before = evaluate(agent, eval_env, n_episodes=30, seed=123).success_rate
+    agent.learn(make_sim_env(0.0, 0.0, seed=0), budget=400)
+    after = evaluate(agent, eval_env, n_episodes=30, seed=123).success_rate
+    assert after >= before + 0.3, (before, after)
+
+
+def test_checkpoint_round_trip_predicts_the_same() -> None:
+    agent = make_agent("naf2", FAST, seed=3)
+    agent.learn(make_sim_env(0.0, 0.0, seed=3), budget=40)
+    restored = load_agent("naf2", agent.save())
+    assert isinstance(restored, NAF2)
+    obs = np.random.default_rng(0).uniform(0, 1, size=(20, 4)).astype(np.float32)
+    np.testing.assert_array_equal(agent.predict(obs)[0], restored.predict(obs)[0])
+    assert restored.steps == 40 and restored.config == agent.config
+    # training goes on identically from the restored copy (buffer, optimiser and RNG states came along)
+    agent.learn(make_sim_env(0.0, 0.0, seed=5), budget=15)
+    restored.learn(make_sim_env(0.0, 0.0, seed=5), budget=15)
+    np.testing.assert_array_equal(agent.predict(obs)[0], restored.predict(obs)[0])
+    with pytest.raises(ValueError, match="naf2"):
+        NAF.load(agent.save())
+
+
+def test_same_seed_same_training() -> None:
+    def run(seed: int) -> tuple[NAF, list[float]]:
+        rewards: list[float] = []
+        agent = make_agent("naf2", FAST, seed=seed)
+        assert isinstance(agent, NAF)
+        agent.learn(make_sim_env(0.0, 0.0, seed=seed), 50, lambda _a, p: rewards.append(p.last_reward) or True)
+        return agent, rewards
+
+    (a, ra), (b, rb), (c, rc) = run(7), run(7), run(8)
+    assert ra == rb and ra != rc
+    for pa, pb in zip(a._nets()[0].parameters(), b._nets()[0].parameters(), strict=True):
+        assert torch.equal(pa, pb)
+
+
+def test_callback_reports_every_step_and_can_stop() -> None:
+    seen: list[int] = []
+    agent = make_agent("naf", FAST, seed=0)
+    agent.learn(make_sim_env(0.0, 0.0, seed=0), 100, lambda _a, p: seen.append(p.steps) or p.steps < 25)
+    assert seen == list(range(1, 26))
+
+
+def test_bad_configs_fail_with_the_field_name() -> None:
+    with pytest.raises(ValidationError, match="learning_rate"):
+        NAF2Config(learning_rate=-1.0)
+    with pytest.raises(ValidationError, match="bogus"):
+        make_agent("naf2", {"bogus": 1})
+    with pytest.raises(ValidationError, match="smoothing_sigma"):
+        make_agent("naf", {"smoothing_sigma": 0.1})  # NAF has no target smoothing
+    with pytest.raises(ValidationError, match="noise_schedule"):
+        make_agent("naf2", {"noise_schedule": "sometimes"})
+    with pytest.raises(TypeError, match="NAF2Config"):
+        NAF2(NAFConfig())
+
+
+def test_pretrain_on_recorded_buffer_then_continue_online(fermi_training_buffer: Path) -> None:
+    data: Transitions = load_fermi_pickle(fermi_training_buffer)
+    agent = _setup(NAF2(NAF2Config(**FAST), seed=0))
+    obs = np.random.default_rng(0).uniform(0, 1, size=(10, 4)).astype(np.float32)
+    untrained = agent.predict(obs)[0]
+    metrics = agent.pretrain(data, gradient_steps=30)
+    assert agent.buffer is not None and len(agent.buffer) == len(data) == 938
+    assert np.isfinite(metrics["loss"]) and not np.array_equal(untrained, agent.predict(obs)[0])
+    agent.learn(make_sim_env(0.0, 0.0, seed=0), budget=20)
+    assert len(agent.buffer) == 958 and agent.steps == 20
+    with pytest.raises(ValueError, match="action dim"):
+        agent.add_transitions(Transitions.empty(4, 3))
+    with pytest.raises(RuntimeError, match="no networks"):
+        NAF2().pretrain(data, 1)
+
+
+def test_benchmark_harness_json(tmp_path: Path) -> None:
+    from service.cli.app import app
+
+    path = tmp_path / "se.json"
+    png = tmp_path / "se.png"
+    params = [f"--param={k}={json.dumps(v)}" for k, v in FAST.items()]
+    result = CliRunner().invoke(
+        app,
+        ["bench", "sample-efficiency", "--algo", "oracle,naf2", "--seeds", "0", "--budget", "20", "--eval-every", "10",
+         "--threads", "1", "--json", str(path), "--plot", str(png), *params],
+    )
+    assert result.exit_code == 0, result.output
+    runs = json.loads(path.read_text())["runs"]
+    assert [r["algo"] for r in runs] == ["oracle", "naf2"]
+    for run in runs:
+        for key in ("algo", "noise", "lag", "budget", "median_steps_to_solve", "solved_fraction",
+                    "median_final_mean_episode_length", "median_train_wall_s", "oracle_mean_episode_length",
+                    "torch_version", "torch_threads", "load_average_before", "per_seed"):
+            assert key in run, key
+        seed = run["per_seed"][0]
+        for key in ("seed", "steps_to_solve", "final_success_rate", "final_measured_success_rate",
+                    "final_mean_episode_length", "train_wall_s", "learning_curve"):
+            assert key in seed, key
+    oracle, naf2 = runs
+    assert oracle["per_seed"][0]["steps_to_solve"] == 0 and oracle["median_final_mean_episode_length"] < 4.6
+    assert [point[0] for point in naf2["per_seed"][0]["learning_curve"]] == [10, 20]
+    assert naf2["per_seed"][0]["compute_s_per_real_step"] > 0
+    assert png.stat().st_size > 1000
+    bad = CliRunner().invoke(app, ["bench", "sample-efficiency", "--algo", "naf2", "--param", "nope=1", "--budget", "5"])
+    assert bad.exit_code == 2 and "nope" in bad.output
+
+
+def test_benchmark_is_reproducible() -> None:
+    a = run_benchmark("naf", [1], budget=30, eval_every=15, params=FAST, threads=1)
+    b = run_benchmark("naf", [1], budget=30, eval_every=15, params=FAST, threads=1)
+    assert a["per_seed"][0]["learning_curve"] == b["per_seed"][0]["learning_curve"]
+    assert a["per_seed"][0]["final_mean_episode_length"] == b["per_seed"][0]["final_mean_episode_length"]

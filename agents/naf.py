@@ -35,21 +35,38 @@ CHECKPOINT_FORMAT = 1
 
 
 class NAFConfig(BaseModel):
-    """NAF hyper-parameters. Defaults: tuned on the simulated FERMI (see benchmarks/README.md)."""
+    """NAF hyper-parameters; every one can be overridden (CLI `--param KEY=VALUE`, API params).
+
+    The paper gives the algorithm, not these numbers; the defaults are the values tuned on the
+    simulated FERMI (benchmarks/README.md, "Sample efficiency (issue 3)", has each measurement).
+    Measured on 2 seeds x 800 steps unless noted (median steps to a 100 % verification):
+    - observations mapped to [-1, 1] (built in): never solved -> ~60 % success at 600 steps;
+    - gamma 0.9 (10-step episodes): 0.99 made V ~ -13 and still falling at 600 steps, never solved;
+      0.8 and 0.95 were worse than 0.9 (one seed of two unsolved each);
+    - mu = 1.5 tanh(.), clipped to the box when acting: tanh with scale 1 under-steps (the best action
+      far from the optimum is on the box edge); scale 1.5 solved in 525, 2.0 in 675; an unbounded
+      linear mu did not solve in 800 (it converged to a fixed point short of the threshold);
+    - reward_power 0.5 (learn from -sqrt(1 - I)): the trained policy used to settle at I ~ 0.9, just
+      under the 0.95 threshold, because -(1 - I) barely differs there; the square root sharpens it:
+      525 -> 425 steps; 0.3 gave shorter episodes but solved later; log(I) was much worse;
+    - constant exploration sigma 0.5 of the half action range (the issue's prototype finding):
+      0.3 and 0.7 were worse;
+    - learning rate 3e-3 was worse than 1e-3.
+    """
 
     model_config = ConfigDict(extra="forbid")
 
     hidden_sizes: list[int] = Field(default_factory=lambda: [100, 100], min_length=1, description="tanh body")
     learning_rate: float = Field(1e-3, gt=0, le=1)
     polyak: float = Field(0.995, ge=0, lt=1, description="target <- polyak * target + (1 - polyak) * online")
-    gamma: float = Field(0.99, ge=0, le=1, description="discount")
+    gamma: float = Field(0.9, ge=0, le=1, description="discount")
     batch_size: int = Field(100, ge=1)
     gradient_steps: int = Field(10, ge=1, description="gradient steps per real environment step")
     warmup_steps: int = Field(50, ge=0, description="real steps with uniformly random actions before learning")
     buffer_size: int = Field(100_000, ge=1)
     reward_scale: float = Field(1.0, gt=0, description="rewards are multiplied by this before learning")
     reward_power: float = Field(
-        1.0, gt=0, le=1, description="learn from sign(r) |r|^p: p < 1 sharpens the differences near r = 0"
+        0.5, gt=0, le=1, description="learn from sign(r) |r|^p: p < 1 sharpens the differences near r = 0"
     )
     # Exploration, in units of the half action range.
     noise_sigma: float = Field(0.5, ge=0, description="Gaussian exploration noise (initial for decays)")
@@ -59,10 +76,10 @@ class NAFConfig(BaseModel):
         "episode: noise_sigma / (episode + 1), floored at noise_final"
     )
     noise_decay_steps: int = Field(1000, ge=1)
-    # Parameterisation of mu (units of the half action range): tanh squashes into the box;
-    # 'linear' leaves mu free and the action is clipped to the box when acting.
+    # Parameterisation of mu (units of the half action range): tanh squashes into [-mu_scale, mu_scale]
+    # and the action is clipped to the box when acting; 'linear' leaves mu unbounded.
     mu_head: Literal["tanh", "linear"] = "tanh"
-    mu_scale: float = Field(1.0, gt=0, description="mu = mu_scale * tanh(.) for mu_head='tanh'")
+    mu_scale: float = Field(1.5, gt=0, description="mu = mu_scale * tanh(.) for mu_head='tanh'")
     log_diag_clamp: float = Field(5.0, gt=0, description="bound on log of L's diagonal, for stability")
     grad_clip: float | None = Field(None, gt=0, description="max gradient norm; None: no clipping")
 
@@ -76,7 +93,11 @@ class NAFConfig(BaseModel):
 
 
 class NAF2Config(NAFConfig):
-    """NAF2 adds the twin network (always on) and target smoothing on the replayed actions."""
+    """NAF2 adds the twin network (always on) and target smoothing on the replayed actions.
+
+    Smoothing (TD3's usual 0.2 / 0.5 of the action range) was not tuned: exploration, mu and the
+    reward transform mattered far more in every measurement.
+    """
 
     smoothing_sigma: float = Field(0.2, ge=0, description="smoothing noise std, units of the half action range")
     smoothing_clip: float = Field(0.5, ge=0, description="the smoothing noise is clipped to +-this")
@@ -113,6 +134,8 @@ class NAFNetwork(nn.Module):
         bounded = np.isfinite(low) & np.isfinite(high) & (high > low)
         scale = np.where(bounded, 2.0 / np.where(bounded, high - low, 1.0), 1.0)
         shift = np.where(bounded, -1.0 - low * scale, 0.0)
+        self.obs_scale: torch.Tensor
+        self.obs_shift: torch.Tensor
         self.register_buffer("obs_scale", torch.as_tensor(scale, dtype=torch.float32))
         self.register_buffer("obs_shift", torch.as_tensor(shift, dtype=torch.float32))
         layers: list[nn.Module] = []
@@ -234,8 +257,8 @@ class NAF(Agent):
         self.updates = 0
         self.compute_seconds = 0.0  # time spent in action selection and gradient steps
         self._seeded_env = False
-        self._params: list[nn.Parameter] = []
-        self._target_params: list[nn.Parameter] = []
+        self._params: list[torch.Tensor] = []
+        self._target_params: list[torch.Tensor] = []
 
     # -- set-up ---------------------------------------------------------------------------------
     @property

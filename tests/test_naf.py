@@ -119,7 +119,7 @@ def test_same_seed_same_training() -> None:
         agent.learn(make_sim_env(0.0, 0.0, seed=seed), 50, lambda _a, p: rewards.append(p.last_reward) or True)
         return agent, rewards
 
-    (a, ra), (b, rb), (c, rc) = run(7), run(7), run(8)
+    (a, ra), (b, rb), (_, rc) = run(7), run(7), run(8)
     assert ra == rb and ra != rc
     for pa, pb in zip(a._nets()[0].parameters(), b._nets()[0].parameters(), strict=True):
         assert torch.equal(pa, pb)
@@ -189,7 +189,7 @@ def test_benchmark_harness_json(tmp_path: Path) -> None:
     assert [point[0] for point in naf2["per_seed"][0]["learning_curve"]] == [10, 20]
     assert naf2["per_seed"][0]["compute_s_per_real_step"] > 0
     assert png.stat().st_size > 1000
-    bad = CliRunner().invoke(app, ["bench", "sample-efficiency", "--algo", "naf2", "--param", "nope=1", "--budget", "5"])
+    bad = CliRunner().invoke(app, ["bench", "sample-efficiency", "--algo", "naf2", "--param", "nope=1"])
     assert bad.exit_code == 2 and "nope" in bad.output
 
 

@@ -51,7 +51,9 @@ class NAFConfig(BaseModel):
       525 -> 425 steps; 0.3 gave shorter episodes but solved later; log(I) was much worse;
     - constant exploration sigma 0.5 of the half action range (the issue's prototype finding):
       0.3 and 0.7 were worse;
-    - learning rate 3e-3 was worse than 1e-3.
+    - learning rate 3e-3 was worse than 1e-3; polyak 0.99 was much worse than 0.995 (nothing solved).
+    Full 5-seed result (noise-free, budget 1500): median 650 steps, final length 4.88 (the issue's
+    targets are 600 and 4.6): benchmarks/results/sample_efficiency_naf2.json.
     """
 
     model_config = ConfigDict(extra="forbid")

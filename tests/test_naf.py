@@ -57,7 +57,7 @@ def test_maximum_of_q_is_at_mu() -> None:
 
 
 def test_twin_target_takes_the_min() -> None:
-    agent = _setup(NAF2(NAF2Config(gamma=0.9), seed=0))
+    agent = _setup(NAF2(NAF2Config(gamma=0.9, reward_power=1.0), seed=0))
     _, target, _ = agent._nets()
     with torch.no_grad():  # make the twins disagree by a known offset
         target.heads.bias[0, 0, 0] += 3.0
@@ -71,6 +71,13 @@ def test_twin_target_takes_the_min() -> None:
     expected = rewards + 0.9 * (1 - terminated) * torch.minimum(v_each[0], v_each[1])
     assert torch.allclose(y, expected)
     assert torch.allclose(y[terminated == 1], rewards[terminated == 1]), "no bootstrap past termination"
+
+
+def test_reward_power_sharpens_rewards_near_zero() -> None:
+    agent = _setup(NAF2(NAF2Config(gamma=0.0, reward_power=0.5), seed=0))
+    rewards = torch.tensor([-1.0, -0.25, -0.04, 0.09])
+    y = agent._td_target(rewards, torch.rand(4, 4), torch.zeros(4))
+    assert torch.allclose(y, torch.tensor([-1.0, -0.5, -0.2, 0.3]))
 
 
 def test_smoothing_noise_is_clipped_and_only_in_naf2() -> None:

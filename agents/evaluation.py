@@ -4,16 +4,21 @@
   policy from seeded random starts (max 10 steps) on a separate env; these steps are
   neither counted as training data nor learned from.
 - `steps_to_solve` is the number of real training steps when a verification first
-  reaches 100 % success; training may stop there.
-- Success is judged on the true (noise-free) intensity when the machine knows it
-  (simulators), otherwise on the measured one; both are reported.
+  reaches 100 % success; training may stop there. That decision uses the *measured*
+  success (`solve_on="measured"`), the only one a real machine can see: with noise even
+  the time-optimal oracle ends 2-3 % of episodes on a reading above the threshold while
+  the true intensity is just below it, so a 100 % rule on the true intensity is not
+  reachable by any controller. Noise-free, both are the same.
+- The final check (and `success_rate` everywhere) is judged on the true (noise-free)
+  intensity when the machine knows it (simulators), otherwise on the measured one; both
+  are reported.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, Literal
 
 import gymnasium as gym
 import numpy as np
@@ -106,16 +111,21 @@ class VerificationCallback:
         seed: int = VERIFY_SEED,
         stop_when_solved: bool = True,
         then: Callback | None = None,
+        solve_on: Literal["measured", "true"] = "measured",
     ) -> None:
         if eval_every < 1 or n_episodes < 1:
             raise ValueError("eval_every and n_episodes must be >= 1")
+        if solve_on not in ("measured", "true"):
+            raise ValueError("solve_on must be 'measured' or 'true'")
+        self.solve_on = solve_on
         self.eval_env = eval_env
         self.eval_every = eval_every
         self.n_episodes = n_episodes
         self.seed = seed
         self.stop_when_solved = stop_when_solved
         self.then = then
-        self.curve: list[tuple[int, float, float]] = []  # (steps, success_rate, mean_episode_length)
+        # (steps, success_rate, mean_episode_length, measured_success_rate)
+        self.curve: list[tuple[int, float, float, float]] = []
         self.steps_to_solve: int | None = None
         self.last: EvaluationResult | None = None
 
@@ -124,10 +134,14 @@ class VerificationCallback:
         if progress.steps % self.eval_every == 0:
             result = evaluate(agent, self.eval_env, self.n_episodes, self.seed)
             self.last = result
-            self.curve.append((progress.steps, result.success_rate, result.mean_episode_length))
+            self.curve.append(
+                (progress.steps, result.success_rate, result.mean_episode_length, result.measured_success_rate)
+            )
             progress.metrics["verify_success_rate"] = result.success_rate
+            progress.metrics["verify_measured_success_rate"] = result.measured_success_rate
             progress.metrics["verify_mean_episode_length"] = result.mean_episode_length
-            if result.success_rate >= 1.0 and self.steps_to_solve is None:
+            solved = result.measured_success_rate if self.solve_on == "measured" else result.success_rate
+            if solved >= 1.0 and self.steps_to_solve is None:
                 self.steps_to_solve = progress.steps
                 keep_going = not self.stop_when_solved
         if self.then is not None and not self.then(agent, progress):

@@ -299,7 +299,7 @@ def plot_learning_curves(runs: Sequence[dict[str, Any]], path: str | Path) -> No
     for i, run in enumerate(runs):
         colour = colours[i % len(colours)]
         for j, seed in enumerate(run["per_seed"]):
-            curve = np.asarray(seed["learning_curve"], dtype=float).reshape(-1, 3)
+            curve = np.asarray([point[:3] for point in seed["learning_curve"]], dtype=float).reshape(-1, 3)
             label = run["algo"] if j == 0 else None
             marker = "o" if len(curve) == 1 else None
             ax_success.plot(curve[:, 0], curve[:, 1], color=colour, alpha=0.7, label=label, marker=marker)

@@ -159,3 +159,22 @@ def test_failed_correction_restores_the_start_setting(env):
     with pytest.raises(RuntimeError, match="policy crashed"):
         correct_with_policy(env, _Exploding(), max_steps=10)
     np.testing.assert_allclose(env.machine.inner.setting, start)
+
+
+@pytest.mark.parametrize("solve_on", ["measured", "true"])
+def test_solve_decision_uses_the_chosen_success_under_noise(solve_on):
+    def noisy_env():
+        return make_env(FermiSimConfig(name="fermi-sim", sim=FermiSimOptions(noise=0.03, seed=4)))
+
+    reference_env = noisy_env()
+    result = evaluate(TimeOptimalOracle(reference_env), reference_env, n_episodes=50)
+    callback = VerificationCallback(noisy_env(), eval_every=1, n_episodes=50, solve_on=solve_on)
+    callback(TimeOptimalOracle(callback.eval_env), Progress(steps=1, budget=1, episodes=0, last_reward=0.0))
+    rate = result.measured_success_rate if solve_on == "measured" else result.success_rate
+    assert (callback.steps_to_solve == 1) == (rate == 1.0)
+    assert callback.curve[0][1] == result.success_rate and callback.curve[0][3] == result.measured_success_rate
+
+
+def test_solve_on_must_be_known(env):
+    with pytest.raises(ValueError, match="solve_on"):
+        VerificationCallback(env, solve_on="hopeful")

@@ -1,0 +1,397 @@
+"""AE-DYNA: a model-free controller trained only on synthetic data from an anchored ensemble.
+
+Paper §III.B-C. The loop, read top to bottom in `_run`:
+1. a random walk on the real env (`initial_steps`),
+2. fit the anchored ensemble (agents/dynamics.py) on all real data,
+3. train the controller for an epoch of synthetic steps (agents/model_env.py),
+   validate it on every member separately, and repeat while it improves on a majority
+   of the members (so it never over-fits one wrong member),
+4. run it on the real env, plus small Gaussian noise, for the next `batch_steps`,
+5. back to 2, until the budget is spent or the callback says stop (solved, cancelled).
+
+The model is refitted and the controller trained as soon as the last step of a batch
+is recorded, before that step's callback: a verification at that step then sees the
+controller that has learned from exactly the real steps counted so far.
+
+AE-DYNA-SAC resets SAC after every refit (fresh exploration on the new model) and picks
+one random member per synthetic episode; ME-TRPO keeps the TRPO policy across refits
+(monotone improvement) and picks a random member per step.
+Only real steps count as `Progress.steps`; `compute_seconds` is the wall time spent
+fitting models and training controllers, the cost the paper names as its weakness.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import time
+import zipfile
+from typing import Any, ClassVar, Self
+
+import gymnasium as gym
+import numpy as np
+import torch
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field
+from sb3_contrib import TRPO
+from stable_baselines3 import SAC
+from stable_baselines3.common.base_class import BaseAlgorithm
+
+from agents.base import Agent, Callback, Progress
+from agents.data import Transitions
+from agents.dynamics import AnchoredEnsemble, EnsembleConfig
+from agents.model_env import ModelVecEnv, UncertaintyMode, evaluate_on_members, unit_to_action
+
+
+def _sac_ensemble() -> EnsembleConfig:
+    return EnsembleConfig(learning_rate=3e-3, max_epochs=300)
+
+
+class AEDynaConfig(BaseModel):
+    """What both variants share: data acquisition, the synthetic env and the validation rule."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    initial_steps: int = Field(100, ge=2, le=100_000, description="random-walk steps before the first fit (paper: 200)")
+    batch_steps: int = Field(50, ge=1, le=100_000, description="real steps per data batch (paper: 50 AE-DYNA, 25 ME-TRPO)")
+    exploration_noise: float = Field(0.1, ge=0, le=2, description="Gaussian std on real actions, fraction of the max action")
+    epoch_steps: int = Field(2500, ge=1, le=10_000_000, description="synthetic steps per controller epoch")
+    max_epochs: int = Field(6, ge=1, le=1000, description="controller epochs per model fit at most")
+    n_envs: int = Field(16, ge=1, le=4096, description="synthetic episodes run at once")
+    horizon: int = Field(10, ge=1, le=1000, description="synthetic episode length (paper: <= 10)")
+    uncertainty: UncertaintyMode = "episode"
+    validation_starts: int = Field(25, ge=1, le=10_000, description="synthetic validation episodes per member")
+    terminate_above: float | None = Field(-0.05, description="reward that ends an episode (I/I_ref > 0.95); None: never")
+    ensemble: EnsembleConfig = Field(default_factory=_sac_ensemble)
+
+
+class AEDynaSACConfig(AEDynaConfig):
+    """AE-DYNA-SAC: SB3 SAC on the model, reset after each refit."""
+
+    learning_rate: float = Field(1e-3, gt=0, le=1)
+    net_arch: list[int] = Field(default_factory=lambda: [64, 64], min_length=1, max_length=4)
+    batch_size: int = Field(256, ge=1, le=65_536)
+    gradient_steps: int = Field(4, ge=1, le=1000, description="SAC updates per vectorised synthetic step")
+    gamma: float = Field(0.95, gt=0, le=1)
+    tau: float = Field(0.005, gt=0, le=1)
+    learning_starts: int = Field(256, ge=0)
+
+
+class METRPOConfig(AEDynaConfig):
+    """ME-TRPO: sb3-contrib TRPO on the model, kept across refits; a random member per step."""
+
+    batch_steps: int = Field(25, ge=1, le=100_000)
+    uncertainty: UncertaintyMode = "step"
+    epoch_steps: int = Field(10_000, ge=1, le=10_000_000)
+    learning_rate: float = Field(1e-3, gt=0, le=1, description="value-function learning rate")
+    net_arch: list[int] = Field(default_factory=lambda: [64, 64], min_length=1, max_length=4)
+    n_steps: int = Field(64, ge=2, le=100_000, description="rollout length per synthetic env and update")
+    target_kl: float = Field(0.01, gt=0, le=1)
+    gamma: float = Field(0.95, gt=0, le=1)
+    log_std_init: float = Field(-1.0, ge=-5, le=2)
+
+
+class _RealUnits:
+    """An SB3 controller (acting in [-1, 1]) seen in the real env's action units."""
+
+    def __init__(self, controller: BaseAlgorithm, action_space: gym.spaces.Box) -> None:
+        self.controller = controller
+        self.action_space = action_space
+
+    def predict(self, observation: Any, state: Any = None, episode_start: Any = None,
+                deterministic: bool = True) -> tuple[NDArray[np.float32], Any]:
+        unit, _ = self.controller.predict(observation, deterministic=deterministic)
+        return unit_to_action(unit, self.action_space).astype(np.float32), None
+
+
+def _box_json(space: gym.spaces.Box) -> dict[str, list[float]]:
+    return {"low": np.asarray(space.low, dtype=float).tolist(), "high": np.asarray(space.high, dtype=float).tolist()}
+
+
+def _box(d: dict[str, list[float]]) -> gym.spaces.Box:
+    return gym.spaces.Box(np.asarray(d["low"], np.float32), np.asarray(d["high"], np.float32), dtype=np.float32)
+
+
+class AEDyna(Agent):
+    """The shared loop; subclasses choose the controller and whether it is reset on refit."""
+
+    config_class: ClassVar[type[AEDynaConfig]] = AEDynaConfig
+    controller_class: ClassVar[type[BaseAlgorithm]]
+    reset_controller: ClassVar[bool]
+    algorithm = "ae-dyna"
+
+    def __init__(self, config: AEDynaConfig | None = None, seed: int | None = None) -> None:
+        self.config = config if config is not None else self.config_class()
+        if not isinstance(self.config, self.config_class):
+            raise TypeError(f"{type(self).__name__} needs a {self.config_class.__name__}, got {type(self.config).__name__}")
+        self.seed = seed
+        self.rng = np.random.default_rng(seed)
+        self.compute_seconds = 0.0
+        self.model: AnchoredEnsemble | None = None
+        self.controller: BaseAlgorithm | None = None
+        self.model_env: ModelVecEnv | None = None
+        self.observation_space: gym.spaces.Box | None = None
+        self.action_space: gym.spaces.Box | None = None
+        self.data: Transitions | None = None
+        self.fits = 0
+        self.history: list[dict[str, Any]] = []  # per fit: data size, model losses, member scores, epochs
+
+    # -- the controller (subclasses) ---------------------------------------------------------------
+    def _new_controller(self, env: ModelVecEnv, seed: int) -> BaseAlgorithm:
+        raise NotImplementedError
+
+    # -- set-up ------------------------------------------------------------------------------------
+    def _setup(self, observation_space: gym.spaces.Space[Any], action_space: gym.spaces.Space[Any]) -> None:
+        if not isinstance(observation_space, gym.spaces.Box) or not isinstance(action_space, gym.spaces.Box):
+            raise TypeError("AE-DYNA needs Box observation and action spaces")
+        if self.observation_space is not None and self.observation_space.shape != observation_space.shape:
+            raise ValueError("this agent was trained on another observation space")
+        self.observation_space, self.action_space = observation_space, action_space
+        obs_dim, act_dim = int(np.prod(observation_space.shape)), int(np.prod(action_space.shape))
+        if self.data is None:
+            self.data = Transitions.empty(obs_dim, act_dim)
+        if self.model is None:
+            obs_bounds = (np.asarray(observation_space.low, float), np.asarray(observation_space.high, float))
+            if not np.all(np.isfinite(obs_bounds[0])) or not np.all(np.isfinite(obs_bounds[1])):
+                obs_bounds = None  # type: ignore[assignment]  # infinite boxes: bounds from the data
+            act_bounds = (np.asarray(action_space.low, float), np.asarray(action_space.high, float))
+            self.model = AnchoredEnsemble(obs_dim, act_dim, self.config.ensemble,
+                                          seed=int(self.rng.integers(2**31)), obs_bounds=obs_bounds,
+                                          action_bounds=act_bounds)
+
+    # -- the model-based part ------------------------------------------------------------------------
+    def _fit_and_train(self, max_epochs: int | None = None) -> dict[str, float]:
+        """Refit the ensemble on all data, then train the controller epoch by epoch on it."""
+        assert self.model is not None and self.data is not None and self.action_space is not None
+        assert self.observation_space is not None
+        c = self.config
+        t0 = time.perf_counter()
+        d = self.data
+        reports = self.model.fit(d.obs, d.actions, d.rewards, d.next_obs)
+        t_fit = time.perf_counter() - t0
+        starts = np.concatenate([d.obs, d.next_obs])
+        if self.model_env is None:
+            self.model_env = ModelVecEnv(self.model, starts, self.observation_space, self.action_space,
+                                         num_envs=c.n_envs, horizon=c.horizon, terminate_above=c.terminate_above,
+                                         uncertainty=c.uncertainty, seed=int(self.rng.integers(2**31)))
+        else:
+            self.model_env.set_starts(starts)
+        self.fits += 1
+        if self.controller is None or self.reset_controller:
+            self.controller = self._new_controller(self.model_env, int(self.rng.integers(2**31)))
+        val_starts = starts[self.rng.integers(len(starts), size=c.validation_starts)]
+        policy = _RealUnits(self.controller, self.action_space)
+        best = evaluate_on_members(policy, self.model, val_starts, self.action_space, c.horizon, c.terminate_above)
+        majority = self.model.config.n_members // 2 + 1
+        epochs = 0
+        for _ in range(max_epochs or c.max_epochs):
+            self.controller.learn(total_timesteps=c.epoch_steps, reset_num_timesteps=False)
+            epochs += 1
+            scores = evaluate_on_members(policy, self.model, val_starts, self.action_space, c.horizon,
+                                         c.terminate_above)
+            improved = int(np.sum(scores > best))
+            best = np.maximum(best, scores)
+            if improved < majority:
+                break  # no longer improving on most members: time for real data
+        elapsed = time.perf_counter() - t0
+        self.compute_seconds += elapsed
+        summary = {
+            "data": float(len(d)),
+            "fit_seconds": t_fit,
+            "train_seconds": elapsed - t_fit,
+            "controller_epochs": float(epochs),
+            "model_val_mse": float(np.mean([np.mean(r.val_mse) for r in reports.values()])),
+            "member_score_mean": float(np.mean(best)),
+        }
+        self.history.append(summary)
+        return summary
+
+    # -- acting ------------------------------------------------------------------------------------
+    def predict(self, observation: NDArray[np.float32], state: Any = None, episode_start: Any = None,
+                deterministic: bool = True) -> tuple[NDArray[np.float32], Any]:
+        if self.controller is None or self.action_space is None:
+            # Untrained: stay where we are (a zero change is always inside the limits).
+            shape = np.shape(observation)
+            return np.zeros(shape, dtype=np.float32), None  # obs and action dims agree at FERMI
+        return _RealUnits(self.controller, self.action_space).predict(observation, deterministic=deterministic)
+
+    def _explore(self, obs: NDArray[np.float32]) -> NDArray[np.float64]:
+        assert self.action_space is not None
+        if self.controller is None:
+            return self.action_space.sample().astype(np.float64)
+        unit, _ = self.controller.predict(obs, deterministic=True)
+        unit = unit + self.rng.normal(0.0, self.config.exploration_noise, size=np.shape(unit))
+        return unit_to_action(unit, self.action_space)
+
+    # -- online training ---------------------------------------------------------------------------
+    def learn(self, env: gym.Env[Any, Any], budget: int, callback: Callback | None = None) -> Self:
+        if budget < 1:
+            raise ValueError("budget must be >= 1 real step")
+        self._setup(env.observation_space, env.action_space)
+        self.action_space.seed(int(self.rng.integers(2**31)))  # type: ignore[union-attr]
+        c = self.config
+        obs, _ = env.reset(seed=int(self.rng.integers(2**31)))
+        steps, episodes = 0, 0
+        next_fit = min(c.initial_steps, budget)
+        rows: list[tuple[Any, ...]] = []
+        while steps < budget:
+            action = self._explore(obs)
+            next_obs, reward, terminated, truncated, info = env.step(action.astype(np.float32))
+            rows.append((obs, action, float(reward), next_obs, bool(terminated), bool(truncated)))
+            steps += 1
+            if terminated or truncated:
+                episodes += 1
+                obs, _ = env.reset()
+            else:
+                obs = next_obs
+            metrics: dict[str, float] = {"compute_seconds": self.compute_seconds}
+            if steps == next_fit:
+                self._append(rows)
+                rows = []
+                metrics.update(self._fit_and_train())
+                next_fit = min(steps + c.batch_steps, budget)
+            if callback is not None and not callback(
+                self, Progress(steps, budget, episodes, float(reward), dict(info), metrics)
+            ):
+                break
+        self._append(rows)
+        return self
+
+    def _append(self, rows: list[tuple[Any, ...]]) -> None:
+        assert self.data is not None
+        if not rows:
+            return
+        cols = list(zip(*rows, strict=True))
+        batch = Transitions(
+            np.asarray(cols[0], np.float64), np.asarray(cols[1], np.float64), np.asarray(cols[2], np.float64),
+            np.asarray(cols[3], np.float64), np.asarray(cols[4], bool), np.asarray(cols[5], bool),
+        )
+        self.data = self.data.concat(batch)
+
+    # -- offline training ---------------------------------------------------------------------------
+    def learn_offline(
+        self,
+        transitions: Transitions,
+        epochs: int | None = None,
+        observation_space: gym.spaces.Box | None = None,
+        action_space: gym.spaces.Box | None = None,
+    ) -> Self:
+        """Fit the model on stored transitions and train a controller on it: no machine involved.
+
+        Spaces default to the FERMI convention read off the data: states in [0, 1] (or the data's
+        range) and symmetric action limits at the largest action seen.
+        """
+        if len(transitions) < 2:
+            raise ValueError("offline training needs at least 2 transitions")
+        if observation_space is None:
+            both = np.concatenate([transitions.obs, transitions.next_obs])
+            low = np.minimum(both.min(axis=0), 0.0) if both.min() >= 0 else both.min(axis=0)
+            high = np.maximum(both.max(axis=0), 1.0) if both.max() <= 1 else both.max(axis=0)
+            observation_space = gym.spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
+        if action_space is None:
+            m = np.abs(transitions.actions).max(axis=0)
+            action_space = gym.spaces.Box((-m).astype(np.float32), m.astype(np.float32), dtype=np.float32)
+        self._setup(observation_space, action_space)
+        assert self.data is not None
+        self.data = self.data.concat(transitions)
+        self._fit_and_train(max_epochs=epochs)
+        return self
+
+    # -- persistence -------------------------------------------------------------------------------
+    def save(self) -> bytes:
+        """A zip of JSON, a tensors-only torch file, an SB3 zip and npz arrays: nothing that runs code on load."""
+        buf = io.BytesIO()
+        with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
+            meta: dict[str, Any] = {
+                "algorithm": self.algorithm,
+                "config": self.config.model_dump(mode="json"),
+                "seed": self.seed,
+                "compute_seconds": self.compute_seconds,
+                "fits": self.fits,
+                "history": self.history,
+            }
+            if self.observation_space is not None and self.action_space is not None:
+                meta["observation_space"] = _box_json(self.observation_space)
+                meta["action_space"] = _box_json(self.action_space)
+            z.writestr("meta.json", json.dumps(meta))
+            if self.model is not None:
+                tensors = io.BytesIO()
+                torch.save(self.model.state_dict(), tensors)
+                z.writestr("model.pt", tensors.getvalue())
+            if self.controller is not None:
+                ctrl = io.BytesIO()
+                self.controller.save(ctrl, exclude=["env", "replay_buffer", "rollout_buffer"])
+                z.writestr("controller.zip", ctrl.getvalue())
+            if self.data is not None:
+                arrays = io.BytesIO()
+                np.savez(arrays, **{k: getattr(self.data, k) for k in
+                                    ("obs", "actions", "rewards", "next_obs", "terminated", "truncated")})
+                z.writestr("data.npz", arrays.getvalue())
+        return buf.getvalue()
+
+    @classmethod
+    def load(cls, data: bytes) -> Self:
+        try:
+            z = zipfile.ZipFile(io.BytesIO(data))
+            meta = json.loads(z.read("meta.json"))
+        except (zipfile.BadZipFile, KeyError, json.JSONDecodeError) as exc:
+            raise ValueError(f"not a saved {cls.algorithm} agent: {exc}") from None
+        if meta.get("algorithm") != cls.algorithm:
+            raise ValueError(f"saved agent is '{meta.get('algorithm')}', not '{cls.algorithm}'")
+        agent = cls(cls.config_class.model_validate(meta["config"]), seed=meta["seed"])
+        agent.compute_seconds = float(meta["compute_seconds"])
+        agent.fits = int(meta["fits"])
+        agent.history = list(meta["history"])
+        names = set(z.namelist())
+        if "observation_space" in meta:
+            agent._setup(_box(meta["observation_space"]), _box(meta["action_space"]))
+        if "model.pt" in names and agent.model is not None:
+            state = torch.load(io.BytesIO(z.read("model.pt")), weights_only=True)
+            agent.model.load_state_dict(state)
+        if "data.npz" in names:
+            with np.load(io.BytesIO(z.read("data.npz")), allow_pickle=False) as f:
+                agent.data = Transitions(f["obs"], f["actions"], f["rewards"], f["next_obs"], f["terminated"],
+                                         f["truncated"])
+        if "controller.zip" in names:
+            agent.controller = cls.controller_class.load(io.BytesIO(z.read("controller.zip")), device="cpu")
+        return agent
+
+
+class AEDynaSAC(AEDyna):
+    """AE-DYNA-SAC: SAC trained from scratch on every new model, one random member per episode."""
+
+    config_class: ClassVar[type[AEDynaConfig]] = AEDynaSACConfig
+    controller_class: ClassVar[type[BaseAlgorithm]] = SAC
+    reset_controller = True
+    algorithm = "ae-dyna-sac"
+
+    def _new_controller(self, env: ModelVecEnv, seed: int) -> BaseAlgorithm:
+        c = self.config
+        assert isinstance(c, AEDynaSACConfig)
+        return SAC(
+            "MlpPolicy", env, learning_rate=c.learning_rate, buffer_size=max(c.epoch_steps * c.max_epochs, 1000),
+            learning_starts=c.learning_starts, batch_size=c.batch_size, tau=c.tau, gamma=c.gamma,
+            train_freq=1, gradient_steps=c.gradient_steps, policy_kwargs={"net_arch": list(c.net_arch)},
+            seed=seed, device="cpu", verbose=0,
+        )
+
+
+class METRPO(AEDyna):
+    """ME-TRPO: one TRPO policy improved across all refits, a random member per synthetic step."""
+
+    config_class: ClassVar[type[AEDynaConfig]] = METRPOConfig
+    controller_class: ClassVar[type[BaseAlgorithm]] = TRPO
+    reset_controller = False
+    algorithm = "me-trpo"
+
+    def _new_controller(self, env: ModelVecEnv, seed: int) -> BaseAlgorithm:
+        c = self.config
+        assert isinstance(c, METRPOConfig)
+        n_batch = c.n_steps * env.num_envs
+        return TRPO(
+            "MlpPolicy", env, learning_rate=c.learning_rate, n_steps=c.n_steps, batch_size=min(128, n_batch),
+            gamma=c.gamma, target_kl=c.target_kl,
+            policy_kwargs={"net_arch": list(c.net_arch), "log_std_init": c.log_std_init},
+            seed=seed, device="cpu", verbose=0,
+        )
+

@@ -51,6 +51,7 @@ class ModelVecEnv(VecEnv):
         # the env rescales to the real action limits.
         self.real_action_space = action_space
         unit = gym.spaces.Box(-1.0, 1.0, shape=action_space.shape, dtype=np.float32)
+        self.render_mode = None  # nothing to render; SB3 asks via get_attr
         super().__init__(num_envs, observation_space, unit)
         self.model = model
         self.horizon = horizon

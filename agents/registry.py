@@ -17,8 +17,8 @@ from agents.base import Agent
 ALGORITHMS: dict[str, str] = {
     # "naf": "agents.naf:NAF",            (issue 3)
     # "naf2": "agents.naf:NAF2",          (issue 3)
-    # "ae-dyna-sac": "agents.ae_dyna:AEDynaSAC",   (issue 4)
-    # "me-trpo": "agents.ae_dyna:METRPO",          (issue 4)
+    "ae-dyna-sac": "agents.ae_dyna:AEDynaSAC",
+    "me-trpo": "agents.ae_dyna:METRPO",
 }
 
 

@@ -1,0 +1,125 @@
+"""How well does the anchored ensemble model real FERMI data? (issue 4, `beamtune bench model`)
+
+Fit on the first 80 % of a replay buffer in time order, test on the last 20 % (the
+machine drifts, so a chronological split is the honest one), and compare in the same
+run with a single network (one anchored member, same settings) and a constant predictor.
+
+What the model predicts: in the 2020 runs ~27 % of read-backs are stale (obs2 = the
+previous command) while the intensity belongs to the *commanded* setting
+clip(obs1 + a, 0, 1). The env applies actions to the command, so the model's next state
+is the command (`--state-target commanded`, default): it predicts where the machine was
+sent and the intensity there, not a sensor artefact. `state_rmse` is reported against
+that target and, as `state_rmse_readback`, against the recorded read-back.
+
+Reproduce: beamtune bench model --data shared/data/fermi2020/naf2_double_q_training_buffer.pkl
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+
+from agents.data import Transitions, load_fermi_pickle
+from agents.dynamics import AnchoredEnsemble, EnsembleConfig
+
+StateTarget = Literal["commanded", "readback"]
+Z95 = 1.959963984540054
+
+
+def commanded_next_obs(data: Transitions) -> np.ndarray:
+    """Where each step sent the machine: clip(obs + action) within the state bounds [0, 1]."""
+    return np.clip(data.obs + data.actions, 0.0, 1.0)
+
+
+def _metrics(pred_r: np.ndarray, std_r: np.ndarray, pred_s: np.ndarray, test: Transitions,
+             target_s: np.ndarray) -> dict[str, float]:
+    inside = np.abs(test.rewards - pred_r) <= Z95 * std_r
+    return {
+        "reward_rmse": float(np.sqrt(np.mean((pred_r - test.rewards) ** 2))),
+        "state_rmse": float(np.sqrt(np.mean((pred_s - target_s) ** 2))),
+        "state_rmse_readback": float(np.sqrt(np.mean((pred_s - test.next_obs) ** 2))),
+        "coverage_95": float(np.mean(inside)),
+        "mean_interval_halfwidth": float(np.mean(Z95 * std_r)),
+    }
+
+
+def evaluate_ensemble(train: Transitions, test: Transitions, config: EnsembleConfig, seed: int,
+                      state_target: StateTarget) -> dict[str, Any]:
+    target = commanded_next_obs if state_target == "commanded" else (lambda d: d.next_obs)
+    bounds = (np.zeros(train.obs.shape[1]), np.ones(train.obs.shape[1]))
+    amax = np.abs(train.actions).max(axis=0)
+    model = AnchoredEnsemble(train.obs.shape[1], train.actions.shape[1], config, seed=seed, obs_bounds=bounds,
+                             action_bounds=(-amax, amax))
+    t0 = time.perf_counter()
+    reports = model.fit(train.obs, train.actions, train.rewards, target(train))
+    fit_s = time.perf_counter() - t0
+    pred = model.predict(test.obs, test.actions)
+    noise_r = model.noise_std()[-1]
+    std_r = np.sqrt(pred.reward_std**2 + noise_r**2)  # epistemic spread plus sigma_eps (aleatoric)
+    out = _metrics(pred.reward_mean, std_r, pred.next_obs_mean, test, target(test))
+    out["epistemic_reward_std"] = float(pred.reward_std.mean())
+    out["fit_seconds"] = fit_s
+    out["epochs"] = {k: r.epochs for k, r in reports.items()}
+    return out
+
+
+def evaluate_constant(train: Transitions, test: Transitions, state_target: StateTarget) -> dict[str, float]:
+    """The mean training reward and the mean state change, with the training spread as interval."""
+    target = commanded_next_obs if state_target == "commanded" else (lambda d: d.next_obs)
+    r = np.full(len(test), train.rewards.mean())
+    std = np.full(len(test), train.rewards.std())
+    s = test.obs + (target(train) - train.obs).mean(axis=0)
+    return _metrics(r, std, s, test, target(test))
+
+
+def run(data_path: str | Path, seed: int = 0, train_fraction: float = 0.8, members: int = 3,
+        state_target: StateTarget = "commanded", ensemble: dict[str, Any] | None = None) -> dict[str, Any]:
+    torch.set_num_threads(1)
+    data = load_fermi_pickle(data_path)
+    if len(data) < 10:
+        raise ValueError(f"{data_path}: {len(data)} transitions are too few for a 80/20 split")
+    if not 0 < train_fraction < 1:
+        raise ValueError("train_fraction must lie in (0, 1)")
+    cut = int(round(train_fraction * len(data)))
+    train, test = data.slice(0, cut), data.slice(cut, None)
+    params = {**DEFAULT_REAL_DATA, **(ensemble or {})}
+    config = EnsembleConfig.model_validate({**params, "n_members": members})
+    single = config.model_copy(update={"n_members": 1})
+    joint = config.model_copy(update={"reward_input": "joint"})
+    result: dict[str, Any] = {
+        "data": str(data_path),
+        "seed": seed,
+        "state_target": state_target,
+        "n_train": len(train),
+        "n_test": len(test),
+        "ensemble_config": config.model_dump(),
+        "load_avg_before": list(os.getloadavg()),
+    }
+    result["ensemble"] = evaluate_ensemble(train, test, config, seed, state_target)
+    result["ensemble_joint_reward"] = evaluate_ensemble(train, test, joint, seed, state_target)
+    result["single_network"] = evaluate_ensemble(train, test, single, seed, state_target)
+    result["constant"] = evaluate_constant(train, test, state_target)
+    for key in ("reward_rmse", "state_rmse", "coverage_95"):
+        result[key] = result["ensemble"][key]
+    result["load_avg_after"] = list(os.getloadavg())
+    return result
+
+
+# Settings for the real buffers (noisier than the simulator: 11-shot medians, drift):
+# a larger sigma_eps (in standardised units) both regularises harder and widens the interval.
+DEFAULT_REAL_DATA: dict[str, Any] = {"sigma_eps": 0.3, "learning_rate": 3e-3, "max_epochs": 500}
+
+
+def main(data: str, out: str | None, **kw: Any) -> dict[str, Any]:
+    result = run(data, **kw)
+    text = json.dumps(result, indent=2)
+    if out:
+        Path(out).parent.mkdir(parents=True, exist_ok=True)
+        Path(out).write_text(text + "\n")
+    return result

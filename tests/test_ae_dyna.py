@@ -1,0 +1,193 @@
+"""AE-DYNA: the anchored ensemble, the synthetic env and both agents (issue 4)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from pydantic import ValidationError
+
+from agents.ae_dyna import AEDynaSAC, AEDynaSACConfig, METRPO, METRPOConfig
+from agents.data import load_fermi_pickle
+from agents.dynamics import AnchoredEnsemble, EnsembleConfig
+from agents.evaluation import evaluate
+from agents.model_env import ModelVecEnv, unit_to_action
+from agents.registry import make_agent
+from machine_interface.config import make_fermi_sim_env
+from machine_interface.env import MachineEnv
+from machine_interface.fermi_sim import HALF_RANGE, MAX_STEP, REFERENCE, FermiSim
+from machine_interface.safety import SafeMachine, Window
+
+torch.set_num_threads(1)
+
+BUFFER = Path("/work/shared/data/fermi2020/naf2_double_q_training_buffer.pkl")
+for candidate in (Path(__file__).resolve().parents[1] / "data/fermi2020/naf2_double_q_training_buffer.pkl", BUFFER):
+    if candidate.exists():
+        BUFFER = candidate
+        break
+
+UNIT = (np.zeros(1), np.ones(1))
+
+
+def _toy(n: int, seed: int = 0) -> tuple[np.ndarray, ...]:
+    """1-D toy: state in [0, 0.3] only, reward sin(6 s); the state does not move."""
+    rng = np.random.default_rng(seed)
+    s = rng.uniform(0.0, 0.3, size=(n, 1))
+    a = rng.uniform(-0.1, 0.1, size=(n, 1))
+    return s, a, np.sin(6 * s[:, 0]), s.copy()
+
+
+def _toy_model(sigma_eps: float = 0.05, seed: int = 0, **kw: object) -> AnchoredEnsemble:
+    config = EnsembleConfig(n_members=5, sigma_eps=sigma_eps, max_epochs=150, learning_rate=3e-3, **kw)
+    return AnchoredEnsemble(1, 1, config, seed=seed, obs_bounds=UNIT, action_bounds=(-0.1 * np.ones(1), 0.1 * np.ones(1)))
+
+
+def _anchor_distance(model: AnchoredEnsemble) -> float:
+    net = model.dynamics
+    return float(sum(((w.detach() - aw) ** 2).sum() for w, (aw, _) in zip(net.weights, net.anchors(), strict=True)))
+
+
+def test_anchors_are_drawn_per_member_and_stay_fixed() -> None:
+    model = _toy_model()
+    anchors = [a.clone() for a, _ in model.dynamics.anchors()]
+    first = anchors[0]
+    assert not torch.allclose(first[0], first[1]), "members must have different anchors"
+    model.fit(*_toy(60))
+    for before, (after, _) in zip(anchors, model.dynamics.anchors(), strict=True):
+        assert torch.equal(before, after)  # the fit moves the weights, never the anchors
+    assert _anchor_distance(model) > 0
+
+
+def test_regulariser_pulls_towards_the_anchors() -> None:
+    loose, tight = _toy_model(sigma_eps=0.01), _toy_model(sigma_eps=2.0)
+    loose.fit(*_toy(60))
+    tight.fit(*_toy(60))
+    # Same anchors (same seed), stronger Gamma = sigma_eps^2 / sigma_prior^2: much closer to them.
+    assert _anchor_distance(tight) < 0.5 * _anchor_distance(loose)
+
+
+def test_members_agree_on_the_data_and_disagree_away_from_it() -> None:
+    model = _toy_model(reward_input="joint")
+    model.fit(*_toy(80))
+    on = model.predict(np.full((20, 1), 0.15), np.zeros((20, 1)))
+    off = model.predict(np.full((20, 1), 0.95), np.zeros((20, 1)))
+    assert np.abs(on.reward_mean - np.sin(0.9)).max() < 0.15
+    assert off.reward_std.mean() > 3 * on.reward_std.mean()
+
+
+def _fermi_model(n: int = 80) -> tuple[AnchoredEnsemble, np.ndarray]:
+    rng = np.random.default_rng(1)
+    s = rng.uniform(0, 1, (n, 4))
+    a = rng.uniform(-1 / 12, 1 / 12, (n, 4))
+    s2 = np.clip(s + a, 0, 1)
+    r = -(1 - np.exp(-np.sum((s2 - 0.5) ** 2, axis=1) / 0.05))
+    model = AnchoredEnsemble(4, 4, EnsembleConfig(max_epochs=30), seed=0, obs_bounds=(np.zeros(4), np.ones(4)),
+                             action_bounds=(-np.ones(4) / 12, np.ones(4) / 12))
+    model.fit(s, a, r, s2)
+    return model, s
+
+
+def test_synthetic_env_respects_limits_termination_and_horizon() -> None:
+    env = make_fermi_sim_env(max_episode_steps=10)
+    model, starts = _fermi_model()
+    venv = ModelVecEnv(model, starts, env.observation_space, env.action_space, num_envs=32, horizon=3,
+                       terminate_above=None, seed=0)
+    obs = venv.reset()
+    assert {tuple(o) for o in obs.round(6)} <= {tuple(s) for s in starts.astype(np.float32).round(6)}
+    for t in range(3):
+        obs, rewards, dones, infos = venv.step(np.full((32, 4), 50.0))  # far outside [-1, 1]
+        assert np.all(obs >= 0) and np.all(obs <= 1)
+        assert np.all(dones) == (t == 2)
+    assert all(info["TimeLimit.truncated"] for info in infos) and all("terminal_observation" in i for i in infos)
+    np.testing.assert_allclose(unit_to_action(np.full(4, 50.0), env.action_space), env.action_space.high)
+
+    venv = ModelVecEnv(model, starts, env.observation_space, env.action_space, num_envs=8, horizon=10,
+                       terminate_above=-10.0, uncertainty="step", seed=0)
+    venv.reset()
+    _, rewards, dones, infos = venv.step(np.zeros((8, 4)))
+    assert np.all(dones) and not any(info["TimeLimit.truncated"] for info in infos)
+    for mode in ("sample", "pessimistic"):
+        venv.uncertainty = mode
+        obs, rewards, _, _ = venv.step(np.zeros((8, 4)))
+        assert np.all(np.isfinite(rewards)) and np.all(obs >= 0) and np.all(obs <= 1)
+
+
+TINY = {"initial_steps": 50, "batch_steps": 30, "epoch_steps": 600, "max_epochs": 3, "n_envs": 4,
+        "gradient_steps": 1, "batch_size": 64, "learning_starts": 64}
+
+
+def test_short_seeded_run_improves_over_the_untrained_controller() -> None:
+    env = make_fermi_sim_env(max_episode_steps=10, seed=3)
+    eval_env = make_fermi_sim_env(max_episode_steps=10, seed=4)
+    agent = AEDynaSAC(AEDynaSACConfig.model_validate(TINY), seed=0)
+    before = evaluate(agent, eval_env, n_episodes=20)
+    seen: list[int] = []
+    agent.learn(env, budget=80, callback=lambda a, p: seen.append(p.steps) or True)
+    after = evaluate(agent, eval_env, n_episodes=20)
+    assert seen == list(range(1, 81))  # one callback per real step, only real steps counted
+    assert len(agent.data) == 80 and agent.fits == 2 and agent.compute_seconds > 0
+    final_before = np.mean([e.final_intensity for e in before.episodes])
+    final_after = np.mean([e.final_intensity for e in after.episodes])
+    assert final_after > final_before + 0.2
+    assert after.success_rate > before.success_rate
+
+
+class UntouchableMachine:
+    """A fault fake: describes its actuators but raises on any I/O, to prove offline mode never reaches it."""
+
+    def __init__(self) -> None:
+        self.actuators = FermiSim().actuators
+
+    def _touched(self, *args: object) -> None:
+        raise AssertionError("offline training touched the machine")
+
+    read_actuators = write_actuators = read_objective = beam_available = _touched
+
+    def close(self) -> None:
+        pass
+
+
+def test_offline_training_on_a_shared_buffer_never_touches_a_machine() -> None:
+    data = load_fermi_pickle(BUFFER).slice(0, 200)
+    env = MachineEnv(SafeMachine(UntouchableMachine(), limits=[(0, 262144)] * 4, max_step=MAX_STEP),  # type: ignore[arg-type]
+                     Window(REFERENCE, HALF_RANGE))
+    agent = METRPO(METRPOConfig(epoch_steps=1024, n_envs=8, n_steps=64, max_epochs=1), seed=0)
+    agent.learn_offline(data, observation_space=env.observation_space, action_space=env.action_space)
+    action, _ = agent.predict(data.obs[:5].astype(np.float32))
+    assert action.shape == (5, 4) and np.all(np.abs(action) <= 1 / 12 + 1e-6)
+    assert agent.model is not None and agent.model.fitted and agent.controller is not None
+    # without any spaces at all, read off the data
+    agent2 = AEDynaSAC(AEDynaSACConfig.model_validate({**TINY, "epoch_steps": 300, "max_epochs": 1}), seed=0)
+    agent2.learn_offline(data)
+    assert agent2.action_space is not None and np.allclose(agent2.action_space.high, np.abs(data.actions).max(0))
+
+
+def test_save_load_round_trip() -> None:
+    agent = AEDynaSAC(AEDynaSACConfig.model_validate({**TINY, "epoch_steps": 300, "max_epochs": 1}), seed=0)
+    data = load_fermi_pickle(BUFFER).slice(0, 100)
+    agent.learn_offline(data)
+    restored = AEDynaSAC.load(agent.save())
+    obs = data.obs[:10].astype(np.float32)
+    np.testing.assert_allclose(restored.predict(obs)[0], agent.predict(obs)[0], atol=1e-6)
+    assert restored.model is not None and agent.model is not None
+    np.testing.assert_allclose(restored.model.predict(data.obs, data.actions).rewards,
+                               agent.model.predict(data.obs, data.actions).rewards, atol=1e-6)
+    assert restored.config == agent.config and len(restored.data) == 100
+    with pytest.raises(ValueError, match="ae-dyna-sac"):
+        METRPO.load(agent.save())
+    with pytest.raises(ValueError, match="not a saved"):
+        AEDynaSAC.load(b"garbage")
+
+
+def test_bad_config_errors_name_the_field() -> None:
+    with pytest.raises(ValidationError, match="n_envs"):
+        make_agent("ae-dyna-sac", {"n_envs": 0})
+    with pytest.raises(ValidationError, match="no_such_option"):
+        make_agent("me-trpo", {"no_such_option": 1})
+    with pytest.raises(ValidationError, match="n_members"):
+        make_agent("ae-dyna-sac", {"ensemble": {"n_members": 0}})
+    with pytest.raises(ValidationError, match="uncertainty"):
+        make_agent("me-trpo", {"uncertainty": "optimistic"})
+    assert isinstance(make_agent("me-trpo", {}, seed=1), METRPO)

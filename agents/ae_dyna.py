@@ -53,15 +53,15 @@ class AEDynaConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     initial_steps: int = Field(100, ge=2, le=100_000, description="random-walk steps before the first fit (paper: 200)")
-    batch_steps: int = Field(50, ge=1, le=100_000, description="real steps per data batch (paper: 50 AE-DYNA, 25 ME-TRPO)")
-    exploration_noise: float = Field(0.1, ge=0, le=2, description="Gaussian std on real actions, fraction of the max action")
+    batch_steps: int = Field(50, ge=1, le=100_000, description="real steps per batch (paper: 50; ME-TRPO 25)")
+    exploration_noise: float = Field(0.1, ge=0, le=2, description="Gaussian std on real actions (unit actions)")
     epoch_steps: int = Field(2500, ge=1, le=10_000_000, description="synthetic steps per controller epoch")
     max_epochs: int = Field(6, ge=1, le=1000, description="controller epochs per model fit at most")
     n_envs: int = Field(16, ge=1, le=4096, description="synthetic episodes run at once")
     horizon: int = Field(10, ge=1, le=1000, description="synthetic episode length (paper: <= 10)")
     uncertainty: UncertaintyMode = "episode"
     validation_starts: int = Field(25, ge=1, le=10_000, description="synthetic validation episodes per member")
-    terminate_above: float | None = Field(-0.05, description="reward that ends an episode (I/I_ref > 0.95); None: never")
+    terminate_above: float | None = Field(-0.05, description="reward ending an episode (I > 0.95); None: never")
     ensemble: EnsembleConfig = Field(default_factory=_sac_ensemble)
 
 
@@ -123,7 +123,8 @@ class AEDyna(Agent):
     def __init__(self, config: AEDynaConfig | None = None, seed: int | None = None) -> None:
         self.config = config if config is not None else self.config_class()
         if not isinstance(self.config, self.config_class):
-            raise TypeError(f"{type(self).__name__} needs a {self.config_class.__name__}, got {type(self.config).__name__}")
+            raise TypeError(f"{type(self).__name__} needs a {self.config_class.__name__}, "
+                            f"got {type(self.config).__name__}")
         self.seed = seed
         self.rng = np.random.default_rng(seed)
         self.compute_seconds = 0.0

@@ -20,6 +20,7 @@ because at FERMI the reward depends only on where the machine lands.
 
 from __future__ import annotations
 
+import itertools
 import math
 from dataclasses import dataclass
 from typing import Literal
@@ -45,11 +46,11 @@ class EnsembleConfig(BaseModel):
         "next_state", description="reward network on the predicted next state, or one joint (s,a)->(ds,r) net"
     )
     sigma_eps: float = Field(0.05, gt=0, le=2, description="aleatoric noise std, standardised target units")
-    prior_std: float = Field(1.0, gt=0, le=10, description="prior std of the pre-activations (weights ~ N(0, prior_std^2/fan_in))")
+    prior_std: float = Field(1.0, gt=0, le=10, description="prior std: weights ~ N(0, prior_std^2/fan_in)")
     learning_rate: float = Field(1e-3, gt=0, le=0.1)
     batch_size: int = Field(32, ge=1, le=4096)
     max_epochs: int = Field(400, ge=1, le=100_000)
-    patience: int = Field(20, ge=1, le=10_000, description="epochs without validation improvement before a member stops")
+    patience: int = Field(20, ge=1, le=10_000, description="epochs without validation gain before a member stops")
     validation_fraction: float = Field(0.2, gt=0, lt=1)
     loss_threshold: float = Field(0.0, ge=0, description="a member also stops once its validation MSE is below this")
 
@@ -69,7 +70,7 @@ class BatchedMLP(nn.Module):
         self.weights = nn.ParameterList()
         self.biases = nn.ParameterList()
         self.prior_stds: list[tuple[float, float]] = []
-        for fan_in, fan_out in zip(sizes[:-1], sizes[1:], strict=True):
+        for fan_in, fan_out in itertools.pairwise(sizes):
             w_std = prior_std / math.sqrt(fan_in)  # "the weights of the last layer normalised by its number of nodes"
             b_std = prior_std if fan_out != n_out else prior_std / math.sqrt(fan_in)
             w = torch.randn(n_members, fan_in, fan_out, generator=generator) * w_std
@@ -252,7 +253,9 @@ class AnchoredEnsemble:
         return _Scaler(*self.obs_bounds)(obs)
 
     # -- fitting -----------------------------------------------------------------------------
-    def fit(self, obs: FloatArray, actions: FloatArray, rewards: FloatArray, next_obs: FloatArray) -> dict[str, FitReport]:
+    def fit(
+        self, obs: FloatArray, actions: FloatArray, rewards: FloatArray, next_obs: FloatArray
+    ) -> dict[str, FitReport]:
         """Refit every member from its anchor on all the data (targets: ds = s' - s and r)."""
         obs, actions, next_obs = (np.asarray(a, dtype=np.float64) for a in (obs, actions, next_obs))
         rewards = np.asarray(rewards, dtype=np.float64).reshape(-1, 1)

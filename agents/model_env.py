@@ -93,7 +93,8 @@ class ModelVecEnv(VecEnv):
         next_obs, rewards = transition(self.model, self.state, actions, self.member, self.uncertainty, self.rng)
         next_obs = np.clip(next_obs, self.low, self.high)
         self.t += 1
-        terminated = rewards > self.terminate_above if self.terminate_above is not None else np.zeros(self.num_envs, bool)
+        never = np.zeros(self.num_envs, dtype=bool)
+        terminated = rewards > self.terminate_above if self.terminate_above is not None else never
         truncated = (self.t >= self.horizon) & ~terminated
         done = terminated | truncated
         infos: list[dict[str, Any]] = [{} for _ in range(self.num_envs)]
@@ -121,7 +122,7 @@ class ModelVecEnv(VecEnv):
                        indices: VecEnvIndices = None) -> list[bool]:
         return [False for _ in self._get_indices(indices)]
 
-    def seed(self, seed: int | None = None) -> Sequence[None | int]:  # type: ignore[override]
+    def seed(self, seed: int | None = None) -> Sequence[int | None]:  # type: ignore[override]
         self.rng = np.random.default_rng(seed)
         return [seed] * self.num_envs
 

@@ -86,7 +86,7 @@ def run(data_path: str | Path, seed: int = 0, train_fraction: float = 0.8, membe
         raise ValueError(f"{data_path}: {len(data)} transitions are too few for a 80/20 split")
     if not 0 < train_fraction < 1:
         raise ValueError("train_fraction must lie in (0, 1)")
-    cut = int(round(train_fraction * len(data)))
+    cut = round(train_fraction * len(data))
     train, test = data.slice(0, cut), data.slice(cut, None)
     params = {**DEFAULT_REAL_DATA, **(ensemble or {})}
     config = EnsembleConfig.model_validate({**params, "n_members": members})

@@ -9,7 +9,7 @@ import pytest
 import torch
 from pydantic import ValidationError
 
-from agents.ae_dyna import AEDynaSAC, AEDynaSACConfig, METRPO, METRPOConfig
+from agents.ae_dyna import METRPO, AEDynaSAC, AEDynaSACConfig, METRPOConfig
 from agents.data import load_fermi_pickle
 from agents.dynamics import AnchoredEnsemble, EnsembleConfig
 from agents.evaluation import evaluate
@@ -41,7 +41,8 @@ def _toy(n: int, seed: int = 0) -> tuple[np.ndarray, ...]:
 
 def _toy_model(sigma_eps: float = 0.05, seed: int = 0, **kw: object) -> AnchoredEnsemble:
     config = EnsembleConfig(n_members=5, sigma_eps=sigma_eps, max_epochs=150, learning_rate=3e-3, **kw)
-    return AnchoredEnsemble(1, 1, config, seed=seed, obs_bounds=UNIT, action_bounds=(-0.1 * np.ones(1), 0.1 * np.ones(1)))
+    bounds = (-0.1 * np.ones(1), 0.1 * np.ones(1))
+    return AnchoredEnsemble(1, 1, config, seed=seed, obs_bounds=UNIT, action_bounds=bounds)
 
 
 def _anchor_distance(model: AnchoredEnsemble) -> float:

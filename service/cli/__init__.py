@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 
 from machine_interface.errors import ConfigError, MachineError
-from service.cli import bench, correct, demo  # noqa: F401  (registers commands)
+from service.cli import bench, bench_model, correct, demo  # noqa: F401  (registers commands)
 from service.cli.app import app
 
 

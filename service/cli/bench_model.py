@@ -1,0 +1,51 @@
+"""`beamtune bench model`: the anchored ensemble on a real replay buffer, chronological 80/20 split."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+from agents.data import InvalidBufferError, UnsafePickleError
+from benchmarks import model_fit
+from service.cli.app import bench_app
+
+console = Console()
+
+
+@bench_app.command("model")
+def bench_model(
+    data: Path = typer.Option(..., "--data", help="FERMI-style pickled replay buffer (obs1, acts, rews, obs2, done)."),
+    seed: int = typer.Option(0, "--seed"),
+    members: int = typer.Option(3, "--members", min=1, max=32, help="Ensemble size M."),
+    sigma_eps: float = typer.Option(model_fit.DEFAULT_REAL_DATA["sigma_eps"], "--sigma-eps", min=1e-6,
+                                    help="Aleatoric noise, standardised target units."),
+    state_target: str = typer.Option("commanded", "--state-target", help="commanded (clip(obs+a)) or readback (obs2)."),
+    json_path: Path | None = typer.Option(None, "--json", help="Write the report here."),
+) -> None:
+    """Fit on the first 80 % in time order; reward/state RMSE and 95 % coverage on the last 20 %."""
+    if state_target not in ("commanded", "readback"):
+        raise ValueError(f"--state-target must be 'commanded' or 'readback', not '{state_target}'")
+    if not data.is_file():
+        raise ValueError(f"no such buffer file: {data}")
+    try:
+        report = model_fit.main(str(data), str(json_path) if json_path else None, seed=seed, members=members,
+                                state_target=state_target,  # type: ignore[arg-type]
+                                ensemble={"sigma_eps": sigma_eps})
+    except (InvalidBufferError, UnsafePickleError) as exc:
+        raise ValueError(f"{data}: {exc}") from None
+    table = Table("model", "reward RMSE", "state RMSE", "read-back RMSE", "coverage 95 %",
+                  title=f"{data.name}: train {report['n_train']}, test {report['n_test']} (chronological)")
+    for key in ("ensemble", "ensemble_joint_reward", "single_network", "constant"):
+        r = report[key]
+        table.add_row(key, f"{r['reward_rmse']:.3f}", f"{r['state_rmse']:.4f}", f"{r['state_rmse_readback']:.4f}",
+                      f"{r['coverage_95']:.1%}")
+    console.print(table)
+    if json_path is not None:
+        console.print(f"wrote {json_path}")
+    elif not console.is_terminal:
+        keys = ("reward_rmse", "state_rmse", "coverage_95", "n_train", "n_test")
+        typer.echo(json.dumps({k: report[k] for k in keys}))

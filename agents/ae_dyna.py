@@ -43,10 +43,6 @@ from agents.dynamics import AnchoredEnsemble, EnsembleConfig
 from agents.model_env import ModelVecEnv, UncertaintyMode, evaluate_on_members, unit_to_action
 
 
-def _sac_ensemble() -> EnsembleConfig:
-    return EnsembleConfig(learning_rate=3e-3, max_epochs=300)
-
-
 class AEDynaConfig(BaseModel):
     """What both variants share: data acquisition, the synthetic env and the validation rule."""
 
@@ -62,16 +58,24 @@ class AEDynaConfig(BaseModel):
     uncertainty: UncertaintyMode = "episode"
     validation_starts: int = Field(25, ge=1, le=10_000, description="synthetic validation episodes per member")
     terminate_above: float | None = Field(-0.05, description="reward ending an episode (I > 0.95); None: never")
-    ensemble: EnsembleConfig = Field(default_factory=_sac_ensemble)
+    ensemble: EnsembleConfig = Field(default_factory=EnsembleConfig)
 
 
 class AEDynaSACConfig(AEDynaConfig):
-    """AE-DYNA-SAC: SB3 SAC on the model, reset after each refit."""
+    """AE-DYNA-SAC: SB3 SAC on the model, reset after each refit.
 
+    Tuned on the simulator (benchmarks/README.md): one SAC update per synthetic sample works
+    better than more samples per update, so one synthetic env; 1500-step epochs (paper: 2500)
+    and at most 4 per fit keep the compute per real step down; gamma 0.95 for 10-step episodes.
+    """
+
+    epoch_steps: int = Field(1500, ge=1, le=10_000_000, description="synthetic steps per controller epoch")
+    max_epochs: int = Field(4, ge=1, le=1000, description="controller epochs per model fit at most")
+    n_envs: int = Field(1, ge=1, le=4096, description="synthetic episodes run at once")
     learning_rate: float = Field(1e-3, gt=0, le=1)
     net_arch: list[int] = Field(default_factory=lambda: [64, 64], min_length=1, max_length=4)
-    batch_size: int = Field(256, ge=1, le=65_536)
-    gradient_steps: int = Field(4, ge=1, le=1000, description="SAC updates per vectorised synthetic step")
+    batch_size: int = Field(128, ge=1, le=65_536)
+    gradient_steps: int = Field(1, ge=1, le=1000, description="SAC updates per vectorised synthetic step")
     gamma: float = Field(0.95, gt=0, le=1)
     tau: float = Field(0.005, gt=0, le=1)
     learning_starts: int = Field(256, ge=0)

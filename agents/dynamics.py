@@ -35,7 +35,7 @@ FloatArray = NDArray[np.float64]
 
 
 class EnsembleConfig(BaseModel):
-    """Paper defaults: 3 members, two tanh layers of 15-25 units, lr 1e-3, patience ~20, 20 % validation."""
+    """Paper defaults: 3 members, two tanh layers of 15-25 units, patience ~20, 20 % validation."""
 
     model_config = ConfigDict(extra="forbid")
 
@@ -47,9 +47,9 @@ class EnsembleConfig(BaseModel):
     )
     sigma_eps: float = Field(0.05, gt=0, le=2, description="aleatoric noise std, standardised target units")
     prior_std: float = Field(1.0, gt=0, le=10, description="prior std: weights ~ N(0, prior_std^2/fan_in)")
-    learning_rate: float = Field(1e-3, gt=0, le=0.1)
+    learning_rate: float = Field(3e-3, gt=0, le=0.1, description="paper: 1e-3..1e-4; 3e-3 fits faster")
     batch_size: int = Field(32, ge=1, le=4096)
-    max_epochs: int = Field(400, ge=1, le=100_000)
+    max_epochs: int = Field(300, ge=1, le=100_000)
     patience: int = Field(20, ge=1, le=10_000, description="epochs without validation gain before a member stops")
     validation_fraction: float = Field(0.2, gt=0, lt=1)
     loss_threshold: float = Field(0.0, ge=0, description="a member also stops once its validation MSE is below this")

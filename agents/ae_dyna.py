@@ -58,6 +58,11 @@ class AEDynaConfig(BaseModel):
     uncertainty: UncertaintyMode = "episode"
     validation_starts: int = Field(25, ge=1, le=10_000, description="synthetic validation episodes per member")
     terminate_above: float | None = Field(-0.05, description="reward ending an episode (I > 0.95); None: never")
+    track_commands: bool = Field(
+        False,
+        description="learn from the commanded states clip(command + a) instead of the read-backs: right for "
+        "envs whose action is a change of the last command (FERMI), whose read-backs can be stale",
+    )
     ensemble: EnsembleConfig = Field(default_factory=EnsembleConfig)
 
 
@@ -236,19 +241,28 @@ class AEDyna(Agent):
         self.action_space.seed(int(self.rng.integers(2**31)))  # type: ignore[union-attr]
         c = self.config
         obs, _ = env.reset(seed=int(self.rng.integers(2**31)))
+        command = np.asarray(obs, np.float64)  # what the env was last told, if `track_commands`
+        low, high = self.observation_space.low, self.observation_space.high  # type: ignore[union-attr]
         steps, episodes = 0, 0
         next_fit = min(c.initial_steps, budget)
         rows: list[tuple[Any, ...]] = []
         while steps < budget:
             action = self._explore(obs)
             next_obs, reward, terminated, truncated, info = env.step(action.astype(np.float32))
-            rows.append((obs, action, float(reward), next_obs, bool(terminated), bool(truncated)))
+            if c.track_commands:
+                sent = np.clip(action, self.action_space.low, self.action_space.high)  # type: ignore[union-attr]
+                next_command = np.clip(command + sent, low, high)
+                rows.append((command, action, float(reward), next_command, bool(terminated), bool(truncated)))
+            else:
+                next_command = np.asarray(next_obs, np.float64)
+                rows.append((obs, action, float(reward), next_obs, bool(terminated), bool(truncated)))
             steps += 1
             if terminated or truncated:
                 episodes += 1
                 obs, _ = env.reset()
+                command = np.asarray(obs, np.float64)
             else:
-                obs = next_obs
+                obs, command = next_obs, next_command
             metrics: dict[str, float] = {"compute_seconds": self.compute_seconds}
             if steps == next_fit:
                 self._append(rows)

@@ -113,7 +113,7 @@ def run(data_path: str | Path, seed: int = 0, train_fraction: float = 0.8, membe
 
 # Settings for the real buffers (noisier than the simulator: 11-shot medians, drift):
 # a larger sigma_eps (in standardised units) both regularises harder and widens the interval.
-DEFAULT_REAL_DATA: dict[str, Any] = {"sigma_eps": 0.3, "learning_rate": 3e-3, "max_epochs": 500}
+DEFAULT_REAL_DATA: dict[str, Any] = {"sigma_eps": 0.5, "learning_rate": 3e-3, "max_epochs": 500}
 
 
 def main(data: str, out: str | None, **kw: Any) -> dict[str, Any]:

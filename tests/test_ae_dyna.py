@@ -140,7 +140,6 @@ TINY = {
     "gradient_steps": 1,
     "batch_size": 64,
     "learning_starts": 64,
-    "ensemble": {"max_epochs": 100},
 }
 
 

@@ -122,7 +122,7 @@ class ModelVecEnv(VecEnv):
                        indices: VecEnvIndices = None) -> list[bool]:
         return [False for _ in self._get_indices(indices)]
 
-    def seed(self, seed: int | None = None) -> Sequence[int | None]:  # type: ignore[override]
+    def seed(self, seed: int | None = None) -> Sequence[int | None]:
         self.rng = np.random.default_rng(seed)
         return [seed] * self.num_envs
 
@@ -187,8 +187,9 @@ def evaluate_on_members(
     alive = np.ones(m * k, dtype=bool)
     rng = np.random.default_rng(0)
     for _ in range(horizon):
-        actions, _ = policy.predict(state.astype(np.float32), deterministic=True)
-        actions = np.clip(np.asarray(actions, dtype=np.float64).reshape(m * k, -1), action_space.low, action_space.high)
+        raw, _ = policy.predict(state.astype(np.float32), deterministic=True)
+        low, high = np.asarray(action_space.low, np.float64), np.asarray(action_space.high, np.float64)
+        actions = np.clip(np.asarray(raw, dtype=np.float64).reshape(m * k, -1), low, high)
         next_obs, rewards = transition(model, state, actions, member, "episode", rng)
         returns += np.where(alive, rewards, 0.0)
         if terminate_above is not None:

@@ -62,7 +62,7 @@ def evaluate_ensemble(train: Transitions, test: Transitions, config: EnsembleCon
     pred = model.predict(test.obs, test.actions)
     noise_r = model.noise_std()[-1]
     std_r = np.sqrt(pred.reward_std**2 + noise_r**2)  # epistemic spread plus sigma_eps (aleatoric)
-    out = _metrics(pred.reward_mean, std_r, pred.next_obs_mean, test, target(test))
+    out: dict[str, Any] = dict(_metrics(pred.reward_mean, std_r, pred.next_obs_mean, test, target(test)))
     out["epistemic_reward_std"] = float(pred.reward_std.mean())
     out["fit_seconds"] = fit_s
     out["epochs"] = {k: r.epochs for k, r in reports.items()}

@@ -33,7 +33,7 @@ def bench_model(
         raise ValueError(f"no such buffer file: {data}")
     try:
         report = model_fit.main(str(data), str(json_path) if json_path else None, seed=seed, members=members,
-                                state_target=state_target,  # type: ignore[arg-type]
+                                state_target=state_target,
                                 ensemble={"sigma_eps": sigma_eps})
     except (InvalidBufferError, UnsafePickleError) as exc:
         raise ValueError(f"{data}: {exc}") from None

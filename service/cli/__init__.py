@@ -7,6 +7,7 @@ import sys
 from machine_interface.errors import ConfigError, MachineError
 from service.cli import (  # noqa: F401  (registers commands)
     bench,
+    bench_model,
     bench_sample_efficiency,
     bench_service,
     client_commands,

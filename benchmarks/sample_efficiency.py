@@ -37,9 +37,10 @@ from agents.base import Policy, Progress
 from agents.evaluation import FINAL_SEED, VERIFY_SEED, VerificationCallback, evaluate
 from agents.oracles import TimeOptimalOracle
 from agents.registry import ALGORITHMS, make_agent
-from machine_interface.config import DEFAULT_MACHINE, FermiSimConfig, make_env
+from machine_interface.config import DEFAULT_MACHINE, TWIN_MACHINE, FermiSimConfig, FermiTwinConfig, make_env
 from machine_interface.env import MachineEnv
 from machine_interface.fermi_sim import FermiSimOptions
+from machine_interface.fermi_twin import FermiTwinOptions
 
 SB3_ALGOS = ("sb3-td3", "sb3-sac")
 EXTRA_ALGOS = (*SB3_ALGOS, "oracle")
@@ -54,10 +55,23 @@ def known_algorithms() -> list[str]:
     return sorted(ALGORITHMS) + list(EXTRA_ALGOS)
 
 
-def make_sim_env(noise: float, lag: float, seed: int) -> MachineEnv:
-    """The simulated FERMI with intensity noise `noise` (relative) and read-back lag `lag`, 10-step episodes."""
-    options = FermiSimOptions(noise=noise, lag=lag, seed=seed)
-    env = make_env(FermiSimConfig(name=DEFAULT_MACHINE, sim=options), max_episode_steps=10)
+ENVS = ("sim", "twin")
+
+
+def make_sim_env(noise: float, lag: float, seed: int, env_name: str = "sim") -> MachineEnv:
+    """The simulated FERMI with intensity noise `noise` (relative) and read-back lag `lag`, 10-step episodes.
+
+    `env_name="twin"`: the FERMI twin fitted to the July 2020 data (`beamtune/FermiSeedLaserTwin-v0`),
+    with its measured noise, bursty lag and frozen readings; `noise` and `lag` do not apply to it.
+    """
+    config: FermiSimConfig | FermiTwinConfig
+    if env_name == "twin":
+        config = FermiTwinConfig(name=TWIN_MACHINE, twin=FermiTwinOptions(seed=seed))
+    elif env_name == "sim":
+        config = FermiSimConfig(name=DEFAULT_MACHINE, sim=FermiSimOptions(noise=noise, lag=lag, seed=seed))
+    else:
+        raise ValueError(f"unknown env '{env_name}'; choose one of {', '.join(ENVS)}")
+    env = make_env(config, max_episode_steps=10)
     env.reset(seed=seed)  # seeds the random starts as well as the simulator's noise
     env.action_space.seed(seed)
     return env
@@ -171,13 +185,14 @@ def run_seed(
     lag: float = 0.0,
     eval_every: int = 50,
     params: dict[str, Any] | None = None,
+    env_name: str = "sim",
 ) -> SeedResult:
     """Train one seed of `algo` under the verification protocol and run the final check."""
     np.random.seed(seed)
     torch.manual_seed(seed)
-    train_env = make_sim_env(noise, lag, seed)
-    eval_env = make_sim_env(noise, lag, seed + _VERIFY_ENV_SEED)
-    final_env = make_sim_env(noise, lag, seed + _FINAL_ENV_SEED)
+    train_env = make_sim_env(noise, lag, seed, env_name)
+    eval_env = make_sim_env(noise, lag, seed + _VERIFY_ENV_SEED, env_name)
+    final_env = make_sim_env(noise, lag, seed + _FINAL_ENV_SEED, env_name)
     verify = VerificationCallback(eval_env, eval_every=eval_every, n_episodes=VERIFY_EPISODES, seed=VERIFY_SEED)
     recorder = _Recorder(verify)
     policy: Policy
@@ -227,9 +242,9 @@ def median_steps_to_solve(steps: Sequence[int | None]) -> float | None:
     return None if median == float("inf") else median
 
 
-def oracle_mean_episode_length(noise: float, lag: float) -> float:
+def oracle_mean_episode_length(noise: float, lag: float, env_name: str = "sim") -> float:
     """The time-optimal oracle on the final-check starts: the floor the agents are measured against."""
-    env = make_sim_env(noise, lag, _FINAL_ENV_SEED)
+    env = make_sim_env(noise, lag, _FINAL_ENV_SEED, env_name)
     return evaluate(TimeOptimalOracle(env), env, FINAL_EPISODES, FINAL_SEED).mean_episode_length
 
 
@@ -243,12 +258,15 @@ def run_benchmark(
     params: dict[str, Any] | None = None,
     threads: int = 2,
     on_seed: Callable[[str, SeedResult], None] | None = None,
+    env_name: str = "sim",
 ) -> dict[str, Any]:
     """All seeds of one algorithm; returns the JSON document of the issue's contract."""
     if budget < 1 or eval_every < 1:
         raise ValueError("budget and eval-every must be >= 1")
     if not seeds:
         raise ValueError("give at least one seed")
+    if env_name not in ENVS:
+        raise ValueError(f"unknown env '{env_name}'; choose one of {', '.join(ENVS)}")
     if algo not in ALGORITHMS and algo not in EXTRA_ALGOS:
         raise ValueError(f"unknown algorithm '{algo}'; known: {', '.join(known_algorithms())}")
     if params and algo not in ALGORITHMS:
@@ -257,13 +275,14 @@ def run_benchmark(
     load_before = os.getloadavg()
     per_seed: list[SeedResult] = []
     for seed in seeds:
-        result = run_seed(algo, seed, budget, noise, lag, eval_every, params)
+        result = run_seed(algo, seed, budget, noise, lag, eval_every, params, env_name)
         per_seed.append(result)
         if on_seed is not None:
             on_seed(algo, result)
     solved = [r.steps_to_solve for r in per_seed]
     return {
         "algo": algo,
+        "env": env_name,
         "noise": noise,
         "lag": lag,
         "budget": budget,
@@ -277,7 +296,7 @@ def run_benchmark(
         "median_final_measured_success_rate": statistics.median(r.final_measured_success_rate for r in per_seed),
         "median_final_mean_episode_length": statistics.median(r.final_mean_episode_length for r in per_seed),
         "median_train_wall_s": statistics.median(r.train_wall_s for r in per_seed),
-        "oracle_mean_episode_length": oracle_mean_episode_length(noise, lag),
+        "oracle_mean_episode_length": oracle_mean_episode_length(noise, lag, env_name),
         "torch_version": torch.__version__,
         "torch_threads": torch.get_num_threads(),
         "python_version": platform.python_version(),

@@ -13,6 +13,7 @@ from rich.console import Console
 from rich.table import Table
 
 from benchmarks.sample_efficiency import (
+    ENVS,
     SeedResult,
     known_algorithms,
     plot_learning_curves,
@@ -68,6 +69,9 @@ def sample_efficiency(
     lag: Annotated[
         float, typer.Option("--lag", min=0.0, max=0.99, help="Fraction of stale read-backs (0.3 at FERMI).")
     ] = 0.0,
+    env: Annotated[
+        str, typer.Option("--env", help="sim (fermi_sim, --noise/--lag apply) or twin (fitted to July 2020 data).")
+    ] = "sim",
     eval_every: Annotated[int, typer.Option("--eval-every", min=1, help="Real steps between verifications.")] = 50,
     param: Annotated[
         list[str] | None, typer.Option("--param", help="Agent parameter KEY=VALUE (repeatable; registry algorithms).")
@@ -84,6 +88,8 @@ def sample_efficiency(
             _fail(f"unknown algorithm '{name}'; known: {', '.join(known)}")
     if not algos:
         _fail("--algo needs at least one algorithm")
+    if env not in ENVS:
+        _fail(f"unknown env '{env}'; choose one of {', '.join(ENVS)}")
     seed_list = _parse_seeds(seeds)
     params = _parse_params(param or [])
     console = Console()
@@ -97,9 +103,10 @@ def sample_efficiency(
 
     runs: list[dict[str, Any]] = []
     for name in algos:
-        console.print(f"[bold]{name}[/bold]: seeds {seed_list}, budget {budget}, noise {noise}, lag {lag}")
+        where = "the FERMI twin" if env == "twin" else f"noise {noise}, lag {lag}"
+        console.print(f"[bold]{name}[/bold]: seeds {seed_list}, budget {budget}, {where}")
         try:
-            runs.append(run_benchmark(name, seed_list, budget, noise, lag, eval_every, params, threads, on_seed))
+            runs.append(run_benchmark(name, seed_list, budget, noise, lag, eval_every, params, threads, on_seed, env))
         except ValidationError as exc:
             first = exc.errors()[0]
             where = ".".join(str(part) for part in first["loc"])
@@ -107,7 +114,8 @@ def sample_efficiency(
         except ValueError as exc:
             _fail(str(exc))
 
-    table = Table(title=f"Sample efficiency, simulated FERMI (noise {noise}, lag {lag}, budget {budget})")
+    title = "FERMI twin (" if env == "twin" else f"simulated FERMI (noise {noise}, lag {lag}, "
+    table = Table(title=f"Sample efficiency, {title}budget {budget})")
     for column in ("algo", "solved", "steps", "success (min)", "measured", "length", "train s"):
         table.add_column(column, justify="right")
     for run in runs:

@@ -47,15 +47,15 @@ ADMIN_PREFIXES = ("/api/v1/keys", "/api/v1/schedules")
 
 
 def required_role(method: str, path: str) -> str:
-    """The least role a route needs: reads are viewer; keys, schedules and promotion admin; other writes operator.
+    """Least role a route needs: reads and advise viewer; keys, schedules, promotion admin; other writes operator.
 
     One table instead of a decorator per route, so a new route is protected by default
     (a new write is operator until listed here).
     """
     if path.startswith(ADMIN_PREFIXES) and (method not in ("GET", "HEAD") or path.startswith("/api/v1/keys")):
         return "admin"
-    if method in ("GET", "HEAD", "OPTIONS"):
-        return "viewer"
+    if method in ("GET", "HEAD", "OPTIONS") or (method == "POST" and path.endswith("/advise")):
+        return "viewer"  # advisory mode writes nothing: a viewer may ask what the policy would do
     if path.endswith("/active-policy"):
         return "admin"
     return "operator"

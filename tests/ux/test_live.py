@@ -74,9 +74,9 @@ def test_events_follow_a_running_correction(api: TestClient, keys: dict[str, str
 
 def test_advice_writes_nothing(api: TestClient, keys: dict[str, str]) -> None:
     h = {"X-API-Key": keys["viewer"]}
-    a = api.get(f"{API}/machines/fermi-sim/advice", headers=h).json()
+    a = api.post(f"{API}/machines/fermi-sim/advise", headers=h).json()
     assert a["policy"] is None and "no active policy" in a["message"]
-    assert api.get(f"{API}/machines/nowhere/advice", headers=h).status_code == 404
+    assert api.post(f"{API}/machines/nowhere/advise", headers=h).status_code == 404
 
 
 def test_metrics(api: TestClient, keys: dict[str, str], corrected: dict[str, Any]) -> None:

@@ -1,6 +1,6 @@
-"""The live views: a run's series (JSON), its figure (PNG), its server-sent events; advisory actions.
+"""The live views: a run's series (JSON), its figure (PNG), its server-sent events; advisory mode.
 
-Nothing here writes: the advice endpoint reads the machine and asks the active policy what it
+Nothing here writes: the advise endpoint reads the machine and asks the active policy what it
 would do, without sending anything to the actuators.
 """
 
@@ -14,11 +14,12 @@ from typing import Any
 import numpy as np
 from fastapi import APIRouter, Query
 from fastapi.responses import Response, StreamingResponse
-from pydantic import BaseModel
+from pydantic import BaseModel, Field
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from machine_interface.config import open_machine
+from machine_interface.safety import Window
 from service import series
 from service.api.deps import SessionDep, StateDep
 from service.api.errors import not_found
@@ -97,20 +98,29 @@ def run_events(
 
 
 class Advice(BaseModel):
+    """The active policy's next setting from the present one; nothing of it was sent to the machine."""
+
     machine: str
     policy: int | None
     algorithm: str | None = None
     message: str
-    state: list[float] | None = None
-    intensity: float | None = None
-    action: list[float] | None = None
-    proposed_raw: list[float] | None = None
+    state: list[float] | None = Field(None, description="present setting, normalised to the window [0, 1]")
+    intensity: float | None = Field(None, description="present intensity / reference intensity")
     current_raw: list[float] | None = None
+    action: list[float] | None = Field(None, description="the policy's action (normalised delta, clipped to +-1/12)")
+    proposed_raw: list[float] | None = Field(None, description="the set-point a step would send (limits and max step)")
+    proposed_state: list[float] | None = Field(None, description="proposed_raw normalised to the window")
 
 
-@router.get("/machines/{name}/advice")
-def advice(name: str, state: StateDep, session: SessionDep) -> Advice:
-    """What the active policy would do from the present setting (read-only: nothing is written)."""
+@router.post("/machines/{name}/advise")
+def advise(name: str, state: StateDep, session: SessionDep) -> Advice:
+    """Advisory mode: what the active policy would do next, computed without writing anything.
+
+    Viewer role (deps.required_role): it reads the machine and the policy, like any GET, and
+    the audit log stays unchanged. POST because it does something (measures the machine) and
+    is not cacheable. The proposed setting is what the safety layer would send: clipped to
+    the hard limits and the maximal step.
+    """
     from agents.registry import load_agent
 
     machines = known_machines(state.settings)
@@ -125,15 +135,16 @@ def advice(name: str, state: StateDep, session: SessionDep) -> Advice:
     try:
         raw = machine.read_actuators()
         intensity = float(machine.read_objective().value / config.reference_intensity)
+        window = config.window() if config.window_mode == "reference" else Window(raw.tolist(), config.half_range)
+        obs = np.clip(window.to_state(raw), 0, 1).astype(np.float32)
+        predicted, _ = agent.predict(obs, deterministic=True)
+        action = np.clip(np.asarray(predicted, dtype=np.float64).reshape(-1), -1 / 12, 1 / 12)
+        proposed = machine.safe_target(machine.current_command() + window.delta_to_raw(action))
     finally:
         machine.close()
-    window = config.window()
-    obs = np.clip(window.to_state(raw), 0, 1).astype(np.float32)
-    action, _ = agent.predict(obs, deterministic=True)
-    action = np.clip(np.asarray(action, dtype=np.float64), -1 / 12, 1 / 12)
-    proposed = raw + window.delta_to_raw(action)
     return Advice(
         machine=name, policy=policy.id, algorithm=policy.algorithm, state=obs.tolist(), intensity=intensity,
         action=action.tolist(), current_raw=[float(v) for v in raw], proposed_raw=[float(v) for v in proposed],
+        proposed_state=[float(v) for v in window.to_state(proposed)],
         message="advisory only: nothing was sent to the machine",
     )

@@ -59,7 +59,7 @@ async function correctNow(machine) {
 }
 
 async function showAdvice(machine) {
-  const a = await api("GET", `/machines/${encodeURIComponent(machine)}/advice`);
+  const a = await api("POST", `/machines/${encodeURIComponent(machine)}/advise`);
   const box = $("#advice"); box.classList.remove("hidden");
   if (a.policy === null) { box.textContent = `${machine}: ${a.message}.`; return; }
   box.replaceChildren(el("b", `${machine}: policy ${a.policy} (${a.algorithm}) would move`), el("br"),

@@ -17,7 +17,7 @@ from fastapi import Depends, FastAPI
 from service import metrics
 from service.api import errors, robust, web
 from service.api.deps import AppState, current_principal
-from service.api.routers import datasets, health, keys, live, machines, policies, runs, schedules
+from service.api.routers import audit, datasets, health, keys, live, machines, policies, runs, schedules
 from service.db.engine import make_sessionmaker
 from service.db.migrate import check_current
 from service.jobs import engine_for, make_dispatcher, reap_stale_runs
@@ -61,7 +61,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         log.warning("authentication is DISABLED (BEAMTUNE_AUTH_DISABLED): every caller is an anonymous admin")
     protected = [Depends(current_principal)]  # every route but /health needs a key (roles: deps.required_role)
     app.include_router(health.router, prefix=API_PREFIX)
-    for module in (machines, runs, policies, datasets, schedules, keys, live):
+    for module in (machines, runs, policies, datasets, schedules, keys, live, audit):
         app.include_router(module.router, prefix=API_PREFIX, dependencies=protected)
     app.include_router(health.router)  # /health too, for load balancers
     metrics.install(app, state)

@@ -412,7 +412,8 @@ class NAF(Agent):
                 action = np.clip(mu + sigma * self.rng.standard_normal(high.size), -1.0, 1.0)
             self.compute_seconds += time.perf_counter() - tick
             next_obs, reward, terminated, truncated, info = env.step((action * high).astype(np.float32))
-            buffer.add(obs, action, float(reward), next_obs, bool(terminated))
+            if info.get("learnable", True):  # the safety layer paused this step (beam off): not trusted
+                buffer.add(obs, action, float(reward), next_obs, bool(terminated))
             self.steps += 1
             tick = time.perf_counter()
             if self.steps >= self.config.warmup_steps and len(buffer) >= 1:

@@ -75,7 +75,8 @@ class SimulatedHardware:
 
     def _persist(self) -> None:
         if self.state_file is not None:
-            self.state_file.write_text(json.dumps({"setpoints": self.setpoints.tolist()}))
+            # `writes`: axis writes this server received, so tests can count writes on the machine side
+            self.state_file.write_text(json.dumps({"setpoints": self.setpoints.tolist(), "writes": self.writes}))
 
     def setpoint(self, axis: int) -> float:
         return float(self.setpoints[axis])

@@ -37,6 +37,7 @@ from service.store import AuditListener, Recorder, RunCancelled, active_policy, 
 
 log = logging.getLogger("beamtune.jobs")
 DEFAULT_CHECKPOINT_EVERY = 100  # real steps between stored checkpoints of a training run
+LIVE = ("running", "paused")  # a claimed run whose job is alive (paused: the safety layer waits for the beam)
 
 _ENGINES: dict[str, Engine] = {}
 _ENGINES_GUARD = threading.Lock()
@@ -87,7 +88,7 @@ class Heartbeat:
     def beat(self) -> None:
         with self.sessions() as session:
             result = session.execute(
-                update(Run).where(Run.id == self.run_id, Run.status == "running")
+                update(Run).where(Run.id == self.run_id, Run.status.in_(LIVE))
                 .values(heartbeat_at=utcnow(), progress=dict(self.progress))
             )
             session.commit()
@@ -111,7 +112,7 @@ def reap_stale_runs(sessions: sessionmaker[Session], stale_after_s: float, now: 
     with sessions() as session:
         stale = session.scalars(
             select(Run).where(
-                Run.status == "running",
+                Run.status.in_(LIVE),
                 or_(Run.heartbeat_at < cutoff, (Run.heartbeat_at.is_(None)) & (Run.started_at < cutoff)),
             ).with_for_update(skip_locked=True)
         ).all()
@@ -128,9 +129,12 @@ def reap_stale_runs(sessions: sessionmaker[Session], stale_after_s: float, now: 
 
 
 # -- the job -----------------------------------------------------------------------------------
-def execute_run(run_id: int, database_url: str | None = None) -> str:
-    """Run one run to its end; returns its final status. RQ and embedded mode both call this."""
-    settings = get_settings()
+def execute_run(run_id: int, database_url: str | None = None, settings: Settings | None = None) -> str:
+    """Run one run to its end; returns its final status. RQ and embedded mode both call this.
+
+    RQ workers read their settings from the environment; embedded mode passes the API's own
+    (so a machines file given to the app is the one its jobs drive)."""
+    settings = settings or get_settings()
     if database_url:
         settings = settings.model_copy(update={"database_url": database_url})
     engine = engine_for(settings.database_url)
@@ -182,7 +186,7 @@ class RunJob:
     def finish(self, status: str, error: str | None = None, **values: Any) -> None:
         with self.sessions() as session:
             session.execute(
-                update(Run).where(Run.id == self.run_id, Run.status == "running").values(
+                update(Run).where(Run.id == self.run_id, Run.status.in_(LIVE)).values(
                     status=status, error=error, finished_at=utcnow(), progress=dict(self.heartbeat.progress), **values
                 )
             )
@@ -231,7 +235,7 @@ class RunJob:
         """No earlier machine run of this machine is still queued or running (creation order, across workers)."""
         with self.sessions() as session:
             earlier = session.scalars(
-                select(Run).where(Run.machine == run.machine, Run.id < run.id, Run.status.in_(("queued", "running")))
+                select(Run).where(Run.machine == run.machine, Run.id < run.id, Run.status.in_(("queued", *LIVE)))
             ).all()
         return not any(uses_machine(other) for other in earlier)
 
@@ -240,10 +244,32 @@ class RunJob:
         config = get_machine_config(run.machine, self.settings.machines)
         env = make_env(config)
         env.machine.listeners.append(AuditListener(self.sessions, run.machine, run.id, run.created_by))
+        env.machine.state_listeners.append(self._on_safety_state)
         recorder = Recorder(env, self.sessions, run.id, run.machine, on_step=self._on_machine_step,
                             durable=self.settings.durable_commits)
         self.recorders.append(recorder)
         return env, recorder
+
+    def _on_safety_state(self, state: str, reason: str | None) -> None:
+        """The safety layer paused the run (beam off) or resumed it: the run row says so at once."""
+        if state == "paused":
+            self.set_progress(phase="paused", paused_reason=reason)
+            values, where = {"status": "paused"}, "running"
+        elif state == "running":
+            self.set_progress(phase="running", paused_reason=None)
+            values, where = {"status": "running"}, "paused"
+        else:
+            return  # aborted / finished: the exception or the job's end says it
+        with self.sessions() as session:
+            session.execute(update(Run).where(Run.id == self.run_id, Run.status == where).values(
+                progress=dict(self.heartbeat.progress), heartbeat_at=utcnow(), **values))
+            session.commit()
+
+    def _safety_report(self, env: MachineEnv) -> dict[str, Any]:
+        """The safety layer's counters (writes, clipped requests, pauses, stale read-backs) for the metrics."""
+        report = env.machine.report()
+        self.set_progress(readback_stale=report["readback"]["stale"], readback_checks=report["readback"]["checks"])
+        return report
 
     def _on_machine_step(self, info: dict[str, Any]) -> None:
         self.machine_steps += 1
@@ -321,12 +347,21 @@ class RunJob:
                 data = load_transitions(self.engine, dataset_ids=[run.dataset_id])  # type: ignore[list-item]
                 self._learn_offline(run, agent, data, remaining, callback)
             elif remaining:
-                agent.learn(env, remaining, callback)
+                # failure or cancel inside the run applies the machine's on_abort (default: back to the start)
+                with env.machine.run():
+                    agent.learn(env, remaining, callback)
+                    if self.cancel_requested():
+                        env.machine.abort("cancelled on request")
+            safety = None if offline else self._safety_report(env)
         finally:
             env.machine.close()
         cancelled = self.cancel_requested()
         policy_id = self._checkpoint(run, "checkpoint" if cancelled else "final")
-        return {"steps": int(self.heartbeat.progress.get("steps", self.steps_offset)), "policy_id": policy_id}
+        metrics: dict[str, Any] = {"steps": int(self.heartbeat.progress.get("steps", self.steps_offset)),
+                                   "policy_id": policy_id}
+        if safety is not None:
+            metrics["safety"] = safety
+        return metrics
 
     def _run_tail(self, run_id: int, skip: int) -> Transitions:
         """The run's learnable transitions after its first `skip` (those the checkpoint already holds)."""
@@ -369,7 +404,9 @@ class RunJob:
         episodes = int(run.budget or 20)
         self.set_progress(policy_id=row.id, episodes=episodes)
         try:
-            result = evaluate(agent, env, n_episodes=episodes, seed=int(run.options.get("seed", FINAL_SEED)))
+            with env.machine.run():
+                result = evaluate(agent, env, n_episodes=episodes, seed=int(run.options.get("seed", FINAL_SEED)))
+            safety = self._safety_report(env)
         finally:
             env.machine.close()
         summary = result.summary()
@@ -379,7 +416,7 @@ class RunJob:
             policy.metrics = {**policy.metrics, "verification": {**summary, "run_id": run.id}}
             session.commit()
         self.set_progress(success_rate=summary["success_rate"], mean_episode_length=summary["mean_episode_length"])
-        return summary
+        return {**summary, "safety": safety}
 
     def _correct(self, run: Run) -> dict[str, Any]:
         from agents.optimizers import correct_with_optimizer, correct_with_policy
@@ -392,14 +429,17 @@ class RunJob:
             if config.backend.startswith("fermi"):
                 # A simulator has no history: put it at a seeded random setting, as if it had drifted.
                 env.reset(seed=int(seed or 0))
+            # Both run inside `env.machine.run()` (agents.optimizers): cancel or failure applies on_abort.
             if run.algorithm == "policy":
                 _, agent = self._policy_for(run)
                 result = correct_with_policy(env, agent, max_steps=max_steps)
             else:
                 result = correct_with_optimizer(env, run.algorithm, max_evals=max_steps, seed=seed)
+            safety = self._safety_report(env)
         finally:
             env.machine.close()
         data = result.to_dict()
+        data["safety"] = safety
         data["trace"] = [{"step": s["step"], "state": s["state"], "intensity": s["intensity"]} for s in data["trace"]]
         return data
 
@@ -444,7 +484,7 @@ class EmbeddedDispatcher:
 
     def enqueue(self, run: Run) -> None:
         def target() -> None:
-            status = execute_run(run.id, self.settings.database_url)
+            status = execute_run(run.id, self.settings.database_url, self.settings)
             if self.on_done:
                 self.on_done(run.id, status)
 

@@ -69,6 +69,10 @@ class SimServer:
         """What the hardware holds (the persisted set-points), independent of any client."""
         return list(json.loads(self.state_file.read_text())["setpoints"])
 
+    def axis_writes(self) -> int:
+        """Axis writes the server process received since it started (counted by the hardware)."""
+        return int(json.loads(self.state_file.read_text())["writes"])
+
 
 class TangoServer(SimServer):
     module = "machine_interface.tango_sim_server"

@@ -84,8 +84,9 @@ class QuadFit(Agent):
             time.sleep(self.config.step_delay_s)
             action = self.rng.uniform(-1, 1, 4) * self.config.max_action * self.config.explore_scale
             next_obs, reward, terminated, truncated, info = env.step(action.astype(np.float32))
-            self.states = np.vstack([self.states, np.asarray(next_obs, dtype=np.float64)])
-            self.intensities = np.append(self.intensities, 1.0 + float(reward))
+            if info.get("learnable", True):  # like NAF: a step the safety layer paused is not learned from
+                self.states = np.vstack([self.states, np.asarray(next_obs, dtype=np.float64)])
+                self.intensities = np.append(self.intensities, 1.0 + float(reward))
             if terminated or truncated:
                 episodes += 1
                 env.reset()

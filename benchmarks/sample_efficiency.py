@@ -242,9 +242,9 @@ def median_steps_to_solve(steps: Sequence[int | None]) -> float | None:
     return None if median == float("inf") else median
 
 
-def oracle_mean_episode_length(noise: float, lag: float, env_name: str = "sim") -> float:
+def oracle_mean_episode_length(noise: float, lag: float) -> float:
     """The time-optimal oracle on the final-check starts: the floor the agents are measured against."""
-    env = make_sim_env(noise, lag, _FINAL_ENV_SEED, env_name)
+    env = make_sim_env(noise, lag, _FINAL_ENV_SEED)
     return evaluate(TimeOptimalOracle(env), env, FINAL_EPISODES, FINAL_SEED).mean_episode_length
 
 
@@ -267,6 +267,8 @@ def run_benchmark(
         raise ValueError("give at least one seed")
     if env_name not in ENVS:
         raise ValueError(f"unknown env '{env_name}'; choose one of {', '.join(ENVS)}")
+    if env_name != "sim" and algo == "oracle":
+        raise ValueError("the oracle needs the simulator's optimum: it runs on --env sim only")
     if algo not in ALGORITHMS and algo not in EXTRA_ALGOS:
         raise ValueError(f"unknown algorithm '{algo}'; known: {', '.join(known_algorithms())}")
     if params and algo not in ALGORITHMS:
@@ -296,7 +298,8 @@ def run_benchmark(
         "median_final_measured_success_rate": statistics.median(r.final_measured_success_rate for r in per_seed),
         "median_final_mean_episode_length": statistics.median(r.final_mean_episode_length for r in per_seed),
         "median_train_wall_s": statistics.median(r.train_wall_s for r in per_seed),
-        "oracle_mean_episode_length": oracle_mean_episode_length(noise, lag, env_name),
+        # the oracles read the simulator's optimum; the twin has no such closed form
+        "oracle_mean_episode_length": oracle_mean_episode_length(noise, lag) if env_name == "sim" else None,
         "torch_version": torch.__version__,
         "torch_threads": torch.get_num_threads(),
         "python_version": platform.python_version(),
@@ -324,9 +327,14 @@ def plot_learning_curves(runs: Sequence[dict[str, Any]], path: str | Path) -> No
             ax_success.plot(curve[:, 0], curve[:, 1], color=colour, alpha=0.7, label=label, marker=marker)
             ax_length.plot(curve[:, 0], curve[:, 2], color=colour, alpha=0.7, label=label, marker=marker)
     if runs:
-        ax_length.axhline(runs[0]["oracle_mean_episode_length"], color="k", ls="--", lw=1, label="time-optimal oracle")
-        title = f"noise {runs[0]['noise']}, lag {runs[0]['lag']}, seeds {runs[0]['seeds']}"
-        fig.suptitle(f"Sample efficiency on the simulated FERMI ({title})")
+        if runs[0]["oracle_mean_episode_length"] is not None:  # none on the twin
+            ax_length.axhline(runs[0]["oracle_mean_episode_length"], color="k", ls="--", lw=1,
+                              label="time-optimal oracle")
+        if runs[0].get("env", "sim") == "twin":
+            fig.suptitle(f"Sample efficiency on the FERMI twin (July 2020 fit, seeds {runs[0]['seeds']})")
+        else:
+            title = f"noise {runs[0]['noise']}, lag {runs[0]['lag']}, seeds {runs[0]['seeds']}"
+            fig.suptitle(f"Sample efficiency on the simulated FERMI ({title})")
     ax_success.set(xlabel="real training steps", ylabel="verification success rate", ylim=(-0.02, 1.02))
     ax_length.set(xlabel="real training steps", ylabel="mean verification episode length")
     for ax in (ax_success, ax_length):

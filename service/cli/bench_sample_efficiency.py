@@ -130,7 +130,7 @@ def sample_efficiency(
         )
     console.print(table)
     console.print(
-        f"time-optimal oracle: {runs[0]['oracle_mean_episode_length']:.2f} steps; torch {runs[0]['torch_version']}, "
+        f"time-optimal oracle: {_fmt(runs[0]['oracle_mean_episode_length'])} steps; torch {runs[0]['torch_version']}, "
         f"{runs[0]['torch_threads']} threads; load average {runs[-1]['load_average_after'][0]:.2f}"
     )
     if json_path is not None:

@@ -75,6 +75,11 @@ def correct_with_xopt(
     """One correction by Xopt's upper-confidence-bound BO, from the machine's present setting."""
     import pandas as pd
     import torch
+
+    # Importing Xopt's BO sets torch's *process-wide* default dtype to float64; an agent trained
+    # later in the same worker (NAF2) would then mix float32 and float64. Keep float64 for the
+    # correction only.
+    previous_dtype = torch.get_default_dtype()
     from xopt import VOCS, Evaluator, Xopt
     from xopt.generators.bayesian import UpperConfidenceBoundGenerator
 
@@ -86,6 +91,7 @@ def correct_with_xopt(
     rng = np.random.default_rng(seed)
     saved_horizon = base.max_episode_steps
     base.max_episode_steps = None  # the evaluation budget ends a correction, not the episode horizon
+    torch.set_default_dtype(torch.float64)
     try:
         _, info = base.reset(options={"from_current": True})
         evaluator = MachineEvaluator(base, max_evals, on_step)
@@ -105,6 +111,7 @@ def correct_with_xopt(
             optimizer.step()
     finally:
         base.max_episode_steps = saved_horizon
+        torch.set_default_dtype(previous_dtype)
     last = evaluator.last_info
     return CorrectionResult(
         method="xopt-bo", success=evaluator.solved, steps=evaluator.evals, initial_intensity=initial,

@@ -306,7 +306,7 @@ def test_beam_that_never_returns_fails_the_run_and_restores(stack: dict[str, Any
 # -- cancel restores the start setting --------------------------------------------------------
 @pytest.mark.parametrize("machine", ["sim", "fermi-tango"])
 def test_cancel_restores_the_start_setting(stack: dict[str, Any], tango: TangoServer, machine: str) -> None:
-    before = tango.setpoints()
+    before, writes_before = tango.setpoints(), tango.axis_writes()
     run_id = start(stack, kind="train", machine=machine, algorithm="quadfit", budget=400, seed=0,
                    params={"step_delay_s": 0.05})
     deadline = time.monotonic() + 30
@@ -321,6 +321,7 @@ def test_cancel_restores_the_start_setting(stack: dict[str, Any], tango: TangoSe
     np.testing.assert_allclose(rows[-1]["new_raw"], rows[0]["old_raw"])  # the restore is in the audit log
     if machine == "fermi-tango":
         np.testing.assert_allclose(tango.setpoints(), before, atol=0.5)
+        assert tango.axis_writes() - writes_before == 4 * len(rows)  # the restoring ramp included
 
 
 # -- stale read-backs are counted in the run's metrics ------------------------------------------

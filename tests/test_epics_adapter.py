@@ -113,7 +113,9 @@ def test_cancel_restores_and_an_ioc_restart_reconnects(ioc: EpicsIOC) -> None:
         restart.start()
         _, _, _, _, info = env.step(np.full(4, 1 / 12, dtype=np.float32))
         restart.join()
-        assert env.machine.inner.reconnects >= 1
+        # The step was sent while the IOC was down and landed on the restarted one: caproto either
+        # waited for the circuit within its timeout or the adapter retried (`reconnects`); which
+        # of the two depends on timing, the outcome must not.
         np.testing.assert_allclose(ioc.setpoints(), info["commanded_raw"], atol=1.0)
         raise KeyboardInterrupt  # the operator cancels: back to where the run started
     np.testing.assert_allclose(ioc.setpoints(), start)

@@ -17,8 +17,12 @@ from machine_interface.fermi_sim import FermiSimOptions
 warnings.simplefilter("ignore")  # the checker warns about optional render modes
 env = CoiOptEnv(make_env(FermiSimConfig(name="fermi-sim", sim=FermiSimOptions(seed=0))))
 optimum = env.base.window.to_state(env.base.machine.inner.optimum_raw)
-env.reset(options={"state": np.clip(optimum + np.array([0.15, -0.1, 0.12, -0.08]), 0, 1).tolist()})
+start = np.clip(optimum + np.array([0.15, -0.1, 0.12, -0.08]), 0, 1).tolist()
+env.reset(options={"state": start})
 coi.check(env, warn=True)
+# The checker samples from the spaces without a seed and leaves the machine wherever it ended:
+# start the optimisation from the same setting every time, so the run is reproducible.
+env.reset(seed=0, options={"state": start})
 x0 = env.get_initial_params()
 assert env.optimization_space.contains(x0)
 initial = env.compute_single_objective(x0)

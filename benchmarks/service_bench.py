@@ -30,6 +30,7 @@ from sqlalchemy import insert
 
 from agents.data import Transitions
 from machine_interface.config import get_machine_config, make_env
+from service.auth import create_key
 from service.db import migrate
 from service.db.engine import make_engine, make_sessionmaker
 from service.db.models import Dataset, Run, TransitionRow, utcnow
@@ -140,14 +141,14 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-async def _client(host: str, port: int, path: str, deadline: float, latencies: list[float]) -> int:
+async def _client(host: str, port: int, path: str, key: str, deadline: float, latencies: list[float]) -> int:
     """One poller on its own keep-alive connection: a bare HTTP/1.1 GET loop.
 
     A minimal client on purpose: client and server share the machine's two cores, and a
     general-purpose async client (httpx) spent more CPU per request than the server did.
     """
     reader, writer = await asyncio.open_connection(host, port)
-    request = f"GET {path} HTTP/1.1\r\nHost: {host}\r\nAccept: application/json\r\n\r\n".encode()
+    request = f"GET {path} HTTP/1.1\r\nHost: {host}\r\nAccept: application/json\r\nX-API-Key: {key}\r\n\r\n".encode()
     errors = 0
     try:
         while time.perf_counter() < deadline:
@@ -165,10 +166,10 @@ async def _client(host: str, port: int, path: str, deadline: float, latencies: l
     return errors
 
 
-async def _poll(host: str, port: int, path: str, clients: int, seconds: float) -> tuple[list[float], int]:
+async def _poll(host: str, port: int, path: str, key: str, clients: int, seconds: float) -> tuple[list[float], int]:
     latencies: list[float] = []
     deadline = time.perf_counter() + seconds
-    errors = await asyncio.gather(*(_client(host, port, path, deadline, latencies) for _ in range(clients)))
+    errors = await asyncio.gather(*(_client(host, port, path, key, deadline, latencies) for _ in range(clients)))
     return latencies, sum(errors)
 
 
@@ -179,6 +180,8 @@ def bench_api(url: str, clients: int, seconds: float) -> dict[str, Any]:
         run = Run(kind="train", machine="fermi-sim", algorithm="naf2", status="running",
                   progress={"steps": 123, "budget": 500, "intensity": 0.5})
         session.add(run)
+        session.commit()
+        _, key = create_key(session, "bench-viewer", "viewer")  # polled as a viewer would, auth included
         session.commit()
     engine.dispose()
     port = _free_port()
@@ -192,13 +195,13 @@ def bench_api(url: str, clients: int, seconds: float) -> dict[str, Any]:
     try:
         for _ in range(200):
             try:
-                if httpx.get(base + path, timeout=1).status_code == 200:
+                if httpx.get(base + path, headers={"X-API-Key": key}, timeout=1).status_code == 200:
                     break
             except httpx.HTTPError:
                 time.sleep(0.1)
-        asyncio.run(_poll("127.0.0.1", port, path, clients, 1.0))  # warm-up
+        asyncio.run(_poll("127.0.0.1", port, path, key, clients, 1.0))  # warm-up
         start = time.perf_counter()
-        latencies, errors = asyncio.run(_poll("127.0.0.1", port, path, clients, seconds))
+        latencies, errors = asyncio.run(_poll("127.0.0.1", port, path, key, clients, seconds))
         elapsed = time.perf_counter() - start
     finally:
         server.terminate()
@@ -232,8 +235,9 @@ def run(admin_url: str, *, online: int = 2000, bulk: int = 100_000, clients: int
             "online_async_flush_per_s": report["online"]["async_flush_per_s"] >= TARGETS["online_per_s"],
             "bulk_per_s": report["bulk"]["bulk_per_s"] >= TARGETS["bulk_per_s"],
             "load_100k_s": report["bulk"]["load_median_s"] <= TARGETS["load_100k_s"],
-            "api_req_per_s": report["api"]["req_per_s"] >= TARGETS["api_req_per_s"],
-            "api_p99_ms": report["api"]["p99_ms"] <= TARGETS["api_p99_ms"],
+            # an answer other than 200 (a 401, say) is not a served poll: any error fails both
+            "api_req_per_s": report["api"]["errors"] == 0 and report["api"]["req_per_s"] >= TARGETS["api_req_per_s"],
+            "api_p99_ms": report["api"]["errors"] == 0 and report["api"]["p99_ms"] <= TARGETS["api_p99_ms"],
         }
         return report
     finally:

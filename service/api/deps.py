@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from typing import Annotated
@@ -22,6 +23,12 @@ class AppState:
     sessions: sessionmaker[Session]
     dispatcher: Dispatcher
     machines: dict[str, object] = field(default_factory=dict)
+    # sha256 of a presented key -> (principal, valid until): saves the keys-table read on every
+    # poll; a revoked key stops working within KEY_CACHE_S.
+    key_cache: dict[str, tuple[Principal, float]] = field(default_factory=dict)
+
+
+KEY_CACHE_S = 2.0
 
 
 @dataclass(frozen=True)
@@ -85,11 +92,18 @@ def current_principal(request: Request) -> Principal:
     if token is None:
         raise HTTPException(401, detail="an API key is required (X-API-Key header or Authorization: Bearer)",
                             headers=UNAUTHORIZED)
-    with state.sessions() as session:
-        row = auth.authenticate(session, token)
-        if row is None:
-            raise HTTPException(401, detail="unknown or revoked API key", headers=UNAUTHORIZED)
-        principal = Principal(name=row.name, role=row.role)
+    digest = auth.hash_key(token)
+    cached = state.key_cache.get(digest)
+    if cached is not None and cached[1] > time.monotonic():
+        principal = cached[0]
+    else:
+        with state.sessions() as session:
+            row = auth.authenticate(session, token)
+            if row is None:
+                state.key_cache.pop(digest, None)
+                raise HTTPException(401, detail="unknown or revoked API key", headers=UNAUTHORIZED)
+            principal = Principal(name=row.name, role=row.role)
+        state.key_cache[digest] = (principal, time.monotonic() + KEY_CACHE_S)
     path = request.url.path  # the concrete path: a route's own template lacks its router prefixes
     needed = required_role(request.method, path)
     if not auth.allows(principal.role, needed):

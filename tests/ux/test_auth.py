@@ -99,3 +99,26 @@ def test_auth_off_only_explicitly_with_warning(sqlite_url: str, caplog: pytest.L
     with TestClient(app) as client:
         assert client.get(f"{API}/runs").status_code == 200
     assert AuthSettings.model_fields["disabled"].default is False
+
+
+def test_key_revoked_over_the_api_stops_working_at_once(tmp_path) -> None:
+    from fastapi.testclient import TestClient
+
+    from service.api.app import create_app
+    from service.db import migrate
+    from service.settings import Settings
+
+    url = f"sqlite:///{tmp_path / 'k.db'}"
+    migrate.upgrade(url)
+    settings = Settings(database_url=url)
+    with TestClient(create_app(settings)) as client:
+        from service import auth as auth_module
+
+        state = client.app.state.beamtune
+        with state.sessions() as session:
+            _, admin = auth_module.create_key(session, "root", "admin")
+            _, viewer = auth_module.create_key(session, "eve", "viewer")
+            session.commit()
+        assert client.get("/api/v1/runs", headers={"X-API-Key": viewer}).status_code == 200  # now cached
+        assert client.delete("/api/v1/keys/eve", headers={"X-API-Key": admin}).status_code == 200
+        assert client.get("/api/v1/runs", headers={"X-API-Key": viewer}).status_code == 401

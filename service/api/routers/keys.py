@@ -9,7 +9,7 @@ from fastapi import APIRouter, HTTPException
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from service import auth
-from service.api.deps import SessionDep
+from service.api.deps import SessionDep, StateDep
 
 router = APIRouter(prefix="/keys", tags=["keys"])
 
@@ -56,8 +56,10 @@ def create_key(body: KeyCreate, session: SessionDep) -> KeyCreated:
 
 
 @router.delete("/{name}")
-def revoke_key(name: str, session: SessionDep) -> KeyOut:
+def revoke_key(name: str, session: SessionDep, state: StateDep) -> KeyOut:
     try:
-        return KeyOut.model_validate(auth.revoke_key(session, name))
+        revoked = KeyOut.model_validate(auth.revoke_key(session, name))
     except auth.KeyError_ as exc:
         raise HTTPException(404, detail=str(exc)) from None
+    state.key_cache.clear()  # revoked through this server: effective at once (elsewhere within KEY_CACHE_S)
+    return revoked

@@ -280,15 +280,19 @@ def test_beam_loss_pauses_the_run_visibly_and_paused_steps_are_not_learned(stack
     run_id = start(stack, kind="train", machine="sim-beamloss", algorithm="quadfit", budget=30, seed=0)
     run, seen = wait(stack, run_id)
     assert run["status"] == "succeeded", run["error"]
-    statuses = [s["status"] for s in seen]
     paused = [s for s in seen if s["status"] == "paused"]
     assert paused and "beam" in paused[0]["progress"]["paused_reason"]
-    assert "running" in statuses[statuses.index("paused"):]  # back to running after the pause
     assert run["metrics"]["safety"]["pauses"] >= 1
     with stack["sessions"]() as session:
-        flags = session.scalars(select(TransitionRow.learnable).where(TransitionRow.run_id == run_id)).all()
+        flags = session.scalars(
+            select(TransitionRow.learnable).where(TransitionRow.run_id == run_id).order_by(TransitionRow.id)
+        ).all()
         weights = session.get_one(Policy, run["result_policy_id"]).weights
     assert len(flags) == 30 and 0 < flags.count(False) < 30
+    # back to running after the pause: learnable steps follow the paused ones (a poller can miss the
+    # short "running" phase on a fast machine, the stored steps cannot)
+    first_paused = flags.index(False)
+    assert True in flags[first_paused:]
     agent = toy_agent.QuadFit.load(weights)
     assert len(agent.states) == flags.count(True)  # the agent learned from the learnable steps only
 

@@ -10,7 +10,7 @@ import json
 import os
 import platform
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -27,7 +27,10 @@ METHODS: tuple[str, ...] = (*ORACLES, *OPTIMIZERS)
 EXTRA = ("xopt-bo",)  # opt-in: Xopt's Bayesian optimisation (agents/xopt_bridge.py; needs `pip install xopt`)
 
 
-def run_method(method: str, starts: np.ndarray, max_evals: int, seed: int, noise: float = 0.0) -> dict[str, Any]:
+def run_method(
+    method: str, starts: np.ndarray, max_evals: int, seed: int, noise: float = 0.0,
+    on_start: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
     env = make_env(FermiSimConfig(name="fermi-sim", sim=FermiSimOptions(noise=noise, seed=seed)))
     steps, successes = [], []
     t0 = time.perf_counter()
@@ -41,6 +44,8 @@ def run_method(method: str, starts: np.ndarray, max_evals: int, seed: int, noise
             result = correct_with_xopt(env, max_evals=max_evals, seed=seed + i)
         else:
             result = correct_with_optimizer(env, method, max_evals=max_evals, seed=seed + i)
+        if on_start is not None:
+            on_start(method)
         steps.append(result.steps)
         successes.append(
             result.true_final_intensity is not None and result.true_final_intensity > env.threshold
@@ -64,7 +69,8 @@ def run_method(method: str, starts: np.ndarray, max_evals: int, seed: int, noise
 
 
 def run(
-    methods: Sequence[str] = METHODS, n_starts: int = 100, seed: int = 0, max_evals: int = 200, noise: float = 0.0
+    methods: Sequence[str] = METHODS, n_starts: int = 100, seed: int = 0, max_evals: int = 200, noise: float = 0.0,
+    on_start: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
     unknown = [m for m in methods if m not in (*METHODS, *EXTRA)]
     if unknown:
@@ -81,7 +87,7 @@ def run(
         "noise": noise,
         "python": platform.python_version(),
         "load_average": list(os.getloadavg()),
-        "results": [run_method(m, starts, max_evals, seed, noise) for m in methods],
+        "results": [run_method(m, starts, max_evals, seed, noise, on_start) for m in methods],
     }
 
 

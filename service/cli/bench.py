@@ -29,7 +29,14 @@ def bench_corrections(
     json_path: Path | None = typer.Option(None, "--json", help="Write the report here."),
 ) -> None:
     """Machine evaluations to 95 % intensity: time-optimal and straight-line oracles, COBYLA, Nelder-Mead, Powell."""
-    report = corrections.run([m.strip() for m in methods.split(",") if m.strip()], starts, seed, max_evals, noise)
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    names = [m.strip() for m in methods.split(",") if m.strip()]
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  console=console, transient=True) as bar:
+        task = bar.add_task("corrections", total=len(names) * starts)
+        report = corrections.run(names, starts, seed, max_evals, noise,
+                                 on_start=lambda method: bar.update(task, advance=1, description=method))
     table = Table(
         "method", "success", "steps (solved) mean ± std", "median", "max", "within 50", title=report["command"]
     )

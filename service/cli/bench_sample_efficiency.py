@@ -94,7 +94,14 @@ def sample_efficiency(
     params = _parse_params(param or [])
     console = Console()
 
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    bar = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                   console=console, transient=True)
+    task = bar.add_task("seeds", total=len(algos) * len(seed_list))
+
     def on_seed(name: str, result: SeedResult) -> None:
+        bar.advance(task)
         console.print(
             f"  {name} seed {result.seed}: steps_to_solve={result.steps_to_solve} "
             f"final success {result.final_success_rate:.2f} length {result.final_mean_episode_length:.2f} "
@@ -102,6 +109,7 @@ def sample_efficiency(
         )
 
     runs: list[dict[str, Any]] = []
+    bar.start()
     for name in algos:
         where = "the FERMI twin" if env == "twin" else f"noise {noise}, lag {lag}"
         console.print(f"[bold]{name}[/bold]: seeds {seed_list}, budget {budget}, {where}")
@@ -114,6 +122,7 @@ def sample_efficiency(
         except ValueError as exc:
             _fail(str(exc))
 
+    bar.stop()
     title = "FERMI twin (" if env == "twin" else f"simulated FERMI (noise {noise}, lag {lag}, "
     table = Table(title=f"Sample efficiency, {title}budget {budget})")
     for column in ("algo", "solved", "steps", "success (min)", "measured", "length", "train s"):

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import os
 import tomllib
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -95,6 +95,26 @@ class FermiSimConfig(MachineConfigBase):
     beam_poll_s: float = Field(0.0, ge=0)
 
 
+class ControlSystemConfig(MachineConfigBase):
+    """What the TANGO and EPICS entries share: one actuator per axis, and the beam's settle time."""
+
+    actuators: Sequence[Any]
+    beam: Any = None
+
+    @model_validator(mode="after")
+    def _one_actuator_per_axis(self) -> ControlSystemConfig:
+        if len(self.actuators) != len(self.reference):
+            raise ValueError(f"{len(self.actuators)} actuators for {len(self.reference)} reference values")
+        return self
+
+    def safety_policy(self) -> SafetyPolicy:
+        policy = super().safety_policy()
+        if self.beam is not None:
+            settle = max(policy.beam_settle_s, self.beam.wait_after_return_s)
+            policy = policy.model_copy(update={"beam_settle_s": settle})
+        return policy
+
+
 # -- TANGO (machine_interface.tango_backend) -------------------------------------------------
 
 class TangoActuator(BaseModel):
@@ -128,7 +148,7 @@ class TangoBeam(BaseModel):
     wait_after_return_s: float = Field(60.0, ge=0, description="settle time once the beam is back")
 
 
-class TangoConfig(MachineConfigBase):
+class TangoConfig(ControlSystemConfig):
     backend: Literal["tango"] = "tango"
     actuators: list[TangoActuator] = Field(min_length=1)
     objective: TangoObjective
@@ -137,18 +157,6 @@ class TangoConfig(MachineConfigBase):
     reconnect_attempts: int = Field(3, ge=0, description="fresh proxies tried when the server has gone away")
     reconnect_wait_s: float = Field(1.0, ge=0)
 
-    @model_validator(mode="after")
-    def _one_actuator_per_axis(self) -> TangoConfig:
-        if len(self.actuators) != len(self.reference):
-            raise ValueError(f"{len(self.actuators)} actuators for {len(self.reference)} reference values")
-        return self
-
-    def safety_policy(self) -> SafetyPolicy:
-        policy = super().safety_policy()
-        if self.beam is not None:
-            settle = max(policy.beam_settle_s, self.beam.wait_after_return_s)
-            policy = policy.model_copy(update={"beam_settle_s": settle})
-        return policy
 
 
 
@@ -176,7 +184,7 @@ class EpicsBeam(BaseModel):
     wait_after_return_s: float = Field(0.0, ge=0, description="settle time once the beam is back")
 
 
-class EpicsConfig(MachineConfigBase):
+class EpicsConfig(ControlSystemConfig):
     backend: Literal["epics"] = "epics"
     actuators: list[EpicsActuator] = Field(min_length=1)
     objective: EpicsObjective
@@ -185,18 +193,6 @@ class EpicsConfig(MachineConfigBase):
     reconnect_attempts: int = Field(3, ge=0, description="retries while caproto searches for a lost IOC")
     reconnect_wait_s: float = Field(1.0, ge=0)
 
-    @model_validator(mode="after")
-    def _one_actuator_per_axis(self) -> EpicsConfig:
-        if len(self.actuators) != len(self.reference):
-            raise ValueError(f"{len(self.actuators)} actuators for {len(self.reference)} reference values")
-        return self
-
-    def safety_policy(self) -> SafetyPolicy:
-        policy = super().safety_policy()
-        if self.beam is not None:
-            settle = max(policy.beam_settle_s, self.beam.wait_after_return_s)
-            policy = policy.model_copy(update={"beam_settle_s": settle})
-        return policy
 
 
 # -- the FERMI twin fitted to real data (machine_interface.fermi_twin) -----------------------

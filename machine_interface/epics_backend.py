@@ -16,8 +16,9 @@ from typing import Any, TypeVar
 import numpy as np
 
 from machine_interface.config import EpicsConfig
-from machine_interface.errors import BeamUnavailable, LimitViolation, MachineError, ReadTimeout, WriteRejected
+from machine_interface.errors import BeamUnavailable, MachineError, ReadTimeout, WriteRejected
 from machine_interface.protocol import ActuatorSpec, FloatArray, ObjectiveReading
+from machine_interface.safety import check_hard_limits
 
 T = TypeVar("T")
 
@@ -85,13 +86,7 @@ class EpicsMachine:
         return np.array([self._read(a.readback or a.setpoint)[0] for a in self.config.actuators])
 
     def write_actuators(self, values: FloatArray) -> None:
-        values = np.asarray(values, dtype=np.float64)
-        if values.shape != (len(self._actuators),):
-            raise LimitViolation(f"expected {len(self._actuators)} set-points, got shape {values.shape}")
-        for spec, value in zip(self._actuators, values, strict=True):
-            # The safety layer has clipped already; this is the last line if anyone bypasses it.
-            if not (np.isfinite(value) and spec.lower <= value <= spec.upper):
-                raise LimitViolation(f"{spec.name}: {value} outside the hard limits [{spec.lower}, {spec.upper}]")
+        values = check_hard_limits(self._actuators, values)
         for actuator, value in zip(self.config.actuators, values, strict=True):
             self._write(actuator.setpoint, float(value))
         if self.config.settle_s:

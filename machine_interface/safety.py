@@ -109,6 +109,18 @@ class DialInReport:
     final_setting: list[float] = field(default_factory=list)
 
 
+def check_hard_limits(actuators: Sequence[ActuatorSpec], values: FloatArray) -> FloatArray:
+    """The adapters' last line of defence behind `SafeMachine`: refuse (never clip) a set-point
+    outside the hard limits, in case anything bypasses the safety layer."""
+    values = np.asarray(values, dtype=np.float64)
+    if values.shape != (len(actuators),):
+        raise LimitViolation(f"expected {len(actuators)} set-points, got shape {values.shape}")
+    for spec, value in zip(actuators, values, strict=True):
+        if not (np.isfinite(value) and spec.lower <= value <= spec.upper):
+            raise LimitViolation(f"{spec.name}: {value} outside the hard limits [{spec.lower}, {spec.upper}]")
+    return values
+
+
 class Window:
     """Maps raw actuator values to the normalised state in [0, 1] and back.
 

@@ -26,7 +26,7 @@ import io
 import json
 import time
 import zipfile
-from typing import Any, ClassVar, Self
+from typing import Any, ClassVar, Literal, Self
 
 import gymnasium as gym
 import numpy as np
@@ -69,13 +69,20 @@ class AEDynaConfig(BaseModel):
 class AEDynaSACConfig(AEDynaConfig):
     """AE-DYNA-SAC: SB3 SAC on the model, reset after each refit.
 
-    Tuned on the simulator (benchmarks/README.md): one SAC update per synthetic sample works
-    better than more samples per update, so one synthetic env; 1500-step epochs (paper: 2500)
-    and at most 4 per fit keep the compute per real step down; gamma 0.95 for 10-step episodes.
+    Tuned on the simulator (benchmarks/README.md, "Tuning AE-DYNA-SAC"): one SAC update per
+    synthetic sample works better than more samples per update, so one synthetic env; 1500-step
+    epochs (paper: 2500), at most 6 per fit; gamma 0.95 for 10-step episodes.
+    Synthetic episodes do not end at the threshold (`terminate_above` None): SAC then learns to
+    stay on the peak, not to stop at the first state the model rates above 0.95. With the
+    threshold the controllers stalled at I ~ 0.85-0.94 on the real machine (seed 0: unsolved
+    in 300 steps; without it: solved at 250). An entropy target of -2 per action dimension (SB3: -1)
+    lets the policy commit to full-size steps: shorter episodes at the same steps to solve.
     """
 
+    terminate_above: float | None = Field(None, description="reward ending a synthetic episode; None: never")
+
     epoch_steps: int = Field(1500, ge=1, le=10_000_000, description="synthetic steps per controller epoch")
-    max_epochs: int = Field(4, ge=1, le=1000, description="controller epochs per model fit at most")
+    max_epochs: int = Field(6, ge=1, le=1000, description="controller epochs per model fit at most")
     n_envs: int = Field(1, ge=1, le=4096, description="synthetic episodes run at once")
     learning_rate: float = Field(1e-3, gt=0, le=1)
     net_arch: list[int] = Field(default_factory=lambda: [64, 64], min_length=1, max_length=4)
@@ -84,6 +91,10 @@ class AEDynaSACConfig(AEDynaConfig):
     gamma: float = Field(0.95, gt=0, le=1)
     tau: float = Field(0.005, gt=0, le=1)
     learning_starts: int = Field(256, ge=0)
+    ent_coef: float | Literal["auto"] = Field("auto", description="SAC entropy weight, or 'auto' (tuned)")
+    target_entropy_per_dim: float = Field(
+        -2.0, ge=-100, le=100, description="SAC's entropy target (ent_coef 'auto') per action dimension; SB3: -1"
+    )
 
 
 class METRPOConfig(AEDynaConfig):
@@ -387,10 +398,12 @@ class AEDynaSAC(AEDyna):
     def _new_controller(self, env: ModelVecEnv, seed: int) -> BaseAlgorithm:
         c = self.config
         assert isinstance(c, AEDynaSACConfig)
+        action_dims = float(np.prod(env.action_space.shape or (1,)))
         return SAC(
             "MlpPolicy", env, learning_rate=c.learning_rate, buffer_size=max(c.epoch_steps * c.max_epochs, 1000),
             learning_starts=c.learning_starts, batch_size=c.batch_size, tau=c.tau, gamma=c.gamma,
             train_freq=1, gradient_steps=c.gradient_steps, policy_kwargs={"net_arch": list(c.net_arch)},
+            ent_coef=c.ent_coef, target_entropy=c.target_entropy_per_dim * action_dims,
             seed=seed, device="cpu", verbose=0,
         )
 

@@ -74,8 +74,9 @@ def run_episode(
     intensities = [float(info["intensity"])]
     success, measured = _success(info)
     steps = 0
+    state: Any = None  # a recurrent policy's state (NAF's tracked command), passed back each step
     while not measured and steps < max_steps:
-        action, _ = policy.predict(obs, deterministic=True)
+        action, state = policy.predict(obs, state=state, episode_start=np.array([steps == 0]), deterministic=True)
         obs, _, terminated, truncated, info = env.step(action)
         steps += 1
         intensities.append(float(info["intensity"]))

@@ -84,6 +84,21 @@ class NAFConfig(BaseModel):
     mu_scale: float = Field(1.5, gt=0, description="mu = mu_scale * tanh(.) for mu_head='tanh'")
     log_diag_clamp: float = Field(5.0, gt=0, description="bound on log of L's diagonal, for stability")
     grad_clip: float | None = Field(None, gt=0, description="max gradient norm; None: no clipping")
+    # Stale read-backs (FERMI: ~30 % of steps): the env applies an action to the last *commanded*
+    # setting, while the observation is the read-back, which is then the previous command. With
+    # `track_commands` the agent keeps the command itself (command_0 = the reset observation,
+    # command_{t+1} = clip(command_t + a_t) to the observation box) and learns from and acts on it.
+    # A fresh read-back equals the command, a stale one the command before; a read-back that is
+    # neither (the reset read-back was itself stale, or a write was changed) resyncs the command to it.
+    track_commands: bool = Field(
+        False,
+        description="learn from and act on the tracked commanded setting instead of the read-back "
+        "(predict carries it as the SB3 recurrent state)",
+    )
+    command_tolerance: float = Field(
+        1e-3, gt=0, description="a read-back within this (max over axes) of the tracked command, or of the one "
+        "before, confirms it; otherwise the command is resynced to the read-back",
+    )
 
     def noise_at(self, steps: int, episodes: int) -> float:
         if self.noise_schedule == "constant":
@@ -250,6 +265,8 @@ class NAF(Agent):
         self.torch_gen = torch.Generator().manual_seed(seed if seed is not None else int(self.rng.integers(2**31)))
         self.obs_dim: int | None = None
         self.action_high: NDArray[np.float64] | None = None
+        self.obs_low: NDArray[np.float64] | None = None  # observation box, for the command tracking
+        self.obs_high: NDArray[np.float64] | None = None
         self.network: NAFNetwork | None = None  # online networks (two for NAF2), member 0 acts
         self.target: NAFNetwork | None = None
         self.optimizer: torch.optim.Optimizer | None = None
@@ -280,6 +297,8 @@ class NAF(Agent):
                 raise ValueError("the env's spaces differ from those the agent was built for")
             return
         self.obs_dim, self.action_high = obs_dim, high
+        self.obs_low = np.asarray(observation_space.low, dtype=np.float64).reshape(-1)
+        self.obs_high = np.asarray(observation_space.high, dtype=np.float64).reshape(-1)
         act_dim = high.size
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(int(self.rng.integers(2**31)))
@@ -313,6 +332,23 @@ class NAF(Agent):
             _, mu, _ = network(obs)
         return np.clip(mu[0].numpy().astype(np.float64), -1.0, 1.0)
 
+    def next_command(self, command: NDArray[Any], action: NDArray[Any]) -> NDArray[np.float64]:
+        """The setting the env commands after `action` (env units) from `command`: both clipped as the env does."""
+        _, high = self._require_setup()
+        low_obs = self.obs_low if self.obs_low is not None else -np.inf
+        high_obs = self.obs_high if self.obs_high is not None else np.inf
+        sent = np.clip(np.asarray(action, dtype=np.float64), -high, high)
+        return np.clip(np.asarray(command, dtype=np.float64) + sent, low_obs, high_obs)
+
+    def resync(self, previous: NDArray[Any], predicted: NDArray[Any], readback: NDArray[Any]) -> NDArray[np.float64]:
+        """The tracked command after a step: `predicted` when the read-back equals it (fresh) or the
+        command before (`previous`, stale); otherwise the read-back (the tracking had gone wrong)."""
+        readback = np.asarray(readback, dtype=np.float64)
+        tol = self.config.command_tolerance
+        fresh = np.abs(readback - predicted).max(axis=-1, keepdims=True) <= tol
+        stale = np.abs(readback - previous).max(axis=-1, keepdims=True) <= tol
+        return np.where(fresh | stale, np.asarray(predicted, dtype=np.float64), readback)
+
     def predict(
         self,
         observation: NDArray[np.float32],
@@ -320,14 +356,29 @@ class NAF(Agent):
         episode_start: Any = None,
         deterministic: bool = True,
     ) -> tuple[NDArray[np.float32], Any]:
+        """SB3-style. With `track_commands`, `state` is (command before the last action, command now)
+        as the last call returned it: pass it back each step (None, or episode_start True, at the start
+        of an episode: the observation is then taken as the command). Otherwise the state is None."""
         _, high = self._require_setup()
         obs = np.asarray(observation, dtype=np.float32)
-        mu = self._mu(obs)
+        if self.config.track_commands and state is not None:
+            previous, predicted = (np.asarray(x, dtype=np.float64).reshape(obs.shape) for x in state)
+            command = self.resync(previous, predicted, obs)
+            if episode_start is not None:  # rows whose episode starts now begin from their observation
+                fresh = np.asarray(episode_start, dtype=bool)
+                command = np.where(fresh.reshape(-1, 1) if obs.ndim > 1 else fresh, obs, command)
+            acting_on = command.astype(np.float32)
+        else:
+            acting_on = obs
+        mu = self._mu(acting_on)
         if not deterministic:
             sigma = self.config.noise_at(self.steps, self.episodes)
             mu = np.clip(mu + sigma * self.rng.standard_normal(mu.shape), -1.0, 1.0)
         action = (mu * high).astype(np.float32)
-        return (action[0] if obs.ndim == 1 else action), None
+        action = action[0] if obs.ndim == 1 else action
+        if not self.config.track_commands:
+            return action, None
+        return action, (acting_on.astype(np.float64), self.next_command(acting_on, action))
 
     # -- learning -------------------------------------------------------------------------------
     def _td_target(self, rewards: torch.Tensor, next_obs: torch.Tensor, terminated: torch.Tensor) -> torch.Tensor:
@@ -400,6 +451,8 @@ class NAF(Agent):
             self._seeded_env = True
         else:
             obs, _ = env.reset()
+        track = self.config.track_commands
+        state = np.asarray(obs, dtype=np.float64)  # what the agent acts on and learns from
         start_steps = self.steps
         metrics: dict[str, float] = {}
         while self.steps - start_steps < budget:
@@ -407,13 +460,18 @@ class NAF(Agent):
             if self.steps < self.config.warmup_steps:
                 action = self.rng.uniform(-1.0, 1.0, size=high.size)
             else:
-                mu = self._mu(obs)[0]
+                mu = self._mu(state)[0]
                 sigma = self.config.noise_at(self.steps, self.episodes)
                 action = np.clip(mu + sigma * self.rng.standard_normal(high.size), -1.0, 1.0)
             self.compute_seconds += time.perf_counter() - tick
-            next_obs, reward, terminated, truncated, info = env.step((action * high).astype(np.float32))
+            sent = (action * high).astype(np.float32)
+            next_obs, reward, terminated, truncated, info = env.step(sent)
+            if track:
+                next_state = self.resync(state, self.next_command(state, sent), next_obs)
+            else:
+                next_state = np.asarray(next_obs, dtype=np.float64)
             if info.get("learnable", True):  # the safety layer paused this step (beam off): not trusted
-                buffer.add(obs, action, float(reward), next_obs, bool(terminated))
+                buffer.add(state, action, float(reward), next_state, bool(terminated))
             self.steps += 1
             tick = time.perf_counter()
             if self.steps >= self.config.warmup_steps and len(buffer) >= 1:
@@ -423,8 +481,9 @@ class NAF(Agent):
             if terminated or truncated:
                 self.episodes += 1
                 obs, _ = env.reset()
+                state = np.asarray(obs, dtype=np.float64)
             else:
-                obs = next_obs
+                state = next_state
             if callback is not None:
                 metrics["noise_sigma"] = self.config.noise_at(self.steps, self.episodes)
                 progress = Progress(
@@ -452,6 +511,8 @@ class NAF(Agent):
             state.update(
                 obs_dim=self.obs_dim,
                 action_high=torch.as_tensor(high),
+                obs_low=torch.as_tensor(self.obs_low if self.obs_low is not None else np.zeros(self.obs_dim or 0)),
+                obs_high=torch.as_tensor(self.obs_high if self.obs_high is not None else np.ones(self.obs_dim or 0)),
                 network=self._nets()[0].state_dict(),
                 target=self._nets()[1].state_dict(),
                 optimizer=self._nets()[2].state_dict(),
@@ -478,7 +539,9 @@ class NAF(Agent):
         if "network" in state:
             high = state["action_high"].numpy()
             obs_dim = int(state["obs_dim"])
-            agent.setup(spaces.Box(0.0, 1.0, shape=(obs_dim,)), spaces.Box(-high, high, dtype=np.float64))
+            low_obs = state["obs_low"].numpy() if "obs_low" in state else np.zeros(obs_dim)
+            high_obs = state["obs_high"].numpy() if "obs_high" in state else np.ones(obs_dim)
+            agent.setup(spaces.Box(low_obs, high_obs, dtype=np.float64), spaces.Box(-high, high, dtype=np.float64))
             network, target, optimizer = agent._nets()
             network.load_state_dict(state["network"])
             target.load_state_dict(state["target"])

@@ -241,8 +241,10 @@ def correct_with_policy(
     """One correction driven by a trained policy (or an oracle), from the present setting."""
 
     def drive(base: MachineEnv, objective: _MachineObjective, obs: NDArray[np.float32]) -> int:
+        state: Any = None  # a recurrent policy's state (NAF's tracked command), passed back each step
         while not objective.solved and objective.evals < max_steps:
-            action, _ = policy.predict(obs, deterministic=True)
+            first = np.array([objective.evals == 0])
+            action, state = policy.predict(obs, state=state, episode_start=first, deterministic=True)
             obs, _, _, _, info = base.step(action)
             objective.evals += 1
             objective.record(info)

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
@@ -205,3 +207,57 @@ def test_benchmark_is_reproducible() -> None:
     b = run_benchmark("naf", [1], budget=30, eval_every=15, params=FAST, threads=1)
     assert a["per_seed"][0]["learning_curve"] == b["per_seed"][0]["learning_curve"]
     assert a["per_seed"][0]["final_mean_episode_length"] == b["per_seed"][0]["final_mean_episode_length"]
+
+
+class _RecordCommands(gym.Wrapper):  # type: ignore[type-arg]
+    """Records the env's commanded setting and the read-back after every step."""
+
+    def __init__(self, env: gym.Env) -> None:  # type: ignore[type-arg]
+        super().__init__(env)
+        self.commanded: list[np.ndarray] = []
+        self.readbacks: list[np.ndarray] = []
+
+    def step(self, action):  # type: ignore[no-untyped-def]
+        out = super().step(action)
+        self.commanded.append(self.env.unwrapped.commanded_state)  # type: ignore[attr-defined]
+        self.readbacks.append(np.asarray(out[0], dtype=np.float64))
+        return out
+
+
+def test_track_commands_learns_from_the_commanded_setting_under_lag() -> None:
+    env = _RecordCommands(make_sim_env(0.0, 0.5, seed=0))
+    agent = make_agent("naf2", FAST | {"track_commands": True}, seed=0)
+    agent.learn(env, budget=200)
+    assert isinstance(agent, NAF2) and agent.buffer is not None and len(agent.buffer) == 200
+    commanded = np.array(env.commanded)
+    tracked_wrong = np.abs(agent.buffer.next_obs[:200].numpy() - commanded).max(axis=1) > 1e-3
+    readback_wrong = np.abs(np.array(env.readbacks) - commanded).max(axis=1) > 1e-3
+    # half the read-backs are stale; the tracked command is wrong only until the first fresh
+    # read-back of an episode whose reset read-back was stale
+    assert readback_wrong.mean() > 0.3 and tracked_wrong.mean() < 0.3 * readback_wrong.mean()
+    without = make_agent("naf2", FAST, seed=0)
+    without.learn(env := _RecordCommands(make_sim_env(0.0, 0.5, seed=0)), budget=200)
+    assert without.buffer is not None
+    assert np.abs(without.buffer.next_obs[:200].numpy() - np.array(env.commanded)).max(axis=1).__gt__(1e-3).mean() > 0.3
+
+
+def test_track_commands_predict_carries_the_command_as_state() -> None:
+    env = make_sim_env(0.0, 0.5, seed=1)
+    agent = _setup(make_agent("naf2", FAST | {"track_commands": True}, seed=1))
+    obs, _ = env.reset(options={"state": [0.1, 0.9, 0.2, 0.8]})
+    # start from a wrong command (as after a stale reset read-back): the first fresh read-back resyncs
+    state: Any = (obs, obs + 0.05)  # consistent with a stale read-back, so nothing tells it yet
+    stale, right = 0, []
+    for _ in range(10):
+        action, state = agent.predict(obs, state)
+        obs, *_ = env.step(action)
+        right.append(bool(np.abs(state[1] - env.commanded_state).max() < 1e-3))
+        stale += int(np.abs(obs - env.commanded_state).max() > 1e-3)
+    assert stale > 0 and not right[0] and all(right[-5:]), right
+    # the action is the one for the tracked command, not for the read-back
+    assert np.array_equal(agent.predict(obs, state)[0], agent.predict(state[1].astype(np.float32))[0])
+    # a new episode starts from its observation, whatever state is passed in
+    _, restart = agent.predict(obs, state, np.array([True]))
+    np.testing.assert_allclose(restart[1], agent.next_command(obs, agent.predict(obs)[0]))
+    # without tracking the state stays None, as for any SB3 feed-forward policy
+    assert _setup(make_agent("naf2", FAST, seed=1)).predict(obs, state)[1] is None

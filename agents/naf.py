@@ -95,6 +95,12 @@ class NAFConfig(BaseModel):
         description="learn from and act on the tracked commanded setting instead of the read-back "
         "(predict carries it as the SB3 recurrent state)",
     )
+    # With intensity noise an episode also ends on a noisy reading above the threshold while the true
+    # intensity is below it, so "terminate as soon as possible" rewards hovering just under the
+    # threshold. Bootstrapping through termination learns the value of staying on, which the peak maximises.
+    bootstrap_terminal: bool = Field(
+        False, description="bootstrap from V(s') on terminated transitions too (learn as if the episode went on)"
+    )
     command_tolerance: float = Field(
         1e-3, gt=0, description="a read-back within this (max over axes) of the tracked command, or of the one "
         "before, confirms it; otherwise the command is resynced to the read-back",
@@ -388,6 +394,8 @@ class NAF(Agent):
             next_v = target(next_obs)[0].min(dim=0).values
             if self.config.reward_power != 1.0:
                 rewards = torch.sign(rewards) * rewards.abs().pow(self.config.reward_power)
+            if self.config.bootstrap_terminal:
+                terminated = torch.zeros_like(terminated)
             return self.config.reward_scale * rewards + self.config.gamma * (1.0 - terminated) * next_v
 
     def _replayed_actions(self, actions: torch.Tensor) -> torch.Tensor:

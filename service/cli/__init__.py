@@ -8,6 +8,7 @@ from machine_interface.errors import ConfigError, MachineError
 from service.cli import (  # noqa: F401  (registers commands)
     bench,
     bench_model,
+    bench_pendulum,
     bench_sample_efficiency,
     bench_service,
     client_commands,

@@ -1,0 +1,37 @@
+"""The appendix Pendulum-v1 benchmark: noisy observations, the JSON record, the CLI."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+from typer.testing import CliRunner
+
+from benchmarks.pendulum import make_pendulum, run_pendulum_benchmark
+
+
+def test_observation_noise_is_added_and_seeded() -> None:
+    clean, _ = make_pendulum(0.0, seed=3).reset(seed=7)
+    noisy_a, _ = make_pendulum(0.05, seed=3).reset(seed=7)
+    noisy_b, _ = make_pendulum(0.05, seed=3).reset(seed=7)
+    assert np.array_equal(noisy_a, noisy_b) and not np.allclose(clean, noisy_a)
+    assert np.abs(noisy_a - clean).max() < 0.5
+
+
+def test_pendulum_benchmark_record(tmp_path: Path) -> None:
+    torch.set_num_threads(1)
+    params = {"hidden_sizes": [16], "warmup_steps": 20}
+    result = run_pendulum_benchmark("naf2", [0], budget=60, eval_every=30, params=params)
+    (run,) = result["per_seed"]
+    assert [c[0] for c in run["learning_curve"]] == [30, 60]
+    assert run["steps_to_solve"] is None and result["median_steps_to_solve"] is None  # 60 steps cannot swing up
+    assert result["params"]["gamma"] == 0.99 and result["params"]["warmup_steps"] == 20
+    from service.cli import app
+
+    out = tmp_path / "p.json"
+    cli = CliRunner().invoke(app, ["bench", "pendulum", "--budget", "40", "--eval-every", "20", "--param",
+                                   "hidden_sizes=[16]", "--param", "warmup_steps=10", "--json", str(out)])
+    assert cli.exit_code == 0, cli.output
+    assert json.loads(out.read_text())["per_seed"][0]["learning_curve"][-1][0] == 40

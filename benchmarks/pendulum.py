@@ -17,7 +17,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from agents.base import Progress
+from agents.base import Policy, Progress
 from agents.registry import make_agent
 
 SOLVED_RETURN = -200.0
@@ -81,11 +81,11 @@ def run_seed(
     solved: list[int] = []
     eval_s = 0.0
 
-    def callback(policy: Any, progress: Progress) -> bool:
+    def callback(agent: Policy, progress: Progress) -> bool:
         nonlocal eval_s
         if progress.steps % eval_every == 0:
             tick = time.perf_counter()
-            mean = test_return(policy, test_env)
+            mean = test_return(agent, test_env)
             eval_s += time.perf_counter() - tick
             curve.append([progress.steps, mean])
             if mean > SOLVED_RETURN and not solved:

@@ -66,6 +66,10 @@ class NAFConfig(BaseModel):
     gradient_steps: int = Field(10, ge=1, description="gradient steps per real environment step")
     warmup_steps: int = Field(50, ge=0, description="real steps with uniformly random actions before learning")
     buffer_size: int = Field(100_000, ge=1)
+    recent_fraction: float = Field(
+        0.0, ge=0, le=1, description="share of each minibatch drawn from the last `recent_window` transitions"
+    )
+    recent_window: int = Field(200, ge=1, description="size of the recent window for `recent_fraction`")
     reward_scale: float = Field(1.0, gt=0, description="rewards are multiplied by this before learning")
     reward_power: float = Field(
         0.5, gt=0, le=1, description="learn from sign(r) |r|^p: p < 1 sharpens the differences near r = 0"
@@ -235,8 +239,17 @@ class _ReplayBuffer:
         self.pos = (self.pos + 1) % self.size
         self.count += 1
 
-    def sample(self, batch_size: int, rng: np.random.Generator) -> tuple[torch.Tensor, ...]:
-        idx = torch.as_tensor(rng.integers(0, len(self), size=batch_size))
+    def sample(
+        self, batch_size: int, rng: np.random.Generator, recent: int = 0, window: int = 1
+    ) -> tuple[torch.Tensor, ...]:
+        """Uniform minibatch; with `recent` > 0 that many rows come from the last `window` transitions."""
+        n = len(self)
+        if recent > 0:
+            back = rng.integers(1, min(window, n) + 1, size=recent)  # 1 = the newest transition
+            rows = np.concatenate([rng.integers(0, n, size=batch_size - recent), (self.pos - back) % self.size])
+        else:
+            rows = rng.integers(0, n, size=batch_size)
+        idx = torch.as_tensor(rows)
         return self.obs[idx], self.actions[idx], self.rewards[idx], self.next_obs[idx], self.terminated[idx]
 
     def state(self) -> dict[str, Any]:
@@ -406,7 +419,9 @@ class NAF(Agent):
         """One gradient step of every network on one minibatch, then the Polyak update of the targets."""
         buffer, _ = self._require_setup()
         network, _, optimizer = self._nets()
-        obs, actions, rewards, next_obs, terminated = buffer.sample(self.config.batch_size, self.rng)
+        c = self.config
+        recent = round(c.recent_fraction * c.batch_size)
+        obs, actions, rewards, next_obs, terminated = buffer.sample(c.batch_size, self.rng, recent, c.recent_window)
         target = self._td_target(rewards, next_obs, terminated)
         q, _ = network.q_value(obs, self._replayed_actions(actions))
         loss = (q - target).pow(2).mean(dim=-1).sum()  # each twin regresses to the same target

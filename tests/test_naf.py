@@ -261,3 +261,17 @@ def test_track_commands_predict_carries_the_command_as_state() -> None:
     np.testing.assert_allclose(restart[1], agent.next_command(obs, agent.predict(obs)[0]))
     # without tracking the state stays None, as for any SB3 feed-forward policy
     assert _setup(make_agent("naf2", FAST, seed=1)).predict(obs, state)[1] is None
+
+
+def test_recent_fraction_draws_that_share_from_the_newest_transitions() -> None:
+    from agents.naf import _ReplayBuffer
+
+    buffer = _ReplayBuffer(1, 1, size=50)
+    for i in range(70):  # wraps around: the newest 10 are 60..69
+        buffer.add(np.array([i]), np.zeros(1), 0.0, np.array([i]), False)
+    rng = np.random.default_rng(0)
+    obs = buffer.sample(40, rng, recent=30, window=10)[0].numpy().ravel()
+    assert obs.min() >= 20 and set(obs[10:]) <= set(range(60, 70)) and len(set(obs[10:])) > 5
+    assert obs[:10].min() < 60  # the rest is uniform over the buffer
+    with pytest.raises(ValidationError, match="recent_fraction"):
+        NAF2Config(recent_fraction=1.5)

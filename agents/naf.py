@@ -66,6 +66,9 @@ class NAFConfig(BaseModel):
     gradient_steps: int = Field(10, ge=1, description="gradient steps per real environment step")
     warmup_steps: int = Field(50, ge=0, description="real steps with uniformly random actions before learning")
     buffer_size: int = Field(100_000, ge=1)
+    n_step: int = Field(
+        1, ge=1, le=10, description="n-step TD targets: sum of n transformed rewards, then gamma^n V_targ (1: plain)"
+    )
     recent_fraction: float = Field(
         0.0, ge=0, le=1, description="share of each minibatch drawn from the last `recent_window` transitions"
     )
@@ -221,6 +224,8 @@ class _ReplayBuffer:
         self.rewards = torch.zeros(size)
         self.next_obs = torch.zeros(size, obs_dim)
         self.terminated = torch.zeros(size)
+        self.horizon = torch.ones(size)  # steps the row spans (n-step targets); 1: a plain transition
+        self.returns = torch.zeros(size)  # for horizon > 1: the discounted sum of transformed rewards
         self.count = 0  # transitions ever added
         self.pos = 0
 
@@ -228,7 +233,8 @@ class _ReplayBuffer:
         return min(self.count, self.size)
 
     def add(
-        self, obs: NDArray[Any], action: NDArray[Any], reward: float, next_obs: NDArray[Any], terminated: bool
+        self, obs: NDArray[Any], action: NDArray[Any], reward: float, next_obs: NDArray[Any], terminated: bool,
+        horizon: int = 1, returns: float = 0.0,
     ) -> None:
         i = self.pos
         self.obs[i] = torch.as_tensor(obs, dtype=torch.float32)
@@ -236,6 +242,8 @@ class _ReplayBuffer:
         self.rewards[i] = float(reward)
         self.next_obs[i] = torch.as_tensor(next_obs, dtype=torch.float32)
         self.terminated[i] = float(terminated)
+        self.horizon[i] = float(horizon)
+        self.returns[i] = float(returns)
         self.pos = (self.pos + 1) % self.size
         self.count += 1
 
@@ -250,7 +258,8 @@ class _ReplayBuffer:
         else:
             rows = rng.integers(0, n, size=batch_size)
         idx = torch.as_tensor(rows)
-        return self.obs[idx], self.actions[idx], self.rewards[idx], self.next_obs[idx], self.terminated[idx]
+        return (self.obs[idx], self.actions[idx], self.rewards[idx], self.next_obs[idx], self.terminated[idx],
+                self.horizon[idx], self.returns[idx])
 
     def state(self) -> dict[str, Any]:
         n = len(self)
@@ -258,12 +267,14 @@ class _ReplayBuffer:
             "size": self.size, "count": self.count, "pos": self.pos, "obs": self.obs[:n].clone(),
             "actions": self.actions[:n].clone(), "rewards": self.rewards[:n].clone(),
             "next_obs": self.next_obs[:n].clone(), "terminated": self.terminated[:n].clone(),
+            "horizon": self.horizon[:n].clone(), "returns": self.returns[:n].clone(),
         }
 
     def restore(self, state: dict[str, Any]) -> None:
         n = state["obs"].shape[0]
-        for name in ("obs", "actions", "rewards", "next_obs", "terminated"):
-            getattr(self, name)[:n] = state[name]
+        for name in ("obs", "actions", "rewards", "next_obs", "terminated", "horizon", "returns"):
+            if name in state:  # checkpoints from before n-step targets have no horizon/returns: plain rows
+                getattr(self, name)[:n] = state[name]
         self.count, self.pos = int(state["count"]), int(state["pos"])
 
 
@@ -400,16 +411,29 @@ class NAF(Agent):
         return action, (acting_on.astype(np.float64), self.next_command(acting_on, action))
 
     # -- learning -------------------------------------------------------------------------------
-    def _td_target(self, rewards: torch.Tensor, next_obs: torch.Tensor, terminated: torch.Tensor) -> torch.Tensor:
-        """r + gamma (1 - terminated) min_i V_targ,i(s'): the min is over the twins (a no-op for NAF)."""
+    def transform_reward(self, rewards: torch.Tensor) -> torch.Tensor:
+        """sign(r) |r|^p (reward_power), before scaling and discounting."""
+        if self.config.reward_power != 1.0:
+            rewards = torch.sign(rewards) * rewards.abs().pow(self.config.reward_power)
+        return rewards
+
+    def _td_target(
+        self, rewards: torch.Tensor, next_obs: torch.Tensor, terminated: torch.Tensor,
+        horizon: torch.Tensor | None = None, returns: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """r + gamma (1 - terminated) min_i V_targ,i(s'): the min is over the twins (a no-op for NAF).
+        Rows spanning `horizon` > 1 steps use their discounted transformed return and gamma^horizon."""
         _, target, _ = self._nets()
         with torch.no_grad():
             next_v = target(next_obs)[0].min(dim=0).values
-            if self.config.reward_power != 1.0:
-                rewards = torch.sign(rewards) * rewards.abs().pow(self.config.reward_power)
+            rewards = self.transform_reward(rewards)
             if self.config.bootstrap_terminal:
                 terminated = torch.zeros_like(terminated)
-            return self.config.reward_scale * rewards + self.config.gamma * (1.0 - terminated) * next_v
+            if horizon is None or returns is None or bool((horizon == 1).all()):
+                return self.config.reward_scale * rewards + self.config.gamma * (1.0 - terminated) * next_v
+            rewards = torch.where(horizon > 1, returns, rewards)
+            discount = torch.pow(torch.as_tensor(self.config.gamma), horizon)
+            return self.config.reward_scale * rewards + discount * (1.0 - terminated) * next_v
 
     def _replayed_actions(self, actions: torch.Tensor) -> torch.Tensor:
         """NAF: the actions as stored. NAF2 overrides this with target smoothing."""
@@ -421,8 +445,10 @@ class NAF(Agent):
         network, _, optimizer = self._nets()
         c = self.config
         recent = round(c.recent_fraction * c.batch_size)
-        obs, actions, rewards, next_obs, terminated = buffer.sample(c.batch_size, self.rng, recent, c.recent_window)
-        target = self._td_target(rewards, next_obs, terminated)
+        obs, actions, rewards, next_obs, terminated, horizon, returns = buffer.sample(
+            c.batch_size, self.rng, recent, c.recent_window
+        )
+        target = self._td_target(rewards, next_obs, terminated, horizon, returns)
         q, _ = network.q_value(obs, self._replayed_actions(actions))
         loss = (q - target).pow(2).mean(dim=-1).sum()  # each twin regresses to the same target
         optimizer.zero_grad()
@@ -434,6 +460,19 @@ class NAF(Agent):
             torch._foreach_lerp_(self._target_params, self._params, 1.0 - self.config.polyak)
         self.updates += 1
         return {"loss": float(loss.detach()) / network.members, "target_mean": float(target.mean())}
+
+    def _flush(
+        self, pending: list[tuple[NDArray[Any], NDArray[Any], float]], next_state: NDArray[Any], terminated: bool,
+        only_first: bool = False,
+    ) -> None:
+        """Store pending rows as n-step rows ending in `next_state` (all, or only the oldest); remove them."""
+        buffer, _ = self._require_setup()
+        gamma = self.config.gamma
+        for _ in range(1 if only_first else len(pending)):
+            rewards = self.transform_reward(torch.tensor([r for _, _, r in pending], dtype=torch.float32))
+            ret = float(sum(gamma**k * float(rw) for k, rw in enumerate(rewards)))
+            s0, a0, r0 = pending.pop(0)
+            buffer.add(s0, a0, r0, next_state, terminated, horizon=len(rewards), returns=ret)
 
     def add_transitions(self, transitions: Transitions) -> None:
         """Put recorded transitions (actions in env units) into the replay buffer."""
@@ -475,6 +514,7 @@ class NAF(Agent):
         else:
             obs, _ = env.reset()
         track = self.config.track_commands
+        pending: list[tuple[NDArray[Any], NDArray[Any], float]] = []  # this episode's rows not yet stored (n-step)
         state = np.asarray(obs, dtype=np.float64)  # what the agent acts on and learns from
         start_steps = self.steps
         metrics: dict[str, float] = {}
@@ -493,8 +533,16 @@ class NAF(Agent):
                 next_state = self.resync(state, self.next_command(state, sent), next_obs)
             else:
                 next_state = np.asarray(next_obs, dtype=np.float64)
-            if info.get("learnable", True):  # the safety layer paused this step (beam off): not trusted
+            if not info.get("learnable", True):  # the safety layer paused this step (beam off): not trusted
+                self._flush(pending, state, False)  # the chain of n-step rows ends before it
+            elif self.config.n_step == 1:
                 buffer.add(state, action, float(reward), next_state, bool(terminated))
+            else:
+                pending.append((state, action, float(reward)))
+                if terminated or truncated:
+                    self._flush(pending, next_state, bool(terminated))
+                elif len(pending) == self.config.n_step:
+                    self._flush(pending, next_state, False, only_first=True)
             self.steps += 1
             tick = time.perf_counter()
             if self.steps >= self.config.warmup_steps and len(buffer) >= 1:

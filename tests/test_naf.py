@@ -275,3 +275,31 @@ def test_recent_fraction_draws_that_share_from_the_newest_transitions() -> None:
     assert obs[:10].min() < 60  # the rest is uniform over the buffer
     with pytest.raises(ValidationError, match="recent_fraction"):
         NAF2Config(recent_fraction=1.5)
+
+
+def test_n_step_rows_sum_the_transformed_rewards_within_an_episode() -> None:
+    agent = make_agent("naf2", FAST | {"n_step": 3, "reward_power": 0.5}, seed=0)
+    ends: list[int] = []
+    agent.learn(make_sim_env(0.0, 0.0, seed=0), 60, lambda _a, p: ends.append(p.episodes) or True)
+    assert isinstance(agent, NAF) and agent.buffer is not None
+    n = len(agent.buffer)
+    horizon = agent.buffer.horizon[:n].numpy().astype(int)
+    raw = agent.buffer.rewards[:n].numpy().astype(np.float64)
+    gamma = agent.config.gamma
+    assert set(horizon) <= {1, 2, 3} and (horizon == 3).sum() > n // 2
+    transformed = np.sign(raw) * np.abs(raw) ** 0.5
+    for i in range(n):  # rows are stored in time order, and a row never reaches past its episode
+        want = sum(gamma**k * transformed[i + k] for k in range(horizon[i]))
+        assert agent.buffer.returns[i].item() == pytest.approx(want, rel=1e-5)
+        if horizon[i] == 3 and i + 3 < n:  # ends in s_{i+3}: the start of row i+3, or the episode's last state
+            ends_there = agent.buffer.obs[i + 3] if horizon[i + 2] >= 2 else agent.buffer.next_obs[i + 2]
+            np.testing.assert_array_equal(agent.buffer.next_obs[i].numpy(), ends_there.numpy())
+    # the TD target uses gamma^horizon: a 3-step row is bootstrapped with gamma^3
+    agent.buffer.count, agent.buffer.pos = n, n
+    rows = agent.buffer.sample(n, np.random.default_rng(0))
+    target = agent._td_target(*[rows[k] for k in (2, 3, 4, 5, 6)])
+    with torch.no_grad():
+        next_v = agent._nets()[1](rows[3])[0].min(dim=0).values
+    h, ret, term = rows[5], rows[6], rows[4]
+    expected = torch.where(h > 1, ret, agent.transform_reward(rows[2])) + gamma**h * (1 - term) * next_v
+    torch.testing.assert_close(target, expected)

@@ -49,11 +49,12 @@ class NAFConfig(BaseModel):
     - reward_power 0.5 (learn from -sqrt(1 - I)): the trained policy used to settle at I ~ 0.9, just
       under the 0.95 threshold, because -(1 - I) barely differs there; the square root sharpens it:
       525 -> 425 steps; 0.3 gave shorter episodes but solved later; log(I) was much worse;
-    - constant exploration sigma 0.5 of the half action range (the issue's prototype finding):
-      0.3 and 0.7 were worse;
+    - exploration sigma 0.5 of the half action range (the issue's prototype finding; 0.3 and 0.7 constant
+      were worse), starting at 0.8 and falling linearly to 0.5 over the first 500 steps (second round);
     - learning rate 3e-3 was worse than 1e-3; polyak 0.99 was much worse than 0.995 (nothing solved).
-    Full 5-seed result (noise-free, budget 1500): median 650 steps, final length 4.88 (the issue's
-    targets are 600 and 4.6): benchmarks/results/sample_efficiency_naf2.json.
+    Full 5-seed result (noise-free, budget 1500, 1 thread): median 500 steps (500, 350, 500, 850, 450),
+    final success 1.00 (min 0.96), final length 4.64 (the issue's targets are 600 and 4.6):
+    benchmarks/results/sample_efficiency_naf2_tuned_1thread.json (before the exploration change: 650, 4.88).
     """
 
     model_config = ConfigDict(extra="forbid")
@@ -77,14 +78,17 @@ class NAFConfig(BaseModel):
     reward_power: float = Field(
         0.5, gt=0, le=1, description="learn from sign(r) |r|^p: p < 1 sharpens the differences near r = 0"
     )
-    # Exploration, in units of the half action range.
-    noise_sigma: float = Field(0.5, ge=0, description="Gaussian exploration noise (initial for decays)")
+    # Exploration, in units of the half action range. Larger early: 0.8 falling linearly to 0.5 over
+    # the first 500 real steps (then constant 0.5) took the 5-seed median from 650 to 500 steps at
+    # budget 800 (seeds 0-4: 500, 350, 500, -, 450; constant 0.5: 450, 400, 650, 700, 800); starting at
+    # 1.0 (650) or decaying over 800 steps (450, but episodes of 5.4) was worse. benchmarks/README.md.
+    noise_sigma: float = Field(0.8, ge=0, description="Gaussian exploration noise (initial for decays)")
     noise_final: float = Field(0.5, ge=0, description="noise at the end of a decay")
     noise_schedule: Literal["constant", "linear", "episode"] = Field(
-        "constant", description="constant; linear from noise_sigma to noise_final over noise_decay_steps; "
+        "linear", description="constant; linear from noise_sigma to noise_final over noise_decay_steps; "
         "episode: noise_sigma / (episode + 1), floored at noise_final"
     )
-    noise_decay_steps: int = Field(1000, ge=1)
+    noise_decay_steps: int = Field(500, ge=1)
     # Parameterisation of mu (units of the half action range): tanh squashes into [-mu_scale, mu_scale]
     # and the action is clipped to the box when acting; 'linear' leaves mu unbounded.
     mu_head: Literal["tanh", "linear"] = "tanh"

@@ -44,7 +44,7 @@ def _train(seed: int) -> tuple[Any, dict[str, Any]]:
     env = make_env(FermiSimConfig(name="fermi-sim"))
     env.reset(seed=seed)
     verifier = VerificationCallback(make_env(FermiSimConfig(name="fermi-sim")))
-    agent = make_agent(DEMO_ALGORITHM, seed=seed + 1)  # seed 1 is the benchmark seed that solves at 400 steps
+    agent = make_agent(DEMO_ALGORITHM, seed=seed + 1)  # seed 1 is the benchmark seed that solves at 350 steps
     with console.status(f"training {DEMO_ALGORITHM} on fermi-sim (budget {DEMO_BUDGET} real steps)"):
         t0 = time.perf_counter()
         agent.learn(env, DEMO_BUDGET, verifier)

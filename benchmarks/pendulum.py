@@ -26,7 +26,7 @@ PENDULUM_DEFAULTS: dict[str, Any] = {
     "gamma": 0.99,
     "reward_power": 1.0,
     "reward_scale": 0.1,  # Pendulum's rewards are in [-16, 0]
-    "gradient_steps": 1,
+    "gradient_steps": 5,  # 1 did not swing up within 20 000 steps (seed 0, best -844); 5: 4000 and 8000
     "warmup_steps": 1000,
     "noise_sigma": 0.3,
     "noise_final": 0.3,

@@ -52,9 +52,10 @@ class NAFConfig(BaseModel):
     - exploration sigma 0.5 of the half action range (the issue's prototype finding; 0.3 and 0.7 constant
       were worse), starting at 0.8 and falling linearly to 0.5 over the first 500 steps (second round);
     - learning rate 3e-3 was worse than 1e-3; polyak 0.99 was much worse than 0.995 (nothing solved).
-    Full 5-seed result (noise-free, budget 1500, 1 thread): median 500 steps (500, 350, 500, 850, 450),
-    final success 1.00 (min 0.96), final length 4.64 (the issue's targets are 600 and 4.6):
-    benchmarks/results/sample_efficiency_naf2_tuned_1thread.json (before the exploration change: 650, 4.88).
+    Full 5-seed result (noise-free, budget 1500, 1 thread): median 550 steps (550, 500, 900, 550, 400),
+    final success 1.00 (min 0.90), final length 4.57 (the issue's targets are 600 and 4.6):
+    benchmarks/results/sample_efficiency_naf2_final_1thread.json (first round: 650, 4.88; exploration
+    change alone: 500, 4.64). Under noise 0.03 and lag 0.3 use track_commands=True, reward_power=1.0.
     """
 
     model_config = ConfigDict(extra="forbid")

@@ -99,7 +99,8 @@ def test_short_training_improves_success() -> None:
     agent = NAF2(NAF2Config(), seed=0)
     _setup(agent)
     before = evaluate(agent, eval_env, n_episodes=30, seed=123).success_rate
-    agent.learn(make_sim_env(0.0, 0.0, seed=0), budget=400)
+    # 500 steps: after 400 the larger early exploration (0.8 -> 0.5 over 500 steps) had reached only 0.23
+    agent.learn(make_sim_env(0.0, 0.0, seed=0), budget=500)
     after = evaluate(agent, eval_env, n_episodes=30, seed=123).success_rate
     assert after >= before + 0.3, (before, after)
 

@@ -49,11 +49,13 @@ class NAFConfig(BaseModel):
     - reward_power 0.5 (learn from -sqrt(1 - I)): the trained policy used to settle at I ~ 0.9, just
       under the 0.95 threshold, because -(1 - I) barely differs there; the square root sharpens it:
       525 -> 425 steps; 0.3 gave shorter episodes but solved later; log(I) was much worse;
-    - constant exploration sigma 0.5 of the half action range (the issue's prototype finding):
-      0.3 and 0.7 were worse;
+    - exploration sigma 0.5 of the half action range (the issue's prototype finding; 0.3 and 0.7 constant
+      were worse), starting at 0.8 and falling linearly to 0.5 over the first 500 steps (second round);
     - learning rate 3e-3 was worse than 1e-3; polyak 0.99 was much worse than 0.995 (nothing solved).
-    Full 5-seed result (noise-free, budget 1500): median 650 steps, final length 4.88 (the issue's
-    targets are 600 and 4.6): benchmarks/results/sample_efficiency_naf2.json.
+    Full 5-seed result (noise-free, budget 1500, 1 thread): median 550 steps (550, 500, 900, 550, 400),
+    final success 1.00 (min 0.90), final length 4.57 (the issue's targets are 600 and 4.6):
+    benchmarks/results/sample_efficiency_naf2_final_1thread.json (first round: 650, 4.88; exploration
+    change alone: 500, 4.64). Under noise 0.03 and lag 0.3 use track_commands=True, reward_power=1.0.
     """
 
     model_config = ConfigDict(extra="forbid")
@@ -66,24 +68,58 @@ class NAFConfig(BaseModel):
     gradient_steps: int = Field(10, ge=1, description="gradient steps per real environment step")
     warmup_steps: int = Field(50, ge=0, description="real steps with uniformly random actions before learning")
     buffer_size: int = Field(100_000, ge=1)
+    n_step: int = Field(
+        1, ge=1, le=10, description="n-step TD targets: sum of n transformed rewards, then gamma^n V_targ (1: plain)"
+    )
+    # Recent-biased replay: half of each minibatch from the last 200 transitions (the rest uniform).
+    # With the exploration above, 5 seeds x 800 steps: 550, 500, -, 550, 400 steps and episodes of 4.57
+    # (uniform replay: 500, 350, 500, -, 450 and 4.64): the fresh data sharpens the policy where it acts now.
+    recent_fraction: float = Field(
+        0.5, ge=0, le=1, description="share of each minibatch drawn from the last `recent_window` transitions"
+    )
+    recent_window: int = Field(200, ge=1, description="size of the recent window for `recent_fraction`")
     reward_scale: float = Field(1.0, gt=0, description="rewards are multiplied by this before learning")
     reward_power: float = Field(
         0.5, gt=0, le=1, description="learn from sign(r) |r|^p: p < 1 sharpens the differences near r = 0"
     )
-    # Exploration, in units of the half action range.
-    noise_sigma: float = Field(0.5, ge=0, description="Gaussian exploration noise (initial for decays)")
+    # Exploration, in units of the half action range. Larger early: 0.8 falling linearly to 0.5 over
+    # the first 500 real steps (then constant 0.5) took the 5-seed median from 650 to 500 steps at
+    # budget 800 (seeds 0-4: 500, 350, 500, -, 450; constant 0.5: 450, 400, 650, 700, 800); starting at
+    # 1.0 (650) or decaying over 800 steps (450, but episodes of 5.4) was worse. benchmarks/README.md.
+    noise_sigma: float = Field(0.8, ge=0, description="Gaussian exploration noise (initial for decays)")
     noise_final: float = Field(0.5, ge=0, description="noise at the end of a decay")
     noise_schedule: Literal["constant", "linear", "episode"] = Field(
-        "constant", description="constant; linear from noise_sigma to noise_final over noise_decay_steps; "
+        "linear", description="constant; linear from noise_sigma to noise_final over noise_decay_steps; "
         "episode: noise_sigma / (episode + 1), floored at noise_final"
     )
-    noise_decay_steps: int = Field(1000, ge=1)
+    noise_decay_steps: int = Field(500, ge=1)
     # Parameterisation of mu (units of the half action range): tanh squashes into [-mu_scale, mu_scale]
     # and the action is clipped to the box when acting; 'linear' leaves mu unbounded.
     mu_head: Literal["tanh", "linear"] = "tanh"
     mu_scale: float = Field(1.5, gt=0, description="mu = mu_scale * tanh(.) for mu_head='tanh'")
     log_diag_clamp: float = Field(5.0, gt=0, description="bound on log of L's diagonal, for stability")
     grad_clip: float | None = Field(None, gt=0, description="max gradient norm; None: no clipping")
+    # Stale read-backs (FERMI: ~30 % of steps): the env applies an action to the last *commanded*
+    # setting, while the observation is the read-back, which is then the previous command. With
+    # `track_commands` the agent keeps the command itself (command_0 = the reset observation,
+    # command_{t+1} = clip(command_t + a_t) to the observation box) and learns from and acts on it.
+    # A fresh read-back equals the command, a stale one the command before; a read-back that is
+    # neither (the reset read-back was itself stale, or a write was changed) resyncs the command to it.
+    track_commands: bool = Field(
+        False,
+        description="learn from and act on the tracked commanded setting instead of the read-back "
+        "(predict carries it as the SB3 recurrent state)",
+    )
+    # With intensity noise an episode also ends on a noisy reading above the threshold while the true
+    # intensity is below it, so "terminate as soon as possible" rewards hovering just under the
+    # threshold. Bootstrapping through termination learns the value of staying on, which the peak maximises.
+    bootstrap_terminal: bool = Field(
+        False, description="bootstrap from V(s') on terminated transitions too (learn as if the episode went on)"
+    )
+    command_tolerance: float = Field(
+        1e-3, gt=0, description="a read-back within this (max over axes) of the tracked command, or of the one "
+        "before, confirms it; otherwise the command is resynced to the read-back",
+    )
 
     def noise_at(self, steps: int, episodes: int) -> float:
         if self.noise_schedule == "constant":
@@ -196,6 +232,8 @@ class _ReplayBuffer:
         self.rewards = torch.zeros(size)
         self.next_obs = torch.zeros(size, obs_dim)
         self.terminated = torch.zeros(size)
+        self.horizon = torch.ones(size)  # steps the row spans (n-step targets); 1: a plain transition
+        self.returns = torch.zeros(size)  # for horizon > 1: the discounted sum of transformed rewards
         self.count = 0  # transitions ever added
         self.pos = 0
 
@@ -203,7 +241,8 @@ class _ReplayBuffer:
         return min(self.count, self.size)
 
     def add(
-        self, obs: NDArray[Any], action: NDArray[Any], reward: float, next_obs: NDArray[Any], terminated: bool
+        self, obs: NDArray[Any], action: NDArray[Any], reward: float, next_obs: NDArray[Any], terminated: bool,
+        horizon: int = 1, returns: float = 0.0,
     ) -> None:
         i = self.pos
         self.obs[i] = torch.as_tensor(obs, dtype=torch.float32)
@@ -211,12 +250,24 @@ class _ReplayBuffer:
         self.rewards[i] = float(reward)
         self.next_obs[i] = torch.as_tensor(next_obs, dtype=torch.float32)
         self.terminated[i] = float(terminated)
+        self.horizon[i] = float(horizon)
+        self.returns[i] = float(returns)
         self.pos = (self.pos + 1) % self.size
         self.count += 1
 
-    def sample(self, batch_size: int, rng: np.random.Generator) -> tuple[torch.Tensor, ...]:
-        idx = torch.as_tensor(rng.integers(0, len(self), size=batch_size))
-        return self.obs[idx], self.actions[idx], self.rewards[idx], self.next_obs[idx], self.terminated[idx]
+    def sample(
+        self, batch_size: int, rng: np.random.Generator, recent: int = 0, window: int = 1
+    ) -> tuple[torch.Tensor, ...]:
+        """Uniform minibatch; with `recent` > 0 that many rows come from the last `window` transitions."""
+        n = len(self)
+        if recent > 0:
+            back = rng.integers(1, min(window, n) + 1, size=recent)  # 1 = the newest transition
+            rows = np.concatenate([rng.integers(0, n, size=batch_size - recent), (self.pos - back) % self.size])
+        else:
+            rows = rng.integers(0, n, size=batch_size)
+        idx = torch.as_tensor(rows)
+        return (self.obs[idx], self.actions[idx], self.rewards[idx], self.next_obs[idx], self.terminated[idx],
+                self.horizon[idx], self.returns[idx])
 
     def state(self) -> dict[str, Any]:
         n = len(self)
@@ -224,12 +275,14 @@ class _ReplayBuffer:
             "size": self.size, "count": self.count, "pos": self.pos, "obs": self.obs[:n].clone(),
             "actions": self.actions[:n].clone(), "rewards": self.rewards[:n].clone(),
             "next_obs": self.next_obs[:n].clone(), "terminated": self.terminated[:n].clone(),
+            "horizon": self.horizon[:n].clone(), "returns": self.returns[:n].clone(),
         }
 
     def restore(self, state: dict[str, Any]) -> None:
         n = state["obs"].shape[0]
-        for name in ("obs", "actions", "rewards", "next_obs", "terminated"):
-            getattr(self, name)[:n] = state[name]
+        for name in ("obs", "actions", "rewards", "next_obs", "terminated", "horizon", "returns"):
+            if name in state:  # checkpoints from before n-step targets have no horizon/returns: plain rows
+                getattr(self, name)[:n] = state[name]
         self.count, self.pos = int(state["count"]), int(state["pos"])
 
 
@@ -250,6 +303,8 @@ class NAF(Agent):
         self.torch_gen = torch.Generator().manual_seed(seed if seed is not None else int(self.rng.integers(2**31)))
         self.obs_dim: int | None = None
         self.action_high: NDArray[np.float64] | None = None
+        self.obs_low: NDArray[np.float64] | None = None  # observation box, for the command tracking
+        self.obs_high: NDArray[np.float64] | None = None
         self.network: NAFNetwork | None = None  # online networks (two for NAF2), member 0 acts
         self.target: NAFNetwork | None = None
         self.optimizer: torch.optim.Optimizer | None = None
@@ -280,6 +335,8 @@ class NAF(Agent):
                 raise ValueError("the env's spaces differ from those the agent was built for")
             return
         self.obs_dim, self.action_high = obs_dim, high
+        self.obs_low = np.asarray(observation_space.low, dtype=np.float64).reshape(-1)
+        self.obs_high = np.asarray(observation_space.high, dtype=np.float64).reshape(-1)
         act_dim = high.size
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(int(self.rng.integers(2**31)))
@@ -313,6 +370,23 @@ class NAF(Agent):
             _, mu, _ = network(obs)
         return np.clip(mu[0].numpy().astype(np.float64), -1.0, 1.0)
 
+    def next_command(self, command: NDArray[Any], action: NDArray[Any]) -> NDArray[np.float64]:
+        """The setting the env commands after `action` (env units) from `command`: both clipped as the env does."""
+        _, high = self._require_setup()
+        low_obs = self.obs_low if self.obs_low is not None else -np.inf
+        high_obs = self.obs_high if self.obs_high is not None else np.inf
+        sent = np.clip(np.asarray(action, dtype=np.float64), -high, high)
+        return np.clip(np.asarray(command, dtype=np.float64) + sent, low_obs, high_obs)
+
+    def resync(self, previous: NDArray[Any], predicted: NDArray[Any], readback: NDArray[Any]) -> NDArray[np.float64]:
+        """The tracked command after a step: `predicted` when the read-back equals it (fresh) or the
+        command before (`previous`, stale); otherwise the read-back (the tracking had gone wrong)."""
+        readback = np.asarray(readback, dtype=np.float64)
+        tol = self.config.command_tolerance
+        fresh = np.abs(readback - predicted).max(axis=-1, keepdims=True) <= tol
+        stale = np.abs(readback - previous).max(axis=-1, keepdims=True) <= tol
+        return np.where(fresh | stale, np.asarray(predicted, dtype=np.float64), readback)
+
     def predict(
         self,
         observation: NDArray[np.float32],
@@ -320,24 +394,54 @@ class NAF(Agent):
         episode_start: Any = None,
         deterministic: bool = True,
     ) -> tuple[NDArray[np.float32], Any]:
+        """SB3-style. With `track_commands`, `state` is (command before the last action, command now)
+        as the last call returned it: pass it back each step (None, or episode_start True, at the start
+        of an episode: the observation is then taken as the command). Otherwise the state is None."""
         _, high = self._require_setup()
         obs = np.asarray(observation, dtype=np.float32)
-        mu = self._mu(obs)
+        if self.config.track_commands and state is not None:
+            previous, predicted = (np.asarray(x, dtype=np.float64).reshape(obs.shape) for x in state)
+            command = self.resync(previous, predicted, obs)
+            if episode_start is not None:  # rows whose episode starts now begin from their observation
+                fresh = np.asarray(episode_start, dtype=bool)
+                command = np.where(fresh.reshape(-1, 1) if obs.ndim > 1 else fresh, obs, command)
+            acting_on = command.astype(np.float32)
+        else:
+            acting_on = obs
+        mu = self._mu(acting_on)
         if not deterministic:
             sigma = self.config.noise_at(self.steps, self.episodes)
             mu = np.clip(mu + sigma * self.rng.standard_normal(mu.shape), -1.0, 1.0)
         action = (mu * high).astype(np.float32)
-        return (action[0] if obs.ndim == 1 else action), None
+        action = action[0] if obs.ndim == 1 else action
+        if not self.config.track_commands:
+            return action, None
+        return action, (acting_on.astype(np.float64), self.next_command(acting_on, action))
 
     # -- learning -------------------------------------------------------------------------------
-    def _td_target(self, rewards: torch.Tensor, next_obs: torch.Tensor, terminated: torch.Tensor) -> torch.Tensor:
-        """r + gamma (1 - terminated) min_i V_targ,i(s'): the min is over the twins (a no-op for NAF)."""
+    def transform_reward(self, rewards: torch.Tensor) -> torch.Tensor:
+        """sign(r) |r|^p (reward_power), before scaling and discounting."""
+        if self.config.reward_power != 1.0:
+            rewards = torch.sign(rewards) * rewards.abs().pow(self.config.reward_power)
+        return rewards
+
+    def _td_target(
+        self, rewards: torch.Tensor, next_obs: torch.Tensor, terminated: torch.Tensor,
+        horizon: torch.Tensor | None = None, returns: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """r + gamma (1 - terminated) min_i V_targ,i(s'): the min is over the twins (a no-op for NAF).
+        Rows spanning `horizon` > 1 steps use their discounted transformed return and gamma^horizon."""
         _, target, _ = self._nets()
         with torch.no_grad():
             next_v = target(next_obs)[0].min(dim=0).values
-            if self.config.reward_power != 1.0:
-                rewards = torch.sign(rewards) * rewards.abs().pow(self.config.reward_power)
-            return self.config.reward_scale * rewards + self.config.gamma * (1.0 - terminated) * next_v
+            rewards = self.transform_reward(rewards)
+            if self.config.bootstrap_terminal:
+                terminated = torch.zeros_like(terminated)
+            if horizon is None or returns is None or bool((horizon == 1).all()):
+                return self.config.reward_scale * rewards + self.config.gamma * (1.0 - terminated) * next_v
+            rewards = torch.where(horizon > 1, returns, rewards)
+            discount = torch.pow(torch.as_tensor(self.config.gamma), horizon)
+            return self.config.reward_scale * rewards + discount * (1.0 - terminated) * next_v
 
     def _replayed_actions(self, actions: torch.Tensor) -> torch.Tensor:
         """NAF: the actions as stored. NAF2 overrides this with target smoothing."""
@@ -347,8 +451,12 @@ class NAF(Agent):
         """One gradient step of every network on one minibatch, then the Polyak update of the targets."""
         buffer, _ = self._require_setup()
         network, _, optimizer = self._nets()
-        obs, actions, rewards, next_obs, terminated = buffer.sample(self.config.batch_size, self.rng)
-        target = self._td_target(rewards, next_obs, terminated)
+        c = self.config
+        recent = round(c.recent_fraction * c.batch_size)
+        obs, actions, rewards, next_obs, terminated, horizon, returns = buffer.sample(
+            c.batch_size, self.rng, recent, c.recent_window
+        )
+        target = self._td_target(rewards, next_obs, terminated, horizon, returns)
         q, _ = network.q_value(obs, self._replayed_actions(actions))
         loss = (q - target).pow(2).mean(dim=-1).sum()  # each twin regresses to the same target
         optimizer.zero_grad()
@@ -360,6 +468,19 @@ class NAF(Agent):
             torch._foreach_lerp_(self._target_params, self._params, 1.0 - self.config.polyak)
         self.updates += 1
         return {"loss": float(loss.detach()) / network.members, "target_mean": float(target.mean())}
+
+    def _flush(
+        self, pending: list[tuple[NDArray[Any], NDArray[Any], float]], next_state: NDArray[Any], terminated: bool,
+        only_first: bool = False,
+    ) -> None:
+        """Store pending rows as n-step rows ending in `next_state` (all, or only the oldest); remove them."""
+        buffer, _ = self._require_setup()
+        gamma = self.config.gamma
+        for _ in range(1 if only_first else len(pending)):
+            rewards = self.transform_reward(torch.tensor([r for _, _, r in pending], dtype=torch.float32))
+            ret = float(sum(gamma**k * float(rw) for k, rw in enumerate(rewards)))
+            s0, a0, r0 = pending.pop(0)
+            buffer.add(s0, a0, r0, next_state, terminated, horizon=len(rewards), returns=ret)
 
     def add_transitions(self, transitions: Transitions) -> None:
         """Put recorded transitions (actions in env units) into the replay buffer."""
@@ -400,6 +521,9 @@ class NAF(Agent):
             self._seeded_env = True
         else:
             obs, _ = env.reset()
+        track = self.config.track_commands
+        pending: list[tuple[NDArray[Any], NDArray[Any], float]] = []  # this episode's rows not yet stored (n-step)
+        state = np.asarray(obs, dtype=np.float64)  # what the agent acts on and learns from
         start_steps = self.steps
         metrics: dict[str, float] = {}
         while self.steps - start_steps < budget:
@@ -407,13 +531,26 @@ class NAF(Agent):
             if self.steps < self.config.warmup_steps:
                 action = self.rng.uniform(-1.0, 1.0, size=high.size)
             else:
-                mu = self._mu(obs)[0]
+                mu = self._mu(state)[0]
                 sigma = self.config.noise_at(self.steps, self.episodes)
                 action = np.clip(mu + sigma * self.rng.standard_normal(high.size), -1.0, 1.0)
             self.compute_seconds += time.perf_counter() - tick
-            next_obs, reward, terminated, truncated, info = env.step((action * high).astype(np.float32))
-            if info.get("learnable", True):  # the safety layer paused this step (beam off): not trusted
-                buffer.add(obs, action, float(reward), next_obs, bool(terminated))
+            sent = (action * high).astype(np.float32)
+            next_obs, reward, terminated, truncated, info = env.step(sent)
+            if track:
+                next_state = self.resync(state, self.next_command(state, sent), next_obs)
+            else:
+                next_state = np.asarray(next_obs, dtype=np.float64)
+            if not info.get("learnable", True):  # the safety layer paused this step (beam off): not trusted
+                self._flush(pending, state, False)  # the chain of n-step rows ends before it
+            elif self.config.n_step == 1:
+                buffer.add(state, action, float(reward), next_state, bool(terminated))
+            else:
+                pending.append((state, action, float(reward)))
+                if terminated or truncated:
+                    self._flush(pending, next_state, bool(terminated))
+                elif len(pending) == self.config.n_step:
+                    self._flush(pending, next_state, False, only_first=True)
             self.steps += 1
             tick = time.perf_counter()
             if self.steps >= self.config.warmup_steps and len(buffer) >= 1:
@@ -423,8 +560,9 @@ class NAF(Agent):
             if terminated or truncated:
                 self.episodes += 1
                 obs, _ = env.reset()
+                state = np.asarray(obs, dtype=np.float64)
             else:
-                obs = next_obs
+                state = next_state
             if callback is not None:
                 metrics["noise_sigma"] = self.config.noise_at(self.steps, self.episodes)
                 progress = Progress(
@@ -452,6 +590,8 @@ class NAF(Agent):
             state.update(
                 obs_dim=self.obs_dim,
                 action_high=torch.as_tensor(high),
+                obs_low=torch.as_tensor(self.obs_low if self.obs_low is not None else np.zeros(self.obs_dim or 0)),
+                obs_high=torch.as_tensor(self.obs_high if self.obs_high is not None else np.ones(self.obs_dim or 0)),
                 network=self._nets()[0].state_dict(),
                 target=self._nets()[1].state_dict(),
                 optimizer=self._nets()[2].state_dict(),
@@ -478,7 +618,9 @@ class NAF(Agent):
         if "network" in state:
             high = state["action_high"].numpy()
             obs_dim = int(state["obs_dim"])
-            agent.setup(spaces.Box(0.0, 1.0, shape=(obs_dim,)), spaces.Box(-high, high, dtype=np.float64))
+            low_obs = state["obs_low"].numpy() if "obs_low" in state else np.zeros(obs_dim)
+            high_obs = state["obs_high"].numpy() if "obs_high" in state else np.ones(obs_dim)
+            agent.setup(spaces.Box(low_obs, high_obs, dtype=np.float64), spaces.Box(-high, high, dtype=np.float64))
             network, target, optimizer = agent._nets()
             network.load_state_dict(state["network"])
             target.load_state_dict(state["target"])

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
@@ -97,7 +99,8 @@ def test_short_training_improves_success() -> None:
     agent = NAF2(NAF2Config(), seed=0)
     _setup(agent)
     before = evaluate(agent, eval_env, n_episodes=30, seed=123).success_rate
-    agent.learn(make_sim_env(0.0, 0.0, seed=0), budget=400)
+    # 500 steps: after 400 the larger early exploration (0.8 -> 0.5 over 500 steps) had reached only 0.23
+    agent.learn(make_sim_env(0.0, 0.0, seed=0), budget=500)
     after = evaluate(agent, eval_env, n_episodes=30, seed=123).success_rate
     assert after >= before + 0.3, (before, after)
 
@@ -205,3 +208,99 @@ def test_benchmark_is_reproducible() -> None:
     b = run_benchmark("naf", [1], budget=30, eval_every=15, params=FAST, threads=1)
     assert a["per_seed"][0]["learning_curve"] == b["per_seed"][0]["learning_curve"]
     assert a["per_seed"][0]["final_mean_episode_length"] == b["per_seed"][0]["final_mean_episode_length"]
+
+
+class _RecordCommands(gym.Wrapper):  # type: ignore[type-arg]
+    """Records the env's commanded setting and the read-back after every step."""
+
+    def __init__(self, env: gym.Env) -> None:  # type: ignore[type-arg]
+        super().__init__(env)
+        self.commanded: list[np.ndarray] = []
+        self.readbacks: list[np.ndarray] = []
+
+    def step(self, action):  # type: ignore[no-untyped-def]
+        out = super().step(action)
+        self.commanded.append(self.env.unwrapped.commanded_state)  # type: ignore[attr-defined]
+        self.readbacks.append(np.asarray(out[0], dtype=np.float64))
+        return out
+
+
+def test_track_commands_learns_from_the_commanded_setting_under_lag() -> None:
+    env = _RecordCommands(make_sim_env(0.0, 0.5, seed=0))
+    agent = make_agent("naf2", FAST | {"track_commands": True}, seed=0)
+    agent.learn(env, budget=200)
+    assert isinstance(agent, NAF2) and agent.buffer is not None and len(agent.buffer) == 200
+    commanded = np.array(env.commanded)
+    tracked_wrong = np.abs(agent.buffer.next_obs[:200].numpy() - commanded).max(axis=1) > 1e-3
+    readback_wrong = np.abs(np.array(env.readbacks) - commanded).max(axis=1) > 1e-3
+    # half the read-backs are stale; the tracked command is wrong only until the first fresh
+    # read-back of an episode whose reset read-back was stale
+    assert readback_wrong.mean() > 0.3 and tracked_wrong.mean() < 0.3 * readback_wrong.mean()
+    without = make_agent("naf2", FAST, seed=0)
+    without.learn(env := _RecordCommands(make_sim_env(0.0, 0.5, seed=0)), budget=200)
+    assert without.buffer is not None
+    assert np.abs(without.buffer.next_obs[:200].numpy() - np.array(env.commanded)).max(axis=1).__gt__(1e-3).mean() > 0.3
+
+
+def test_track_commands_predict_carries_the_command_as_state() -> None:
+    env = make_sim_env(0.0, 0.5, seed=1)
+    agent = _setup(make_agent("naf2", FAST | {"track_commands": True}, seed=1))
+    obs, _ = env.reset(options={"state": [0.1, 0.9, 0.2, 0.8]})
+    # start from a wrong command (as after a stale reset read-back): the first fresh read-back resyncs
+    state: Any = (obs, obs + 0.05)  # consistent with a stale read-back, so nothing tells it yet
+    stale, right = 0, []
+    for _ in range(10):
+        action, state = agent.predict(obs, state)
+        obs, *_ = env.step(action)
+        right.append(bool(np.abs(state[1] - env.commanded_state).max() < 1e-3))
+        stale += int(np.abs(obs - env.commanded_state).max() > 1e-3)
+    assert stale > 0 and not right[0] and all(right[-5:]), right
+    # the action is the one for the tracked command, not for the read-back
+    assert np.array_equal(agent.predict(obs, state)[0], agent.predict(state[1].astype(np.float32))[0])
+    # a new episode starts from its observation, whatever state is passed in
+    _, restart = agent.predict(obs, state, np.array([True]))
+    np.testing.assert_allclose(restart[1], agent.next_command(obs, agent.predict(obs)[0]))
+    # without tracking the state stays None, as for any SB3 feed-forward policy
+    assert _setup(make_agent("naf2", FAST, seed=1)).predict(obs, state)[1] is None
+
+
+def test_recent_fraction_draws_that_share_from_the_newest_transitions() -> None:
+    from agents.naf import _ReplayBuffer
+
+    buffer = _ReplayBuffer(1, 1, size=50)
+    for i in range(70):  # wraps around: the newest 10 are 60..69
+        buffer.add(np.array([i]), np.zeros(1), 0.0, np.array([i]), False)
+    rng = np.random.default_rng(0)
+    obs = buffer.sample(40, rng, recent=30, window=10)[0].numpy().ravel()
+    assert obs.min() >= 20 and set(obs[10:]) <= set(range(60, 70)) and len(set(obs[10:])) > 5
+    assert obs[:10].min() < 60  # the rest is uniform over the buffer
+    with pytest.raises(ValidationError, match="recent_fraction"):
+        NAF2Config(recent_fraction=1.5)
+
+
+def test_n_step_rows_sum_the_transformed_rewards_within_an_episode() -> None:
+    agent = make_agent("naf2", FAST | {"n_step": 3, "reward_power": 0.5}, seed=0)
+    ends: list[int] = []
+    agent.learn(make_sim_env(0.0, 0.0, seed=0), 60, lambda _a, p: ends.append(p.episodes) or True)
+    assert isinstance(agent, NAF) and agent.buffer is not None
+    n = len(agent.buffer)
+    horizon = agent.buffer.horizon[:n].numpy().astype(int)
+    raw = agent.buffer.rewards[:n].numpy().astype(np.float64)
+    gamma = agent.config.gamma
+    assert set(horizon) <= {1, 2, 3} and (horizon == 3).sum() > n // 2
+    transformed = np.sign(raw) * np.abs(raw) ** 0.5
+    for i in range(n):  # rows are stored in time order, and a row never reaches past its episode
+        want = sum(gamma**k * transformed[i + k] for k in range(horizon[i]))
+        assert agent.buffer.returns[i].item() == pytest.approx(want, rel=1e-5)
+        if horizon[i] == 3 and i + 3 < n:  # ends in s_{i+3}: the start of row i+3, or the episode's last state
+            ends_there = agent.buffer.obs[i + 3] if horizon[i + 2] >= 2 else agent.buffer.next_obs[i + 2]
+            np.testing.assert_array_equal(agent.buffer.next_obs[i].numpy(), ends_there.numpy())
+    # the TD target uses gamma^horizon: a 3-step row is bootstrapped with gamma^3
+    agent.buffer.count, agent.buffer.pos = n, n
+    rows = agent.buffer.sample(n, np.random.default_rng(0))
+    target = agent._td_target(*[rows[k] for k in (2, 3, 4, 5, 6)])
+    with torch.no_grad():
+        next_v = agent._nets()[1](rows[3])[0].min(dim=0).values
+    h, ret, term = rows[5], rows[6], rows[4]
+    expected = torch.where(h > 1, ret, agent.transform_reward(rows[2])) + gamma**h * (1 - term) * next_v
+    torch.testing.assert_close(target, expected)

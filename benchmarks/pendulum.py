@@ -5,7 +5,7 @@ observations too, other seeds than training); the result is the first training s
 which their mean return exceeds -200 (paper: ~10 000 steps for NAF2 with noise 0.05).
 The FERMI-tuned NAF defaults (gamma 0.9, reward_power 0.5, 10 updates per step) fit a
 10-step task; Pendulum's 200-step episodes get the usual continuous-control settings
-(`PENDULUM_DEFAULTS`), each overridable with `params`.
+(`PENDULUM_DEFAULTS`, per algorithm), each overridable with `params`.
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ from agents.registry import make_agent
 
 SOLVED_RETURN = -200.0
 TEST_SEED = 50_000  # test episodes: seeds TEST_SEED + k, never used for training
-PENDULUM_DEFAULTS: dict[str, Any] = {
+NAF_PENDULUM: dict[str, Any] = {
     "gamma": 0.99,
     "reward_power": 1.0,
     "reward_scale": 0.1,  # Pendulum's rewards are in [-16, 0]
@@ -32,6 +32,27 @@ PENDULUM_DEFAULTS: dict[str, Any] = {
     "noise_final": 0.3,
     "mu_scale": 1.0,
 }
+# AE-DYNA: Pendulum's reward depends on the state before the step and on the torque, so the
+# reward is learnt jointly from (s, a); one real episode (200 steps) before the first fit and
+# between refits; synthetic rollouts of 20 steps from real states, bootstrapped by the critic.
+AE_DYNA_PENDULUM: dict[str, Any] = {
+    "initial_steps": 200,
+    "batch_steps": 200,
+    "horizon": 20,
+    "terminate_above": None,
+    "gamma": 0.99,
+    "ensemble": {"reward_input": "joint", "hidden_units": 32},
+}
+PENDULUM_DEFAULTS: dict[str, dict[str, Any]] = {
+    "naf": NAF_PENDULUM, "naf2": NAF_PENDULUM, "ae-dyna-sac": AE_DYNA_PENDULUM, "me-trpo": AE_DYNA_PENDULUM,
+}
+
+
+def pendulum_params(algo: str, params: dict[str, Any] | None) -> dict[str, Any]:
+    """The algorithm's Pendulum settings with the caller's overrides on top."""
+    if algo not in PENDULUM_DEFAULTS:
+        raise ValueError(f"no Pendulum settings for '{algo}'; known: {', '.join(PENDULUM_DEFAULTS)}")
+    return PENDULUM_DEFAULTS[algo] | (params or {})
 
 
 class ObservationNoise(gym.ObservationWrapper[Any, Any, Any]):
@@ -73,8 +94,7 @@ def test_return(policy: Any, env: gym.Env[Any, Any], episodes: int = 10, seed: i
 def run_seed(
     algo: str, seed: int, budget: int, obs_noise: float, eval_every: int, params: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
-    config = PENDULUM_DEFAULTS | (params or {})
-    agent = make_agent(algo, config, seed=seed)
+    agent = make_agent(algo, pendulum_params(algo, params), seed=seed)
     train_env = make_pendulum(obs_noise, seed)
     test_env = make_pendulum(obs_noise, seed + 1_000)
     curve: list[list[float]] = []
@@ -109,13 +129,14 @@ def run_pendulum_benchmark(
     eval_every: int = 500, params: dict[str, Any] | None = None, threads: int = 1,
 ) -> dict[str, Any]:
     torch.set_num_threads(threads)
+    pendulum_params(algo, params)  # an unknown algorithm fails before any training
     seeds = seeds if seeds is not None else [0]
     runs = [run_seed(algo, seed, budget, obs_noise, eval_every, params) for seed in seeds]
     solved = [r["steps_to_solve"] for r in runs if r["steps_to_solve"] is not None]
     return {
         "benchmark": "pendulum-v1", "algo": algo, "obs_noise": obs_noise, "budget": budget,
         "eval_every": eval_every, "solved_return": SOLVED_RETURN, "seeds": seeds,
-        "params": PENDULUM_DEFAULTS | (params or {}),
+        "params": pendulum_params(algo, params),
         "median_steps_to_solve": float(np.median(solved)) if len(solved) * 2 > len(seeds) else None,
         "solved_fraction": len(solved) / len(seeds), "torch_version": torch.__version__,
         "torch_threads": torch.get_num_threads(), "per_seed": runs,

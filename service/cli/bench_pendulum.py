@@ -15,7 +15,7 @@ from service.cli.bench_sample_efficiency import _fail, _parse_params, _parse_see
 
 @bench_app.command("pendulum")
 def pendulum(
-    algo: Annotated[str, typer.Option("--algo", help="A registry algorithm (naf, naf2).")] = "naf2",
+    algo: Annotated[str, typer.Option("--algo", help="naf, naf2, ae-dyna-sac or me-trpo.")] = "naf2",
     seeds: Annotated[str, typer.Option("--seeds", help="Comma-separated seeds.")] = "0",
     budget: Annotated[int, typer.Option("--budget", min=1, help="Training steps per seed at most.")] = 20_000,
     obs_noise: Annotated[float, typer.Option("--obs-noise", min=0.0, help="Observation noise std.")] = 0.05,
@@ -34,8 +34,8 @@ def pendulum(
     except ValidationError as exc:
         _fail(f"{algo}: {exc.errors()[0]['loc']}: {exc.errors()[0]['msg']}")
         return
-    except KeyError as exc:
-        _fail(f"unknown algorithm {exc}")
+    except (KeyError, ValueError) as exc:
+        _fail(str(exc).strip("'\""))
         return
     for run in result["per_seed"]:
         print(f"seed {run['seed']}: steps_to_solve={run['steps_to_solve']} best test return "

@@ -62,10 +62,12 @@ class _Stop(Exception):
     """Raised inside the objective to end the SciPy run (solved or out of evaluations)."""
 
 
-class _MachineObjective:
-    """The objective SciPy sees: -I at a proposed setting, reached in clipped steps."""
+class CorrectionLog:
+    """What every correction keeps (SciPy, Xopt, a policy): evaluations, the trace, the best
+    reading and whether it succeeded. One machine evaluation is one `step`."""
 
-    def __init__(self, env: MachineEnv, max_evals: int, on_step: Callable[[CorrectionStep], None] | None) -> None:
+    def __init__(self, env: MachineEnv, max_evals: int,
+                 on_step: Callable[[CorrectionStep], None] | None = None) -> None:
         self.env = env
         self.max_evals = max_evals
         self.on_step = on_step
@@ -75,7 +77,6 @@ class _MachineObjective:
         self.trace: list[CorrectionStep] = []
         self.best_intensity = -np.inf
         self.best_state = env.commanded_state
-        self.calls_since_restart = 0  # proposals evaluated since the last (re)start
 
     def record(self, info: dict[str, Any]) -> None:
         self.last_info = info
@@ -89,6 +90,26 @@ class _MachineObjective:
         if info["success"]:
             self.solved = True
 
+    def step(self, action: NDArray[Any]) -> tuple[NDArray[np.float32], dict[str, Any]]:
+        """One write (the env clips it to the limits and the maximal step), counted and recorded."""
+        obs, _, _, _, info = self.env.step(np.asarray(action, dtype=np.float32))
+        self.evals += 1
+        self.record(info)
+        return obs, info
+
+    def step_toward(self, goal: NDArray[np.float64]) -> dict[str, Any]:
+        """One write of at most the maximal step from the present command toward `goal`."""
+        delta = np.clip(goal - self.env.commanded_state, -self.env.max_action, self.env.max_action)
+        return self.step(delta)[1]
+
+
+class _MachineObjective(CorrectionLog):
+    """The objective SciPy sees: -I at a proposed setting, reached in clipped steps."""
+
+    def __init__(self, env: MachineEnv, max_evals: int, on_step: Callable[[CorrectionStep], None] | None) -> None:
+        super().__init__(env, max_evals, on_step)
+        self.calls_since_restart = 0  # proposals evaluated since the last (re)start
+
     def __call__(self, x: NDArray[np.float64]) -> float:
         goal = np.clip(np.asarray(x, dtype=np.float64), 0.0, 1.0)
         self.calls_since_restart += 1
@@ -97,10 +118,7 @@ class _MachineObjective:
         while True:
             if self.solved or self.evals >= self.max_evals:
                 raise _Stop
-            delta = np.clip(goal - self.env.commanded_state, -self.env.max_action, self.env.max_action)
-            _, _, _, _, info = self.env.step(delta.astype(np.float32))
-            self.evals += 1
-            self.record(info)
+            info = self.step_toward(goal)
             if self.solved:
                 raise _Stop
             if np.allclose(self.env.commanded_state, goal, atol=1e-6):
@@ -245,9 +263,7 @@ def correct_with_policy(
         while not objective.solved and objective.evals < max_steps:
             first = np.array([objective.evals == 0])
             action, state = policy.predict(obs, state=state, episode_start=first, deterministic=True)
-            obs, _, _, _, info = base.step(action)
-            objective.evals += 1
-            objective.record(info)
+            obs, _ = objective.step(action)
         return 0
 
     return _run_correction(env, method, max_steps, max_steps, on_step, drive)

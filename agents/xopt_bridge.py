@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from agents.optimizers import CorrectionResult, CorrectionStep
+from agents.optimizers import CorrectionLog, CorrectionResult, CorrectionStep
 from machine_interface.env import MachineEnv
 
 OBJECTIVE = "intensity"
@@ -25,7 +25,7 @@ def variable_names(env: MachineEnv) -> list[str]:
     return [f"x{i}" for i in range(env.commanded_state.size)]
 
 
-class MachineEvaluator:
+class MachineEvaluator(CorrectionLog):
     """An Xopt evaluator function: {x0..xn} in [0, 1] (normalised window) -> {"intensity": I/I_ref}.
 
     Each call is one clipped write toward the requested setting; `reached_x*` report where the
@@ -34,32 +34,14 @@ class MachineEvaluator:
 
     def __init__(self, env: MachineEnv, max_evals: int = 100,
                  on_step: Callable[[CorrectionStep], None] | None = None) -> None:
-        self.env, self.max_evals, self.on_step = env, max_evals, on_step
+        super().__init__(env, max_evals, on_step)
         self.names = variable_names(env)
-        self.evals = 0
-        self.solved = False
-        self.trace: list[CorrectionStep] = []
-        self.best_intensity = -np.inf
-        self.last_info: dict[str, Any] = {}
-
-    def record(self, info: dict[str, Any]) -> None:
-        self.last_info = info
-        intensity = float(info["intensity"])
-        step = CorrectionStep(self.evals, self.env.commanded_state.tolist(), list(info["commanded_raw"]), intensity)
-        self.trace.append(step)
-        if self.on_step is not None:
-            self.on_step(step)
-        self.best_intensity = max(self.best_intensity, intensity)
-        self.solved = self.solved or bool(info["success"])
 
     def __call__(self, inputs: dict[str, Any]) -> dict[str, float]:
         if self.solved or self.evals >= self.max_evals:
             raise RuntimeError("correction over: solved or out of evaluations")
         goal = np.clip(np.array([float(inputs[n]) for n in self.names]), 0.0, 1.0)
-        delta = np.clip(goal - self.env.commanded_state, -self.env.max_action, self.env.max_action)
-        _, _, _, _, info = self.env.step(delta.astype(np.float32))
-        self.evals += 1
-        self.record(info)
+        info = self.step_toward(goal)
         reached = self.env.commanded_state
         return {OBJECTIVE: float(info["intensity"]), **{f"reached_{n}": float(v) for n, v in zip(self.names, reached,
                                                                                                    strict=True)}}

@@ -100,6 +100,8 @@ class ControlSystemConfig(MachineConfigBase):
 
     actuators: Sequence[Any]
     beam: Any = None
+    reconnect_attempts: int = Field(3, ge=0, description="reconnections tried when the server or IOC has gone away")
+    reconnect_wait_s: float = Field(1.0, ge=0)
 
     @model_validator(mode="after")
     def _one_actuator_per_axis(self) -> ControlSystemConfig:
@@ -154,8 +156,6 @@ class TangoConfig(ControlSystemConfig):
     objective: TangoObjective
     beam: TangoBeam | None = None
     timeout_s: float = Field(3.0, gt=0, description="per call; a slower answer is a ReadTimeout")
-    reconnect_attempts: int = Field(3, ge=0, description="fresh proxies tried when the server has gone away")
-    reconnect_wait_s: float = Field(1.0, ge=0)
 
 
 
@@ -190,8 +190,6 @@ class EpicsConfig(ControlSystemConfig):
     objective: EpicsObjective
     beam: EpicsBeam | None = None
     timeout_s: float = Field(2.0, gt=0, description="per read or write; a slower answer is a ReadTimeout")
-    reconnect_attempts: int = Field(3, ge=0, description="retries while caproto searches for a lost IOC")
-    reconnect_wait_s: float = Field(1.0, ge=0)
 
 
 

@@ -1,10 +1,18 @@
-"""Fixtures for the control-room tests: a migrated SQLite database and keys of each role."""
+"""Fixtures for the control-room tests: a migrated SQLite database, keys of each role, and a
+real uvicorn server for the browser and fuzz tests."""
 
 from __future__ import annotations
 
+import contextlib
+import os
+import socket
+import subprocess
+import sys
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import httpx
 import pytest
 from fastapi.testclient import TestClient
 
@@ -38,3 +46,44 @@ def api(sqlite_url: str) -> Iterator[TestClient]:
     app = create_app(Settings(database_url=sqlite_url, redis_url=None, auth=AuthSettings(disabled=False)))
     with TestClient(app) as client:
         yield client
+
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@contextlib.contextmanager
+def serve_api(workdir: Path, keys: dict[str, str]) -> Iterator[tuple[str, dict[str, str]]]:
+    """uvicorn on a free loopback port over a fresh migrated SQLite database (embedded mode, auth on).
+
+    `keys` maps a key name to its role; yields the base URL and each name's token.
+    """
+    url = f"sqlite:///{workdir / 'beamtune.db'}"
+    migrate.upgrade(url)
+    engine = make_engine(url)
+    with make_sessionmaker(engine)() as session:
+        tokens = {name: auth.create_key(session, name, role)[1] for name, role in keys.items()}
+    engine.dispose()
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = int(s.getsockname()[1])
+    env = {k: v for k, v in os.environ.items() if not k.startswith("BEAMTUNE_")}
+    env.update(PYTHONPATH=str(ROOT), BEAMTUNE_DATABASE_URL=url, OMP_NUM_THREADS="1")
+    log_path = workdir / "server.log"
+    with log_path.open("wb") as log:
+        proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "--factory", "service.api.app:create_app",
+                                 "--host", "127.0.0.1", "--port", str(port), "--log-level", "warning"],
+                                cwd=workdir, env=env, stdout=log, stderr=subprocess.STDOUT)
+    base = f"http://127.0.0.1:{port}"
+    try:
+        for _ in range(150):
+            try:
+                if httpx.get(f"{base}/health", timeout=1).status_code == 200:
+                    break
+            except httpx.HTTPError:
+                time.sleep(0.2)
+        else:
+            raise RuntimeError(log_path.read_text())
+        yield base, tokens
+    finally:
+        proc.terminate()
+        proc.wait(10)

@@ -10,60 +10,25 @@ from __future__ import annotations
 
 import os
 import shutil
-import socket
-import subprocess
-import sys
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import httpx
 import pytest
 
-from service import auth
-from service.db import migrate
-from service.db.engine import make_engine, make_sessionmaker
+from tests.ux.conftest import serve_api
 
 CHROMIUM = shutil.which("chromium") or ("/usr/bin/chromium" if Path("/usr/bin/chromium").exists() else None)
-ROOT = Path(__file__).resolve().parents[2]
 pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="no Chromium found (apt-get install chromium)")
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
         "--disable-component-update", "--disable-sync", "--no-first-run"]
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 @pytest.fixture
 def server(tmp_path: Path) -> Iterator[tuple[str, dict[str, str]]]:
-    url = f"sqlite:///{tmp_path / 'beamtune.db'}"
-    migrate.upgrade(url)
-    with make_sessionmaker(make_engine(url))() as session:
-        tokens = {role: auth.create_key(session, f"{role}-key", role)[1] for role in ("viewer", "operator")}
-    port = _free_port()
-    env = {k: v for k, v in os.environ.items() if not k.startswith("BEAMTUNE_")}
-    env.update(PYTHONPATH=str(ROOT), BEAMTUNE_DATABASE_URL=url, OMP_NUM_THREADS="1")
-    log = (tmp_path / "server.log").open("wb")
-    proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "--factory", "service.api.app:create_app",
-                             "--host", "127.0.0.1", "--port", str(port), "--log-level", "warning"],
-                            cwd=tmp_path, env=env, stdout=log, stderr=subprocess.STDOUT)
-    base = f"http://127.0.0.1:{port}"
-    try:
-        for _ in range(150):
-            try:
-                if httpx.get(f"{base}/health", timeout=1).status_code == 200:
-                    break
-            except httpx.HTTPError:
-                time.sleep(0.2)
-        else:
-            raise RuntimeError((tmp_path / "server.log").read_text())
-        yield base, tokens
-    finally:
-        proc.terminate()
-        proc.wait(10)
+    roles = ("viewer", "operator")
+    with serve_api(tmp_path, {f"{role}-key": role for role in roles}) as (base, tokens):
+        yield base, {role: tokens[f"{role}-key"] for role in roles}
 
 
 def test_correct_now_in_the_browser(server: tuple[str, dict[str, str]], tmp_path: Path) -> None:

@@ -7,16 +7,28 @@ restarted server comes back where the piezos were.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import socket
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 REPO = Path(__file__).resolve().parents[1]
+
+# What both adapters' machines-file entries share: the FERMI window, and test-speed timings.
+WINDOW_ENTRY: dict[str, Any] = {
+    "settle_s": 0.0,
+    "reference": [131072.0] * 4,
+    "half_range": 3000.0,
+    "max_step": 500.0,
+    "limits": [[0, 262144]] * 4,
+}
+TIMINGS_ENTRY: dict[str, Any] = {"beam_poll_s": 0.05, "readback_wait_s": 0.01, "timeout_s": 1.0}
 
 
 def free_port(kind: int = socket.SOCK_STREAM) -> int:
@@ -65,6 +77,15 @@ class SimServer:
             self.proc.wait(10)
         self.proc = None
 
+    @contextlib.contextmanager
+    def running(self) -> Iterator[Any]:
+        """Started for the block, killed after it (a module fixture's whole life)."""
+        self.start()
+        try:
+            yield self
+        finally:
+            self.kill()
+
     def setpoints(self) -> list[float]:
         """What the hardware holds (the persisted set-points), independent of any client."""
         return list(json.loads(self.state_file.read_text())["setpoints"])
@@ -96,11 +117,7 @@ class TangoServer(SimServer):
         entry: dict[str, Any] = {
             "name": name,
             "backend": "tango",
-            "settle_s": 0.0,
-            "reference": [131072.0] * 4,
-            "half_range": 3000.0,
-            "max_step": 500.0,
-            "limits": [[0, 262144]] * 4,
+            **WINDOW_ENTRY,
             "actuators": [
                 {"device": self.device(mirror), "attribute": axis}
                 for mirror in ("tt1", "tt2")
@@ -109,9 +126,7 @@ class TangoServer(SimServer):
             "objective": {"device": self.device("i0"), "command": "GetShots", "shots": 25},
             "beam": {"device": self.device("charge"), "attribute": "charge", "threshold": 100.0,
                      "wait_after_return_s": 0.2},
-            "beam_poll_s": 0.05,
-            "readback_wait_s": 0.01,
-            "timeout_s": 1.0,
+            **TIMINGS_ENTRY,
             "reconnect_wait_s": 1.0,  # cppTango refuses reconnects less than 1 s apart
         }
         entry.update(extra)
@@ -142,6 +157,21 @@ class EpicsIOC(SimServer):
     def env(self) -> dict[str, str]:
         return {**super().env(), **self.ca_env()}
 
+    @contextlib.contextmanager
+    def running(self) -> Iterator[Any]:
+        """Also points this process's Channel Access client at the IOC (loopback only), and back."""
+        saved = {key: os.environ.get(key) for key in self.ca_env()}
+        os.environ.update(self.ca_env())
+        try:
+            with super().running():
+                yield self
+        finally:
+            for key, value in saved.items():
+                if value is None:
+                    os.environ.pop(key, None)
+                else:
+                    os.environ[key] = value
+
     def ready_line(self, line: str) -> bool:
         return line.strip() == "ready"
 
@@ -149,20 +179,14 @@ class EpicsIOC(SimServer):
         entry: dict[str, Any] = {
             "name": name,
             "backend": "epics",
-            "settle_s": 0.0,
-            "reference": [131072.0] * 4,
-            "half_range": 3000.0,
-            "max_step": 500.0,
-            "limits": [[0, 262144]] * 4,
+            **WINDOW_ENTRY,
             "actuators": [
                 {"setpoint": f"FERMI:{m}:{a}:SP", "readback": f"FERMI:{m}:{a}:RB"}
                 for m in ("TT1", "TT2") for a in ("TIP", "TILT")
             ],
             "objective": {"pv": "FERMI:I0:SHOTS"},
             "beam": {"pv": "FERMI:CHARGE", "threshold": 100.0, "wait_after_return_s": 0.2},
-            "beam_poll_s": 0.05,
-            "readback_wait_s": 0.01,
-            "timeout_s": 1.0,
+            **TIMINGS_ENTRY,
             "reconnect_wait_s": 0.5,
         }
         entry.update(extra)
@@ -197,3 +221,11 @@ def toml_file(path: Path, entries: list[dict[str, Any]]) -> Path:
                 lines.extend(f"{k} = {value(x)}" for k, x in item.items())
     path.write_text("\n".join(lines) + "\n")
     return path
+
+
+def beamtune_cli(*args: str) -> subprocess.CompletedProcess[str]:
+    """The `beamtune` CLI in a subprocess of this checkout, as an operator would run it."""
+    return subprocess.run(
+        [sys.executable, "-c", "from service.cli import main; main()", *args],
+        cwd=REPO, capture_output=True, text=True, timeout=120, env={**os.environ, "PYTHONPATH": str(REPO)},
+    )

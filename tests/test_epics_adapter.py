@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
 import threading
 from collections.abc import Iterator
 from pathlib import Path
@@ -13,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.control_systems import EPICS_ENV, REPO, EpicsIOC, toml_file
+from tests.control_systems import EPICS_ENV, EpicsIOC, beamtune_cli, toml_file
 
 # caproto reads its search back-off when first imported: set it before any test imports caproto.
 for _key, _value in EPICS_ENV.items():
@@ -30,17 +28,8 @@ OFFSET = np.array([-900.0, 700.0, 500.0, -400.0])
 
 @pytest.fixture(scope="module")
 def ioc(tmp_path_factory: pytest.TempPathFactory) -> Iterator[EpicsIOC]:
-    server = EpicsIOC(tmp_path_factory.mktemp("epics"))
-    saved = {key: os.environ.get(key) for key in server.ca_env()}
-    os.environ.update(server.ca_env())  # the client in this process finds the IOC on loopback only
-    server.start()
-    yield server
-    server.kill()
-    for key, value in saved.items():
-        if value is None:
-            os.environ.pop(key, None)
-        else:
-            os.environ[key] = value
+    with EpicsIOC(tmp_path_factory.mktemp("epics")).running() as server:
+        yield server
 
 
 def config(ioc: EpicsIOC, **extra: object) -> EpicsConfig:
@@ -53,11 +42,8 @@ def test_correct_cli_on_epics_as_on_the_simulator(ioc: EpicsIOC, tmp_path: Path)
     start_intensity = machine.read_objective().value
     machine.inner.close()
     machines = toml_file(tmp_path / "machines.toml", [ioc.machine_entry()])
-    out = subprocess.run(
-        [sys.executable, "-c", "from service.cli import main; main()",
-         "--machines", str(machines), "correct", "fermi-epics", "--local", "--optimizer", "cobyla", "--json"],
-        cwd=REPO, capture_output=True, text=True, timeout=120, env={**os.environ, "PYTHONPATH": str(REPO)},
-    )
+    out = beamtune_cli("--machines", str(machines), "correct", "fermi-epics", "--local", "--optimizer", "cobyla",
+                       "--json")
     assert out.returncode == 0, out.stderr
     result = json.loads(out.stdout)
     assert result["success"] and result["initial_intensity"] == pytest.approx(start_intensity)

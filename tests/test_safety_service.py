@@ -88,26 +88,15 @@ registry.ALGORITHMS["hostile"] = f"{__name__}:Hostile"
 
 @pytest.fixture(scope="module")
 def tango(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TangoServer]:
-    srv = TangoServer(tmp_path_factory.mktemp("tango"))
-    srv.start()
-    srv.proxy("tt1").read_attribute("tip")  # the device creates the simulated hardware (and its state file)
-    yield srv
-    srv.kill()
+    with TangoServer(tmp_path_factory.mktemp("tango")).running() as srv:
+        srv.proxy("tt1").read_attribute("tip")  # the device creates the simulated hardware (and its state file)
+        yield srv
 
 
 @pytest.fixture(scope="module")
 def epics(tmp_path_factory: pytest.TempPathFactory) -> Iterator[EpicsIOC]:
-    server = EpicsIOC(tmp_path_factory.mktemp("epics"))
-    saved = {key: os.environ.get(key) for key in server.ca_env()}
-    os.environ.update(server.ca_env())
-    server.start()
-    yield server
-    server.kill()
-    for key, value in saved.items():
-        if value is None:
-            os.environ.pop(key, None)
-        else:
-            os.environ[key] = value
+    with EpicsIOC(tmp_path_factory.mktemp("epics")).running() as server:
+        yield server
 
 
 @pytest.fixture(scope="module")

@@ -3,9 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
-import subprocess
-import sys
 import threading
 import time
 from collections.abc import Iterator
@@ -19,24 +16,15 @@ pytest.importorskip("tango")
 from machine_interface.config import TangoConfig, make_env, open_machine
 from machine_interface.errors import LimitViolation, MachineError, ReadTimeout
 from machine_interface.fermi_sim import REFERENCE
-from tests.control_systems import REPO, TangoServer, toml_file
+from tests.control_systems import TangoServer, beamtune_cli, toml_file
 
 OFFSET = np.array([-900.0, 700.0, 500.0, -400.0])  # a drifted setting (I ~ 0.3)
 
 
 @pytest.fixture(scope="module")
 def server(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TangoServer]:
-    srv = TangoServer(tmp_path_factory.mktemp("tango"))
-    srv.start()
-    yield srv
-    srv.kill()
-
-
-def beamtune(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-c", "from service.cli import main; main()", *args],
-        cwd=REPO, capture_output=True, text=True, timeout=120, env={**os.environ, "PYTHONPATH": str(REPO)},
-    )
+    with TangoServer(tmp_path_factory.mktemp("tango")).running() as srv:
+        yield srv
 
 
 def config(server: TangoServer, **extra: object) -> TangoConfig:
@@ -48,7 +36,8 @@ def test_correct_cli_on_tango_as_on_the_simulator(server: TangoServer, tmp_path:
     machine.move_to(REFERENCE + OFFSET)
     start_intensity = machine.read_objective().value
     machines = toml_file(tmp_path / "machines.toml", [server.machine_entry()])
-    out = beamtune("--machines", str(machines), "correct", "fermi-tango", "--local", "--optimizer", "cobyla", "--json")
+    out = beamtune_cli("--machines", str(machines), "correct", "fermi-tango", "--local", "--optimizer", "cobyla",
+                       "--json")
     assert out.returncode == 0, out.stderr
     result = json.loads(out.stdout)
     assert result["success"] and result["initial_intensity"] == pytest.approx(start_intensity)

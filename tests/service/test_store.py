@@ -8,7 +8,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from sqlalchemy import func, select
+from sqlalchemy import Engine, func, select
+from sqlalchemy.orm import Session, sessionmaker
 
 from agents.data import InvalidBufferError, UnsafePickleError
 from machine_interface.config import get_machine_config, make_env
@@ -32,6 +33,17 @@ from service.store import (
 FERMI = Path(__file__).resolve().parents[2] / "data/fermi2020/naf2_double_q_training_buffer.pkl"
 
 
+
+def _training_run(db_url: str) -> tuple[Engine, sessionmaker[Session], Run]:
+    """The test database's engine and session factory, and a fresh training run to record into."""
+    engine = make_engine(db_url)
+    sessions = make_sessionmaker(engine)
+    with sessions() as s:
+        run = Run(kind="train", machine="fermi-sim", algorithm="test")
+        s.add(run)
+        s.commit()
+    return engine, sessions, run
+
 def test_behind_database_is_refused_with_one_line(tmp_path: Path) -> None:
     engine = make_engine(f"sqlite:///{tmp_path / 'x.db'}")
     with pytest.raises(migrate.DatabaseBehind) as err:
@@ -45,12 +57,7 @@ def test_behind_database_is_refused_with_one_line(tmp_path: Path) -> None:
 
 
 def test_recorder_commits_every_step_and_loads_back(db_url: str) -> None:
-    engine = make_engine(db_url)
-    sessions = make_sessionmaker(engine)
-    with sessions() as s:
-        run = Run(kind="train", machine="fermi-sim", algorithm="test")
-        s.add(run)
-        s.commit()
+    engine, sessions, run = _training_run(db_url)
     env = make_env(get_machine_config("fermi-sim"))
     env.machine.listeners.append(AuditListener(sessions, "fermi-sim", run.id, "tester"))
     seen: list[int] = []
@@ -166,12 +173,7 @@ def test_recorder_with_deferred_flush_still_commits_each_step(pg_clean: str) -> 
 
 
 def test_paused_steps_are_stored_but_not_learned_from(db_url: str) -> None:
-    engine = make_engine(db_url)
-    sessions = make_sessionmaker(engine)
-    with sessions() as s:
-        run = Run(kind="train", machine="fermi-sim", algorithm="test")
-        s.add(run)
-        s.commit()
+    engine, sessions, run = _training_run(db_url)
     config = get_machine_config("fermi-sim").model_copy(update={"beam_poll_s": 0.0})
     env = make_env(config)
     recorder = Recorder(env, sessions, run.id, "fermi-sim")

@@ -38,7 +38,7 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 
 from agents.base import Agent, Callback, Progress
-from agents.data import Transitions
+from agents.data import Transitions, commanded_setting
 from agents.dynamics import AnchoredEnsemble, EnsembleConfig
 from agents.model_env import ModelVecEnv, UncertaintyMode, evaluate_on_members, unit_to_action
 
@@ -254,6 +254,7 @@ class AEDyna(Agent):
         obs, _ = env.reset(seed=int(self.rng.integers(2**31)))
         command = np.asarray(obs, np.float64)  # what the env was last told, if `track_commands`
         low, high = self.observation_space.low, self.observation_space.high  # type: ignore[union-attr]
+        action_low, action_high = self.action_space.low, self.action_space.high  # type: ignore[union-attr]
         steps, episodes = 0, 0
         next_fit = min(c.initial_steps, budget)
         rows: list[tuple[Any, ...]] = []
@@ -261,8 +262,7 @@ class AEDyna(Agent):
             action = self._explore(obs)
             next_obs, reward, terminated, truncated, info = env.step(action.astype(np.float32))
             if c.track_commands:
-                sent = np.clip(action, self.action_space.low, self.action_space.high)  # type: ignore[union-attr]
-                next_command = np.clip(command + sent, low, high)
+                next_command = commanded_setting(command, action, action_low, action_high, low, high)
                 rows.append((command, action, float(reward), next_command, bool(terminated), bool(truncated)))
             else:
                 next_command = np.asarray(next_obs, np.float64)

@@ -28,6 +28,15 @@ _ALLOWED_GLOBALS = {
 }
 
 
+def commanded_setting(
+    command: NDArray[Any], action: NDArray[Any], action_low: Any, action_high: Any, state_low: Any, state_high: Any
+) -> NDArray[np.float64]:
+    """Where a FERMI-style env sends the machine: the action, clipped to its limits, added to the
+    last *command* (not the read-back, which may be stale), clipped to the state box."""
+    sent = np.clip(np.asarray(action, dtype=np.float64), action_low, action_high)
+    return np.clip(np.asarray(command, dtype=np.float64) + sent, state_low, state_high)
+
+
 class UnsafePickleError(ValueError):
     """The pickle asks for something other than numpy arrays and plain containers."""
 

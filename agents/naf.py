@@ -29,7 +29,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from torch import nn
 
 from agents.base import Agent, Callback, Progress
-from agents.data import Transitions
+from agents.data import Transitions, commanded_setting
 
 CHECKPOINT_FORMAT = 1
 
@@ -375,8 +375,7 @@ class NAF(Agent):
         _, high = self._require_setup()
         low_obs = self.obs_low if self.obs_low is not None else -np.inf
         high_obs = self.obs_high if self.obs_high is not None else np.inf
-        sent = np.clip(np.asarray(action, dtype=np.float64), -high, high)
-        return np.clip(np.asarray(command, dtype=np.float64) + sent, low_obs, high_obs)
+        return commanded_setting(command, action, -high, high, low_obs, high_obs)
 
     def resync(self, previous: NDArray[Any], predicted: NDArray[Any], readback: NDArray[Any]) -> NDArray[np.float64]:
         """The tracked command after a step: `predicted` when the read-back equals it (fresh) or the

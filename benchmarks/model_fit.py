@@ -25,7 +25,7 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
-from agents.data import Transitions, load_fermi_pickle
+from agents.data import Transitions, commanded_setting, load_fermi_pickle
 from agents.dynamics import AnchoredEnsemble, EnsembleConfig
 
 StateTarget = Literal["commanded", "readback"]
@@ -34,7 +34,7 @@ Z95 = 1.959963984540054
 
 def commanded_next_obs(data: Transitions) -> np.ndarray:
     """Where each step sent the machine: clip(obs + action) within the state bounds [0, 1]."""
-    return np.clip(data.obs + data.actions, 0.0, 1.0)
+    return commanded_setting(data.obs, data.actions, -np.inf, np.inf, 0.0, 1.0)
 
 
 def _metrics(pred_r: np.ndarray, std_r: np.ndarray, pred_s: np.ndarray, test: Transitions,

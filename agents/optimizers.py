@@ -3,8 +3,11 @@
 A correction starts from the machine's present setting and sees only the measured
 intensity. SciPy proposes settings; reaching one is done in steps of at most the max step
 per axis (1/12 of the window at FERMI), and every such step is one machine evaluation,
-exactly as for an agent. The correction stops when the measured intensity passes the
-threshold or after `max_evals` evaluations.
+exactly as for an agent. The correction stops on a *confirmed* success (the machine's
+success rule, machine_interface.success: a reading above the threshold is repeated at the
+same setting until a confidence bound decides) or after `max_evals` evaluations. Machine
+time is counted as writes (steps, ramps, dial-in) and readings (after each write, at the
+start, for confirmation, in dial-in), both reported.
 
 The I = 0 plateau (a spot off a screen, ~20 % of random starts) gives a local optimiser
 nothing to follow, so an optimiser that ends or stalls without success is restarted:
@@ -43,8 +46,8 @@ class CorrectionStep:
 @dataclass
 class CorrectionResult:
     method: str
-    success: bool
-    steps: int  # machine evaluations (writes) used
+    success: bool  # a *confirmed* success at the setting left on the machine (after dial-in)
+    steps: int  # machine evaluations (optimiser or policy steps, one write each) used
     initial_intensity: float
     final_intensity: float
     best_intensity: float
@@ -52,7 +55,17 @@ class CorrectionResult:
     true_final_intensity: float | None = None
     dialed_in: bool = False  # went back to the best setting seen because the last one was worse
     final_setting: list[float] = field(default_factory=list)  # raw set-points left on the machine
+    confirmed: bool = False  # the success rule confirmed the final setting (False when the rule is off)
+    writes: int = 0  # every actuator write of the correction: steps, ramps, dial-in
+    readings: int = 0  # every acquisition of the objective: start, after writes, confirmation, dial-in
+    success_rule: str = ""  # which rule decided the success (machine_interface.success)
+    confirmation: dict[str, Any] | None = None  # the verdict at the final setting
     trace: list[CorrectionStep] = field(default_factory=list)
+
+    @property
+    def machine_time(self) -> int:
+        """Writes plus readings: what a correction costs on the machine."""
+        return self.writes + self.readings
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -80,7 +93,7 @@ class CorrectionLog:
 
     def record(self, info: dict[str, Any]) -> None:
         self.last_info = info
-        intensity = float(info["intensity"])
+        intensity = float(info.get("estimate", info["intensity"]))  # confirmed readings, where taken
         step = CorrectionStep(self.evals, self.env.commanded_state.tolist(), list(info["commanded_raw"]), intensity)
         self.trace.append(step)
         if self.on_step is not None:
@@ -122,7 +135,7 @@ class _MachineObjective(CorrectionLog):
             if self.solved:
                 raise _Stop
             if np.allclose(self.env.commanded_state, goal, atol=1e-6):
-                return -float(info["intensity"])
+                return -float(info["estimate"])
 
 
 def _run_scipy(method: str, objective: _MachineObjective, x0: NDArray[np.float64], step: float) -> None:
@@ -162,7 +175,8 @@ def _machine_env(env: gym.Env[Any, Any]) -> MachineEnv:
     return base
 
 
-Drive = Callable[[MachineEnv, _MachineObjective, NDArray[np.float32]], int]
+Drive = Callable[[MachineEnv, Any, NDArray[np.float32]], int]
+LogFactory = Callable[[MachineEnv, int, "Callable[[CorrectionStep], None] | None"], CorrectionLog]
 
 
 def _run_correction(
@@ -172,35 +186,49 @@ def _run_correction(
     max_evals: int,
     on_step: Callable[[CorrectionStep], None] | None,
     drive: Drive,
+    log_factory: LogFactory | None = None,
 ) -> CorrectionResult:
-    """The frame every correction shares: start where the machine is, inside a safety-layer run
-    (so a failure or cancel applies `on_abort`), and dial in to the best setting at the end."""
+    """The frame every correction shares (SciPy, Xopt, a policy): start where the machine is,
+    inside a safety-layer run (so a failure or cancel applies `on_abort`), stop on a confirmed
+    success, dial in at the end, and count the writes and readings of it all."""
     base = _machine_env(env)
     saved_horizon = base.max_episode_steps
     base.max_episode_steps = horizon
+    machine = base.machine
+    writes, readings = machine.writes, machine.readings
     try:
-        with base.machine.run():
+        with machine.run():
             obs, info = base.reset(options={"from_current": True})
-            objective = _MachineObjective(base, max_evals, on_step)
+            objective = (log_factory or _MachineObjective)(base, max_evals, on_step)
             objective.record(info)
             initial_intensity = float(info["intensity"])
             restarts = drive(base, objective, obs)
             last = objective.last_info
-            final = ObjectiveReading(value=float(last["intensity"]) * base.reference_intensity)
-            dial = base.machine.dial_in(final)
+            verdict = base.last_verdict
+            final = verdict if verdict is not None else ObjectiveReading(
+                value=float(last["intensity"]) * base.reference_intensity, true_value=None)
+            dial = machine.dial_in(final, threshold=base.threshold * base.reference_intensity)
     finally:
         base.max_episode_steps = saved_horizon
+    ref = base.reference_intensity
+    true_final = dial.true_final_intensity
+    rule = machine.policy.success
     return CorrectionResult(
         method=method,
-        success=objective.solved,
+        success=dial.confirmed,
         steps=objective.evals,
         initial_intensity=initial_intensity,
-        final_intensity=dial.final_intensity / base.reference_intensity,
+        final_intensity=dial.final_intensity / ref,
         best_intensity=float(objective.best_intensity),
         restarts=restarts,
-        true_final_intensity=last.get("true_intensity"),
+        true_final_intensity=None if true_final is None else true_final / ref,
         dialed_in=dial.moved_to_best,
         final_setting=dial.final_setting,
+        confirmed=dial.confirmed and rule.mode != "off",
+        writes=machine.writes - writes,
+        readings=machine.readings - readings,
+        success_rule=rule.summary(),
+        confirmation=None if dial.confirmation is None else dial.confirmation.to_dict(),
         trace=objective.trace,
     )
 

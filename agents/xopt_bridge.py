@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from agents.optimizers import CorrectionLog, CorrectionResult, CorrectionStep
+from agents.optimizers import CorrectionLog, CorrectionResult, CorrectionStep, _run_correction
 from machine_interface.env import MachineEnv
 
 OBJECTIVE = "intensity"
@@ -43,7 +43,7 @@ class MachineEvaluator(CorrectionLog):
         goal = np.clip(np.array([float(inputs[n]) for n in self.names]), 0.0, 1.0)
         info = self.step_toward(goal)
         reached = self.env.commanded_state
-        return {OBJECTIVE: float(info["intensity"]), **{f"reached_{n}": float(v) for n, v in zip(self.names, reached,
+        return {OBJECTIVE: float(info["estimate"]), **{f"reached_{n}": float(v) for n, v in zip(self.names, reached,
                                                                                                    strict=True)}}
 
 
@@ -54,7 +54,8 @@ def correct_with_xopt(
     beta: float = 2.0,
     on_step: Callable[[CorrectionStep], None] | None = None,
 ) -> CorrectionResult:
-    """One correction by Xopt's upper-confidence-bound BO, from the machine's present setting."""
+    """One correction by Xopt's upper-confidence-bound BO, from the machine's present setting,
+    in the frame every correction shares (a safety-layer run, confirmed success, dial-in)."""
     import pandas as pd
     import torch
 
@@ -65,38 +66,31 @@ def correct_with_xopt(
     from xopt import VOCS, Evaluator, Xopt
     from xopt.generators.bayesian import UpperConfidenceBoundGenerator
 
-    base = env.unwrapped
-    if not isinstance(base, MachineEnv):
+    if not isinstance(env.unwrapped, MachineEnv):
         raise TypeError("Xopt corrections need a Beamtune MachineEnv")
     if seed is not None:
         torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    saved_horizon = base.max_episode_steps
-    base.max_episode_steps = None  # the evaluation budget ends a correction, not the episode horizon
-    torch.set_default_dtype(torch.float64)
-    try:
-        _, info = base.reset(options={"from_current": True})
-        evaluator = MachineEvaluator(base, max_evals, on_step)
-        evaluator.record(info)
-        initial = float(info["intensity"])
+
+    def drive(base: MachineEnv, evaluator: MachineEvaluator, obs: Any) -> int:
         names = evaluator.names
         step = float(np.min(base.max_action))
         vocs = VOCS(variables={n: [0.0, 1.0] for n in names}, objectives={OBJECTIVE: "MAXIMIZE"})
         generator = UpperConfidenceBoundGenerator(vocs=vocs, beta=beta, max_travel_distances=[step] * len(names))
         optimizer = Xopt(evaluator=Evaluator(function=evaluator), generator=generator)
         here = base.commanded_state
+        initial = float(evaluator.last_info["intensity"])
         optimizer.add_data(pd.DataFrame([{**dict(zip(names, here, strict=True)), OBJECTIVE: initial}]))
         while not evaluator.solved and evaluator.evals < min(2, max_evals):  # two probes: a GP needs a slope
             probe = np.clip(base.commanded_state + rng.uniform(-step, step, size=here.size), 0.0, 1.0)
             optimizer.evaluate_data(pd.DataFrame([dict(zip(names, probe, strict=True))]))
         while not evaluator.solved and evaluator.evals < max_evals:
             optimizer.step()
+        return 0
+
+    torch.set_default_dtype(torch.float64)
+    try:
+        # the evaluation budget, not the episode horizon, ends a correction
+        return _run_correction(env, "xopt-bo", None, max_evals, on_step, drive, MachineEvaluator)
     finally:
-        base.max_episode_steps = saved_horizon
         torch.set_default_dtype(previous_dtype)
-    last = evaluator.last_info
-    return CorrectionResult(
-        method="xopt-bo", success=evaluator.solved, steps=evaluator.evals, initial_intensity=initial,
-        final_intensity=float(last["intensity"]), best_intensity=float(evaluator.best_intensity),
-        true_final_intensity=last.get("true_intensity"), trace=evaluator.trace,
-    )

@@ -20,6 +20,7 @@ from machine_interface.fermi_sim import HALF_RANGE, MAX_STEP, RAW_MAX, RAW_MIN, 
 from machine_interface.fermi_twin import FermiTwin, FermiTwinOptions
 from machine_interface.protocol import Machine
 from machine_interface.safety import OnAbort, SafeMachine, SafetyPolicy, Window, WindowMode, run_window
+from machine_interface.success import SuccessConfig
 
 MACHINES_ENV_VAR = "BEAMTUNE_MACHINES"
 DEFAULT_MACHINE = "fermi-sim"
@@ -54,6 +55,8 @@ class MachineConfigBase(BaseModel):
     readback_retries: int = Field(3, ge=0)
     readback_wait_s: float = Field(0.25, ge=0)
     dial_in_tolerance: float = Field(0.05, ge=0)
+    # `[machines.success]`: how a success is confirmed (machine_interface.success); on by default.
+    success: SuccessConfig = Field(default_factory=SuccessConfig)
 
     @model_validator(mode="after")
     def _consistent(self) -> MachineConfigBase:
@@ -80,7 +83,18 @@ class MachineConfigBase(BaseModel):
             readback_retries=self.readback_retries,
             readback_wait_s=self.readback_wait_s,
             dial_in_tolerance=self.dial_in_tolerance,
+            success=self.success_config(),
         )
+
+    def success_config(self) -> SuccessConfig:
+        """The success rule as configured; simulators fill in what they know about their own noise."""
+        return self.success
+
+    def _noise_free(self, noise_free: bool) -> SuccessConfig:
+        """A simulator without noise returns exact readings: one reading decides (unless configured)."""
+        if noise_free and self.success.noise is None:
+            return self.success.model_copy(update={"noise": 0.0})
+        return self.success
 
 
 class FermiSimConfig(MachineConfigBase):
@@ -93,6 +107,9 @@ class FermiSimConfig(MachineConfigBase):
     readback_retries: int = Field(0, ge=0)
     readback_wait_s: float = Field(0.0, ge=0)
     beam_poll_s: float = Field(0.0, ge=0)
+
+    def success_config(self) -> SuccessConfig:
+        return self._noise_free(self.sim.noise == 0)
 
 
 class ControlSystemConfig(MachineConfigBase):
@@ -205,6 +222,9 @@ class FermiTwinConfig(MachineConfigBase):
     readback_retries: int = Field(0, ge=0)
     readback_wait_s: float = Field(0.0, ge=0)
     beam_poll_s: float = Field(0.0, ge=0)
+
+    def success_config(self) -> SuccessConfig:
+        return self._noise_free(not self.twin.noise)
 
 
 AnyMachineConfig = FermiSimConfig | TangoConfig | EpicsConfig | FermiTwinConfig

@@ -3,8 +3,12 @@
 Observation: actuator read-backs normalised to [0, 1] over the window (float32).
 Action: a normalised change of the set-points, clipped to +-max_step (1/12 at FERMI),
 applied to the last *commanded* setting (the env knows what it sent; a stale read-back
-must not drag the machine back). Reward -(1 - I/I_ref); terminated when I/I_ref exceeds
-the threshold; truncated after `max_episode_steps` steps.
+must not drag the machine back). Reward -(1 - I/I_ref) of the step's reading; terminated
+on a *confirmed* success: a reading above the threshold is followed by repeated readings
+at the same setting until the machine's success rule (machine_interface.success) decides.
+Those readings are part of the step (they do not consume `max_episode_steps`);
+info["readings"] counts them, info["confirmation"] holds the verdict and info["estimate"]
+the intensity it measured. Truncated after `max_episode_steps` steps.
 
 The safety layer may pause a step while the beam is off (info["paused"], and
 info["learnable"] False: store or learn from such a transition only if you must) or end
@@ -23,6 +27,7 @@ from numpy.typing import NDArray
 
 from machine_interface.protocol import FloatArray, ObjectiveReading
 from machine_interface.safety import SafeMachine, Window
+from machine_interface.success import Confirmation
 
 Obs = NDArray[np.float32]
 
@@ -55,6 +60,7 @@ class MachineEnv(gym.Env[Obs, Obs]):
         self.action_space = spaces.Box(-high, high, dtype=np.float32)
         self._command = np.full(n, 0.5)
         self._steps = 0
+        self.last_verdict: Confirmation | None = None  # the success rule's verdict on the last reading
 
     # -- gymnasium API ----------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Obs, dict[str, Any]]:
@@ -83,10 +89,11 @@ class MachineEnv(gym.Env[Obs, Obs]):
             self.machine.move_to(self.window.to_raw(self._clip_state(start)))
             self._command = self._clip_state(self.window.to_state(self.machine.current_command()))
         self._steps = 0
-        pauses = self.machine.pauses
+        pauses, readings = self.machine.pauses, self.machine.readings
         reading = self.machine.read_objective()
-        obs, info = self._observe(reading)
+        obs, info = self._observe(reading, self._judge(reading))
         info["paused"] = self.machine.pauses != pauses
+        info["readings"] = self.machine.readings - readings
         return obs, info
 
     def step(self, action: Obs) -> tuple[Obs, SupportsFloat, bool, bool, dict[str, Any]]:
@@ -97,17 +104,17 @@ class MachineEnv(gym.Env[Obs, Obs]):
         self.machine.write_actuators(self.window.to_raw(target))
         self._command = self._clip_state(self.window.to_state(self.machine.current_command()))
         self._steps += 1
-        pauses, stale = self.machine.pauses, self.machine.readback.stale
+        pauses, stale, readings = self.machine.pauses, self.machine.readback.stale, self.machine.readings
         reading = self.machine.read_objective()  # pauses while the beam is off; RunAborted ends the step
-        obs, info = self._observe(reading)
+        obs, info = self._observe(reading, self._judge(reading))
+        info["readings"] = self.machine.readings - readings
         # A step interrupted by a beam pause is measured again after the settle time, but its
         # transition is not trusted for learning; the service and agents honour `learnable`.
         info["paused"] = self.machine.pauses != pauses
         info["learnable"] = not info["paused"]
         info["readback_stale"] = self.machine.readback.stale != stale
-        intensity = info["intensity"]
-        reward = -(1.0 - intensity)
-        terminated = bool(intensity > self.threshold)
+        reward = -(1.0 - info["intensity"])
+        terminated = bool(info["success"])
         truncated = bool(
             not terminated and self.max_episode_steps is not None and self._steps >= self.max_episode_steps
         )
@@ -123,13 +130,24 @@ class MachineEnv(gym.Env[Obs, Obs]):
     def steps(self) -> int:
         return self._steps
 
-    def _observe(self, reading: ObjectiveReading) -> tuple[Obs, dict[str, Any]]:
+    def _judge(self, reading: ObjectiveReading) -> Confirmation | None:
+        """The success rule's verdict when the reading crosses the threshold (None below it)."""
+        threshold = self.threshold * self.reference_intensity
+        self.last_verdict = self.machine.confirm(reading, threshold) if reading.value > threshold else None
+        return self.last_verdict
+
+    def _observe(
+        self, reading: ObjectiveReading, verdict: Confirmation | None = None
+    ) -> tuple[Obs, dict[str, Any]]:
         raw = self.machine.read_actuators()
         obs = self._clip_state(self.window.to_state(raw)).astype(np.float32)
         intensity = reading.value / self.reference_intensity
+        estimate = intensity if verdict is None else verdict.estimate / self.reference_intensity
         info: dict[str, Any] = {
             "intensity": intensity,
-            "success": bool(intensity > self.threshold),
+            "estimate": estimate,
+            "success": verdict is not None and verdict.confirmed,
+            "confirmation": None if verdict is None else verdict.to_dict(),
             "raw_actuators": raw.tolist(),
             "commanded_raw": self.machine.current_command().tolist(),
             "shots": list(reading.shots),

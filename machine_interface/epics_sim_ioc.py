@@ -3,7 +3,7 @@
 
 PVs (prefix `FERMI:` by default): `TT{1,2}:{TIP,TILT}:SP` set-points and `...:RB`
 read-backs (which may lag, see `SimulatedHardware`), `I0` (median of 25 shots),
-`I0:SHOTS` (waveform of the last 25 shots), `CHARGE` (bunch charge, pC),
+`I0:SHOTS` (waveform of the last 25 shots of the rolling buffer), `CHARGE` (bunch charge, pC),
 `CHARGE:DROP` (write seconds: the beam is off that long), `STALE` (write n: the
 next n writes leave stale read-backs) and `I0:DELAY` (write seconds: `I0:SHOTS`
 answers that late).

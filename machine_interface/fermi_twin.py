@@ -271,7 +271,9 @@ class FermiTwin:
         if self._last is not None and self.options.frozen and p.frozen and self._rng.random() < p.frozen:
             return ObjectiveReading(self._last.value, self._last.shots, true)
         if self.options.noise and (p.noise or p.noise_floor):
-            sigma = np.sqrt(p.noise_floor**2 + (p.noise * true) ** 2) * np.sqrt(np.pi * p.shots / 2)
+            # `noise` is the spread of one reading (the median of `shots` shots); std(median of N)
+            # ~ sqrt(pi / (2 N)) std(shot), so one shot spreads sqrt(2 N / pi) times more.
+            sigma = np.sqrt(p.noise_floor**2 + (p.noise * true) ** 2) * np.sqrt(2 * p.shots / np.pi)
             shots = tuple(float(x) for x in true + p.pedestal + self._rng.normal(0.0, sigma, size=p.shots))
             reading = ObjectiveReading(float(np.median(shots)), shots, true)
         else:

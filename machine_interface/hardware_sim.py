@@ -6,10 +6,18 @@ set-point for a few reads, a bunch charge that drops and returns, and a server r
 (the set-points persist in a state file, as the piezo keeps its position when the
 server process dies).
 
+The intensity monitor is a rolling buffer, as FERMI's: shots are fired at `shot_rate_hz`
+whether anyone reads or not, each with the intensity of the setting at its time, and a
+read returns the *last* N of them. A read repeated before a new shot was fired returns
+the same shots (a frozen repeat, which the success rule must recognise); one taken soon
+after a write still holds shots of the previous setting. The sensor's pedestal noise
+(3e-4, as measured in 2020) is always there, so two readings are never identical by chance.
+
 Options come as JSON in $BEAMTUNE_HW_SIM (the servers run in their own processes):
 `noise` (relative, for a 25-shot median), `lag` (probability a write leaves its read-back
 stale), `stale_reads` (reads a stale read-back lasts), `charge` (nominal, pC), `seed`,
-`state_file` (JSON file the set-points persist in).
+`state_file` (JSON file the set-points persist in), `shot_rate_hz` (default 10 kHz, fast
+enough for tests without a settle time; FERMI fires at 50 Hz), `buffer` (shots kept, 100).
 """
 
 from __future__ import annotations
@@ -18,6 +26,7 @@ import json
 import os
 import threading
 import time
+from collections import deque
 from pathlib import Path
 from typing import Any
 
@@ -52,6 +61,10 @@ class SimulatedHardware:
         self.delay_s = 0.0  # the intensity monitor answers this late (a hung device)
         self.writes = 0
         self.stale_writes = 0
+        self.shot_rate_hz = float(opts.get("shot_rate_hz", 10_000.0))
+        self._buffer: deque[float] = deque(maxlen=int(opts.get("buffer", 100)))
+        self._fire(self._buffer.maxlen or 1)
+        self._next_shot = time.monotonic() + 1.0 / self.shot_rate_hz
         self._persist()
 
     @classmethod
@@ -61,6 +74,7 @@ class SimulatedHardware:
     # -- actuators -------------------------------------------------------------------------
     def write(self, axis: int, value: float) -> None:
         with self._lock:
+            self._advance()  # the shots fired so far belong to the setting before this write
             previous = float(self.setpoints[axis])
             self.setpoints[axis] = float(np.rint(value))
             self.writes += 1
@@ -113,10 +127,22 @@ class SimulatedHardware:
         return float(fermi_intensity(self.setpoints))
 
     def shots(self, n: int) -> list[float]:
-        """The last `n` shots of the intensity monitor (median of 25 has relative noise `noise`)."""
-        true = self.true_intensity()
-        if not self.noise:
-            return [true] * n
-        per_shot = np.sqrt(DEFAULT_NOISE_FLOOR**2 + (self.noise * true) ** 2) * np.sqrt(np.pi * 25 / 2)
+        """The last `n` shots of the intensity monitor's rolling buffer (median of 25: noise `noise`)."""
         with self._lock:
-            return [float(x) for x in true + self._rng.normal(0.0, per_shot, size=n)]
+            self._advance()
+            return list(self._buffer)[-n:]
+
+    def _advance(self) -> None:
+        """Fire the shots due since the last call (the lock is held)."""
+        now = time.monotonic()
+        if now < self._next_shot:
+            return
+        due = int((now - self._next_shot) * self.shot_rate_hz) + 1
+        self._next_shot += due / self.shot_rate_hz
+        self._fire(min(due, self._buffer.maxlen or due))
+
+    def _fire(self, count: int) -> None:
+        true = self.true_intensity()
+        # `noise` is that of a 25-shot median: std(median of N) ~ sqrt(pi / (2 N)) std(shot)
+        per_shot = np.sqrt(DEFAULT_NOISE_FLOOR**2 + (self.noise * true) ** 2) * np.sqrt(2 * 25 / np.pi)
+        self._buffer.extend(float(x) for x in true + self._rng.normal(0.0, per_shot, size=count))

@@ -29,6 +29,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from machine_interface.errors import BeamUnavailable, LimitViolation, MachineError
 from machine_interface.protocol import ActuatorSpec, FloatArray, Machine, ObjectiveReading
+from machine_interface.success import Confirmation, SuccessConfig, SuccessRule
 
 WriteListener = Callable[[FloatArray, FloatArray], None]
 StateListener = Callable[[str, "str | None"], None]
@@ -54,6 +55,8 @@ class SafetyPolicy(BaseModel):
     readback_retries: int = Field(3, ge=0, description="re-reads of a stale read-back before accepting it")
     readback_wait_s: float = Field(0.25, ge=0, description="wait before each re-read of a stale read-back")
     dial_in_tolerance: float = Field(0.05, ge=0, description="go back to the best setting if final I is lower by more")
+    # The one confirmation rule (machine_interface.success): success, dial-in and the floor use it.
+    success: SuccessConfig = Field(default_factory=SuccessConfig, description="how a success is confirmed")
 
 
 @dataclass
@@ -69,9 +72,18 @@ class RunRecord:
     pauses: int = 0
     aborted_with: OnAbort | None = None
     restore_error: str | None = None
+    # The best setting judged on confirmed readings (several readings at one setting, or one exact
+    # reading), not on the single highest noisy one: what dial-in goes back to.
+    best_confirmed_intensity: float | None = None
+    best_confirmed_setting: FloatArray | None = None
+    confirmations: int = 0  # confirmation attempts (a reading crossed the threshold)
 
     def to_dict(self) -> dict[str, Any]:
         return {
+            "best_confirmed_intensity": self.best_confirmed_intensity,
+            "best_confirmed_setting": None if self.best_confirmed_setting is None
+            else self.best_confirmed_setting.tolist(),
+            "confirmations": self.confirmations,
             "start_setting": self.start_setting.tolist(),
             "start_intensity": self.start_intensity,
             "best_intensity": None if self.best_setting is None else float(self.best_intensity),
@@ -107,6 +119,12 @@ class DialInReport:
     final_intensity: float
     best_intensity: float
     final_setting: list[float] = field(default_factory=list)
+    confirmation: Confirmation | None = None  # the verdict of the success rule at the final setting
+    true_final_intensity: float | None = None  # simulators only: the truth at the setting left behind
+
+    @property
+    def confirmed(self) -> bool:
+        return self.confirmation is not None and self.confirmation.confirmed
 
 
 def check_hard_limits(actuators: Sequence[ActuatorSpec], values: FloatArray) -> FloatArray:
@@ -274,6 +292,10 @@ class SafeMachine:
     def _agrees(self, raw: FloatArray, command: FloatArray) -> bool:
         return bool(np.all(np.abs(np.asarray(raw, dtype=np.float64) - command) <= self.policy.readback_tolerance))
 
+    # Every acquisition of the objective (after a write, at reset, for confirmation, in dial-in).
+    readings: int = 0
+    _confirming_floor = False  # re-reads of the floor check must not start another floor check
+
     def read_objective(self) -> ObjectiveReading:
         """A measurement of the commanded setting; pauses while the beam is off, aborts below the floor."""
         run = self.run_record
@@ -288,9 +310,25 @@ class SafeMachine:
                 if deadline is None:
                     deadline = time.monotonic() + self.policy.beam_wait_timeout_s
                 self._wait_for_beam(run, str(exc) or "beam unavailable", deadline)
+        self.readings += 1
         if run is not None and run.state == "running":
             self._track(run, reading)
         return reading
+
+    @property
+    def success_rule(self) -> SuccessRule:
+        return SuccessRule(self.policy.success)
+
+    def confirm(self, first: ObjectiveReading, threshold: float) -> Confirmation:
+        """Is the intensity at the present setting above `threshold` (raw units)? `first` crossed it;
+        the success rule reads again here (no write) until its bound decides. The run remembers the
+        best setting judged on such verdicts (dial-in goes back to it)."""
+        verdict = self.success_rule.decide(first, threshold, self.read_objective)
+        run = self.run_record
+        if run is not None and run.state == "running":
+            run.confirmations += 1
+            self._remember_confirmed(run, verdict.estimate)
+        return verdict
 
     # -- runs: start setting, best setting, pauses and aborts -----------------------------
     def begin_run(self) -> RunRecord:
@@ -349,22 +387,47 @@ class SafeMachine:
                 self._restoring = False
         return run
 
-    def dial_in(self, final: ObjectiveReading | None = None, tolerance: float | None = None) -> DialInReport:
-        """End of a correction: if the final intensity (`final`, else measured now) is below the best
-        seen by more than `tolerance`, go to the best setting; then measure once more and report."""
+    def dial_in(
+        self, final: ObjectiveReading | Confirmation | None = None, tolerance: float | None = None,
+        threshold: float | None = None,
+    ) -> DialInReport:
+        """End of a correction: stay on a confirmed final setting; otherwise, if the final intensity
+        (`final`, else measured now) is below the best setting judged on confirmed readings (else
+        the best single reading) by more than `tolerance`, go there; measure once more and, with a
+        `threshold` (raw units), let the success rule judge the setting left on the machine."""
         run = self.run_record
         tolerance = self.policy.dial_in_tolerance if tolerance is None else tolerance
+        if isinstance(final, Confirmation) and final.confirmed:
+            best = final.estimate if run is None or run.best_confirmed_intensity is None \
+                else max(final.estimate, run.best_confirmed_intensity)
+            return DialInReport(False, float(final.estimate), float(best), self.current_command().tolist(),
+                                final, final.true_value)
         if final is None:
             final = self.read_objective()
-        best = float(final.value)
+        final_value = float(final.estimate if isinstance(final, Confirmation) else final.value)
+        best, best_setting = final_value, None
+        if run is not None and run.best_confirmed_setting is not None and run.best_confirmed_intensity is not None:
+            best, best_setting = float(run.best_confirmed_intensity), run.best_confirmed_setting
+        elif run is not None and run.best_setting is not None:
+            best, best_setting = float(run.best_intensity), run.best_setting
         moved = False
-        if run is not None and run.best_setting is not None:
-            best = float(run.best_intensity)
-            if final.value < best - tolerance:
-                self.move_to(run.best_setting)
-                moved = True
+        if best_setting is not None and final_value < best - tolerance:
+            self.move_to(best_setting)
+            moved = True
+        elif isinstance(final, Confirmation):  # judged here already: its readings are the measurement
+            return DialInReport(False, final_value, max(best, final_value), self.current_command().tolist(),
+                                final, final.true_value)
         remeasured = self.read_objective()
-        return DialInReport(moved, float(remeasured.value), best, self.current_command().tolist())
+        verdict = None
+        if threshold is not None and remeasured.value > threshold:
+            verdict = self.confirm(remeasured, threshold)
+        value = verdict.estimate if verdict is not None else remeasured.value
+        true = verdict.true_value if verdict is not None else remeasured.true_value
+        return DialInReport(moved, float(value), max(best, final_value), self.current_command().tolist(), verdict, true)
+
+    def _remember_confirmed(self, run: RunRecord, value: float) -> None:
+        if run.best_confirmed_intensity is None or value > run.best_confirmed_intensity:
+            run.best_confirmed_intensity, run.best_confirmed_setting = float(value), self.current_command()
 
     def _track(self, run: RunRecord, reading: ObjectiveReading) -> None:
         value = float(reading.value)
@@ -372,9 +435,24 @@ class SafeMachine:
             run.start_intensity = value
         if value > run.best_intensity:
             run.best_intensity, run.best_setting = value, self.current_command()
+        rule = self.success_rule
+        if rule.exact(reading) and not rule.off:
+            self._remember_confirmed(run, value)  # an exact reading is as good as a confirmed one
         floor = self.policy.floor
-        if floor is not None and run.start_intensity > 0 and value < floor * run.start_intensity:
-            reason = f"intensity {value:.4g} fell below the floor {floor:g} x start {run.start_intensity:.4g}"
+        if floor is None or self._confirming_floor or not (run.start_intensity > 0):
+            return
+        limit = floor * run.start_intensity
+        if value >= limit:
+            return
+        # One noisy reading is no reason to abort: the success rule, turned around, must agree.
+        self._confirming_floor = True
+        try:
+            verdict = rule.decide(reading, limit, self.read_objective, direction="below")
+        finally:
+            self._confirming_floor = False
+        if verdict.confirmed:
+            reason = (f"intensity {verdict.estimate:.4g} fell below the floor {floor:g} x start "
+                      f"{run.start_intensity:.4g}" + (f" ({verdict.readings} readings)" if verdict.readings > 1 else ""))
             self.abort(reason)
             raise RunAborted(reason)
 
@@ -410,6 +488,8 @@ class SafeMachine:
         """Counters for a job's result: writes, clipped requests, pauses, stale read-backs, the run."""
         return {
             "writes": self.writes,
+            "readings": self.readings,
+            "success_rule": self.policy.success.summary(),
             "clipped_writes": self.clipped_writes,
             "pauses": self.pauses,
             "readback": self.readback.to_dict(),

@@ -46,7 +46,7 @@ def test_correct_cli_on_epics_as_on_the_simulator(ioc: EpicsIOC, tmp_path: Path)
                        "--json")
     assert out.returncode == 0, out.stderr
     result = json.loads(out.stdout)
-    assert result["success"] and result["initial_intensity"] == pytest.approx(start_intensity)
+    assert result["success"] and result["initial_intensity"] == pytest.approx(start_intensity, abs=0.01)
     final_state = np.asarray(result["trace"][-1]["state"])
     np.testing.assert_allclose(ioc.setpoints(), REFERENCE - 3000 + 6000 * final_state, atol=1.0)
 
@@ -133,7 +133,7 @@ def test_hung_monitor_times_out_and_scalar_pv_without_readback(ioc: EpicsIOC) ->
     scalar.move_to(REFERENCE)
     np.testing.assert_allclose(scalar.read_actuators(), REFERENCE)
     reading = scalar.read_objective()
-    assert reading.value == pytest.approx(1.0) and reading.shots == ()
+    assert reading.value == pytest.approx(1.0, abs=2e-3) and reading.shots == ()  # pedestal noise 3e-4
     for m in (machine, scalar):
         m.close()
     control.close()

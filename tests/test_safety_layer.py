@@ -8,10 +8,13 @@ import pytest
 from machine_interface.config import FermiSimConfig, make_env, open_machine
 from machine_interface.fermi_sim import REFERENCE, FermiSim
 from machine_interface.safety import RunAborted, SafeMachine, SafetyPolicy, run_window
+from machine_interface.success import SuccessConfig
+
+EXACT = SuccessConfig(noise=0.0)  # the noise-free simulator's readings are exact: one reading decides
 
 
 def safe(policy: SafetyPolicy | None = None, **sim: object) -> SafeMachine:
-    policy = policy or SafetyPolicy(beam_poll_s=0.0, readback_wait_s=0.0)
+    policy = policy or SafetyPolicy(beam_poll_s=0.0, readback_wait_s=0.0, success=EXACT)
     return SafeMachine(FermiSim(**sim), max_step=500.0, policy=policy)
 
 
@@ -27,7 +30,7 @@ def test_cancel_restores_the_start_setting() -> None:
 
 
 def test_go_to_best_and_hold() -> None:
-    machine = safe(SafetyPolicy(on_abort="go_to_best", beam_poll_s=0.0))
+    machine = safe(SafetyPolicy(on_abort="go_to_best", beam_poll_s=0.0, success=EXACT))
     start = machine.current_command()
     with machine.run():
         machine.read_objective()  # at the reference: I = 1, the best there is
@@ -69,7 +72,7 @@ def test_beam_that_never_returns_aborts_and_restores() -> None:
 
 
 def test_intensity_below_the_floor_aborts() -> None:
-    machine = safe(SafetyPolicy(floor=0.5, beam_poll_s=0.0))
+    machine = safe(SafetyPolicy(floor=0.5, beam_poll_s=0.0, success=EXACT))
     start = machine.current_command()
     with pytest.raises(RunAborted, match="floor"), machine.run():
         machine.read_objective()

@@ -40,7 +40,7 @@ def test_correct_cli_on_tango_as_on_the_simulator(server: TangoServer, tmp_path:
                        "--json")
     assert out.returncode == 0, out.stderr
     result = json.loads(out.stdout)
-    assert result["success"] and result["initial_intensity"] == pytest.approx(start_intensity)
+    assert result["success"] and result["initial_intensity"] == pytest.approx(start_intensity, abs=0.01)
     assert result["final_intensity"] > 0.95
     final_state = np.asarray(result["trace"][-1]["state"])
     np.testing.assert_allclose(server.setpoints(), REFERENCE - 3000 + 6000 * final_state, atol=1.0)
@@ -199,4 +199,4 @@ def test_hung_monitor_times_out_with_its_name_and_scalar_objective(server: Tango
     scalar = open_machine(TangoConfig.model_validate(entry))
     scalar.move_to(REFERENCE)
     reading = scalar.read_objective()
-    assert reading.value == pytest.approx(1.0) and reading.shots == ()
+    assert reading.value == pytest.approx(1.0, abs=2e-3) and reading.shots == ()  # pedestal noise 3e-4

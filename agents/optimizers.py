@@ -29,8 +29,10 @@ from agents.base import Policy
 from machine_interface.env import MachineEnv
 from machine_interface.protocol import ObjectiveReading
 
-OptimizerName = Literal["cobyla", "nelder-mead", "powell"]
-OPTIMIZERS: tuple[str, ...] = ("cobyla", "nelder-mead", "powell")
+OptimizerName = Literal["cobyla", "nelder-mead", "powell", "peak-model"]
+SCIPY_METHODS: tuple[str, ...] = ("cobyla", "nelder-mead", "powell")
+# peak-model (agents/peak_model.py): a Gaussian fitted to the readings, stepped to its top
+OPTIMIZERS: tuple[str, ...] = (*SCIPY_METHODS, "peak-model")
 # Below this measured intensity the optimiser is on the plateau: no gradient to follow.
 PLATEAU_INTENSITY = 0.01
 
@@ -60,6 +62,7 @@ class CorrectionResult:
     readings: int = 0  # every acquisition of the objective: start, after writes, confirmation, dial-in
     success_rule: str = ""  # which rule decided the success (machine_interface.success)
     confirmation: dict[str, Any] | None = None  # the verdict at the final setting
+    summary: str = ""  # "reached the target (confirmed by N readings)" or "did not reach it"
     trace: list[CorrectionStep] = field(default_factory=list)
 
     @property
@@ -69,6 +72,17 @@ class CorrectionResult:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+
+def correction_verdict(result: dict[str, Any]) -> str:
+    """The words of every correction summary (CLI, API, service): "reached the target (confirmed by
+    N readings)" or "did not reach it"; a success that one reading decided (the rule off) says so."""
+    if result.get("success") and result.get("confirmed"):
+        readings = int((result.get("confirmation") or {}).get("readings", 1))
+        return f"reached the target (confirmed by {readings} reading{'s' if readings != 1 else ''})"
+    if result.get("success"):
+        return f"reached the target on one reading ({result.get('success_rule') or 'success rule off'})"
+    return "did not reach it"
 
 
 class _Stop(Exception):
@@ -90,10 +104,12 @@ class CorrectionLog:
         self.trace: list[CorrectionStep] = []
         self.best_intensity = -np.inf
         self.best_state = env.commanded_state
+        self.samples: list[tuple[NDArray[np.float64], float]] = []  # (state, intensity) of every reading
 
     def record(self, info: dict[str, Any]) -> None:
         self.last_info = info
         intensity = float(info.get("estimate", info["intensity"]))  # confirmed readings, where taken
+        self.samples.append((self.env.commanded_state, intensity))
         step = CorrectionStep(self.evals, self.env.commanded_state.tolist(), list(info["commanded_raw"]), intensity)
         self.trace.append(step)
         if self.on_step is not None:
@@ -114,6 +130,37 @@ class CorrectionLog:
         """One write of at most the maximal step from the present command toward `goal`."""
         delta = np.clip(goal - self.env.commanded_state, -self.env.max_action, self.env.max_action)
         return self.step(delta)[1]
+
+    def measure(self) -> dict[str, Any]:
+        """One more reading at the present setting (no write, not an evaluation), recorded."""
+        info = self.env.measure()
+        self.last_info = info
+        value = float(info["estimate"])
+        self.samples.append((self.env.commanded_state, value))
+        if value > self.best_intensity:
+            self.best_intensity, self.best_state = value, self.env.commanded_state
+        if info["success"]:
+            self.solved = True
+        return info
+
+    def walk(self, goal: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Step toward `goal` until the first light (or arrival, success, the budget); returns where it stopped."""
+        goal = np.clip(np.asarray(goal, dtype=np.float64), 0.0, 1.0)
+        while not self.solved and self.evals < self.max_evals:
+            info = self.step_toward(goal)
+            if float(info["estimate"]) > PLATEAU_INTENSITY or np.allclose(self.env.commanded_state, goal, atol=1e-6):
+                break
+        return self.env.commanded_state
+
+    def find_light(self, rng: np.random.Generator, probes: int) -> int:
+        """No light seen: no slope to follow. Head first for the window's centre (the configured
+        reference, the expert setting), then for seeded random settings, reading at every step and
+        stopping at the first light. Returns the number of probes used."""
+        while self.best_intensity <= PLATEAU_INTENSITY and not self.solved and self.evals < self.max_evals:
+            shape = self.env.commanded_state.shape
+            self.walk(np.full(shape, 0.5) if probes == 0 else rng.uniform(0.0, 1.0, size=shape))
+            probes += 1
+        return probes
 
 
 class _MachineObjective(CorrectionLog):
@@ -213,7 +260,7 @@ def _run_correction(
     ref = base.reference_intensity
     true_final = dial.true_final_intensity
     rule = machine.policy.success
-    return CorrectionResult(
+    result = CorrectionResult(
         method=method,
         success=dial.confirmed,
         steps=objective.evals,
@@ -231,6 +278,8 @@ def _run_correction(
         confirmation=None if dial.confirmation is None else dial.confirmation.to_dict(),
         trace=objective.trace,
     )
+    result.summary = correction_verdict(asdict(result) | {"trace": []})
+    return result
 
 
 def correct_with_optimizer(
@@ -246,27 +295,33 @@ def correct_with_optimizer(
         raise ValueError(f"unknown optimiser '{method}'; choose one of {', '.join(OPTIMIZERS)}")
     if max_evals < 1:
         raise ValueError("max_evals must be >= 1")
+    if method == "peak-model":
+        from agents.peak_model import correct_with_peak_model  # it builds on this module
+
+        return correct_with_peak_model(env, max_evals=max_evals, seed=seed, on_step=on_step)
 
     def drive(base: MachineEnv, objective: _MachineObjective, obs: NDArray[np.float32]) -> int:
         step = float(np.min(base.max_action)) if initial_step is None else initial_step
         rng = np.random.default_rng(seed)
-        restarts = -1
+        restarts, probes = -1, 0
         while not objective.solved and objective.evals < max_evals:
             restarts += 1
             evals_before = objective.evals
-            if restarts == 0:
-                x0 = base.commanded_state
-            elif objective.best_intensity > PLATEAU_INTENSITY:
+            x0 = base.commanded_state
+            if objective.best_intensity <= PLATEAU_INTENSITY:
+                # No light seen: no slope to follow. Head first for the window's centre (the
+                # configured reference, the expert setting), then for seeded random settings,
+                # reading at every step and stopping at the first light.
+                first = probes == 0
+                probes += 1
+                x0 = objective.walk(np.full(x0.shape, 0.5) if first else rng.uniform(0.0, 1.0, size=x0.shape))
+                if objective.solved or objective.evals >= max_evals:
+                    break
+                if objective.best_intensity <= PLATEAU_INTENSITY and not first:
+                    continue
+            elif restarts > 0:
                 x0 = objective.best_state  # restart where the light was, with a smaller simplex
                 step = max(step / 2.0, 1e-3)
-            else:
-                x0 = rng.uniform(0.0, 1.0, size=base.commanded_state.shape)
-            objective.calls_since_restart = 0
-            if restarts > 0 and objective.best_intensity <= PLATEAU_INTENSITY:
-                try:
-                    objective(x0)  # move to the random probe; its reading is the new start
-                except _Stop:
-                    break
             objective.calls_since_restart = 0
             _run_scipy(method, objective, x0, step)
             if objective.evals == evals_before:
@@ -295,3 +350,24 @@ def correct_with_policy(
         return 0
 
     return _run_correction(env, method, max_steps, max_steps, on_step, drive)
+
+
+# The "correct now" method when no trained policy exists: the one that met the twin's and the
+# noisy simulator's targets (benchmarks/README.md, "Confirmed success").
+DEFAULT_METHOD = "peak-model"
+CORRECTION_METHODS: tuple[str, ...] = (*OPTIMIZERS, "xopt-bo")
+
+
+def correct(
+    env: gym.Env[Any, Any],
+    method: str = DEFAULT_METHOD,
+    max_evals: int = 100,
+    seed: int | None = None,
+    on_step: Callable[[CorrectionStep], None] | None = None,
+) -> CorrectionResult:
+    """One correction by a named method without a trained policy (the default: `DEFAULT_METHOD`)."""
+    if method == "xopt-bo":
+        from agents.xopt_bridge import correct_with_xopt  # needs the optional dependency xopt
+
+        return correct_with_xopt(env, max_evals=max_evals, seed=seed, on_step=on_step)
+    return correct_with_optimizer(env, method, max_evals=max_evals, seed=seed, on_step=on_step)

@@ -120,6 +120,15 @@ class MachineEnv(gym.Env[Obs, Obs]):
         )
         return obs, reward, terminated, truncated, info
 
+    def measure(self) -> dict[str, Any]:
+        """Read the objective again at the present setting (no write, not a step) and judge it as a
+        step's reading is judged; for controllers that average readings near the top."""
+        readings = self.machine.readings
+        reading = self.machine.read_objective()
+        _, info = self._observe(reading, self._judge(reading))
+        info["readings"] = self.machine.readings - readings
+        return info
+
     # -- helpers ----------------------------------------------------------------------------
     @property
     def commanded_state(self) -> FloatArray:

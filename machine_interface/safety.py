@@ -451,8 +451,9 @@ class SafeMachine:
         finally:
             self._confirming_floor = False
         if verdict.confirmed:
+            readings = f" ({verdict.readings} readings)" if verdict.readings > 1 else ""
             reason = (f"intensity {verdict.estimate:.4g} fell below the floor {floor:g} x start "
-                      f"{run.start_intensity:.4g}" + (f" ({verdict.readings} readings)" if verdict.readings > 1 else ""))
+                      f"{run.start_intensity:.4g}{readings}")
             self.abort(reason)
             raise RunAborted(reason)
 

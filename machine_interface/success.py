@@ -49,10 +49,13 @@ class SuccessConfig(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     mode: SuccessMode = Field("confirm", description="'confirm' (repeat readings) or 'off' (one reading decides)")
-    confidence: float = Field(0.95, gt=0.5, lt=1.0, description="one-sided confidence of the bound")
+    confidence: float = Field(0.99, gt=0.5, lt=1.0, description="one-sided confidence of the bound")
     max_readings: int = Field(8, ge=1, description="extra readings at the same setting before giving up")
     min_readings: int = Field(
         2, ge=1, description="readings with new data at the setting before a verdict (the first included)"
+    )
+    use_first: bool = Field(
+        False, description="count the reading that crossed the threshold (it was selected for being high)"
     )
     max_frozen: int = Field(5, ge=0, description="frozen repeats tolerated (discarded) before giving up")
     noise: float | None = Field(
@@ -165,12 +168,15 @@ class SuccessRule:
         if self.exact(first):
             return Confirmation("single", first.value, first.value, first.value, 1, 0, 0,
                                 "off" if self.off else "configured", first.true_value, [first.value])
-        readings = [first]
-        shots = list(first.shots)
+        readings = [first] if self.config.use_first else []
+        shots = list(first.shots) if self.config.use_first else []
         extra = frozen = 0
         last = first
         while True:
-            est = self.estimate(readings, shots)
+            if not readings:
+                est = Estimate(first.value, -np.inf, np.inf, 0, "shots" if first.shots else "repeats")
+            else:
+                est = self.estimate(readings, shots)
             if len(readings) < self.config.min_readings:
                 outcome: Outcome | None = None
             elif direction == "above":

@@ -3,8 +3,9 @@
 Devices (names as at FERMI, any may be renamed): two tip-tilt mirrors `sim/fermi/tt1`
 and `sim/fermi/tt2` with set-point attributes `tip` and `tilt`, the intensity monitor
 `sim/fermi/i0` (command `GetShots(n)` returns the last n shots of its rolling buffer, so a
-repeat read before a new shot is a frozen repeat; attribute `intensity` the median of 25) and the security device `sim/fermi/charge` (attribute `charge`,
-command `DropBeam(seconds)`). All four share one `SimulatedHardware`.
+repeat read before a new shot is a frozen repeat; attribute `intensity` the median of 25)
+and the security device `sim/fermi/charge` (attribute `charge`, command `DropBeam(seconds)`).
+All four share one `SimulatedHardware`.
 
 Run without a TANGO database: `python -m machine_interface.tango_sim_server PORT`, or
 in-process through `tango.test_context.MultiDeviceTestContext(devices_info())`.

@@ -70,7 +70,9 @@ def correction_result(run: dict[str, Any]) -> dict[str, Any]:
         "success": metrics.get("success"), "steps": metrics.get("steps"),
         "initial_intensity": metrics.get("initial_intensity"), "final_intensity": metrics.get("final_intensity"),
         "method": metrics.get("method", run.get("algorithm")), "run_id": run["id"], "status": run["status"],
-        "error": run.get("error"),
+        "error": run.get("error"), "confirmed": metrics.get("confirmed"), "writes": metrics.get("writes"),
+        "readings": metrics.get("readings"), "summary": metrics.get("summary"),
+        "true_final_intensity": metrics.get("true_final_intensity"),
     }
 
 

@@ -419,7 +419,7 @@ class RunJob:
         return {**summary, "safety": safety}
 
     def _correct(self, run: Run) -> dict[str, Any]:
-        from agents.optimizers import correct_with_optimizer, correct_with_policy
+        from agents.optimizers import correct, correct_with_policy
 
         env, _ = self._env(run)
         max_steps = int(run.budget or 100)
@@ -430,11 +430,12 @@ class RunJob:
                 # A simulator has no history: put it at a seeded random setting, as if it had drifted.
                 env.reset(seed=int(seed or 0))
             # Both run inside `env.machine.run()` (agents.optimizers): cancel or failure applies on_abort.
+            # `success` in the metrics is a *confirmed* success (machine_interface.success).
             if run.algorithm == "policy":
                 _, agent = self._policy_for(run)
                 result = correct_with_policy(env, agent, max_steps=max_steps)
             else:
-                result = correct_with_optimizer(env, run.algorithm, max_evals=max_steps, seed=seed)
+                result = correct(env, run.algorithm, max_evals=max_steps, seed=seed)
             safety = self._safety_report(env)
         finally:
             env.machine.close()
@@ -445,8 +446,14 @@ class RunJob:
 
 
 def correction_summary(metrics: dict[str, Any]) -> dict[str, Any]:
-    keys = ("success", "steps", "initial_intensity", "final_intensity")
-    return {key: metrics.get(key) for key in keys}
+    """What the API answers for a finished correction; `success` means a confirmed success."""
+    from agents.optimizers import correction_verdict
+
+    keys = ("success", "steps", "initial_intensity", "final_intensity", "confirmed", "writes", "readings",
+            "true_final_intensity", "success_rule")
+    summary = {key: metrics.get(key) for key in keys}
+    summary["summary"] = metrics.get("summary") or correction_verdict(metrics)
+    return summary
 
 
 # -- dispatch ----------------------------------------------------------------------------------

@@ -75,10 +75,18 @@ class CorrectionOut(BaseModel):
 
     run: RunOut
     done: bool
-    success: bool | None = None
+    success: bool | None = Field(None, description="a confirmed success at the setting left on the machine")
     steps: int | None = None
     initial_intensity: float | None = None
     final_intensity: float | None = None
+    confirmed: bool | None = Field(None, description="the success rule confirmed it (false when the rule is off)")
+    writes: int | None = Field(None, description="actuator writes of the correction (steps, ramps, dial-in)")
+    readings: int | None = Field(None, description="objective readings (start, steps, confirmation, dial-in)")
+    true_final_intensity: float | None = Field(None, description="simulators only: the noise-free final intensity")
+    success_rule: str | None = None
+    summary: str | None = Field(
+        None, description='"reached the target (confirmed by N readings)" or "did not reach it"'
+    )
 
 
 class EpisodeOut(BaseModel):

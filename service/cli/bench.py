@@ -25,31 +25,52 @@ def bench_corrections(
     seed: int = typer.Option(0, "--seed"),
     max_evals: int = typer.Option(200, "--max-evals", min=1, help="Budget of machine evaluations per correction."),
     noise: float = typer.Option(0.0, "--noise", min=0.0, help="Relative intensity noise of the simulator."),
-    methods: str = typer.Option(",".join(corrections.METHODS), "--methods", help="Comma-separated methods."),
+    lag: float = typer.Option(0.0, "--lag", min=0.0, max=0.99, help="Fraction of stale read-backs (simulator)."),
+    env: str = typer.Option("sim", "--env", help="sim (the simulator) or twin (fitted to the real 2020 data)."),
+    success: str = typer.Option("confirm", "--success", help="confirm (the machine's rule) or off (one reading)."),
+    methods: str = typer.Option(
+        ",".join(corrections.METHODS), "--methods",
+        help=f"Comma-separated methods, from {', '.join((*corrections.METHODS, *corrections.EXTRA))}.",
+    ),
     json_path: Path | None = typer.Option(None, "--json", help="Write the report here."),
 ) -> None:
-    """Machine evaluations to 95 % intensity: time-optimal and straight-line oracles, COBYLA, Nelder-Mead, Powell."""
+    """Corrections judged on the truth: true and reported success, false successes, writes and readings."""
+    if env not in corrections.ENVS:
+        raise typer.BadParameter(f"unknown env '{env}'; choose one of {', '.join(corrections.ENVS)}",
+                                 param_hint="--env")
+    if success not in ("confirm", "off"):
+        raise typer.BadParameter("use 'confirm' or 'off'", param_hint="--success")
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     names = [m.strip() for m in methods.split(",") if m.strip()]
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=console, transient=True) as bar:
         task = bar.add_task("corrections", total=len(names) * starts)
-        report = corrections.run(names, starts, seed, max_evals, noise,
-                                 on_start=lambda method: bar.update(task, advance=1, description=method))
+        try:
+            report = corrections.run(names, starts, seed, max_evals, noise,
+                                     on_start=lambda method: bar.update(task, advance=1, description=method),
+                                     env=env, lag=lag, success_off=success == "off")  # type: ignore[arg-type]
+        except ValueError as exc:
+            raise typer.BadParameter(str(exc)) from None
     table = Table(
-        "method", "success", "steps (solved) mean ± std", "median", "max", "within 50", title=report["command"]
+        "method", "true success", "reported", "false", "steps (true) mean ± std", "median steps", "median writes",
+        "median readings", "median machine time", "compute s/write", title=report["command"],
     )
     for r in report["results"]:
         table.add_row(
-            r["method"],
-            f"{r['success_rate']:.0%}",
+            r["method"] + (" (default)" if r["method"] == report["default_method"] else ""),
+            f"{r['true_success_rate']:.0%}",
+            f"{r['measured_success_rate']:.0%}",
+            f"{r['false_success_rate']:.0%}",
             f"{_fmt(r['mean_steps_solved'])} ± {_fmt(r['std_steps_solved'])}",
             _fmt(r["median_steps"], ".1f"),
-            str(r["max_steps_solved"]),
-            f"{r['within_50']:.0%}",
+            _fmt(r["median_writes"], ".1f"),
+            _fmt(r["median_readings"], ".1f"),
+            _fmt(r["median_machine_time"], ".1f"),
+            _fmt(r["median_compute_s_per_write"], ".4f"),
         )
     console.print(table)
+    console.print(report["success_rule"])
     if json_path is not None:
         corrections.write_json(report, json_path)
         console.print(f"wrote {json_path}")

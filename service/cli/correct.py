@@ -10,7 +10,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from agents.optimizers import OPTIMIZERS, CorrectionResult, CorrectionStep, correct_with_optimizer
+from agents.optimizers import DEFAULT_METHOD, OPTIMIZERS, CorrectionResult, CorrectionStep, correct_with_optimizer
 from machine_interface.config import get_machine_config, make_env
 from service.cli.app import app, machines_path
 from service.client import DEFAULT_URL, ApiError, correct_via_api
@@ -19,17 +19,23 @@ console = Console()
 
 
 def result_json(result: CorrectionResult) -> dict[str, Any]:
-    """The keys every form of `correct --json` prints (local and, later, through the API)."""
+    """The keys every form of `correct --json` prints (local and, later, through the API).
+
+    `success` is true only for a confirmed success (or, with the success rule off, a single
+    reading above the threshold: `success_rule` says which); `writes` and `readings` are the
+    machine time of the correction."""
     data = result.to_dict()
     data["trace"] = [{"step": s.step, "state": s.state, "intensity": s.intensity} for s in result.trace]
     return data
 
 
 def print_result(result: CorrectionResult) -> None:
-    verdict = "[green]success[/]" if result.success else "[red]not solved[/]"
+    text = result.summary
+    colour = "green" if result.success else "red"
     console.print(
-        f"{result.method}: {verdict} in {result.steps} steps, intensity "
-        f"{result.initial_intensity:.3f} -> {result.final_intensity:.3f} (best {result.best_intensity:.3f})"
+        f"{result.method}: [{colour}]{text}[/] after {result.steps} steps ({result.writes} writes, "
+        f"{result.readings} readings), intensity {result.initial_intensity:.3f} -> {result.final_intensity:.3f}"
+        f" (best {result.best_intensity:.3f})"
     )
 
 
@@ -39,7 +45,8 @@ def correct(
     machine: str = typer.Argument(..., help="Machine name from the machines file, e.g. fermi-sim."),
     local: bool = typer.Option(False, "--local", help="Run in this process, without a server."),
     optimizer: str | None = typer.Option(
-        None, "--optimizer", help=f"One of: {', '.join(OPTIMIZERS)}. Through the API the default is the active policy."
+        None, "--optimizer", help=f"One of: {', '.join(OPTIMIZERS)} (default {DEFAULT_METHOD}). Through the API "
+        "the default is the active policy."
     ),
     policy: int | None = typer.Option(None, "--policy", help="Policy id to correct with (API only)."),
     max_steps: int = typer.Option(100, "--max-steps", min=1, help="Maximal machine evaluations."),
@@ -69,7 +76,8 @@ def correct(
                 state = np.array2string(np.asarray(step.state), precision=3)
                 table.add_row(str(step.step), state, f"{step.intensity:.4f}")
 
-        result = correct_with_optimizer(env, optimizer or "cobyla", max_evals=max_steps, seed=seed, on_step=show)
+        result = correct_with_optimizer(env, optimizer or DEFAULT_METHOD, max_evals=max_steps, seed=seed,
+                                        on_step=show)
     finally:
         env.machine.close()
     if as_json:
@@ -97,9 +105,11 @@ def _correct_via_service(
     elif not wait:
         console.print(f"correction queued as run {result.get('run_id')} ({result.get('status')})")
     else:
-        verdict = "[green]success[/]" if result.get("success") else f"[red]{result.get('status')}[/]"
+        text = result.get("summary") or ("reached the target" if result.get("success") else "did not reach it")
+        verdict = f"[green]{text}[/]" if result.get("success") else f"[red]{text} ({result.get('status')})[/]"
         console.print(
-            f"run {result.get('run_id')} {result.get('method')}: {verdict} in {result.get('steps')} steps, intensity "
+            f"run {result.get('run_id')} {result.get('method')}: {verdict} after {result.get('steps')} steps "
+            f"({result.get('writes')} writes, {result.get('readings')} readings), intensity "
             f"{_num(result.get('initial_intensity'))} -> {_num(result.get('final_intensity'))}"
             + (f" ({result['error']})" if result.get("error") else "")
         )

@@ -1,0 +1,149 @@
+"""A correction that aims at the peak: fit a Gaussian to the readings and step to its top.
+
+Why: near the top of FERMI one reading carries 3-8 % noise, as much as the success band
+is wide. SciPy's COBYLA and Nelder-Mead build their next move from a few single readings,
+shrink their trust region on noise and stall a little below the threshold (measured on
+the simulator with noise 0.03: 0.5-0.65 true success; benchmarks/README.md). The FEL
+intensity over the alignment is a (super-)Gaussian ridge (DESIGN.md: the 2020 data, the
+simulator's two Gaussian spots), so log I is close to a quadratic near the top: a weighted
+least-squares fit of log I over *all* readings seen (numpy's lstsq) averages the noise
+instead of following it, and its vertex is the peak, not the threshold.
+
+Each evaluation is one write of at most the max step toward the fitted vertex, as for
+every correction. A quadratic in d dimensions has 1 + d + d(d+1)/2 coefficients; a
+prior Hessian (an isotropic Gaussian of width `PRIOR_WIDTH`) makes the fit usable from
+the first few readings and fades as data come in. When the vertex is where the machine
+already is, the controller reads again instead of writing (a reading costs half a
+step); a reading above the threshold starts the machine's confirmation as everywhere.
+No light at all (the I = 0 plateau): walk toward the window's centre, then seeded random
+settings, until the first light (`CorrectionLog.find_light`).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from numpy.typing import NDArray
+
+from agents.optimizers import PLATEAU_INTENSITY, CorrectionLog, CorrectionResult, CorrectionStep, _run_correction
+from machine_interface.env import MachineEnv
+
+METHOD = "peak-model"
+PRIOR_WIDTH = 0.2  # normalised units: the prior Gaussian's width (the 2020 ridge: 0.1-0.14 stiff, ~1 flat)
+# Weight of the prior Hessian (pseudo-observations): 1.0 held the simulator's flat ridge directions
+# at the prior's curvature and stalled there (true success 0.80 on 40 noisy starts); 0.1: 0.975.
+PRIOR_WEIGHT = 0.1
+FIT_FRACTION = 0.05  # readings below this fraction of the best are left out of the fit (tails, pedestal)
+VERTEX_CURVATURE = 0.05  # least curvature (per max step squared) the vertex step assumes: bounds flat moves
+ARRIVED = 0.25  # of a max step: closer than this to the vertex, read again instead of writing
+REPEATS_BEFORE_PROBE = 2  # readings at one setting before an exploratory step (curvature needs spread)
+
+
+def _features(d: NDArray[np.float64]) -> NDArray[np.float64]:
+    """[1, d_i, d_i d_j (i <= j; 1/2 d_i^2 on the diagonal)] per row: log I = c + g.d + d.H.d / 2."""
+    n = d.shape[1]
+    rows, cols = np.triu_indices(n)
+    quad = d[:, rows] * d[:, cols] * np.where(rows == cols, 0.5, 1.0)
+    return np.hstack([np.ones((len(d), 1)), d, quad])
+
+
+def fit_log_quadratic(
+    states: NDArray[np.float64], values: NDArray[np.float64], centre: NDArray[np.float64], scale: float,
+) -> tuple[float, NDArray[np.float64], NDArray[np.float64]] | None:
+    """Weighted ridge fit of log I around `centre` (coordinates in units of `scale`); None if too few readings.
+
+    Weights grow with the intensity (relative noise is constant near the top, the pedestal's
+    absolute noise dominates far from it); the quadratic part is pulled toward the prior."""
+    best = float(np.max(values))
+    use = values > max(FIT_FRACTION * best, PLATEAU_INTENSITY)
+    if use.sum() < 2:
+        return None
+    n = states.shape[1]
+    d = (states[use] - centre) / scale
+    y = np.log(values[use])
+    w = np.sqrt(values[use] / best)
+    features = _features(d)
+    rows, cols = np.triu_indices(n)
+    prior_h = -((scale / PRIOR_WIDTH) ** 2) * (rows == cols)
+    # pseudo-rows: the prior on the Hessian, a faint one on the gradient and level (keeps lstsq well posed)
+    k = features.shape[1]
+    prior_rows = np.zeros((k, k))
+    prior_target = np.zeros(k)
+    prior_rows[0, 0] = 1e-3
+    prior_target[0] = np.log(best)
+    prior_rows[1 : 1 + n, 1 : 1 + n] = 1e-3 * np.eye(n)
+    prior_rows[1 + n :, 1 + n :] = np.sqrt(PRIOR_WEIGHT) * np.eye(k - 1 - n)
+    prior_target[1 + n :] = np.sqrt(PRIOR_WEIGHT) * prior_h
+    a = np.vstack([features * w[:, None], prior_rows])
+    b = np.concatenate([y * w, prior_target])
+    theta = np.linalg.lstsq(a, b, rcond=None)[0]
+    h = np.zeros((n, n))
+    h[rows, cols] = theta[1 + n :]
+    h = h + np.triu(h, 1).T
+    return float(theta[0]), theta[1 : 1 + n], h
+
+
+def vertex(
+    gradient: NDArray[np.float64], hessian: NDArray[np.float64], floor: float
+) -> NDArray[np.float64]:
+    """The top of the fitted quadratic; directions the fit sees as flat or convex get curvature `floor`."""
+    eigval, eigvec = np.linalg.eigh(hessian)
+    eigval = np.minimum(eigval, -floor)
+    return np.asarray(-(eigvec @ ((eigvec.T @ gradient) / eigval)), dtype=np.float64)
+
+
+def correct_with_peak_model(
+    env: gym.Env[Any, Any],
+    max_evals: int = 100,
+    seed: int | None = None,
+    on_step: Callable[[CorrectionStep], None] | None = None,
+) -> CorrectionResult:
+    """One correction from the present setting that steps to the fitted peak and confirms there."""
+    if max_evals < 1:
+        raise ValueError("max_evals must be >= 1")
+
+    def drive(base: MachineEnv, log: CorrectionLog, obs: Any) -> int:
+        rng = np.random.default_rng(seed)
+        step = float(np.min(base.max_action))
+        probes = 0
+        repeats = 0
+        n = base.commanded_state.size
+        axis = 0
+        while not log.solved and log.evals < max_evals:
+            if log.best_intensity <= PLATEAU_INTENSITY:
+                probes = log.find_light(rng, probes)
+                continue
+            here = base.commanded_state
+            states = np.array([s for s, _ in log.samples])
+            values = np.array([v for _, v in log.samples])
+            lit = values > max(FIT_FRACTION * float(values.max()), PLATEAU_INTENSITY)
+            if lit.sum() < n + 1:
+                # too few lit readings for a slope: probe one axis at a time, toward the window's inside
+                direction = np.zeros(n)
+                direction[axis % n] = 1.0 if here[axis % n] <= 0.5 else -1.0
+                axis += 1
+                log.step_toward(here + step * direction)
+                repeats = 0
+                continue
+            centre = log.best_state
+            fit = fit_log_quadratic(states, values, centre, step)
+            if fit is None:
+                log.step_toward(here + step * rng.choice([-1.0, 1.0], size=n))
+                continue
+            _, gradient, hessian = fit
+            goal = np.clip(centre + step * vertex(gradient, hessian, floor=VERTEX_CURVATURE), 0.0, 1.0)
+            if np.max(np.abs(goal - here)) < ARRIVED * step:
+                if repeats < REPEATS_BEFORE_PROBE:
+                    log.measure()  # at the fitted top: read again (no write), the fit averages it in
+                    repeats += 1
+                    continue
+                # the same place read often enough: a small step aside teaches the fit its curvature
+                goal = np.clip(here + 0.5 * step * rng.choice([-1.0, 1.0], size=n), 0.0, 1.0)
+            repeats = 0
+            log.step_toward(goal)
+        return probes
+
+    return _run_correction(env, METHOD, None, max_evals, on_step, drive, CorrectionLog)

@@ -50,6 +50,9 @@ class TwinParams(BaseModel):
     lag: float = Field(0.0, ge=0, lt=1, description="fraction of stale read-backs")
     lag_persistence: float = Field(0.0, ge=0, le=1, description="P(stale | previous stale)")
     frozen: float = Field(0.0, ge=0, le=1, description="fraction of readings that repeat the previous one")
+    reset_stale: float = Field(
+        0.0, ge=0, le=1, description="fraction of reset read-backs that return the previous episode's final state"
+    )
     readback_noise: float = Field(0.0, ge=0, description="read-back noise, normalised units")
 
     def matrix(self) -> NDArray[np.float64]:
@@ -129,8 +132,22 @@ def _robust_std(values: FloatArray) -> float:
     return float(1.4826 * np.median(np.abs(values - np.median(values))))
 
 
+def _reset_stale(obs: FloatArray, command: FloatArray, next_obs: FloatArray, done: FloatArray | None) -> float:
+    """Of the episodes that follow an ended one, the fraction whose first read-back is still the
+    previous episode's final state (its command or its read-back, within the stale tolerance)."""
+    if done is None or len(done) < 2:
+        return 0.0
+    ends = np.flatnonzero(np.asarray(done[:-1]) > 0.5)
+    if not ends.size:
+        return 0.0
+    first = obs[ends + 1]
+    near = lambda ref: np.max(np.abs(first - ref), axis=1) < STALE_TOLERANCE  # noqa: E731
+    return float(np.mean(near(command[ends]) | near(next_obs[ends])))
+
+
 def _measure_imperfections(obs: FloatArray, actions: FloatArray, next_obs: FloatArray,
-                           intensity: FloatArray, predicted: FloatArray) -> dict[str, float]:
+                           intensity: FloatArray, predicted: FloatArray,
+                           done: FloatArray | None = None) -> dict[str, float]:
     command = np.clip(obs + actions, 0.0, 1.0)
     deviation = np.max(np.abs(next_obs - command), axis=1)
     stale = deviation > STALE_TOLERANCE
@@ -144,6 +161,7 @@ def _measure_imperfections(obs: FloatArray, actions: FloatArray, next_obs: Float
         "lag": float(stale.mean()),
         "lag_persistence": float(after_stale.mean()) if after_stale.size else 0.0,
         "frozen": float(np.mean(intensity[1:] == intensity[:-1])) if len(intensity) > 1 else 0.0,
+        "reset_stale": _reset_stale(obs, command, next_obs, done),
         "readback_noise": float(np.std(next_obs[fresh] - command[fresh])) if fresh.any() else 0.0,
         # Residuals also hold what the model misses (drift, misfit): a robust width (MAD) is
         # closer to the sensor's own noise than the standard deviation, reported beside it.
@@ -157,6 +175,7 @@ def _measure_imperfections(obs: FloatArray, actions: FloatArray, next_obs: Float
 def fit_twin(
     obs: FloatArray, actions: FloatArray, next_obs: FloatArray, intensity: FloatArray,
     *, seed: int = 0, held_out: float = 0.2, shots: int = 11, sources: Sequence[str] = (),
+    done: FloatArray | None = None,
 ) -> tuple[TwinParams, dict[str, Any]]:
     """Fit on all the data; judge the model by held-out R^2 on a random and a chronological split."""
     started = time.perf_counter()
@@ -177,7 +196,7 @@ def fit_twin(
     theta, _ = fit_landscape(states, intensity, seed)
     amp, beta, center, matrix = _unpack(theta, n)
     predicted = twin_intensity(states, amp, beta, center, matrix)
-    imperfections = _measure_imperfections(obs, actions, next_obs, intensity, predicted)
+    imperfections = _measure_imperfections(obs, actions, next_obs, intensity, predicted, done)
     replayed = {k: v for k, v in imperfections.items() if k in TwinParams.model_fields}
     params = TwinParams(amp=amp, beta=beta, center=center.tolist(), A=matrix.tolist(), shots=shots, **replayed)
     widths, directions = params.sigmas()
@@ -207,6 +226,7 @@ class FermiTwinOptions(BaseModel):
     lag: bool = True
     frozen: bool = True
     readback_noise: bool = True
+    reset_stale: bool = True
     settle_s: float = Field(0.0, ge=0)
     seed: int | None = None
 
@@ -234,6 +254,10 @@ class FermiTwin:
         self._previous = self._reference.copy()
         self._stale = False
         self._last: ObjectiveReading | None = None
+        self._measured = self._setting.copy()  # the setting of the last reading (an episode's end)
+        self._writes_since_reading = 0
+        self._reset_stale = False
+        self._reset_value = self._setting.copy()
 
     def to_state(self, raw: FloatArray) -> FloatArray:
         return (np.asarray(raw, dtype=np.float64) - self._reference) / self._scale + 0.5
@@ -251,6 +275,15 @@ class FermiTwin:
             raise ValueError(f"expected {len(self._actuators)} set-points, got shape {values.shape}")
         self._previous, self._setting = self._setting, np.clip(np.rint(values), RAW_MIN, RAW_MAX)
         p = self.params
+        # A reset is a ramp of writes without a reading between them; in July 2020 its read-back
+        # returned the previous episode's final state (the setting of the last reading) now and
+        # then, until the next write. One draw per ramp, on its second write.
+        self._writes_since_reading += 1
+        if self._writes_since_reading == 1:
+            self._reset_stale = False
+        elif self._writes_since_reading == 2 and self.options.reset_stale and p.reset_stale:
+            self._reset_stale = bool(self._rng.random() < p.reset_stale)
+            self._reset_value = self._measured.copy()
         if self.options.lag and p.lag:
             # Bursty staleness: a two-state chain with the measured fraction and persistence.
             stay = max(p.lag_persistence, p.lag)
@@ -260,7 +293,7 @@ class FermiTwin:
             time.sleep(self.options.settle_s)
 
     def read_actuators(self) -> FloatArray:
-        value = self._previous if self._stale else self._setting
+        value = self._reset_value if self._reset_stale else self._previous if self._stale else self._setting
         if self.options.readback_noise and self.params.readback_noise:
             value = value + self._rng.normal(0.0, self.params.readback_noise * self._scale, size=value.shape)
         return np.asarray(value, dtype=np.float64).copy()
@@ -268,6 +301,8 @@ class FermiTwin:
     def read_objective(self) -> ObjectiveReading:
         true = self.true_intensity()
         p = self.params
+        if self._writes_since_reading:
+            self._measured, self._writes_since_reading = self._setting.copy(), 0
         if self._last is not None and self.options.frozen and p.frozen and self._rng.random() < p.frozen:
             return ObjectiveReading(self._last.value, self._last.shots, true)
         if self.options.noise and (p.noise or p.noise_floor):

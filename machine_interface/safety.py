@@ -323,9 +323,11 @@ class SafeMachine:
         """Is the intensity at the present setting above `threshold` (raw units)? `first` crossed it;
         the success rule reads again here (no write) until its bound decides. The run remembers the
         best setting judged on such verdicts (dial-in goes back to it)."""
-        verdict = self.success_rule.decide(first, threshold, self.read_objective)
         run = self.run_record
-        if run is not None and run.state == "running":
+        running = run is not None and run.state == "running"
+        attempt = run.confirmations + 1 if run is not None and running else 1
+        verdict = self.success_rule.decide(first, threshold, self.read_objective, attempt=attempt)
+        if run is not None and running:
             run.confirmations += 1
             self._remember_confirmed(run, verdict.estimate)
         return verdict

@@ -57,6 +57,9 @@ class SuccessConfig(BaseModel):
     use_first: bool = Field(
         False, description="count the reading that crossed the threshold (it was selected for being high)"
     )
+    spending: Literal["run", "attempt"] = Field(
+        "run", description="'run': the confidence holds over all attempts of a run; 'attempt': each alone"
+    )
     max_frozen: int = Field(5, ge=0, description="frozen repeats tolerated (discarded) before giving up")
     noise: float | None = Field(
         None, ge=0, description="relative noise of one reading when the backend gives no shots (0: exact)"
@@ -139,9 +142,18 @@ class SuccessRule:
         """One reading decides: the rule is off, or the machine declares its readings exact."""
         return self.off or (not reading.shots and self.config.noise == 0)
 
-    def estimate(self, readings: Sequence[ObjectiveReading], shots: Sequence[float]) -> Estimate:
+    def alpha(self, attempt: int = 1) -> float:
+        """The error allowed to the `attempt`-th verdict of a run. A controller that hovers just
+        below the threshold asks again and again; spending (1 - confidence) * 6 / (pi k)^2 on the
+        k-th attempt keeps the chance of *any* false confirmation in a run below 1 - confidence."""
+        base = 1.0 - self.config.confidence
+        return base if self.config.spending == "attempt" else base * 6.0 / (np.pi * max(attempt, 1)) ** 2
+
+    def estimate(
+        self, readings: Sequence[ObjectiveReading], shots: Sequence[float], attempt: int = 1
+    ) -> Estimate:
         """The intensity and its one-sided bounds from the readings (and distinct shots) at one setting."""
-        alpha = 1.0 - self.config.confidence
+        alpha = self.alpha(attempt)
         if shots and len(shots) >= 2:
             x = np.asarray(shots, dtype=np.float64)
             mean, sem = float(x.mean()), float(x.std(ddof=1) / np.sqrt(x.size))
@@ -161,7 +173,7 @@ class SuccessRule:
 
     def decide(
         self, first: ObjectiveReading, threshold: float, read: Callable[[], ObjectiveReading],
-        direction: Direction = "above",
+        direction: Direction = "above", attempt: int = 1,
     ) -> Confirmation:
         """Read again (through `read`, no write) until the bound decides whether the intensity is
         above `threshold` (`direction="above"`: a success) or below it (`"below"`: the floor)."""
@@ -176,7 +188,7 @@ class SuccessRule:
             if not readings:
                 est = Estimate(first.value, -np.inf, np.inf, 0, "shots" if first.shots else "repeats")
             else:
-                est = self.estimate(readings, shots)
+                est = self.estimate(readings, shots, attempt)
             if len(readings) < self.config.min_readings:
                 outcome: Outcome | None = None
             elif direction == "above":

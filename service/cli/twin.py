@@ -24,14 +24,16 @@ twin_app = typer.Typer(help="The FERMI twin fitted to real data.", no_args_is_he
 app.add_typer(twin_app, name="twin")
 
 
-def load_transitions(paths: Sequence[str | Path]) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-    """obs, actions, next_obs and intensity (1 + reward) of FERMI-style buffers, in time order.
+def load_transitions(
+    paths: Sequence[str | Path],
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    """obs, actions, next_obs, intensity (1 + reward) and done of FERMI-style buffers, in time order.
 
     Buffers may overlap (the 2020 verification buffer holds the training buffer): a
     transition seen before is skipped. Files are read with the restricted unpickler.
     """
     seen: set[bytes] = set()
-    rows: list[tuple[FloatArray, FloatArray, FloatArray, float]] = []
+    rows: list[tuple[FloatArray, FloatArray, FloatArray, float, float]] = []
     for path in map(Path, paths):
         if not path.is_file():
             raise ValueError(f"no such data file: {path}")
@@ -40,11 +42,13 @@ def load_transitions(paths: Sequence[str | Path]) -> tuple[FloatArray, FloatArra
             key = np.concatenate([data.obs[i], data.actions[i], [data.rewards[i]]]).tobytes()
             if key not in seen:
                 seen.add(key)
-                rows.append((data.obs[i], data.actions[i], data.next_obs[i], 1.0 + float(data.rewards[i])))
+                rows.append((data.obs[i], data.actions[i], data.next_obs[i], 1.0 + float(data.rewards[i]),
+                             float(data.terminated[i])))
     if len(rows) < 30:
         raise ValueError(f"{len(rows)} distinct transitions: too few to fit a twin (at least 30)")
     obs, actions, next_obs = (np.asarray([row[k] for row in rows], dtype=np.float64) for k in range(3))
-    return obs, actions, next_obs, np.asarray([row[3] for row in rows], dtype=np.float64)
+    intensity, done = (np.asarray([row[k] for row in rows], dtype=np.float64) for k in (3, 4))
+    return obs, actions, next_obs, intensity, done
 
 
 @twin_app.command("fit")
@@ -57,9 +61,9 @@ def fit(
     as_json: bool = typer.Option(False, "--json", help="Print the report as JSON."),
 ) -> None:
     """Fit the super-Gaussian landscape and the measured imperfections; report held-out R^2."""
-    obs, actions, next_obs, intensity = load_transitions(data)
+    obs, actions, next_obs, intensity, done = load_transitions(data)
     params, fit_report = fit_twin(
-        obs, actions, next_obs, intensity, seed=seed, shots=shots, sources=[p.name for p in data]
+        obs, actions, next_obs, intensity, seed=seed, shots=shots, sources=[p.name for p in data], done=done
     )
     command = ["beamtune twin fit", *map(str, data), f"--out {out}", f"--seed {seed}", f"--shots {shots}"]
     if report is not None:

@@ -163,3 +163,15 @@ def test_cancel_running_training(client: TestClient) -> None:
     assert r.status_code == 202
     client.post(f"{API}/runs/{run_id}/cancel")  # and can be stopped again
     assert wait_run(client, run_id)["status"] == "cancelled"
+
+
+def test_correction_on_the_twin_reports_its_confirmation(client: TestClient) -> None:
+    r = client.post(f"{API}/machines/fermi-2020-twin/correct", params={"wait": 60},
+                    json={"max_steps": 100, "seed": 3, "optimizer": "peak-model"})
+    assert r.status_code == 200, r.text
+    body = r.json()
+    assert body["success"] and body["confirmed"] and body["true_final_intensity"] > 0.95
+    readings = body["run"]["metrics"]["confirmation"]["readings"]
+    assert body["summary"] == f"reached the target (confirmed by {readings} readings)" and readings >= 2
+    assert body["readings"] > body["writes"] >= body["steps"] > 0
+    assert body["run"]["metrics"]["safety"]["success_rule"].startswith("confirmed success")

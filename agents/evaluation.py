@@ -5,10 +5,12 @@
   neither counted as training data nor learned from.
 - `steps_to_solve` is the number of real training steps when a verification first
   reaches 100 % success; training may stop there. That decision uses the *measured*
-  success (`solve_on="measured"`), the only one a real machine can see: with noise even
-  the time-optimal oracle ends 2-3 % of episodes on a reading above the threshold while
-  the true intensity is just below it, so a 100 % rule on the true intensity is not
-  reachable by any controller. Noise-free, both are the same.
+  success (`solve_on="measured"`), the only one a real machine can see. An episode's
+  measured success is the env's termination, i.e. a success *confirmed* by the machine's
+  success rule (machine_interface.success: repeated readings at the same setting until a
+  confidence bound clears the threshold), never a single reading above it; the
+  confirmation readings do not count as episode steps. Noise-free, one exact reading
+  decides and measured and true success are the same.
 - The final check (and `success_rate` everywhere) is judged on the true (noise-free)
   intensity when the machine knows it (simulators), otherwise on the measured one; both
   are reported.

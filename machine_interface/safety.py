@@ -295,6 +295,7 @@ class SafeMachine:
     # Every acquisition of the objective (after a write, at reset, for confirmation, in dial-in).
     readings: int = 0
     _confirming_floor = False  # re-reads of the floor check must not start another floor check
+    _last_confirmation: tuple[int, Confirmation] | None = None  # (writes then, verdict) of the last attempt
 
     def read_objective(self) -> ObjectiveReading:
         """A measurement of the commanded setting; pauses while the beam is off, aborts below the floor."""
@@ -326,7 +327,11 @@ class SafeMachine:
         run = self.run_record
         running = run is not None and run.state == "running"
         attempt = run.confirmations + 1 if run is not None and running else 1
-        verdict = self.success_rule.decide(first, threshold, self.read_objective, attempt=attempt)
+        previous = self._last_confirmation
+        same_setting = previous is not None and previous[0] == self.writes and running
+        pool = previous[1].pool if previous is not None and same_setting else None
+        verdict = self.success_rule.decide(first, threshold, self.read_objective, attempt=attempt, pool=pool)
+        self._last_confirmation = (self.writes, verdict)  # nothing written since: the next attempt goes on
         if run is not None and running:
             run.confirmations += 1
             self._remember_confirmed(run, verdict.estimate)

@@ -100,6 +100,8 @@ class Confirmation:
     source: NoiseSource
     true_value: float | None = None  # simulators only: the noise-free intensity at the setting
     values: list[float] = field(default_factory=list)
+    # what the verdict was built on, so that a later attempt at the same setting can go on from it
+    pool: tuple[list[ObjectiveReading], list[float]] = field(default=([], []), repr=False)
 
     @property
     def confirmed(self) -> bool:
@@ -174,14 +176,20 @@ class SuccessRule:
     def decide(
         self, first: ObjectiveReading, threshold: float, read: Callable[[], ObjectiveReading],
         direction: Direction = "above", attempt: int = 1,
+        pool: tuple[list[ObjectiveReading], list[float]] | None = None,
     ) -> Confirmation:
         """Read again (through `read`, no write) until the bound decides whether the intensity is
-        above `threshold` (`direction="above"`: a success) or below it (`"below"`: the floor)."""
+        above `threshold` (`direction="above"`: a success) or below it (`"below"`: the floor).
+        `pool`: the readings and shots an earlier verdict took at this same setting (no write since),
+        unbiased samples of it that this attempt goes on from."""
         if self.exact(first):
             return Confirmation("single", first.value, first.value, first.value, 1, 0, 0,
                                 "off" if self.off else "configured", first.true_value, [first.value])
-        readings = [first] if self.config.use_first else []
-        shots = list(first.shots) if self.config.use_first else []
+        readings = list(pool[0]) if pool else []
+        shots = list(pool[1]) if pool else []
+        if self.config.use_first:
+            readings.append(first)
+            shots.extend(new_shots(readings[-2].shots, first.shots) if len(readings) > 1 else first.shots)
         extra = frozen = 0
         last = first
         while True:
@@ -209,7 +217,7 @@ class SuccessRule:
                 outcome = "undecided"
             if outcome is not None:
                 return Confirmation(outcome, est.value, est.lower, est.upper, len(readings), extra, frozen,
-                                    est.source, last.true_value, [r.value for r in readings])
+                                    est.source, last.true_value, [r.value for r in readings], (readings, shots))
             if self.config.wait_s:
                 time.sleep(self.config.wait_s)
             reading = read()

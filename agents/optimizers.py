@@ -35,6 +35,7 @@ SCIPY_METHODS: tuple[str, ...] = ("cobyla", "nelder-mead", "powell")
 OPTIMIZERS: tuple[str, ...] = (*SCIPY_METHODS, "peak-model")
 # Below this measured intensity the optimiser is on the plateau: no gradient to follow.
 PLATEAU_INTENSITY = 0.01
+FirstProbe = Literal["centre", "random"]
 
 
 @dataclass
@@ -152,13 +153,20 @@ class CorrectionLog:
                 break
         return self.env.commanded_state
 
-    def find_light(self, rng: np.random.Generator, probes: int) -> int:
-        """No light seen: no slope to follow. Head first for the window's centre (the configured
-        reference, the expert setting), then for seeded random settings, reading at every step and
-        stopping at the first light. Returns the number of probes used."""
+    def probe(self, rng: np.random.Generator, probes: int, first_probe: FirstProbe = "centre") -> NDArray[np.float64]:
+        """Where the `probes`-th walk in the dark heads: first the window's centre (the configured
+        reference, the expert setting: DESIGN.md, the 2020 data's expert setting sits on the flat top),
+        then seeded random settings; `first_probe="random"` for a machine whose reference is not trusted."""
+        shape = self.env.commanded_state.shape
+        if probes == 0 and first_probe == "centre":
+            return np.full(shape, 0.5)
+        return rng.uniform(0.0, 1.0, size=shape)
+
+    def find_light(self, rng: np.random.Generator, probes: int, first_probe: FirstProbe = "centre") -> int:
+        """No light seen: no slope to follow. Walk toward `probe()` settings, reading at every step
+        and stopping at the first light. Returns the number of probes used."""
         while self.best_intensity <= PLATEAU_INTENSITY and not self.solved and self.evals < self.max_evals:
-            shape = self.env.commanded_state.shape
-            self.walk(np.full(shape, 0.5) if probes == 0 else rng.uniform(0.0, 1.0, size=shape))
+            self.walk(self.probe(rng, probes, first_probe))
             probes += 1
         return probes
 
@@ -289,8 +297,11 @@ def correct_with_optimizer(
     initial_step: float | None = None,
     seed: int | None = None,
     on_step: Callable[[CorrectionStep], None] | None = None,
+    first_probe: FirstProbe = "centre",
+    **params: Any,
 ) -> CorrectionResult:
-    """One correction from the machine's present setting (nothing is written before the first step)."""
+    """One correction from the machine's present setting (nothing is written before the first step).
+    `params` go to the peak-model method (agents/peak_model.py)."""
     if method not in OPTIMIZERS:
         raise ValueError(f"unknown optimiser '{method}'; choose one of {', '.join(OPTIMIZERS)}")
     if max_evals < 1:
@@ -298,7 +309,10 @@ def correct_with_optimizer(
     if method == "peak-model":
         from agents.peak_model import correct_with_peak_model  # it builds on this module
 
-        return correct_with_peak_model(env, max_evals=max_evals, seed=seed, on_step=on_step)
+        return correct_with_peak_model(env, max_evals=max_evals, seed=seed, on_step=on_step, first_probe=first_probe,
+                                       **params)
+    if params:
+        raise ValueError(f"{method} takes no parameters {sorted(params)}")
 
     def drive(base: MachineEnv, objective: _MachineObjective, obs: NDArray[np.float32]) -> int:
         step = float(np.min(base.max_action)) if initial_step is None else initial_step
@@ -309,12 +323,11 @@ def correct_with_optimizer(
             evals_before = objective.evals
             x0 = base.commanded_state
             if objective.best_intensity <= PLATEAU_INTENSITY:
-                # No light seen: no slope to follow. Head first for the window's centre (the
-                # configured reference, the expert setting), then for seeded random settings,
-                # reading at every step and stopping at the first light.
+                # No light seen: no slope to follow. Walk toward the window's centre (the configured
+                # reference), then seeded random settings, stopping at the first light (`probe`).
                 first = probes == 0
+                x0 = objective.walk(objective.probe(rng, probes, first_probe))
                 probes += 1
-                x0 = objective.walk(np.full(x0.shape, 0.5) if first else rng.uniform(0.0, 1.0, size=x0.shape))
                 if objective.solved or objective.evals >= max_evals:
                     break
                 if objective.best_intensity <= PLATEAU_INTENSITY and not first:
@@ -364,10 +377,12 @@ def correct(
     max_evals: int = 100,
     seed: int | None = None,
     on_step: Callable[[CorrectionStep], None] | None = None,
+    **params: Any,
 ) -> CorrectionResult:
-    """One correction by a named method without a trained policy (the default: `DEFAULT_METHOD`)."""
+    """One correction by a named method without a trained policy (the default: `DEFAULT_METHOD`);
+    `params` are the method's keyword options (e.g. `first_probe`, peak-model's `prior_weight`)."""
     if method == "xopt-bo":
         from agents.xopt_bridge import correct_with_xopt  # needs the optional dependency xopt
 
-        return correct_with_xopt(env, max_evals=max_evals, seed=seed, on_step=on_step)
-    return correct_with_optimizer(env, method, max_evals=max_evals, seed=seed, on_step=on_step)
+        return correct_with_xopt(env, max_evals=max_evals, seed=seed, on_step=on_step, **params)
+    return correct_with_optimizer(env, method, max_evals=max_evals, seed=seed, on_step=on_step, **params)

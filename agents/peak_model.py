@@ -28,7 +28,14 @@ import gymnasium as gym
 import numpy as np
 from numpy.typing import NDArray
 
-from agents.optimizers import PLATEAU_INTENSITY, CorrectionLog, CorrectionResult, CorrectionStep, _run_correction
+from agents.optimizers import (
+    PLATEAU_INTENSITY,
+    CorrectionLog,
+    CorrectionResult,
+    CorrectionStep,
+    FirstProbe,
+    _run_correction,
+)
 from machine_interface.env import MachineEnv
 
 METHOD = "peak-model"
@@ -52,6 +59,7 @@ def _features(d: NDArray[np.float64]) -> NDArray[np.float64]:
 
 def fit_log_quadratic(
     states: NDArray[np.float64], values: NDArray[np.float64], centre: NDArray[np.float64], scale: float,
+    prior_weight: float = PRIOR_WEIGHT,
 ) -> tuple[float, NDArray[np.float64], NDArray[np.float64]] | None:
     """Weighted ridge fit of log I around `centre` (coordinates in units of `scale`); None if too few readings.
 
@@ -75,8 +83,8 @@ def fit_log_quadratic(
     prior_rows[0, 0] = 1e-3
     prior_target[0] = np.log(best)
     prior_rows[1 : 1 + n, 1 : 1 + n] = 1e-3 * np.eye(n)
-    prior_rows[1 + n :, 1 + n :] = np.sqrt(PRIOR_WEIGHT) * np.eye(k - 1 - n)
-    prior_target[1 + n :] = np.sqrt(PRIOR_WEIGHT) * prior_h
+    prior_rows[1 + n :, 1 + n :] = np.sqrt(prior_weight) * np.eye(k - 1 - n)
+    prior_target[1 + n :] = np.sqrt(prior_weight) * prior_h
     a = np.vstack([features * w[:, None], prior_rows])
     b = np.concatenate([y * w, prior_target])
     theta = np.linalg.lstsq(a, b, rcond=None)[0]
@@ -100,10 +108,14 @@ def correct_with_peak_model(
     max_evals: int = 100,
     seed: int | None = None,
     on_step: Callable[[CorrectionStep], None] | None = None,
+    first_probe: FirstProbe = "centre",
+    prior_weight: float = PRIOR_WEIGHT,
 ) -> CorrectionResult:
     """One correction from the present setting that steps to the fitted peak and confirms there."""
     if max_evals < 1:
         raise ValueError("max_evals must be >= 1")
+    if prior_weight < 0:
+        raise ValueError("prior_weight must be >= 0")
 
     def drive(base: MachineEnv, log: CorrectionLog, obs: Any) -> int:
         rng = np.random.default_rng(seed)
@@ -114,7 +126,7 @@ def correct_with_peak_model(
         axis = 0
         while not log.solved and log.evals < max_evals:
             if log.best_intensity <= PLATEAU_INTENSITY:
-                probes = log.find_light(rng, probes)
+                probes = log.find_light(rng, probes, first_probe)
                 continue
             here = base.commanded_state
             states = np.array([s for s, _ in log.samples])
@@ -129,7 +141,7 @@ def correct_with_peak_model(
                 repeats = 0
                 continue
             centre = log.best_state
-            fit = fit_log_quadratic(states, values, centre, step)
+            fit = fit_log_quadratic(states, values, centre, step, prior_weight)
             if fit is None:
                 log.step_toward(here + step * rng.choice([-1.0, 1.0], size=n))
                 continue

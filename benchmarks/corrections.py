@@ -73,7 +73,7 @@ def _median(values: Sequence[float]) -> float | None:
 def run_method(
     method: str, starts: np.ndarray, max_evals: int, seed: int, noise: float = 0.0,
     on_start: Callable[[str], None] | None = None, env_name: EnvName = "sim", lag: float = 0.0,
-    success: SuccessConfig | None = None,
+    success: SuccessConfig | None = None, params: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     env = make_bench_env(env_name, seed, noise, lag, success)
     rows: list[dict[str, Any]] = []
@@ -84,7 +84,7 @@ def run_method(
         if method in ORACLES:
             result = correct_with_policy(env, ORACLES[method](env), max_steps=max_evals, method=method)
         else:
-            result = correct(env, method, max_evals=max_evals, seed=seed + i)
+            result = correct(env, method, max_evals=max_evals, seed=seed + i, **(params or {}))
         compute = time.process_time() - c0
         if on_start is not None:
             on_start(method)
@@ -125,30 +125,44 @@ def run_method(
 
 
 def command_line(n_starts: int, seed: int, max_evals: int, noise: float, methods: Sequence[str], env: str,
-                 lag: float, success_off: bool) -> str:
+                 lag: float, success_off: bool, success_options: dict[str, Any], params: dict[str, Any]) -> str:
     return (
         f"beamtune bench corrections --env {env} --starts {n_starts} --seed {seed} --max-evals {max_evals}"
         + (f" --noise {noise}" if noise else "") + (f" --lag {lag}" if lag else "")
-        + (" --success off" if success_off else "") + f" --methods {','.join(methods)}"
+        + (" --success off" if success_off else "")
+        + "".join(f" --success-option {k}={json.dumps(v)}" for k, v in success_options.items())
+        + "".join(f" --param {k}={json.dumps(v)}" for k, v in params.items())
+        + f" --methods {','.join(methods)}"
     )
 
 
 def run(
     methods: Sequence[str] = METHODS, n_starts: int = 100, seed: int = 0, max_evals: int = 200, noise: float = 0.0,
     on_start: Callable[[str], None] | None = None, env: EnvName = "sim", lag: float = 0.0, success_off: bool = False,
+    success_options: dict[str, Any] | None = None, params: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
+    """`success_options` override the machine's `[machines.success]` table (e.g. confidence);
+    `params` are keyword options of the methods (e.g. `first_probe`, peak-model's `prior_weight`)."""
     known = (*METHODS, *(m for m in CORRECTION_METHODS if m not in METHODS))
     unknown = [m for m in methods if m not in known]
     if unknown:
         raise ValueError(f"unknown method(s) {', '.join(unknown)}; choose from {', '.join(known)}")
     if env not in ENVS:
         raise ValueError(f"unknown env '{env}'; choose one of {', '.join(ENVS)}")
-    success = SuccessConfig(mode="off") if success_off else None
+    success_options, params = dict(success_options or {}), dict(params or {})
+    success = None
+    if success_off or success_options:
+        base = make_bench_env(env, seed, noise, lag).machine.policy.success
+        overrides = {**success_options, **({"mode": "off"} if success_off else {})}
+        success = base.model_validate({**base.model_dump(), **overrides})
     starts = random_starts(n_starts, seed)
     probe = make_bench_env(env, seed, noise, lag, success)
     return {
         "benchmark": "corrections",
-        "command": command_line(n_starts, seed, max_evals, noise, methods, env, lag, success_off),
+        "command": command_line(n_starts, seed, max_evals, noise, methods, env, lag, success_off, success_options,
+                                params),
+        "success_options": success_options,
+        "params": params,
         "env": env,
         "default_method": DEFAULT_METHOD,
         "success_rule": probe.machine.policy.success.summary(),
@@ -159,7 +173,8 @@ def run(
         "lag": lag,
         "python": platform.python_version(),
         "load_average_before": list(os.getloadavg()),
-        "results": [run_method(m, starts, max_evals, seed, noise, on_start, env, lag, success) for m in methods],
+        "results": [run_method(m, starts, max_evals, seed, noise, on_start, env, lag, success, params)
+                    for m in methods],
         "load_average": list(os.getloadavg()),
     }
 

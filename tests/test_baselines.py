@@ -64,8 +64,13 @@ def test_optimiser_escapes_the_zero_plateau(env):
     for start in plateau:
         env.reset(options={"state": start.tolist()})
         result = correct_with_optimizer(env, "cobyla", max_evals=300, seed=1)
-        assert result.initial_intensity == 0.0
-        assert result.success and result.restarts >= 1
+        assert result.initial_intensity == 0.0 and result.success
+        # in the dark it steps toward the window's centre (the reference) until the first light
+        first, second = (np.abs(np.subtract(s.state, 0.5)) for s in result.trace[:2])
+        assert np.all(second <= first + 1e-9) and np.max(first - second) == pytest.approx(1 / 12, abs=1e-3)
+        env.reset(options={"state": start.tolist()})
+        blind = correct_with_optimizer(env, "cobyla", max_evals=300, seed=1, first_probe="random")
+        assert blind.success  # seeded random probes instead of the reference find the light too
 
 
 def test_optimiser_stops_at_the_evaluation_budget(env):

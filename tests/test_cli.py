@@ -21,18 +21,21 @@ def test_correct_local_json():
     out = beamtune("correct", "fermi-sim", "--local", "--optimizer", "cobyla", "--seed", "1", "--json")
     assert out.returncode == 0, out.stderr
     result = json.loads(out.stdout)
-    assert result["success"] is True
-    for key in ("steps", "initial_intensity", "final_intensity"):
+    assert result["success"] is True and result["confirmed"] is True  # success means a confirmed success
+    for key in ("steps", "initial_intensity", "final_intensity", "true_final_intensity", "writes", "readings"):
         assert key in result
-    assert result["final_intensity"] > 0.95
-    again = json.loads(beamtune("correct", "fermi-sim", "--local", "--seed", "1", "--json").stdout)
+    assert result["final_intensity"] > 0.95 and result["readings"] == result["writes"] + 1  # exact readings
+    again = json.loads(beamtune("correct", "fermi-sim", "--local", "--optimizer", "cobyla", "--seed", "1",
+                                "--json").stdout)
     assert again == result  # seeded
+    default = json.loads(beamtune("correct", "fermi-sim", "--local", "--seed", "1", "--json").stdout)
+    assert default["method"] == "peak-model" and default["success"]
 
 
 def test_correct_local_table():
     out = beamtune("correct", "fermi-sim", "--local", "--optimizer", "nelder-mead", "--seed", "2")
     assert out.returncode == 0, out.stderr
-    assert "intensity" in out.stdout and "success" in out.stdout
+    assert "intensity" in out.stdout and "reached the target (confirmed by" in out.stdout
 
 
 @pytest.mark.parametrize(

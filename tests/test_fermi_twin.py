@@ -77,7 +77,7 @@ def test_twin_reward_belongs_to_the_commanded_state() -> None:
     machine = env.machine.inner
     assert isinstance(machine, FermiTwin)
     stale_seen = False
-    for _ in range(30):
+    for _ in range(60):
         obs, reward, terminated, truncated, info = env.step(env.action_space.sample())
         commanded = machine.to_state(machine.setting)  # what was sent, in integer piezo counts
         np.testing.assert_allclose(commanded, env.commanded_state, atol=1 / 6000)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import Any
 
 import typer
 from rich.console import Console
@@ -19,6 +20,20 @@ def _fmt(value: float | None, spec: str = ".2f") -> str:
     return "-" if value is None else format(value, spec)
 
 
+def _pairs(items: list[str], option: str) -> dict[str, Any]:
+    """KEY=VALUE options; a VALUE that parses as JSON (0.95, true, 3) is taken as such, else as a string."""
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise typer.BadParameter(f"expected KEY=VALUE, got '{item}'", param_hint=option)
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
+
+
 @bench_app.command("corrections")
 def bench_corrections(
     starts: int = typer.Option(100, "--starts", min=1, help="Number of seeded random starts."),
@@ -28,6 +43,9 @@ def bench_corrections(
     lag: float = typer.Option(0.0, "--lag", min=0.0, max=0.99, help="Fraction of stale read-backs (simulator)."),
     env: str = typer.Option("sim", "--env", help="sim (the simulator) or twin (fitted to the real 2020 data)."),
     success: str = typer.Option("confirm", "--success", help="confirm (the machine's rule) or off (one reading)."),
+    success_option: list[str] = typer.Option([], "--success-option",
+                                             help="KEY=VALUE of [machines.success], e.g. confidence=0.95; repeatable."),
+    param: list[str] = typer.Option([], "--param", help="KEY=VALUE option of the methods, e.g. first_probe=random."),
     methods: str = typer.Option(
         ",".join(corrections.METHODS), "--methods",
         help=f"Comma-separated methods, from {', '.join((*corrections.METHODS, *corrections.EXTRA))}.",
@@ -49,8 +67,10 @@ def bench_corrections(
         try:
             report = corrections.run(names, starts, seed, max_evals, noise,
                                      on_start=lambda method: bar.update(task, advance=1, description=method),
-                                     env=env, lag=lag, success_off=success == "off")  # type: ignore[arg-type]
-        except ValueError as exc:
+                                     env=env, lag=lag, success_off=success == "off",  # type: ignore[arg-type]
+                                     success_options=_pairs(success_option, "--success-option"),
+                                     params=_pairs(param, "--param"))
+        except (ValueError, TypeError) as exc:
             raise typer.BadParameter(str(exc)) from None
     table = Table(
         "method", "true success", "reported", "false", "steps (true) mean ± std", "median steps", "median writes",

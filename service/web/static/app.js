@@ -145,7 +145,10 @@ function onRun(r) {
   $("#run-title").replaceChildren(el("span", `Run ${r.id}: ${r.kind} ${r.algorithm} on ${r.machine} — `), el("span", r.status, `status ${r.status}`));
   $("#run-title").dataset.status = r.status;
   const m = r.metrics || {};
-  const extra = r.kind === "correct" && m.final_intensity !== undefined ? ` · final intensity ${fmt(m.final_intensity)} after ${m.steps} steps, success ${m.success}` : "";
+  // a correction's verdict is the success rule's: "reached the target (confirmed by N readings)" or "did not reach it"
+  const verdict = m.summary || (m.success ? "reached the target" : "did not reach it");
+  const cost = m.writes !== undefined ? ` (${m.writes} writes, ${m.readings} readings)` : "";
+  const extra = r.kind === "correct" && m.final_intensity !== undefined ? ` · ${verdict}: final intensity ${fmt(m.final_intensity)} after ${m.steps} steps${cost}` : "";
   $("#run-meta").textContent = `${progressText(r)}${extra}${r.error ? " · error: " + r.error : ""}`;
   $("#run-cancel").disabled = FINISHED.includes(r.status);
 }

@@ -25,3 +25,13 @@ class LimitViolation(MachineError):
 
 class ConfigError(ValueError):
     """A machines file or a machine entry is invalid; the message names the problem."""
+
+
+class FencedOut(MachineError):
+    """This run no longer holds the machine (its lease lapsed and another run claimed it, or the
+    holder cannot be checked): the write was refused, and nothing more may be written."""
+
+
+class MovedFromOutside(MachineError):
+    """A read-back jumped where neither the command nor a lagging read-back explains it: someone
+    else moved the knobs. The run stops before its next write and restores nothing."""

@@ -13,7 +13,14 @@ On top of that, for every backend alike (`SafetyPolicy` holds the settings):
 - a read-back that differs from the command (stale) is re-read after a wait, up to a
   limit, and every such event is counted;
 - at the end of a correction, `dial_in()` returns to the best setting if the final one
-  is worse by more than a tolerance, and measures once more.
+  is worse by more than a tolerance, and measures once more;
+- every write passes the run's `WriteGuard` (the service's fencing token) immediately
+  before it reaches the backend; a refused write ends the run without any restoring move;
+- each write stays within `max_step` of the last command *and* of the latest read-back
+  (a lagging read-back cannot add up to a double step); a read-back that neither explains
+  is someone else's move: the run stops with `MovedFromOutside` and restores nothing;
+- a start outside the limits is reported and ramped into them in max-step writes (or
+  refused, `outside_limits = "refuse"`); audit rows carry the real old setting.
 """
 
 from __future__ import annotations
@@ -21,19 +28,32 @@ from __future__ import annotations
 import contextlib
 import time
 from collections.abc import Callable, Iterator, Sequence
+from contextlib import AbstractContextManager
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, Protocol
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
-from machine_interface.errors import BeamUnavailable, LimitViolation, MachineError
+from machine_interface.errors import BeamUnavailable, FencedOut, LimitViolation, MachineError, MovedFromOutside
 from machine_interface.protocol import ActuatorSpec, FloatArray, Machine, ObjectiveReading
 
 WriteListener = Callable[[FloatArray, FloatArray], None]
 StateListener = Callable[[str, "str | None"], None]
 WindowMode = Literal["reference", "current"]
 OnAbort = Literal["restore_start", "go_to_best", "hold"]
+OutsideLimits = Literal["ramp_in", "refuse"]
+# Errors after which the run must not move the machine again (no restore, no dial-in).
+HANDS_OFF = (FencedOut, MovedFromOutside)
+
+
+class WriteGuard(Protocol):
+    """Decides, immediately before each backend write, whether this run may write now.
+
+    `guarded(old, new)` raises `FencedOut` to refuse; otherwise the backend write runs inside
+    the context, and the guard may record it (the service writes the audit row there)."""
+
+    def guarded(self, old: FloatArray, new: FloatArray) -> AbstractContextManager[None]: ...
 
 
 class RunAborted(MachineError):
@@ -54,6 +74,14 @@ class SafetyPolicy(BaseModel):
     readback_retries: int = Field(3, ge=0, description="re-reads of a stale read-back before accepting it")
     readback_wait_s: float = Field(0.25, ge=0, description="wait before each re-read of a stale read-back")
     dial_in_tolerance: float = Field(0.05, ge=0, description="go back to the best setting if final I is lower by more")
+    outside_limits: OutsideLimits = Field(
+        "ramp_in", description="a run that starts outside the limits: ramp into them in max-step writes, or refuse"
+    )
+    moved_tolerance: float = Field(
+        0.1, gt=0, le=1,
+        description="fraction of max_step a read-back may lie outside the span of recent commands before the run "
+                    "stops as moved from outside",
+    )
 
 
 @dataclass
@@ -69,10 +97,14 @@ class RunRecord:
     pauses: int = 0
     aborted_with: OnAbort | None = None
     restore_error: str | None = None
+    start_outside_limits: bool = False
+    restored_to: FloatArray | None = None  # where an abort's restore left the machine
 
     def to_dict(self) -> dict[str, Any]:
         return {
             "start_setting": self.start_setting.tolist(),
+            "start_outside_limits": self.start_outside_limits,
+            "restored_to": None if self.restored_to is None else self.restored_to.tolist(),
             "start_intensity": self.start_intensity,
             "best_intensity": None if self.best_setting is None else float(self.best_intensity),
             "best_setting": None if self.best_setting is None else self.best_setting.tolist(),
@@ -186,6 +218,10 @@ class SafeMachine:
         self.pauses = 0  # beam pauses over the machine's life; the env compares it per step
         self._checked_command: FloatArray | None = None  # command whose read-back was already checked
         self._restoring = False
+        self.write_guard: WriteGuard | None = None
+        self._readback: FloatArray | None = None  # the latest read-back taken since the last write
+        # Settings the machine may be at: the last agreeing read-back and every command since it.
+        self._positions: list[FloatArray] = []
 
     @property
     def actuators(self) -> tuple[ActuatorSpec, ...]:
@@ -202,15 +238,27 @@ class SafeMachine:
             self.last_command = None
 
     def safe_target(self, values: FloatArray) -> FloatArray:
-        """The set-point a write of `values` would really send (clipped to limits and step)."""
+        """The set-point a write of `values` would really send: inside the limits, and within
+        `max_step` of the last command and of the latest read-back. From a start outside the
+        limits it is one max-step move toward them (never a jump to the nearest limit)."""
         values = np.asarray(values, dtype=np.float64)
         if values.shape != self.lower.shape:
             raise LimitViolation(f"expected {self.lower.size} set-points, got shape {values.shape}")
         if not np.all(np.isfinite(values)):
             raise LimitViolation(f"set-points must be finite numbers, got {values.tolist()}")
         current = self.current_command()
-        step = np.clip(values - current, -self.max_step, self.max_step)
-        return np.clip(current + step, self.lower, self.upper)
+        low, high = current - self.max_step, current + self.max_step
+        readback = self.latest_readback()
+        if readback is not None:
+            slack = self.policy.readback_tolerance
+            low = np.maximum(low, readback - self.max_step - slack)
+            high = np.minimum(high, readback + self.max_step + slack)
+            if np.any(low > high):
+                raise MovedFromOutside(
+                    f"the machine was moved from outside: read-back {readback.tolist()} is more than a step from "
+                    f"the command {current.tolist()}"
+                )
+        return np.clip(np.clip(values, self.lower, self.upper), low, high)
 
     def write_actuators(self, values: FloatArray) -> None:
         if not self._restoring and (self.run_record is None or self.run_record.state in ("aborted", "finished")):
@@ -219,38 +267,71 @@ class SafeMachine:
         if not np.allclose(target, values):
             self.clipped_writes += 1
         old = self.current_command()
-        self.inner.write_actuators(target)
+        guard = self.write_guard.guarded(old, target) if self.write_guard is not None else contextlib.nullcontext()
+        with guard:  # the fencing check sits immediately before the backend write
+            self.inner.write_actuators(target)
         self.last_command = target
         self._checked_command = None
+        self._readback = None
+        self._positions.append(target)
         self.writes += 1
         for listener in self.listeners:
             listener(old, target)
 
     def move_to(self, values: FloatArray) -> int:
-        """Ramp to `values` (clipped to the limits) in writes of at most `max_step`; returns the count."""
+        """Ramp to `values` (clipped to the limits) in writes of at most `max_step`; returns the count.
+
+        A write that a lagging read-back held short is repeated (at most a few times per planned
+        write), so a ramp never outruns the machine."""
         goal = np.clip(np.asarray(values, dtype=np.float64), self.lower, self.upper)
         if not np.all(np.isfinite(goal)):
             raise LimitViolation(f"set-points must be finite numbers, got {np.asarray(values).tolist()}")
         distance = np.abs(goal - self.current_command())
         count = int(np.max(np.ceil(distance / self.max_step - 1e-9))) if distance.size else 0
         start = self.current_command()
+        writes = 0
         for k in range(1, count + 1):
-            self.write_actuators(start + (goal - start) * k / count)
-        return count
+            waypoint = start + (goal - start) * k / count
+            for _ in range(4):
+                self.write_actuators(waypoint)
+                writes += 1
+                if np.allclose(self.current_command(), waypoint):
+                    break
+                self.read_actuators()  # the next try is bounded by where the machine says it is
+        return writes
 
     def current_command(self) -> FloatArray:
-        """The last set-point sent, or the read-back if nothing was sent yet."""
+        """The last set-point sent, or the read-back if nothing was sent yet (as it is, even
+        outside the limits: the next write's step is measured from where the machine really is)."""
         if self.last_command is None:
-            self.last_command = np.clip(self.inner.read_actuators(), self.lower, self.upper)
+            raw = np.asarray(self.inner.read_actuators(), dtype=np.float64)
+            self.last_command, self._readback, self._positions = raw, raw, [raw]
+            self._checked_command = raw
         return self.last_command.copy()
 
+    def latest_readback(self) -> FloatArray | None:
+        """The read-back taken since the last write; read now if there is none yet."""
+        if self.last_command is not None and self._readback is None:
+            self.read_actuators()
+        return None if self._readback is None else self._readback.copy()
+
     def read_actuators(self) -> FloatArray:
-        """The read-back; the first one after a write is checked against the command."""
-        raw = self.inner.read_actuators()
+        """The read-back; the first one after a write is checked against the command, and any
+        read-back that no recent command explains stops the run (moved from outside)."""
+        raw = np.asarray(self.inner.read_actuators(), dtype=np.float64)
         command = self.last_command
-        if command is None or self._checked_command is command:
+        if command is None:
             return raw
-        self._checked_command = command
+        if self._checked_command is not command:
+            self._checked_command = command
+            raw = self._check_stale(raw, command)
+        self._check_explained(raw)
+        self._readback = raw
+        if self._agrees(raw, command):
+            self._positions = [command]
+        return raw
+
+    def _check_stale(self, raw: FloatArray, command: FloatArray) -> FloatArray:
         self.readback.checks += 1
         if self._agrees(raw, command):
             return raw
@@ -259,11 +340,27 @@ class SafeMachine:
             if self.policy.readback_wait_s:
                 time.sleep(self.policy.readback_wait_s)
             self.readback.rereads += 1
-            raw = self.inner.read_actuators()
+            raw = np.asarray(self.inner.read_actuators(), dtype=np.float64)
             if self._agrees(raw, command):
                 return raw
         self.readback.unresolved += 1
         return raw
+
+    def _check_explained(self, raw: FloatArray) -> None:
+        """A read-back must lie within the span of the settings the machine may be at (the last
+        agreeing read-back and the commands since), up to `moved_tolerance` of a step."""
+        if not self._positions:
+            return
+        span = np.vstack(self._positions)
+        slack = np.maximum(self.policy.moved_tolerance * self.max_step, self.policy.readback_tolerance)
+        if np.all(raw >= span.min(axis=0) - slack) and np.all(raw <= span.max(axis=0) + slack):
+            return
+        reason = (f"the machine was moved from outside: read-back {np.round(raw, 3).tolist()} is neither the command "
+                  f"{np.round(span[-1], 3).tolist()} nor an earlier one")
+        if self.run_record is not None and self.run_record.state in ("running", "paused"):
+            self._set_state(self.run_record, "aborted", reason)
+            self.run_record.aborted_with = "hold"
+        raise MovedFromOutside(reason)
 
     def check_readback(self) -> bool:
         """Read back now and say whether it agrees with the last command (after the re-reads)."""
@@ -294,8 +391,16 @@ class SafeMachine:
 
     # -- runs: start setting, best setting, pauses and aborts -----------------------------
     def begin_run(self) -> RunRecord:
-        """Save the present setting as the one to return to; reset the best seen."""
-        self.run_record = RunRecord(start_setting=self.current_command())
+        """Save the present setting as the one to return to; reset the best seen. A start outside
+        the limits is recorded (and refused when `outside_limits` is "refuse")."""
+        start = self.current_command()
+        outside = bool(np.any(start < self.lower) or np.any(start > self.upper))
+        if outside and self.policy.outside_limits == "refuse":
+            raise LimitViolation(
+                f"the machine is at {start.tolist()}, outside its limits {self.lower.tolist()} - "
+                f"{self.upper.tolist()}; refusing to start (outside_limits = 'refuse')"
+            )
+        self.run_record = RunRecord(start_setting=start, start_outside_limits=outside)
         return self.run_record
 
     def end_run(self) -> None:
@@ -304,13 +409,19 @@ class SafeMachine:
 
     @contextlib.contextmanager
     def run(self) -> Iterator[RunRecord]:
-        """`with machine.run():` — any exception or cancel inside applies `on_abort`, then propagates."""
+        """`with machine.run():` — any exception or cancel inside applies `on_abort`, then propagates.
+
+        A start outside the limits is first ramped into them. After a refused write or a move
+        from outside, the run holds: it has no right (or no basis) to move the machine again."""
         record = self.begin_run()
         try:
+            if record.start_outside_limits:
+                self.move_to(np.clip(record.start_setting, self.lower, self.upper))
             yield record
         except BaseException as exc:
             if record.state != "aborted":
-                self.abort(f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__)
+                reason = f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__
+                self.abort(reason, on_abort="hold" if isinstance(exc, HANDS_OFF) else None)
             raise
         else:
             self.end_run()
@@ -342,8 +453,9 @@ class SafeMachine:
         if goal is not None:
             self._restoring = True
             try:
-                self.move_to(goal)
-            except Exception as exc:  # the restore may meet the same dead server
+                self.move_to(goal)  # clipped to the limits: a start outside them is not restored outside
+                run.restored_to = self.current_command()
+            except Exception as exc:  # the restore may meet the same dead server (or be fenced out)
                 run.restore_error = f"{type(exc).__name__}: {exc}"
             finally:
                 self._restoring = False

@@ -14,7 +14,7 @@ import httpx
 
 API = "/api/v1"
 DEFAULT_URL = "http://127.0.0.1:8000"
-FINISHED = ("succeeded", "failed", "cancelled")
+FINISHED = ("succeeded", "not_reached", "failed", "cancelled")  # service.db.models.FINISHED_STATUSES
 
 
 class ApiError(RuntimeError):

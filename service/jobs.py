@@ -2,13 +2,17 @@
 
 `execute_run(run_id)` is what RQ calls on a worker and what embedded mode calls in a
 thread of the API process: the same code either way. A job claims its run, keeps a
-heartbeat (and its progress) in the run row, holds the machine lock while it drives a
-machine, records every real transition through the replay store, checkpoints the agent,
-and ends the run as succeeded, failed (with the reason) or cancelled.
+heartbeat (and its progress) in the run row, holds the machine lock and the machine's
+fencing token while it drives a machine (every write is checked against the token, see
+service.fencing), records every real transition through the replay store, checkpoints the
+agent, and ends the run as succeeded (it did what it was asked), not_reached (a clean run
+that missed its target), failed (with the reason) or cancelled. A run that lost its lease
+or was fenced out writes nothing more, restores nothing and saves no policy.
 """
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 import logging
 import os
@@ -27,17 +31,21 @@ from agents.evaluation import FINAL_SEED, evaluate
 from agents.registry import load_agent, make_agent
 from machine_interface.config import get_machine_config, make_env
 from machine_interface.env import MachineEnv
+from machine_interface.errors import FencedOut
 from service.db.engine import make_engine, make_sessionmaker
+from service.db.models import LIVE_STATUSES, Run, RunStatus, TransitionRow, utcnow
 from service.db.models import Policy as PolicyRow
-from service.db.models import Run, TransitionRow, utcnow
+from service.fencing import LeaseLost, SqlWriteGuard, claim_machine
 from service.locks import LocalMachineLock, MachineLock, RedisMachineLock, redis_client
 from service.logs import job_context
 from service.settings import Settings, get_settings
-from service.store import AuditListener, Recorder, RunCancelled, active_policy, load_transitions, save_policy
+from service.store import Recorder, RunCancelled, active_policy, load_transitions, save_policy
 
 log = logging.getLogger("beamtune.jobs")
 DEFAULT_CHECKPOINT_EVERY = 100  # real steps between stored checkpoints of a training run
-LIVE = ("running", "paused")  # a claimed run whose job is alive (paused: the safety layer waits for the beam)
+DEFAULT_TRAIN_VERIFY_EPISODES = 20  # a training ends with this verification on the machine (0: none)
+DEFAULT_TARGET_SUCCESS_RATE = 1.0  # the paper's rule: every verification episode succeeds
+LIVE = LIVE_STATUSES  # a claimed run whose job is alive (paused: the safety layer waits for the beam)
 
 _ENGINES: dict[str, Engine] = {}
 _ENGINES_GUARD = threading.Lock()
@@ -66,15 +74,23 @@ class OfflineLearner(Protocol):
 
 # -- liveness ----------------------------------------------------------------------------------
 class Heartbeat:
-    """A thread that writes heartbeat and latest progress to the run row and renews the machine lock."""
+    """A thread that writes heartbeat and latest progress to the run row and renews the machine lock.
+
+    The first renewal that fails (Redis gone, or its key lost in a restart) or a beat that finds
+    the run no longer ours (reaped) marks the lease lost: the run writes nothing more."""
 
     def __init__(self, sessions: sessionmaker[Session], run_id: int, settings: Settings) -> None:
         self.sessions, self.run_id, self.period = sessions, run_id, settings.heartbeat_s
         self.progress: dict[str, Any] = {}
         self.lock: MachineLock | None = None
-        self.lost = False  # the run was taken from us (reaped) or the lock lease lapsed
+        self.claim: tuple[str, int] | None = None  # (worker, attempt) of this job's claim of the run
+        self.lost_reason: str | None = None
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._loop, name=f"heartbeat-{run_id}", daemon=True)
+
+    @property
+    def lost(self) -> bool:
+        return self.lost_reason is not None
 
     def __enter__(self) -> Heartbeat:
         self._thread.start()
@@ -83,19 +99,33 @@ class Heartbeat:
     def __exit__(self, *exc: object) -> None:
         self._stop.set()
         self._thread.join()
-        self.beat()
+        with contextlib.suppress(Exception):  # a last beat; the job's end writes the row anyway
+            self.beat()
 
     def beat(self) -> None:
+        if self.lock is not None and self.lost_reason is None:
+            try:
+                renewed = self.lock.renew()
+            except Exception as exc:
+                renewed, why = False, f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+            else:
+                why = "the lock had expired or belongs to another run"
+            if not renewed:
+                self.lost_reason = f"the machine lease could not be renewed ({why})"
         with self.sessions() as session:
             result = session.execute(
-                update(Run).where(Run.id == self.run_id, Run.status.in_(LIVE))
+                update(Run).where(Run.id == self.run_id, Run.status.in_(LIVE), *self._mine())
                 .values(heartbeat_at=utcnow(), progress=dict(self.progress))
             )
             session.commit()
-        if result.rowcount == 0:  # type: ignore[attr-defined]
-            self.lost = True
-        if self.lock is not None and not self.lock.renew():
-            self.lost = True
+        if result.rowcount == 0 and self.lost_reason is None:  # type: ignore[attr-defined]
+            self.lost_reason = "the run was taken from this worker (its heartbeat lapsed and it was reaped)"
+
+    def _mine(self) -> tuple[Any, ...]:
+        if self.claim is None:
+            return ()
+        worker, attempt = self.claim
+        return (Run.worker == worker, Run.attempts == attempt)
 
     def _loop(self) -> None:
         while not self._stop.wait(self.period):
@@ -117,7 +147,7 @@ def reap_stale_runs(sessions: sessionmaker[Session], stale_after_s: float, now: 
             ).with_for_update(skip_locked=True)
         ).all()
         for run in stale:
-            run.status = "failed"
+            run.status = RunStatus.FAILED
             run.finished_at = now
             last = run.heartbeat_at.isoformat() if run.heartbeat_at else "never"
             run.error = (
@@ -158,6 +188,8 @@ class RunJob:
         self.steps_offset = 0
         self.machine_steps = 0  # real steps this attempt sent to the machine (all kinds)
         self.recorders: list[Recorder] = []
+        self.guards: list[SqlWriteGuard] = []
+        self.token: int | None = None  # the machine's fencing token while this job holds it
 
     # state helpers
     def run(self) -> Run:
@@ -173,23 +205,37 @@ class RunJob:
         self.heartbeat.progress = {**self.heartbeat.progress, **values, "updated_at": utcnow().isoformat()}
 
     def claim(self) -> bool:
+        me = worker_name()
         with self.sessions() as session:
             result = session.execute(
-                update(Run).where(Run.id == self.run_id, Run.status == "queued").values(
-                    status="running", worker=worker_name(), started_at=utcnow(), heartbeat_at=utcnow(),
+                update(Run).where(Run.id == self.run_id, Run.status == RunStatus.QUEUED).values(
+                    status=RunStatus.RUNNING, worker=me, started_at=utcnow(), heartbeat_at=utcnow(),
                     attempts=Run.attempts + 1, error=None, finished_at=None,
                 )
             )
             session.commit()
-        return bool(result.rowcount)  # type: ignore[attr-defined]
+            if not result.rowcount:  # type: ignore[attr-defined]
+                return False
+            attempt = session.scalar(select(Run.attempts).where(Run.id == self.run_id))
+        self.heartbeat.claim = (me, int(attempt or 0))
+        return True
 
-    def finish(self, status: str, error: str | None = None, **values: Any) -> None:
+    def finish(self, status: RunStatus, error: str | None = None, **values: Any) -> None:
+        """End this job's claim of the run. A fenced-out job whose run was already reaped adds its
+        reason to the reaper's; it never overwrites a later attempt's state."""
+        worker, attempt = self.heartbeat.claim or (None, None)
+        mine = (Run.worker == worker, Run.attempts == attempt)
         with self.sessions() as session:
-            session.execute(
-                update(Run).where(Run.id == self.run_id, Run.status.in_(LIVE)).values(
+            ended = session.execute(
+                update(Run).where(Run.id == self.run_id, Run.status.in_(LIVE), *mine).values(
                     status=status, error=error, finished_at=utcnow(), progress=dict(self.heartbeat.progress), **values
                 )
-            )
+            ).rowcount  # type: ignore[attr-defined]
+            if not ended and status == RunStatus.FAILED and error:
+                reaped = session.get(Run, self.run_id)
+                if reaped is not None and reaped.status == RunStatus.FAILED and (reaped.worker, reaped.attempts) == (
+                        worker, attempt) and "woke up" not in (reaped.error or ""):
+                    reaped.error = f"{reaped.error or ''} The job woke up after it was reaped: {error}".strip()
             session.commit()
 
     def execute(self) -> str:
@@ -204,26 +250,45 @@ class RunJob:
                     self.set_progress(phase="waiting for the machine")
                     lock.acquire(self.cancel_requested, lambda: self._my_turn(run))
                     self.heartbeat.lock = lock
+                    self.token = self._claim_token(run)
                 self.set_progress(phase="running")
                 metrics = {"train": self._train, "verify": self._verify, "correct": self._correct}[run.kind](run)
-                status = "cancelled" if self.cancel_requested() else "succeeded"
+                status = RunStatus.CANCELLED if self.cancel_requested() else outcome(run, metrics)
                 self.set_progress(phase="done")
+            if self.heartbeat.lost:
+                raise LeaseLost(f"run stopped: {self.heartbeat.lost_reason}")
             self.finish(status, metrics=metrics)
             return status
+        except FencedOut as exc:  # incl. a lost lease: hands off, no policy, no restore (the safety layer held)
+            self.finish(RunStatus.FAILED, error=f"{type(exc).__name__}: {exc}")
+            return RunStatus.FAILED
         except (RunCancelled, InterruptedError):
             self._checkpoint(run, "checkpoint")
-            self.finish("cancelled", error=None)
-            return "cancelled"
+            self.finish(RunStatus.CANCELLED, error=None)
+            return RunStatus.CANCELLED
         except Exception as exc:
             traceback.print_exc()
             self._checkpoint(run, "checkpoint")
-            self.finish("failed", error=f"{type(exc).__name__}: {exc}")
-            return "failed"
+            self.finish(RunStatus.FAILED, error=f"{type(exc).__name__}: {exc}")
+            return RunStatus.FAILED
         finally:
             for recorder in self.recorders:
                 recorder.uninstall()
+            for guard in self.guards:
+                guard.close()
             if lock is not None:
                 lock.release()
+
+    def _claim_token(self, run: Run) -> int:
+        """The machine's next fencing token; waits while a paused old holder is inside a write."""
+        while True:
+            token = claim_machine(self.engine, run.machine, run.id, worker_name())
+            if token is not None:
+                return token
+            if self.cancel_requested():
+                raise InterruptedError("stopped while waiting for the machine")
+            if self.heartbeat.lost:
+                raise LeaseLost(f"run stopped: {self.heartbeat.lost_reason}")
 
     def _machine_lock(self, run: Run) -> MachineLock:
         if self.settings.redis_url:
@@ -243,7 +308,12 @@ class RunJob:
     def _env(self, run: Run) -> tuple[MachineEnv, Recorder]:
         config = get_machine_config(run.machine, self.settings.machines)
         env = make_env(config)
-        env.machine.listeners.append(AuditListener(self.sessions, run.machine, run.id, run.created_by))
+        if self.token is None:
+            raise FencedOut(f"run {run.id} holds no fencing token for machine '{run.machine}'")
+        guard = SqlWriteGuard(self.engine, run.machine, run.id, self.token, run.created_by,
+                              lambda: self.heartbeat.lost_reason)
+        self.guards.append(guard)
+        env.machine.write_guard = guard  # every write: token check and audit row, just before the backend
         env.machine.state_listeners.append(self._on_safety_state)
         recorder = Recorder(env, self.sessions, run.id, run.machine, on_step=self._on_machine_step,
                             durable=self.settings.durable_commits)
@@ -275,11 +345,11 @@ class RunJob:
         self.machine_steps += 1
         self.set_progress(intensity=float(info["intensity"]), machine_steps=self.machine_steps)
         if self.heartbeat.lost:
-            raise RuntimeError("this run's heartbeat lapsed (reaped or machine lock lost); stopping")
+            raise LeaseLost(f"run stopped before its next write: {self.heartbeat.lost_reason}")
 
     def _checkpoint(self, run: Run, kind: str, metrics: dict[str, Any] | None = None) -> int | None:
-        if run.kind != "train" or self.agent is None:
-            return None
+        if run.kind != "train" or self.agent is None or self.heartbeat.lost:
+            return None  # a run that lost its lease saves nothing: another run may own the machine now
         try:
             weights = self.agent.save()
         except Exception:
@@ -307,6 +377,10 @@ class RunJob:
             self.agent = make_agent(run.algorithm, run.params, seed=run.options.get("seed"))
         agent = self.agent
         offline = run.dataset_id is not None
+        # A training on the machine ends with a verification there; it decides succeeded / not_reached.
+        verify_episodes = 0 if offline else int(run.options.get("verify_episodes", DEFAULT_TRAIN_VERIFY_EPISODES))
+        target = float(run.options.get("target_success_rate", DEFAULT_TARGET_SUCCESS_RATE))
+        verification: dict[str, Any] | None = None
         # Online: the machine's env. Offline: the same env only tells the agent its spaces (nothing is written).
         env, _ = self._env(run) if not offline else (make_env(get_machine_config(run.machine, self.settings.machines)),
                                                      None)
@@ -346,19 +420,30 @@ class RunJob:
             if offline:
                 data = load_transitions(self.engine, dataset_ids=[run.dataset_id])  # type: ignore[list-item]
                 self._learn_offline(run, agent, data, remaining, callback)
-            elif remaining:
+            else:
                 # failure or cancel inside the run applies the machine's on_abort (default: back to the start)
                 with env.machine.run():
-                    agent.learn(env, remaining, callback)
+                    if remaining:
+                        agent.learn(env, remaining, callback)
                     if self.cancel_requested():
                         env.machine.abort("cancelled on request")
+                    elif verify_episodes and not self.heartbeat.lost:
+                        self.set_progress(phase="verifying", verify_episodes=verify_episodes)
+                        verification = evaluate(agent, env, n_episodes=verify_episodes, seed=FINAL_SEED).summary()
+                        verification = {**verification, "n_episodes": verify_episodes, "target": target}
+                        self.set_progress(verification_success_rate=verification["success_rate"])
             safety = None if offline else self._safety_report(env)
         finally:
             env.machine.close()
+        if self.heartbeat.lost:
+            raise LeaseLost(f"run stopped: {self.heartbeat.lost_reason}")
         cancelled = self.cancel_requested()
-        policy_id = self._checkpoint(run, "checkpoint" if cancelled else "final")
+        policy_id = self._checkpoint(run, "checkpoint" if cancelled else "final",
+                                     {"verification": {**verification, "run_id": run.id}} if verification else None)
         metrics: dict[str, Any] = {"steps": int(self.heartbeat.progress.get("steps", self.steps_offset)),
                                    "policy_id": policy_id}
+        if verification is not None:
+            metrics["verification"] = verification
         if safety is not None:
             metrics["safety"] = safety
         return metrics
@@ -409,8 +494,9 @@ class RunJob:
             safety = self._safety_report(env)
         finally:
             env.machine.close()
-        summary = result.summary()
-        summary.update(policy_id=row.id, n_episodes=episodes)
+        summary: dict[str, Any] = dict(result.summary())
+        summary.update(policy_id=row.id, n_episodes=episodes,
+                       target=float(run.options.get("target_success_rate", DEFAULT_TARGET_SUCCESS_RATE)))
         with self.sessions() as session:
             policy = session.get_one(PolicyRow, row.id)
             policy.metrics = {**policy.metrics, "verification": {**summary, "run_id": run.id}}
@@ -444,6 +530,23 @@ class RunJob:
         return data
 
 
+def outcome(run: Run, metrics: dict[str, Any]) -> RunStatus:
+    """Did a clean run do what it was asked? A correction: reach the target (confirmed); a
+    verification: meet its target success rate; a training: pass its closing verification
+    (without one, use its whole budget)."""
+    if run.kind == "correct":
+        reached = bool(metrics.get("success"))
+    elif run.kind == "verify":
+        reached = float(metrics["success_rate"]) >= float(metrics["target"])
+    else:
+        verification = metrics.get("verification")
+        if verification is not None:
+            reached = float(verification["success_rate"]) >= float(verification["target"])
+        else:
+            reached = int(metrics.get("steps", 0)) >= run.budget
+    return RunStatus.SUCCEEDED if reached else RunStatus.NOT_REACHED
+
+
 def correction_summary(metrics: dict[str, Any]) -> dict[str, Any]:
     keys = ("success", "steps", "initial_intensity", "final_intensity")
     return {key: metrics.get(key) for key in keys}
@@ -452,6 +555,35 @@ def correction_summary(metrics: dict[str, Any]) -> dict[str, Any]:
 # -- dispatch ----------------------------------------------------------------------------------
 class Dispatcher(Protocol):
     def enqueue(self, run: Run) -> None: ...
+
+    def job_state(self, run: Run) -> str | None:
+        """What the queue knows of the run's job: None (nothing: lost), "pending" or "failed: why"."""
+        ...
+
+
+def reconcile_queued(sessions: sessionmaker[Session], dispatcher: Dispatcher, older_than_s: float = 5.0,
+                     now: dt.datetime | None = None) -> dict[str, list[int]]:
+    """Queued runs the queue does not know (an API that died between commit and enqueue, a Redis
+    restart without persistence) are enqueued again; runs whose job failed before it could claim
+    them are failed with the queue's reason. Nothing stays queued that no worker will run."""
+    now = now or utcnow()
+    cutoff = now - dt.timedelta(seconds=older_than_s)
+    report: dict[str, list[int]] = {"requeued": [], "failed": []}
+    with sessions() as session:
+        stranded = session.scalars(
+            select(Run).where(Run.status == RunStatus.QUEUED, Run.created_at < cutoff).order_by(Run.id)
+        ).all()
+        for run in stranded:
+            state = dispatcher.job_state(run)
+            if state is None:
+                dispatcher.enqueue(run)
+                report["requeued"].append(run.id)
+            elif state.startswith("failed"):
+                session.execute(update(Run).where(Run.id == run.id, Run.status == RunStatus.QUEUED).values(
+                    status=RunStatus.FAILED, finished_at=now, error=f"the worker could not start the job ({state})"))
+                report["failed"].append(run.id)
+        session.commit()
+    return report
 
 
 class RQDispatcher:
@@ -466,12 +598,29 @@ class RQDispatcher:
         names = (settings.machine_queue, settings.offline_queue)
         self.queues = {name: Queue(name, connection=self.redis) for name in names}
 
+    def job_id(self, run: Run) -> str:
+        return f"{self.settings.queue_prefix}-run-{run.id}-{run.attempts}"
+
     def enqueue(self, run: Run) -> None:
         queue = self.settings.machine_queue if uses_machine(run) else self.settings.offline_queue
         self.queues[queue].enqueue(
-            "service.jobs.execute_run", run.id, job_id=f"{self.settings.queue_prefix}-run-{run.id}-{run.attempts}",
+            "service.jobs.execute_run", run.id, job_id=self.job_id(run),
             job_timeout=-1, result_ttl=3600, failure_ttl=86400,
         )
+
+    def job_state(self, run: Run) -> str | None:
+        from rq.exceptions import NoSuchJobError
+        from rq.job import Job, JobStatus
+
+        try:
+            job = Job.fetch(self.job_id(run), connection=self.redis)
+        except NoSuchJobError:
+            return None
+        status = job.get_status(refresh=False)
+        if status in (JobStatus.FAILED, JobStatus.STOPPED, JobStatus.CANCELED):
+            info = (job.latest_result().exc_string if job.latest_result() else None) or str(status)  # type: ignore[union-attr]
+            return f"failed: {info.strip().splitlines()[-1]}"
+        return "pending"
 
 
 class EmbeddedDispatcher:
@@ -491,6 +640,10 @@ class EmbeddedDispatcher:
         thread = threading.Thread(target=target, name=f"run-{run.id}", daemon=True)
         self.threads = [t for t in self.threads if t.is_alive()] + [thread]
         thread.start()
+
+    def job_state(self, run: Run) -> str | None:
+        alive = any(t.name == f"run-{run.id}" and t.is_alive() for t in self.threads)
+        return "pending" if alive else None
 
 
 def make_dispatcher(settings: Settings) -> Dispatcher:

@@ -17,7 +17,7 @@ from sqlalchemy import func, select
 from starlette.requests import Request
 from starlette.responses import Response
 
-from service.db.models import Run, TransitionRow
+from service.db.models import FINISHED_STATUSES, Run, RunStatus, TransitionRow
 
 
 class ServiceCollector:
@@ -42,12 +42,11 @@ class ServiceCollector:
                                               .where(TransitionRow.source == "real").group_by(Run.machine)):
                 steps.add_metric([machine], n)
             outcomes: dict[tuple[str, str], int] = {}
-            for machine, status, metrics in session.execute(
-                select(Run.machine, Run.status, Run.metrics).where(Run.kind == "correct",
-                                                                   Run.status.in_(("succeeded", "failed")))
+            for machine, status in session.execute(
+                select(Run.machine, Run.status).where(Run.kind == "correct",
+                                                                   Run.status.in_(FINISHED_STATUSES))
             ):
-                outcome = "success" if status == "succeeded" and (metrics or {}).get("success") else (
-                    "no_success" if status == "succeeded" else "failed")
+                outcome = {RunStatus.SUCCEEDED: "success", RunStatus.NOT_REACHED: "no_success"}.get(status, status)
                 outcomes[(machine, outcome)] = outcomes.get((machine, outcome), 0) + 1
             for (machine, outcome), n in sorted(outcomes.items()):
                 corrections.add_metric([machine, outcome], n)

@@ -5,14 +5,14 @@ from __future__ import annotations
 from typing import Any
 
 from pydantic import ValidationError
-from sqlalchemy import select
+from sqlalchemy import select, update
 from sqlalchemy.orm import Session
 
 from agents.optimizers import OPTIMIZERS
 from agents.registry import ALGORITHMS, config_class
 from machine_interface.config import load_machines
 from machine_interface.errors import ConfigError
-from service.db.models import ACTIVE_STATUSES, Dataset, Run
+from service.db.models import ACTIVE_STATUSES, Dataset, Run, RunStatus, utcnow
 from service.db.models import Policy as PolicyRow
 from service.jobs import Dispatcher, uses_machine
 from service.settings import Settings
@@ -63,6 +63,8 @@ def create_run(
     policy: int | None = None,
     seed: int | None = None,
     checkpoint_every: int | None = None,
+    verify_episodes: int | None = None,
+    target_success_rate: float | None = None,
     created_by: str | None = None,
     schedule_id: int | None = None,
     extra_options: dict[str, Any] | None = None,
@@ -80,6 +82,14 @@ def create_run(
         options["seed"] = seed
     if checkpoint_every is not None:
         options["checkpoint_every"] = checkpoint_every
+    if verify_episodes is not None:
+        if kind != "train":
+            raise RunSpecError(("body", "verify_episodes"), "only a training has a closing verification")
+        options["verify_episodes"] = verify_episodes
+    if target_success_rate is not None:
+        if kind == "correct":
+            raise RunSpecError(("body", "target_success_rate"), "a correction's target is the machine's threshold")
+        options["target_success_rate"] = target_success_rate
     if dataset is not None:
         if kind != "train":
             raise RunSpecError(("body", "dataset"), "a dataset is only used by offline training (kind 'train')")
@@ -126,10 +136,28 @@ def create_run(
     return run
 
 
+class QueueUnavailable(RuntimeError):
+    """The run could not be handed to the queue; it was ended as failed so that it blocks nothing."""
+
+
 def submit(session: Session, dispatcher: Dispatcher, run: Run) -> Run:
-    """Commit the run, then hand its id to the queue (the row exists before any worker looks)."""
+    """Commit the run, then hand its id to the queue (the row exists before any worker looks).
+
+    Either both happen or the run ends `failed` at once with the reason (and the caller answers
+    503): a queued row that no worker will ever see would block its machine for ever. A
+    process that dies between the commit and the enqueue leaves a queued run that the
+    reconciler (`service.jobs.reconcile_queued`) enqueues again."""
     session.commit()
-    dispatcher.enqueue(run)
+    try:
+        dispatcher.enqueue(run)
+    except Exception as exc:
+        reason = f"the run could not be queued ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''})"
+        session.rollback()
+        session.execute(update(Run).where(Run.id == run.id, Run.status == RunStatus.QUEUED).values(
+            status=RunStatus.FAILED, error=reason, finished_at=utcnow()))
+        session.commit()
+        session.refresh(run)
+        raise QueueUnavailable(f"{reason}; nothing was started, try again when the queue is back") from None
     return run
 
 

@@ -10,6 +10,7 @@ mean episode length).
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 import threading
 from collections.abc import Callable
@@ -19,13 +20,14 @@ from croniter import croniter
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
-from service.db.models import Policy, Run, Schedule, utcnow
-from service.jobs import Dispatcher, reap_stale_runs
+from service.db.models import FINISHED_STATUSES, Policy, Run, RunStatus, Schedule, utcnow
+from service.jobs import Dispatcher, reap_stale_runs, reconcile_queued
 from service.runs import create_run
 from service.settings import Settings
 from service.store import activate_policy, active_policy
 
-FINISHED = ("succeeded", "failed", "cancelled")
+FINISHED = FINISHED_STATUSES
+MEASURED = (RunStatus.SUCCEEDED, RunStatus.NOT_REACHED)  # a verification that ran to its end, whatever its rate
 
 
 def next_due(cron: str, after: dt.datetime) -> dt.datetime:
@@ -57,6 +59,8 @@ class Scheduler:
         # liveness is judged on the wall clock, whatever clock decides which schedules are due
         report = {"reaped": reap_stale_runs(self.sessions, self.settings.stale_after_s), "fired": [],
                   "verifying": [], "decided": []}
+        with contextlib.suppress(Exception):  # the queue may be down: the next tick (or the API) tries again
+            report["requeued"] = reconcile_queued(self.sessions, self.dispatcher)["requeued"]
         with self.sessions() as session:
             due = session.scalars(
                 select(Schedule).where(Schedule.enabled.is_(True), Schedule.next_due_at <= now)
@@ -68,15 +72,17 @@ class Scheduler:
                     session, self.settings, kind="train", machine=schedule.machine, algorithm=schedule.algorithm,
                     budget=schedule.budget, params=schedule.params, schedule_id=schedule.id,
                     seed=schedule.options.get("seed"), created_by=f"schedule:{schedule.name}",
-                    extra_options={"use_stored_data": True},
+                    # the pipeline verifies the candidate beside the incumbent: no closing verification of its own
+                    extra_options={"use_stored_data": True, "verify_episodes": 0},
                 )
                 schedule.last_fired_at = now
                 schedule.next_due_at = next_due(schedule.cron, now)
                 fired.append(run)
             session.commit()
         for run in fired:
-            self.dispatcher.enqueue(run)
             report["fired"].append(run.id)
+            with contextlib.suppress(Exception):  # committed as queued: the reconciler enqueues it later
+                self.dispatcher.enqueue(run)
         report["verifying"], report["decided"] = self._advance(now)
         return report
 
@@ -86,7 +92,7 @@ class Scheduler:
         to_enqueue: list[Run] = []
         with self.sessions() as session:
             trains = session.scalars(
-                select(Run).where(Run.kind == "train", Run.schedule_id.is_not(None), Run.status == "succeeded")
+                select(Run).where(Run.kind == "train", Run.schedule_id.is_not(None), Run.status == RunStatus.SUCCEEDED)
             ).all()
             for train in trains:
                 if "promotion" in train.metrics:
@@ -118,17 +124,19 @@ class Scheduler:
                 decided.append(train.id)
             session.commit()
         for run in to_enqueue:
-            self.dispatcher.enqueue(run)
+            with contextlib.suppress(Exception):  # as above: the reconciler enqueues it later
+                self.dispatcher.enqueue(run)
         return verifying, decided
 
     def _decide(self, session: Session, train: Run, verifies: list[Run], now: dt.datetime) -> dict[str, Any]:
         by_role = {r.options.get("role"): r for r in verifies}
         candidate = by_role.get("candidate")
-        if candidate is None or candidate.status != "succeeded":
-            return {"promoted": False, "reason": "the new policy's verification did not succeed", "at": now.isoformat()}
+        if candidate is None or candidate.status not in MEASURED:
+            return {"promoted": False, "reason": "the new policy's verification did not complete",
+                    "at": now.isoformat()}
         new = candidate.metrics
         incumbent = by_role.get("incumbent")
-        old = incumbent.metrics if incumbent is not None and incumbent.status == "succeeded" else None
+        old = incumbent.metrics if incumbent is not None and incumbent.status in MEASURED else None
         current = active_policy(session, train.machine)
         if old is not None and current is not None and current.id != incumbent.policy_id:  # type: ignore[union-attr]
             return {"promoted": False, "reason": "the active policy changed during the pipeline", "at": now.isoformat()}

@@ -40,7 +40,7 @@ pytest.importorskip("tango")
 pytest.importorskip("caproto")
 
 API = "/api/v1"
-FINISHED = ("succeeded", "failed", "cancelled")
+FINISHED = ("succeeded", "not_reached", "failed", "cancelled")
 REF = 131072.0
 LIMITS = [[REF - 2000, REF + 2000]] * 4  # narrower than the window (+-3000): clipping must bite
 MAX_STEP = 300.0
@@ -223,7 +223,7 @@ def test_correction_and_training_on_real_servers_audit_every_write(
     correction = r.json()
     assert correction["run"]["status"] == "succeeded", correction["run"]["error"]
     assert correction["run"]["created_by"] == "operator"
-    train_id = start(stack, kind="train", machine=machine, algorithm="quadfit", budget=12, seed=0)
+    train_id = start(stack, kind="train", machine=machine, algorithm="quadfit", budget=12, seed=0, verify_episodes=0)
     train, _ = wait(stack, train_id)
     assert train["status"] == "succeeded", train["error"]
     rows = audit_rows(stack, machine=machine)[audit0:]
@@ -251,7 +251,7 @@ def test_correction_and_training_on_real_servers_audit_every_write(
 
 
 def test_limits_hold_under_a_hostile_agent_through_the_api(stack: dict[str, Any], tango: TangoServer) -> None:
-    run_id = start(stack, kind="train", machine="fermi-tango", algorithm="hostile", budget=8)
+    run_id = start(stack, kind="train", machine="fermi-tango", algorithm="hostile", budget=8, verify_episodes=0)
     run, _ = wait(stack, run_id)
     assert run["status"] == "succeeded", run["error"]
     rows = audit_rows(stack, run=run_id)
@@ -266,7 +266,8 @@ def test_limits_hold_under_a_hostile_agent_through_the_api(stack: dict[str, Any]
 
 # -- paused runs, aborts, learnable steps ------------------------------------------------------
 def test_beam_loss_pauses_the_run_visibly_and_paused_steps_are_not_learned(stack: dict[str, Any]) -> None:
-    run_id = start(stack, kind="train", machine="sim-beamloss", algorithm="quadfit", budget=30, seed=0)
+    run_id = start(stack, kind="train", machine="sim-beamloss", algorithm="quadfit", budget=30, seed=0,
+                   verify_episodes=0)
     run, seen = wait(stack, run_id)
     assert run["status"] == "succeeded", run["error"]
     paused = [s for s in seen if s["status"] == "paused"]

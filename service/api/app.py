@@ -20,7 +20,7 @@ from service.api.deps import AppState, current_principal
 from service.api.routers import audit, datasets, health, keys, live, machines, policies, runs, schedules
 from service.db.engine import make_sessionmaker
 from service.db.migrate import check_current
-from service.jobs import engine_for, make_dispatcher, reap_stale_runs
+from service.jobs import engine_for, make_dispatcher, reap_stale_runs, reconcile_queued
 from service.settings import Settings, get_settings
 
 API_PREFIX = "/api/v1"
@@ -40,8 +40,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         while not stop.wait(period):
             try:
                 reap_stale_runs(state.sessions, settings.stale_after_s)
-            except Exception as exc:  # a database hiccup must not end the reaper
-                print(f"beamtune: reaper: {exc}")
+                reconcile_queued(state.sessions, state.dispatcher)
+            except Exception as exc:  # a database or Redis hiccup must not end the reaper
+                print(f"beamtune: reaper: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}")
 
     @asynccontextmanager
     async def lifespan(_: FastAPI) -> AsyncIterator[None]:

@@ -8,7 +8,7 @@ from sqlalchemy.exc import IntegrityError
 
 from agents.data import InvalidBufferError, UnsafePickleError
 from machine_interface.errors import ConfigError
-from service.runs import RunSpecError
+from service.runs import QueueUnavailable, RunSpecError
 
 
 def not_found(what: str, key: object) -> HTTPException:
@@ -28,6 +28,10 @@ def install(app: FastAPI) -> None:
     @app.exception_handler(ConfigError)
     async def _config(_: Request, exc: ConfigError) -> JSONResponse:
         return JSONResponse(status_code=422, content={"detail": str(exc)})
+
+    @app.exception_handler(QueueUnavailable)
+    async def _queue(_: Request, exc: QueueUnavailable) -> JSONResponse:
+        return JSONResponse(status_code=503, content={"detail": str(exc)}, headers={"Retry-After": "5"})
 
     @app.exception_handler(IntegrityError)
     async def _conflict(_: Request, exc: IntegrityError) -> JSONResponse:

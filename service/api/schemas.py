@@ -7,9 +7,10 @@ from typing import Any, Generic, Literal, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field
 
+from service.db.models import RunStatus
+
 T = TypeVar("T")
 RunKind = Literal["train", "verify", "correct"]
-RunStatus = Literal["queued", "running", "paused", "succeeded", "failed", "cancelled"]
 
 
 class Page(BaseModel, Generic[T]):
@@ -31,6 +32,12 @@ class RunCreate(BaseModel):
     policy: int | None = Field(None, description="policy id for verify / correct; default the active one")
     seed: int | None = None
     checkpoint_every: int | None = Field(None, ge=1)
+    verify_episodes: int | None = Field(
+        None, ge=0, le=1000, description="train: episodes of the closing verification on the machine (default 20; "
+                                         "0: none, the run succeeds by using its budget)")
+    target_success_rate: float | None = Field(
+        None, ge=0, le=1, description="train / verify: the success rate that makes the run 'succeeded' "
+                                      "(default 1.0); below it the run ends 'not_reached'")
 
 
 class CorrectRequest(BaseModel):
@@ -55,7 +62,7 @@ class RunOut(BaseModel):
     dataset_id: int | None
     policy_id: int | None
     schedule_id: int | None
-    status: str
+    status: RunStatus
     cancel_requested: bool
     progress: dict[str, Any]
     metrics: dict[str, Any]

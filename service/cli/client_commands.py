@@ -92,27 +92,36 @@ def train(
     budget: Annotated[int | None, typer.Option(min=1, help="Real training steps.")] = None,
     param: Annotated[list[str] | None, typer.Option("--param", "-p", help="KEY=VALUE of the algorithm config.")] = None,
     dataset: Annotated[int | None, typer.Option(help="Train offline on this dataset id.")] = None,
-    seed: Annotated[int | None, typer.Option()] = None,
+    seed: Annotated[int | None, typer.Option(help="Seed of the agent and of the machine's random starts.")] = None,
+    verify_episodes: Annotated[int | None, typer.Option(
+        min=0, help="Episodes of the closing verification on the machine (default 20; 0: none).")] = None,
+    target: Annotated[float | None, typer.Option(
+        min=0, max=1, help="Success rate the closing verification must reach (default 1.0).")] = None,
     wait: Wait = False,
     as_json: AsJson = False,
     url: Url = DEFAULT_URL,
 ) -> None:
-    """Start a training run (online on the machine, or offline on a dataset)."""
+    """Start a training run (online on the machine, or offline on a dataset). It ends 'succeeded' when its
+    closing verification reaches the target, 'not_reached' when it does not."""
     _submit(url, {"kind": "train", "machine": machine, "algorithm": algorithm, "budget": budget,
-                  "params": _params(param or []), "dataset": dataset, "seed": seed}, wait, as_json)
+                  "params": _params(param or []), "dataset": dataset, "seed": seed,
+                  "verify_episodes": verify_episodes, "target_success_rate": target}, wait, as_json)
 
 
 @app.command()
 def verify(
     machine: Annotated[str, typer.Argument(help="Machine name.")],
     policy: Annotated[int | None, typer.Option(help="Policy id (default: the active one).")] = None,
-    episodes: Annotated[int | None, typer.Option(min=1)] = None,
+    episodes: Annotated[int | None, typer.Option(min=1, help="Episodes from seeded starts (default 20).")] = None,
+    target: Annotated[float | None, typer.Option(
+        min=0, max=1, help="Success rate that makes the run 'succeeded' (default 1.0).")] = None,
     wait: Wait = False,
     as_json: AsJson = False,
     url: Url = DEFAULT_URL,
 ) -> None:
     """Verify a policy on the machine (success rate and mean episode length)."""
-    _submit(url, {"kind": "verify", "machine": machine, "policy": policy, "budget": episodes}, wait, as_json)
+    _submit(url, {"kind": "verify", "machine": machine, "policy": policy, "budget": episodes,
+                  "target_success_rate": target}, wait, as_json)
 
 
 @app.command()

@@ -8,6 +8,7 @@ decode with one `np.frombuffer` per column instead of parsing JSON row by row.
 from __future__ import annotations
 
 import datetime as dt
+import enum
 from typing import Any, ClassVar
 
 from sqlalchemy import (
@@ -41,9 +42,29 @@ NAMING = {
 }
 
 RUN_KINDS = ("train", "verify", "correct")
-RUN_STATUSES = ("queued", "running", "paused", "succeeded", "failed", "cancelled")
-ACTIVE_STATUSES = ("queued", "running", "paused")
 SOURCES = ("real", "imported")
+
+
+class RunStatus(enum.StrEnum):
+    """A run's state, the one vocabulary of models, jobs, schemas, routers and the page.
+
+    `succeeded` means the run did what it was asked (a training whose verification reached its
+    target, a verification that met it, a correction that reached the target, confirmed);
+    `not_reached` is a clean run that missed its target."""
+
+    QUEUED = "queued"
+    RUNNING = "running"
+    PAUSED = "paused"  # the safety layer waits for the beam
+    SUCCEEDED = "succeeded"
+    NOT_REACHED = "not_reached"
+    FAILED = "failed"
+    CANCELLED = "cancelled"
+
+
+LIVE_STATUSES = (RunStatus.RUNNING, RunStatus.PAUSED)  # claimed, and its job is alive
+ACTIVE_STATUSES = (RunStatus.QUEUED, *LIVE_STATUSES)
+FINISHED_STATUSES = (RunStatus.SUCCEEDED, RunStatus.NOT_REACHED, RunStatus.FAILED, RunStatus.CANCELLED)
+RUN_STATUSES = tuple(RunStatus)
 
 
 def utcnow() -> dt.datetime:
@@ -111,7 +132,7 @@ class Run(Base):
     dataset_id: Mapped[int | None] = mapped_column(ForeignKey("datasets.id"))
     policy_id: Mapped[int | None] = mapped_column(ForeignKey("policies.id"))  # input of verify/correct
     schedule_id: Mapped[int | None] = mapped_column(ForeignKey("schedules.id"))
-    status: Mapped[str] = mapped_column(String(16), default="queued", index=True)
+    status: Mapped[str] = mapped_column(String(16), default=RunStatus.QUEUED, index=True)
     cancel_requested: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
     progress: Mapped[dict[str, Any]] = mapped_column(default=dict)
     metrics: Mapped[dict[str, Any]] = mapped_column(default=dict)
@@ -199,6 +220,23 @@ class AuditEvent(Base):
     api_key_name: Mapped[str | None] = mapped_column(String(128))
     old_raw: Mapped[list[Any]] = mapped_column()
     new_raw: Mapped[list[Any]] = mapped_column()
+
+
+class MachineLease(Base):
+    """Who may write to a machine now: the fencing token, incremented by every claim.
+
+    Kept in SQL, not Redis: Redis here runs without persistence, so a restart would reset a
+    Redis counter and let an old holder's token look current again. Every machine write
+    checks (and row-locks) this row in the transaction that also writes its audit row."""
+
+    __tablename__ = "machine_leases"
+
+    machine: Mapped[str] = mapped_column(String(128), primary_key=True)
+    token: Mapped[int] = mapped_column(BigInteger, default=0)
+    holder_run_id: Mapped[int | None] = mapped_column(Integer)  # no FK: a lease outlives a deleted run
+    holder: Mapped[str | None] = mapped_column(String(256))  # worker (host:pid:thread)
+    claimed_at: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True))
+    last_write_at: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True))
 
 
 class ApiKey(Base):

@@ -34,7 +34,7 @@ def wait_run(client: TestClient, run_id: int, timeout: float = 60) -> dict[str, 
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         run = client.get(f"{API}/runs/{run_id}").json()
-        if run["status"] in ("succeeded", "failed", "cancelled"):
+        if run["status"] in ("succeeded", "not_reached", "failed", "cancelled"):
             return run
         time.sleep(0.05)
     raise AssertionError(f"run {run_id} did not finish: {run}")
@@ -52,7 +52,7 @@ def test_train_verify_promote_correct_embedded(client: TestClient) -> None:
     state = client.get(f"{API}/machines/fermi-sim/state").json()
     assert len(state["raw_actuators"]) == 4 and 0 <= state["intensity"] <= 1.5
     r = client.post(f"{API}/runs", json={"kind": "train", "machine": "fermi-sim", "algorithm": "quadfit",
-                                          "budget": 100, "seed": 0})
+                                          "budget": 100, "seed": 0, "verify_episodes": 0})
     assert r.status_code == 202, r.text
     train = wait_run(client, r.json()["id"])
     assert train["status"] == "succeeded" and train["progress"]["steps"] == 100, train
@@ -64,7 +64,7 @@ def test_train_verify_promote_correct_embedded(client: TestClient) -> None:
     assert client.get(f"{API}/runs/{train['id']}/episodes").json()["total"] >= 1
     r = client.post(f"{API}/runs", json={"kind": "verify", "machine": "fermi-sim", "policy": policy, "budget": 10})
     verify = wait_run(client, r.json()["id"])
-    assert verify["metrics"]["success_rate"] == 1.0
+    assert verify["metrics"]["success_rate"] == 1.0 and verify["status"] == "succeeded"
     assert client.get(f"{API}/policies/{policy}").json()["metrics"]["verification"]["success_rate"] == 1.0
     assert client.post(f"{API}/machines/fermi-sim/active-policy", json={"policy": policy}).json()["active"]
     r = client.post(f"{API}/machines/fermi-sim/correct", params={"wait": 60}, json={"max_steps": 20, "seed": 5})

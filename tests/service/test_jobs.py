@@ -28,7 +28,12 @@ def test_train_verify_correct_in_process(db_url: str) -> None:
     with sessions() as s:
         run = s.get_one(Run, train)
         assert run.progress["steps"] == 100 and run.result_policy_id
-        assert s.scalar(select(func.count()).where(TransitionRow.run_id == train)) == 100
+        # the closing verification on the machine decided the status; its steps are stored too
+        verification = run.metrics["verification"]
+        assert verification["n_episodes"] == 20 and verification["success_rate"] >= verification["target"] == 1.0
+        verify_steps = s.scalar(select(func.count()).where(TransitionRow.run_id == train)) - 100
+        assert 0 < verify_steps <= 20 * 10
+        assert s.get_one(Policy, run.result_policy_id).metrics["verification"]["run_id"] == train
         kinds = s.scalars(select(Policy.kind).where(Policy.run_id == train).order_by(Policy.id)).all()
         assert kinds == ["checkpoint", "checkpoint", "final"]
         activate_policy(s, s.get_one(Policy, run.result_policy_id))
@@ -44,6 +49,27 @@ def test_train_verify_correct_in_process(db_url: str) -> None:
         steps = s.scalar(select(func.count()).where(TransitionRow.run_id == correct))
         assert steps == result["steps"]
         assert s.scalar(select(func.count()).select_from(AuditEvent).where(AuditEvent.run_id == correct)) >= steps
+
+
+def test_clean_runs_that_miss_their_target_end_not_reached(db_url: str) -> None:
+    """A run is `succeeded` only when it did what it was asked; a clean miss is `not_reached`."""
+    sessions = make_sessionmaker(make_engine(db_url))
+    # 5 steps of training cannot pass a 100 % closing verification; nor can 2 evaluations correct
+    train = _run(sessions, kind="train", algorithm="quadfit", budget=5, options={"seed": 0, "verify_episodes": 5})
+    correct = _run(sessions, kind="correct", algorithm="cobyla", budget=2, options={"seed": 2})
+    assert execute_run(train, db_url) == "not_reached"
+    assert execute_run(correct, db_url) == "not_reached"
+    with sessions() as s:
+        run = s.get_one(Run, train)
+        assert run.metrics["verification"]["success_rate"] < 1.0 and run.error is None and run.result_policy_id
+        policy = s.get_one(Policy, run.result_policy_id)
+        assert policy.kind == "final" and policy.metrics["verification"]["run_id"] == train
+    verify = _run(sessions, kind="verify", algorithm="quadfit", budget=10, policy_id=run.result_policy_id,
+                  options={"target_success_rate": 1.0})
+    assert execute_run(verify, db_url) == "not_reached"
+    with sessions() as s:
+        assert s.get_one(Run, verify).metrics["target"] == 1.0
+        assert not s.get_one(Run, correct).metrics["success"]
 
 
 def test_optimizer_correction_and_bad_algorithm_fail_cleanly(db_url: str) -> None:

@@ -36,7 +36,7 @@ from tests.service.test_store import FERMI
 toy_agent.register()
 ROOT = Path(__file__).resolve().parents[2]
 API = "/api/v1"
-FINISHED = ("succeeded", "failed", "cancelled")
+FINISHED = ("succeeded", "not_reached", "failed", "cancelled")
 
 
 def _free_port() -> int:
@@ -127,8 +127,10 @@ class Stack:
         return total
 
     def train(self, budget: int, **params: Any) -> int:
+        """A training without the closing verification: these tests count its steps exactly."""
         r = self.post("/runs", json={"kind": "train", "machine": "fermi-sim", "algorithm": "quadfit",
-                                     "budget": budget, "params": params, "seed": 0, "checkpoint_every": 20})
+                                     "budget": budget, "params": params, "seed": 0, "checkpoint_every": 20,
+                                     "verify_episodes": 0})
         assert r.status_code == 202, r.text
         run_id: int = r.json()["id"]
         return run_id
@@ -293,7 +295,7 @@ def test_naf2_end_to_end_online_and_offline(stack: Stack) -> None:
     a correction, then offline training on the shared FERMI buffers (export equals import)."""
     small = {"hidden_sizes": [32, 32], "gradient_steps": 2, "batch_size": 32, "warmup_steps": 20}
     r = stack.post("/runs", json={"kind": "train", "machine": "fermi-sim", "algorithm": "naf2", "budget": 40,
-                                  "params": small, "seed": 0, "checkpoint_every": 20})
+                                  "params": small, "seed": 0, "checkpoint_every": 20, "verify_episodes": 0})
     assert r.status_code == 202, r.text
     train = stack.wait(r.json()["id"], timeout=90)
     assert train["status"] == "succeeded", train
@@ -304,7 +306,8 @@ def test_naf2_end_to_end_online_and_offline(stack: Stack) -> None:
     policy = train["result_policy_id"]
     verify = stack.wait(stack.post("/runs", json={"kind": "verify", "machine": "fermi-sim", "policy": policy,
                                                   "budget": 3}).json()["id"])
-    assert verify["status"] == "succeeded" and 0 <= verify["metrics"]["success_rate"] <= 1
+    assert verify["status"] in ("succeeded", "not_reached") and 0 <= verify["metrics"]["success_rate"] <= 1
+    assert (verify["status"] == "succeeded") == (verify["metrics"]["success_rate"] >= 1.0)
     assert stack.post("/machines/fermi-sim/active-policy", json={"policy": policy}).json()["active"]
     r = stack.post("/machines/fermi-sim/correct", params={"wait": 60},
                    json={"optimizer": "cobyla", "max_steps": 150, "seed": 1})
@@ -338,7 +341,7 @@ def test_cli_client_commands(stack: Stack, tmp_path: Path) -> None:
     runner = CliRunner()
     env = {"BEAMTUNE_URL": stack.url}
     result = runner.invoke(app, ["train", "fermi-sim", "-a", "quadfit", "--budget", "100", "--seed", "0", "--wait",
-                                 "--json"], env=env)
+                                 "--verify-episodes", "0", "--json"], env=env)
     assert result.exit_code == 0, result.output
     run = json.loads(result.output)
     assert run["status"] == "succeeded" and stack.transitions(run["id"]) == 100

@@ -20,7 +20,7 @@ API = "/api/v1"
 def wait(api: TestClient, headers: dict[str, str], run_id: int) -> dict[str, Any]:
     for _ in range(600):
         run: dict[str, Any] = api.get(f"{API}/runs/{run_id}", headers=headers).json()
-        if run["status"] in ("succeeded", "failed", "cancelled"):
+        if run["status"] in ("succeeded", "not_reached", "failed", "cancelled"):
             return run
         time.sleep(0.05)
     raise AssertionError(run)
@@ -69,7 +69,7 @@ def test_events_follow_a_running_correction(api: TestClient, keys: dict[str, str
                 statuses.append(json.loads(line[6:])["status"])
             elif line.startswith("data: ") and event == "points":
                 batches += 1
-    assert statuses[-1] == "succeeded" and batches >= 1
+    assert statuses[-1] in ("succeeded", "not_reached") and batches >= 1  # the stream ends with the run
 
 
 def test_advice_writes_nothing(api: TestClient, keys: dict[str, str]) -> None:

@@ -24,13 +24,13 @@ from service import series
 from service.api.deps import SessionDep, StateDep
 from service.api.errors import not_found
 from service.api.schemas import RunOut
-from service.db.models import Episode, Run
+from service.db.models import FINISHED_STATUSES, Episode, Run
 from service.plots import run_figure_png
 from service.runs import known_machines
 from service.store import active_policy
 
 router = APIRouter(tags=["live"])
-FINISHED = ("succeeded", "failed", "cancelled")
+FINISHED = FINISHED_STATUSES
 
 
 def _run(session: Session, run_id: int) -> Run:

@@ -19,13 +19,13 @@ from service.api.schemas import (
     PromoteRequest,
     RunOut,
 )
-from service.db.models import Policy, Run
+from service.db.models import FINISHED_STATUSES, Policy, Run, RunStatus
 from service.jobs import correction_summary
 from service.runs import create_run, known_machines, machine_busy, submit
 from service.store import activate_policy, active_policy
 
 router = APIRouter(prefix="/machines", tags=["machines"])
-FINISHED = ("succeeded", "failed", "cancelled")
+FINISHED = FINISHED_STATUSES
 
 
 @router.get("")
@@ -96,7 +96,7 @@ def correct_now(
     done = run.status in FINISHED
     if done:
         response.status_code = 200
-    summary = correction_summary(run.metrics) if run.status == "succeeded" else {}
+    summary = correction_summary(run.metrics) if run.status in (RunStatus.SUCCEEDED, RunStatus.NOT_REACHED) else {}
     return CorrectionOut(run=RunOut.model_validate(run), done=done, **summary)
 
 

@@ -10,8 +10,8 @@ from sqlalchemy import func, select, update
 
 from service.api.deps import PrincipalDep, SessionDep, StateDep
 from service.api.errors import not_found
-from service.api.schemas import EpisodeOut, Page, RunCreate, RunKind, RunOut, RunStatus, TransitionOut
-from service.db.models import Episode, Run, TransitionRow
+from service.api.schemas import EpisodeOut, Page, RunCreate, RunKind, RunOut, TransitionOut
+from service.db.models import ACTIVE_STATUSES, Episode, Run, RunStatus, TransitionRow
 from service.runs import create_run, submit
 from service.store import load_transitions, to_csv, unpack
 
@@ -33,7 +33,8 @@ def create(body: RunCreate, state: StateDep, session: SessionDep, principal: Pri
     run = create_run(
         session, state.settings, kind=body.kind, machine=body.machine, algorithm=body.algorithm, budget=body.budget,
         params=body.params, dataset=body.dataset, policy=body.policy, seed=body.seed,
-        checkpoint_every=body.checkpoint_every, created_by=principal.name,
+        checkpoint_every=body.checkpoint_every, verify_episodes=body.verify_episodes,
+        target_success_rate=body.target_success_rate, created_by=principal.name,
     )
     submit(session, state.dispatcher, run)
     return RunOut.model_validate(run)
@@ -112,10 +113,11 @@ def transitions(
 def cancel(run_id: int, session: SessionDep, _: PrincipalDep) -> RunOut:
     """Queued: cancelled at once. Running: the job stops before its next machine step."""
     run = _get(session, run_id)
-    if run.status not in ("queued", "running", "paused"):
+    if run.status not in ACTIVE_STATUSES:
         raise HTTPException(409, detail=f"run {run_id} is {run.status}; only queued or running runs can be cancelled")
     session.execute(update(Run).where(Run.id == run_id).values(cancel_requested=True))
-    session.execute(update(Run).where(Run.id == run_id, Run.status == "queued").values(status="cancelled"))
+    session.execute(update(Run).where(Run.id == run_id, Run.status == RunStatus.QUEUED)
+                    .values(status=RunStatus.CANCELLED))
     session.commit()
     session.refresh(run)
     return RunOut.model_validate(run)
@@ -125,9 +127,9 @@ def cancel(run_id: int, session: SessionDep, _: PrincipalDep) -> RunOut:
 def resume(run_id: int, state: StateDep, session: SessionDep, _: PrincipalDep) -> RunOut:
     """Continue a failed or cancelled training from its last checkpoint and its stored transitions."""
     run = _get(session, run_id)
-    if run.kind != "train" or run.status not in ("failed", "cancelled"):
+    if run.kind != "train" or run.status not in (RunStatus.FAILED, RunStatus.CANCELLED):
         raise HTTPException(409, detail=f"only failed or cancelled training runs resume; run {run_id} is a "
                                         f"{run.status} {run.kind} run")
-    run.status, run.cancel_requested, run.error, run.finished_at = "queued", False, None, None
+    run.status, run.cancel_requested, run.error, run.finished_at = RunStatus.QUEUED, False, None, None
     submit(session, state.dispatcher, run)
     return RunOut.model_validate(run)

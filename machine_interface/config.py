@@ -19,7 +19,15 @@ from machine_interface.errors import ConfigError
 from machine_interface.fermi_sim import HALF_RANGE, MAX_STEP, RAW_MAX, RAW_MIN, REFERENCE, FermiSim, FermiSimOptions
 from machine_interface.fermi_twin import FermiTwin, FermiTwinOptions
 from machine_interface.protocol import Machine
-from machine_interface.safety import OnAbort, SafeMachine, SafetyPolicy, Window, WindowMode, run_window
+from machine_interface.safety import (
+    OnAbort,
+    OutsideLimits,
+    SafeMachine,
+    SafetyPolicy,
+    Window,
+    WindowMode,
+    run_window,
+)
 
 MACHINES_ENV_VAR = "BEAMTUNE_MACHINES"
 DEFAULT_MACHINE = "fermi-sim"
@@ -54,6 +62,8 @@ class MachineConfigBase(BaseModel):
     readback_retries: int = Field(3, ge=0)
     readback_wait_s: float = Field(0.25, ge=0)
     dial_in_tolerance: float = Field(0.05, ge=0)
+    outside_limits: OutsideLimits = "ramp_in"
+    moved_tolerance: float = Field(0.1, gt=0, le=1)
 
     @model_validator(mode="after")
     def _consistent(self) -> MachineConfigBase:
@@ -80,6 +90,8 @@ class MachineConfigBase(BaseModel):
             readback_retries=self.readback_retries,
             readback_wait_s=self.readback_wait_s,
             dial_in_tolerance=self.dial_in_tolerance,
+            outside_limits=self.outside_limits,
+            moved_tolerance=self.moved_tolerance,
         )
 
 

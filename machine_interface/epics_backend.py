@@ -86,7 +86,7 @@ class EpicsMachine:
         return np.array([self._read(a.readback or a.setpoint)[0] for a in self.config.actuators])
 
     def write_actuators(self, values: FloatArray) -> None:
-        values = check_hard_limits(self._actuators, values)
+        values = check_hard_limits(self._actuators, values, current=self.read_actuators)
         for actuator, value in zip(self.config.actuators, values, strict=True):
             self._write(actuator.setpoint, float(value))
         if self.config.settle_s:

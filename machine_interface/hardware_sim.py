@@ -9,7 +9,9 @@ server process dies).
 Options come as JSON in $BEAMTUNE_HW_SIM (the servers run in their own processes):
 `noise` (relative, for a 25-shot median), `lag` (probability a write leaves its read-back
 stale), `stale_reads` (reads a stale read-back lasts), `charge` (nominal, pC), `seed`,
-`state_file` (JSON file the set-points persist in).
+`state_file` (JSON file the set-points persist in), `write_log` (a file every axis write is
+appended to, "axis value" per line: the machine side's own record, which tests compare with
+Beamtune's audit log).
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ class SimulatedHardware:
         self.stale_reads = int(opts.get("stale_reads", 1))
         self.nominal_charge = float(opts.get("charge", 250.0))
         self.state_file = Path(opts["state_file"]) if opts.get("state_file") else None
+        self.write_log = Path(opts["write_log"]) if opts.get("write_log") else None
         self._rng = np.random.default_rng(opts.get("seed"))
         self._lock = threading.Lock()
         self.setpoints = REFERENCE.copy()
@@ -64,6 +67,9 @@ class SimulatedHardware:
             previous = float(self.setpoints[axis])
             self.setpoints[axis] = float(np.rint(value))
             self.writes += 1
+            if self.write_log is not None:
+                with self.write_log.open("a") as log:
+                    log.write(f"{axis} {self.setpoints[axis]:.0f}\n")
             if self._forced_stale[axis] > 0 or (self.lag and self._rng.random() < self.lag):
                 self._forced_stale[axis] = max(self._forced_stale[axis] - 1, 0)
                 self._stale_value[axis] = previous

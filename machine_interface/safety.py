@@ -141,15 +141,32 @@ class DialInReport:
     final_setting: list[float] = field(default_factory=list)
 
 
-def check_hard_limits(actuators: Sequence[ActuatorSpec], values: FloatArray) -> FloatArray:
+def check_hard_limits(
+    actuators: Sequence[ActuatorSpec], values: FloatArray, current: Callable[[], FloatArray] | None = None
+) -> FloatArray:
     """The adapters' last line of defence behind `SafeMachine`: refuse (never clip) a set-point
-    outside the hard limits, in case anything bypasses the safety layer."""
+    outside the hard limits, in case anything bypasses the safety layer.
+
+    The one exception is the safety layer's ramp into the limits from a start outside them: a
+    set-point outside passes when it lies between the present setting (`current()`, read only
+    then) and the limit, at most one max step from the present setting."""
     values = np.asarray(values, dtype=np.float64)
     if values.shape != (len(actuators),):
         raise LimitViolation(f"expected {len(actuators)} set-points, got shape {values.shape}")
-    for spec, value in zip(actuators, values, strict=True):
-        if not (np.isfinite(value) and spec.lower <= value <= spec.upper):
-            raise LimitViolation(f"{spec.name}: {value} outside the hard limits [{spec.lower}, {spec.upper}]")
+    present: FloatArray | None = None
+    for i, (spec, value) in enumerate(zip(actuators, values, strict=True)):
+        if not np.isfinite(value):
+            raise LimitViolation(f"{spec.name}: {value} is not a finite set-point")
+        if spec.lower <= value <= spec.upper:
+            continue
+        if current is not None and present is None:
+            present = np.asarray(current(), dtype=np.float64)
+        if present is not None:
+            limit = spec.lower if value < spec.lower else spec.upper
+            toward = min(present[i], limit) <= value <= max(present[i], limit)
+            if toward and abs(value - present[i]) <= spec.max_step + 1e-9:
+                continue
+        raise LimitViolation(f"{spec.name}: {value} outside the hard limits [{spec.lower}, {spec.upper}]")
     return values
 
 
@@ -248,7 +265,7 @@ class SafeMachine:
             raise LimitViolation(f"set-points must be finite numbers, got {values.tolist()}")
         current = self.current_command()
         low, high = current - self.max_step, current + self.max_step
-        readback = self.latest_readback()
+        readback = self._readback
         if readback is not None:
             slack = self.policy.readback_tolerance
             low = np.maximum(low, readback - self.max_step - slack)
@@ -258,11 +275,15 @@ class SafeMachine:
                     f"the machine was moved from outside: read-back {readback.tolist()} is more than a step from "
                     f"the command {current.tolist()}"
                 )
-        return np.clip(np.clip(values, self.lower, self.upper), low, high)
+        # Outside the limits, only a move toward them is allowed (never further out, never a jump in).
+        inside = np.clip(values, np.minimum(self.lower, current), np.maximum(self.upper, current))
+        return np.clip(inside, low, high)
 
     def write_actuators(self, values: FloatArray) -> None:
         if not self._restoring and (self.run_record is None or self.run_record.state in ("aborted", "finished")):
             self.begin_run()  # every run saves where it started, even one nobody announced
+        if self.last_command is not None:
+            self.read_actuators()  # a fresh read-back: the step's second anchor, and a check for outside moves
         target = self.safe_target(values)
         if not np.allclose(target, values):
             self.clipped_writes += 1
@@ -292,12 +313,11 @@ class SafeMachine:
         writes = 0
         for k in range(1, count + 1):
             waypoint = start + (goal - start) * k / count
-            for _ in range(4):
+            for _ in range(4):  # each try is bounded by where the read-back says the machine is
                 self.write_actuators(waypoint)
                 writes += 1
                 if np.allclose(self.current_command(), waypoint):
                     break
-                self.read_actuators()  # the next try is bounded by where the machine says it is
         return writes
 
     def current_command(self) -> FloatArray:
@@ -308,12 +328,6 @@ class SafeMachine:
             self.last_command, self._readback, self._positions = raw, raw, [raw]
             self._checked_command = raw
         return self.last_command.copy()
-
-    def latest_readback(self) -> FloatArray | None:
-        """The read-back taken since the last write; read now if there is none yet."""
-        if self.last_command is not None and self._readback is None:
-            self.read_actuators()
-        return None if self._readback is None else self._readback.copy()
 
     def read_actuators(self) -> FloatArray:
         """The read-back; the first one after a write is checked against the command, and any

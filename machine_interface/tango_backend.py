@@ -99,7 +99,7 @@ class TangoMachine:
         return np.array([float(self._read_attribute(a.device, a.attribute)) for a in self.config.actuators])
 
     def write_actuators(self, values: FloatArray) -> None:
-        values = check_hard_limits(self._actuators, values)
+        values = check_hard_limits(self._actuators, values, current=self.read_actuators)
         for actuator, value in zip(self.config.actuators, values, strict=True):
             self._write(actuator.device, actuator.attribute, float(value))
         if self.config.settle_s:

@@ -1,10 +1,14 @@
 """The command line as a user runs it: a real subprocess, exit codes and JSON."""
 
 import json
+import os
 import subprocess
 import sys
 
 import pytest
+
+# Standalone unless a test says otherwise: no service database (a beamtune.db in the checkout would be one).
+STANDALONE = {"BEAMTUNE_DATABASE_URL": "sqlite:////nonexistent/beamtune.db"}
 
 
 def beamtune(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
@@ -13,8 +17,35 @@ def beamtune(*args: str, env: dict | None = None) -> subprocess.CompletedProcess
         capture_output=True,
         text=True,
         timeout=120,
-        env=env,
+        env={**STANDALONE, **(env if env is not None else os.environ)},
     )
+
+
+def test_correct_local_beside_a_service_is_a_run_with_the_lock_and_token(tmp_path):
+    """With a service database, `--local` is a run of it: same lock, fencing token and audit as any run."""
+    from sqlalchemy import func, select
+
+    from service.db import migrate
+    from service.db.engine import make_engine, make_sessionmaker
+    from service.db.models import AuditEvent, Run
+    from service.fencing import current_holder
+
+    url = f"sqlite:///{tmp_path / 'service.db'}"
+    migrate.upgrade(url)
+    out = beamtune("correct", "fermi-sim", "--local", "--seed", "1", "--json",
+                   env={**os.environ, "BEAMTUNE_DATABASE_URL": url})
+    assert out.returncode == 0, out.stderr
+    result = json.loads(out.stdout)
+    engine = make_engine(url)
+    with make_sessionmaker(engine)() as s:
+        run = s.get_one(Run, result["run_id"])
+        assert run.kind == "correct" and run.status == "succeeded" and run.created_by.startswith("cli --local")
+        audited = s.scalar(select(func.count()).select_from(AuditEvent).where(AuditEvent.run_id == run.id))
+    assert result["success"] and audited == result["safety"]["writes"] > 0
+    assert current_holder(engine, "fermi-sim") == (1, run.id)
+    standalone = json.loads(beamtune("correct", "fermi-sim", "--local", "--seed", "1", "--json").stdout)
+    assert {k: standalone[k] for k in ("success", "steps", "final_intensity")} == {
+        k: result[k] for k in ("success", "steps", "final_intensity")}  # the same correction either way
 
 
 def test_correct_local_json():

@@ -2,18 +2,24 @@
 
 from __future__ import annotations
 
+import getpass
 import json
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 import typer
 from rich.console import Console
 from rich.table import Table
+from sqlalchemy import make_url
 
 from agents.optimizers import OPTIMIZERS, CorrectionResult, CorrectionStep, correct_with_optimizer
 from machine_interface.config import get_machine_config, make_env
 from service.cli.app import app, machines_path
 from service.client import DEFAULT_URL, ApiError, correct_via_api
+from service.db.engine import make_sessionmaker
+from service.db.models import Run, RunStatus
+from service.settings import Settings, get_settings
 
 console = Console()
 
@@ -57,6 +63,12 @@ def correct(
     if policy is not None:
         raise typer.BadParameter("--policy needs the service (policies live in its database)", param_hint="--policy")
     config = get_machine_config(machine, machines_path(ctx))
+    settings = get_settings()
+    if service_database_exists(settings.database_url):
+        # A service may drive this machine: take its lock and fencing token like any run, or wait for them.
+        _correct_as_a_run(settings.model_copy(update={"machines": machines_path(ctx) or settings.machines}),
+                          machine, optimizer or "cobyla", max_steps, seed, as_json)
+        return
     env = make_env(config)
     try:
         if config.backend.startswith("fermi"):
@@ -78,6 +90,63 @@ def correct(
         console.print(table)
         print_result(result)
     if not result.success:
+        raise typer.Exit(1)
+
+
+def service_database_exists(url: str) -> bool:
+    """Does a Beamtune service keep its state in `url`? (An SQLite file that is not there: no.)"""
+    if url.startswith("sqlite"):
+        path = make_url(url).database
+        return path is not None and path not in ("", ":memory:") and Path(path).exists()
+    return True
+
+
+def _correct_as_a_run(settings: Settings, machine: str, optimizer: str, max_steps: int, seed: int,
+                      as_json: bool) -> None:
+    """`--local` beside a service: the correction is a run of the service's database, executed here by
+    the service's own job code, so it takes the machine's lock and fencing token like any other run."""
+    from service.db.migrate import DatabaseBehind, check_current
+    from service.jobs import engine_for, execute_run, reap_stale_runs
+    from service.runs import RunSpecError, create_run, machine_busy
+
+    engine = engine_for(settings.database_url)
+    try:
+        check_current(engine)
+    except DatabaseBehind as exc:
+        typer.echo(f"beamtune: error: {exc}", err=True)
+        raise typer.Exit(2) from None
+    sessions = make_sessionmaker(engine)
+    reap_stale_runs(sessions, settings.stale_after_s)  # a dead service's runs must not hold the machine for ever
+    with sessions() as session:
+        try:
+            run = create_run(session, settings, kind="correct", machine=machine, algorithm=optimizer,
+                             budget=max_steps, seed=seed, created_by=f"cli --local ({getpass.getuser()})")
+        except RunSpecError as exc:
+            typer.echo(f"beamtune: error: {exc}", err=True)
+            raise typer.Exit(2) from None
+        busy = machine_busy(session, machine)
+        session.commit()
+        run_id = run.id
+    if busy is not None and busy.id != run_id and not as_json:
+        console.print(f"waiting for the machine: run {busy.id} ({busy.kind}, {busy.status}) holds it")
+    status = execute_run(run_id, settings=settings)
+    with sessions() as session:
+        row = session.get_one(Run, run_id)
+        metrics, error = dict(row.metrics), row.error
+    if status in (RunStatus.FAILED, RunStatus.CANCELLED):
+        typer.echo(f"beamtune: error: run {run_id} {status}: {error}", err=True)
+        raise typer.Exit(2)
+    if as_json:
+        typer.echo(json.dumps({**metrics, "run_id": run_id}))
+    else:
+        table = Table("step", "state (normalised)", "intensity")
+        for step in metrics.get("trace", []):
+            table.add_row(str(step["step"]), np.array2string(np.asarray(step["state"]), precision=3),
+                          f"{step['intensity']:.4f}")
+        console.print(table)
+        print_result(CorrectionResult(**{k: v for k, v in metrics.items() if k not in ("safety", "trace")}))
+        console.print(f"(run {run_id} of the service database: lock, fencing token and audit as any run)")
+    if status != RunStatus.SUCCEEDED:
         raise typer.Exit(1)
 
 

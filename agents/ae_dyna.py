@@ -251,8 +251,8 @@ class AEDyna(Agent):
         self._setup(env.observation_space, env.action_space)
         self.action_space.seed(int(self.rng.integers(2**31)))  # type: ignore[union-attr]
         c = self.config
-        obs, _ = env.reset(seed=int(self.rng.integers(2**31)))
-        command = np.asarray(obs, np.float64)  # what the env was last told, if `track_commands`
+        obs, info = env.reset(seed=int(self.rng.integers(2**31)))
+        command = np.asarray(info.get("commanded_state", obs), np.float64)  # what the env last sent (track_commands)
         low, high = self.observation_space.low, self.observation_space.high  # type: ignore[union-attr]
         action_low, action_high = self.action_space.low, self.action_space.high  # type: ignore[union-attr]
         steps, episodes = 0, 0
@@ -262,7 +262,8 @@ class AEDyna(Agent):
             action = self._explore(obs)
             next_obs, reward, terminated, truncated, info = env.step(action.astype(np.float32))
             if c.track_commands:
-                next_command = commanded_setting(command, action, action_low, action_high, low, high)
+                next_command = (np.asarray(info["commanded_state"], np.float64) if "commanded_state" in info  # sent
+                                else commanded_setting(command, action, action_low, action_high, low, high))
                 rows.append((command, action, float(reward), next_command, bool(terminated), bool(truncated)))
             else:
                 next_command = np.asarray(next_obs, np.float64)
@@ -270,8 +271,8 @@ class AEDyna(Agent):
             steps += 1
             if terminated or truncated:
                 episodes += 1
-                obs, _ = env.reset()
-                command = np.asarray(obs, np.float64)
+                obs, info = env.reset()
+                command = np.asarray(info.get("commanded_state", obs), np.float64)
             else:
                 obs, command = next_obs, next_command
             metrics: dict[str, float] = {"compute_seconds": self.compute_seconds}

@@ -377,6 +377,13 @@ class NAF(Agent):
         high_obs = self.obs_high if self.obs_high is not None else np.inf
         return commanded_setting(command, action, -high, high, low_obs, high_obs)
 
+    def _start_state(self, obs: NDArray[Any], info: dict[str, Any]) -> NDArray[np.float64]:
+        """An episode starts from the command the env really sent when it says so (`track_commands`):
+        a stale reset read-back would otherwise start the tracking in the wrong place."""
+        if self.config.track_commands and "commanded_state" in info:
+            return np.asarray(info["commanded_state"], dtype=np.float64)
+        return np.asarray(obs, dtype=np.float64)
+
     def resync(self, previous: NDArray[Any], predicted: NDArray[Any], readback: NDArray[Any]) -> NDArray[np.float64]:
         """The tracked command after a step: `predicted` when the read-back equals it (fresh) or the
         command before (`previous`, stale); otherwise the read-back (the tracking had gone wrong)."""
@@ -515,14 +522,14 @@ class NAF(Agent):
         self.setup(env.observation_space, env.action_space)
         buffer, high = self._require_setup()
         if self.seed is not None and not self._seeded_env:
-            obs, _ = env.reset(seed=self.seed)
+            obs, info = env.reset(seed=self.seed)
             env.action_space.seed(self.seed)
             self._seeded_env = True
         else:
-            obs, _ = env.reset()
+            obs, info = env.reset()
         track = self.config.track_commands
         pending: list[tuple[NDArray[Any], NDArray[Any], float]] = []  # this episode's rows not yet stored (n-step)
-        state = np.asarray(obs, dtype=np.float64)  # what the agent acts on and learns from
+        state = self._start_state(obs, info)  # what the agent acts on and learns from
         start_steps = self.steps
         metrics: dict[str, float] = {}
         while self.steps - start_steps < budget:
@@ -536,7 +543,9 @@ class NAF(Agent):
             self.compute_seconds += time.perf_counter() - tick
             sent = (action * high).astype(np.float32)
             next_obs, reward, terminated, truncated, info = env.step(sent)
-            if track:
+            if track and "commanded_state" in info:  # a Beamtune env says what it really sent
+                next_state = np.asarray(info["commanded_state"], dtype=np.float64)
+            elif track:
                 next_state = self.resync(state, self.next_command(state, sent), next_obs)
             else:
                 next_state = np.asarray(next_obs, dtype=np.float64)
@@ -558,8 +567,8 @@ class NAF(Agent):
             self.compute_seconds += time.perf_counter() - tick
             if terminated or truncated:
                 self.episodes += 1
-                obs, _ = env.reset()
-                state = np.asarray(obs, dtype=np.float64)
+                obs, info = env.reset()
+                state = self._start_state(obs, info)
             else:
                 state = next_state
             if callback is not None:

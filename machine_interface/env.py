@@ -132,6 +132,9 @@ class MachineEnv(gym.Env[Obs, Obs]):
             "success": bool(intensity > self.threshold),
             "raw_actuators": raw.tolist(),
             "commanded_raw": self.machine.current_command().tolist(),
+            # what the env really sent, normalised: the safety layer may have held a step short of the
+            # action (a stale read-back must not allow a double step), which no agent can predict
+            "commanded_state": self._clip_state(self.window.to_state(self.machine.current_command())).tolist(),
             "shots": list(reading.shots),
         }
         if reading.true_value is not None:

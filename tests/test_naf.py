@@ -249,12 +249,14 @@ def test_track_commands_predict_carries_the_command_as_state() -> None:
     # start from a wrong command (as after a stale reset read-back): the first fresh read-back resyncs
     state: Any = (obs, obs + 0.05)  # consistent with a stale read-back, so nothing tells it yet
     stale, right = 0, []
-    for _ in range(10):
+    # (the safety layer may hold a step short while a read-back is stale: the tracking can then need
+    # the next fresh read-back to resync, so it is judged over the second half of 20 steps)
+    for _ in range(20):
         action, state = agent.predict(obs, state)
         obs, *_ = env.step(action)
         right.append(bool(np.abs(state[1] - env.commanded_state).max() < 1e-3))
         stale += int(np.abs(obs - env.commanded_state).max() > 1e-3)
-    assert stale > 0 and not right[0] and all(right[-5:]), right
+    assert stale > 0 and not right[0] and all(right[-10:]), right
     # the action is the one for the tracked command, not for the read-back
     assert np.array_equal(agent.predict(obs, state)[0], agent.predict(state[1].astype(np.float32))[0])
     # a new episode starts from its observation, whatever state is passed in

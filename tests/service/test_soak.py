@@ -110,16 +110,25 @@ def test_soak_one_writer_per_machine_through_pauses_and_kills(
             rows = s.execute(select(AuditEvent.run_id, AuditEvent.old_raw, AuditEvent.new_raw)
                              .where(AuditEvent.machine == machine).order_by(AuditEvent.id)).all()
             machine_log = _machine_log(log_file)
-            # the machine's own log, four axis writes per write: every write inside the limits and the step
-            values = np.array([v for _, v in machine_log]).reshape(-1, 4)
-            assert len(values) > 20, machine
-            assert np.all(values >= LIMITS[0][0]) and np.all(values <= LIMITS[0][1])
-            assert np.all(np.abs(np.diff(values, axis=0)) <= MAX_STEP + 1.0)
+            # the machine's own log, axis by axis: every axis write inside the limits and the step
+            last = np.full(4, REF)
+            for axis, value in machine_log:
+                assert LIMITS[axis][0] <= value <= LIMITS[axis][1], (machine, axis, value)
+                assert abs(value - last[axis]) <= MAX_STEP + 1.0, (machine, axis, value, last[axis])
+                last[axis] = value
+            # writes: the adapter sends axes 0..3 in order; a kill can cut one short (fewer axes)
+            groups: list[list[float]] = []
+            for axis, value in machine_log:
+                if axis == 0:
+                    groups.append([])
+                groups[-1].append(value)
+            written = [tuple(g) for g in groups if len(g) == 4]
+            partial = len(groups) - len(written)
+            assert len(written) > 20, machine
             # the audit log is the machine's log, less at most one write cut by each kill
             audited = [tuple(np.rint(new)) for _, _, new in rows]
-            written = [tuple(v) for v in values]
             cut = _missing_from(written, audited)
-            assert len(cut) <= kills, f"{machine}: {len(cut)} unaudited writes for {kills} kills"
+            assert len(cut) + partial <= kills, f"{machine}: {len(cut)} + {partial} unaudited writes, {kills} kills"
             # one writer at a time: once another run has written, an earlier one never writes again
             order = [run_id for run_id, _, _ in rows]
             blocks = [run_id for run_id, _ in itertools.groupby(order)]

@@ -33,7 +33,7 @@ from machine_interface.config import get_machine_config, make_env
 from machine_interface.env import MachineEnv
 from machine_interface.errors import FencedOut
 from service.db.engine import make_engine, make_sessionmaker
-from service.db.models import LIVE_STATUSES, Run, RunStatus, TransitionRow, utcnow
+from service.db.models import ACTIVE_STATUSES, LIVE_STATUSES, Run, RunStatus, TransitionRow, utcnow
 from service.db.models import Policy as PolicyRow
 from service.fencing import LeaseLost, SqlWriteGuard, claim_machine
 from service.locks import LocalMachineLock, MachineLock, RedisMachineLock, redis_client
@@ -300,7 +300,7 @@ class RunJob:
         """No earlier machine run of this machine is still queued or running (creation order, across workers)."""
         with self.sessions() as session:
             earlier = session.scalars(
-                select(Run).where(Run.machine == run.machine, Run.id < run.id, Run.status.in_(("queued", *LIVE)))
+                select(Run).where(Run.machine == run.machine, Run.id < run.id, Run.status.in_(ACTIVE_STATUSES))
             ).all()
         return not any(uses_machine(other) for other in earlier)
 
@@ -324,10 +324,10 @@ class RunJob:
         """The safety layer paused the run (beam off) or resumed it: the run row says so at once."""
         if state == "paused":
             self.set_progress(phase="paused", paused_reason=reason)
-            values, where = {"status": "paused"}, "running"
+            values, where = {"status": RunStatus.PAUSED}, RunStatus.RUNNING
         elif state == "running":
             self.set_progress(phase="running", paused_reason=None)
-            values, where = {"status": "running"}, "paused"
+            values, where = {"status": RunStatus.RUNNING}, RunStatus.PAUSED
         else:
             return  # aborted / finished: the exception or the job's end says it
         with self.sessions() as session:

@@ -56,7 +56,7 @@ class ServiceCollector:
             for machine, value in session.execute(select(last.c.machine, TransitionRow.intensity)
                                                   .join(TransitionRow, TransitionRow.id == last.c.id)):
                 intensity.add_metric([machine], float(value))
-            queued = session.scalar(select(func.count()).where(Run.status == "queued")) or 0
+            queued = session.scalar(select(func.count()).where(Run.status == RunStatus.QUEUED)) or 0
         settings = self.state.settings
         if settings.redis_url:
             from rq import Queue

@@ -72,6 +72,19 @@ def test_clean_runs_that_miss_their_target_end_not_reached(db_url: str) -> None:
         assert not s.get_one(Run, correct).metrics["success"]
 
 
+def test_the_light_clients_know_every_finished_state() -> None:
+    """The HTTP client and the page keep their own copy of the finished states (the client must start
+    without SQLAlchemy): both must match the one enum."""
+    from pathlib import Path
+
+    from service import client
+    from service.db.models import FINISHED_STATUSES
+
+    assert set(client.FINISHED) == set(FINISHED_STATUSES)
+    page = (Path(client.__file__).parent / "web" / "static" / "app.js").read_text()
+    assert all(f'"{status}"' in page.split("const FINISHED")[1].split(";")[0] for status in FINISHED_STATUSES)
+
+
 def test_optimizer_correction_and_bad_algorithm_fail_cleanly(db_url: str) -> None:
     sessions = make_sessionmaker(make_engine(db_url))
     ok = _run(sessions, kind="correct", algorithm="cobyla", budget=150, options={"seed": 2})

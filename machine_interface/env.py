@@ -74,8 +74,9 @@ class MachineEnv(gym.Env[Obs, Obs]):
         if "state" in options and options.get("from_current"):
             raise ValueError("reset options 'state' and 'from_current' exclude each other")
         if options.get("from_current"):
-            # A correction on a real machine starts where the machine is: write nothing.
-            self.machine.last_command = None
+            # A correction on a real machine starts where the machine is: write nothing. The safety
+            # layer's last command (when it has one) stays: adopting a read-back that may be stale would
+            # lose where the machine really is, and a move from outside is caught by its read-back check.
             self._command = self._clip_state(self.window.to_state(self.machine.current_command()))
         else:
             if "state" in options:
@@ -159,6 +160,9 @@ class MachineEnv(gym.Env[Obs, Obs]):
             "confirmation": None if verdict is None else verdict.to_dict(),
             "raw_actuators": raw.tolist(),
             "commanded_raw": self.machine.current_command().tolist(),
+            # what the env really sent, normalised: the safety layer may have held a step short of the
+            # action (a stale read-back must not allow a double step), which no agent can predict
+            "commanded_state": self._clip_state(self.window.to_state(self.machine.current_command())).tolist(),
             "shots": list(reading.shots),
         }
         if reading.true_value is not None:

@@ -126,20 +126,29 @@ def test_twin_reading_spread_matches_the_fitted_noise() -> None:
 
 
 def test_twin_replays_julys_repeated_reset_readbacks() -> None:
-    twin = FermiTwin(FermiTwinOptions(seed=0, noise=False, readback_noise=False, lag=False))
+    twin = FermiTwin(FermiTwinOptions(seed=0, noise=False, readback_noise=False, lag=False, reset_stale=True))
     assert 0.05 < twin.params.reset_stale < 0.3
-    machine = SafeMachine(twin, max_step=500.0, policy=SafetyPolicy(readback_retries=0))
     rng = np.random.default_rng(0)
     repeats = 0
-    for _ in range(200):
-        before = machine.current_command()
-        machine.read_objective()  # the end of an "episode": its final state is measured
-        machine.move_to(REFERENCE + rng.uniform(-3000, 3000, size=4))  # the reset: a ramp of writes
-        machine.read_objective()  # as the env's reset: read the objective, then the actuators
-        repeats += bool(np.allclose(machine.read_actuators(), before, rtol=0, atol=0.5))
-        machine.write_actuators(machine.current_command() + 1.0)
-        np.testing.assert_allclose(machine.read_actuators(), machine.current_command(), atol=0.5)  # next write: fresh
-    assert repeats / 200 == pytest.approx(twin.params.reset_stale, abs=0.07)
+    setting = REFERENCE.copy()
+    for _ in range(300):
+        before = twin.setting
+        twin.read_objective()  # the end of an "episode": its final state is measured
+        goal = REFERENCE + rng.uniform(-3000, 3000, size=4)
+        for k in range(1, 5):  # the reset: a ramp of writes without a reading between them
+            setting = before + (goal - before) * k / 4
+            twin.write_actuators(setting)
+        twin.read_objective()  # as the env's reset: read the objective, then the actuators
+        repeats += bool(np.array_equal(twin.read_actuators(), before))
+        twin.write_actuators(twin.setting + 1.0)
+        np.testing.assert_allclose(twin.read_actuators(), twin.setting)  # the next write refreshes it
+    assert repeats / 300 == pytest.approx(twin.params.reset_stale, abs=0.06)
+    plain = FermiTwin(FermiTwinOptions(seed=0, noise=False, readback_noise=False, lag=False))
+    plain.read_objective()
+    for k in range(1, 5):
+        plain.write_actuators(REFERENCE + 400.0 * k)
+    plain.read_objective()
+    np.testing.assert_allclose(plain.read_actuators(), REFERENCE + 1600.0)  # off by default
 
 
 def test_floor_does_not_abort_on_one_noisy_reading() -> None:

@@ -7,6 +7,7 @@ uses the test agent `quadfit` (tests/service/toy_agent.py) until NAF2 is merged.
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
 import itertools
 import os
@@ -36,7 +37,7 @@ from tests.service.test_store import FERMI
 toy_agent.register()
 ROOT = Path(__file__).resolve().parents[2]
 API = "/api/v1"
-FINISHED = ("succeeded", "failed", "cancelled")
+FINISHED = ("succeeded", "not_reached", "failed", "cancelled")
 
 
 def _free_port() -> int:
@@ -46,26 +47,28 @@ def _free_port() -> int:
 
 
 class Stack:
-    def __init__(self, db_url: str, tmp: Path) -> None:
+    def __init__(self, db_url: str, tmp: Path, redis_url: str = REDIS_URL, workers: int = 2,
+                 env: dict[str, str] | None = None) -> None:
         self.prefix = f"bt-test-{os.getpid()}"
+        self.redis_url = redis_url
         self.env = {
-            **os.environ, "PYTHONPATH": str(ROOT), "BEAMTUNE_DATABASE_URL": db_url, "BEAMTUNE_REDIS_URL": REDIS_URL,
+            **os.environ, "PYTHONPATH": str(ROOT), "BEAMTUNE_DATABASE_URL": db_url, "BEAMTUNE_REDIS_URL": redis_url,
             "BEAMTUNE_QUEUE_PREFIX": self.prefix, "BEAMTUNE_HEARTBEAT_S": "0.5", "BEAMTUNE_STALE_AFTER_S": "3",
-            "BEAMTUNE_LOCK_LEASE_S": "3", "OMP_NUM_THREADS": "1",
+            "BEAMTUNE_LOCK_LEASE_S": "3", "OMP_NUM_THREADS": "1", **(env or {}),
         }
-        self.settings = Settings(database_url=db_url, redis_url=REDIS_URL, queue_prefix=self.prefix,
+        self.settings = Settings(database_url=db_url, redis_url=redis_url, queue_prefix=self.prefix,
                                  stale_after_s=3, heartbeat_s=0.5, lock_lease_s=3)
         self.tmp = tmp
         self.port = _free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.procs: list[subprocess.Popen[bytes]] = []
         self.api = self._spawn("api", "serve", str(self.port))
-        self.workers = [self.start_worker() for _ in range(2)]
+        self.workers = [self.start_worker() for _ in range(workers)]
         self.http = httpx.Client(base_url=self.url + API, timeout=30)
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline:
             try:
-                if len(self.http.get("/health").json()["workers"]) >= 2:
+                if len(self.http.get("/health").json()["workers"]) >= workers:
                     break
             except httpx.HTTPError:
                 pass
@@ -93,12 +96,13 @@ class Stack:
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
-        client = redis.Redis.from_url(REDIS_URL)
-        for key in client.scan_iter(f"*{self.prefix}*"):
-            client.delete(key)
-        for member in client.smembers("rq:workers"):  # type: ignore[union-attr]
-            if self.prefix in member.decode():
-                client.srem("rq:workers", member)
+        client = redis.Redis.from_url(self.redis_url, socket_timeout=2)
+        with contextlib.suppress(redis.exceptions.ConnectionError):  # a test's own Redis may be gone already
+            for key in client.scan_iter(f"*{self.prefix}*"):
+                client.delete(key)
+            for member in client.smembers("rq:workers"):  # type: ignore[union-attr]
+                if self.prefix in member.decode():
+                    client.srem("rq:workers", member)
 
     # HTTP helpers
     def post(self, path: str, **kwargs: Any) -> httpx.Response:
@@ -127,8 +131,10 @@ class Stack:
         return total
 
     def train(self, budget: int, **params: Any) -> int:
+        """A training without the closing verification: these tests count its steps exactly."""
         r = self.post("/runs", json={"kind": "train", "machine": "fermi-sim", "algorithm": "quadfit",
-                                     "budget": budget, "params": params, "seed": 0, "checkpoint_every": 20})
+                                     "budget": budget, "params": params, "seed": 0, "checkpoint_every": 20,
+                                     "verify_episodes": 0})
         assert r.status_code == 202, r.text
         run_id: int = r.json()["id"]
         return run_id
@@ -293,7 +299,7 @@ def test_naf2_end_to_end_online_and_offline(stack: Stack) -> None:
     a correction, then offline training on the shared FERMI buffers (export equals import)."""
     small = {"hidden_sizes": [32, 32], "gradient_steps": 2, "batch_size": 32, "warmup_steps": 20}
     r = stack.post("/runs", json={"kind": "train", "machine": "fermi-sim", "algorithm": "naf2", "budget": 40,
-                                  "params": small, "seed": 0, "checkpoint_every": 20})
+                                  "params": small, "seed": 0, "checkpoint_every": 20, "verify_episodes": 0})
     assert r.status_code == 202, r.text
     train = stack.wait(r.json()["id"], timeout=90)
     assert train["status"] == "succeeded", train
@@ -304,7 +310,8 @@ def test_naf2_end_to_end_online_and_offline(stack: Stack) -> None:
     policy = train["result_policy_id"]
     verify = stack.wait(stack.post("/runs", json={"kind": "verify", "machine": "fermi-sim", "policy": policy,
                                                   "budget": 3}).json()["id"])
-    assert verify["status"] == "succeeded" and 0 <= verify["metrics"]["success_rate"] <= 1
+    assert verify["status"] in ("succeeded", "not_reached") and 0 <= verify["metrics"]["success_rate"] <= 1
+    assert (verify["status"] == "succeeded") == (verify["metrics"]["success_rate"] >= 1.0)
     assert stack.post("/machines/fermi-sim/active-policy", json={"policy": policy}).json()["active"]
     r = stack.post("/machines/fermi-sim/correct", params={"wait": 60},
                    json={"optimizer": "cobyla", "max_steps": 150, "seed": 1})
@@ -338,7 +345,7 @@ def test_cli_client_commands(stack: Stack, tmp_path: Path) -> None:
     runner = CliRunner()
     env = {"BEAMTUNE_URL": stack.url}
     result = runner.invoke(app, ["train", "fermi-sim", "-a", "quadfit", "--budget", "100", "--seed", "0", "--wait",
-                                 "--json"], env=env)
+                                 "--verify-episodes", "0", "--json"], env=env)
     assert result.exit_code == 0, result.output
     run = json.loads(result.output)
     assert run["status"] == "succeeded" and stack.transitions(run["id"]) == 100

@@ -9,8 +9,11 @@ simulator's two Gaussian spots), so log I is close to a quadratic near the top: 
 least-squares fit of log I over *all* readings seen (numpy's lstsq) averages the noise
 instead of following it, and its vertex is the peak, not the threshold.
 
-Each evaluation is one write of at most the max step toward the fitted vertex, as for
-every correction. A quadratic in d dimensions has 1 + d + d(d+1)/2 coefficients; a
+Each evaluation is one write of at most the max step toward the fitted vertex (within a
+trust region around the best setting seen), as for every correction. Readings far below
+the best enter the fit at a floor ("at most this"): leaving them out let a wrong vertex in
+the dark stand for ever (measured: 0.92-0.98 true success on the twin, runs stuck at the
+budget), counting them pulls it back. A quadratic in d dimensions has 1 + d + d(d+1)/2 coefficients; a
 prior Hessian (an isotropic Gaussian of width `PRIOR_WIDTH`) makes the fit usable from
 the first few readings and fades as data come in. When the vertex is where the machine
 already is, the controller reads again instead of writing (a reading costs half a
@@ -44,6 +47,9 @@ PRIOR_WIDTH = 0.2  # normalised units: the prior Gaussian's width (the 2020 ridg
 # at the prior's curvature and stalled there (true success 0.80 on 40 noisy starts); 0.1: 0.975.
 PRIOR_WEIGHT = 0.1
 FIT_FRACTION = 0.05  # readings below this fraction of the best are left out of the fit (tails, pedestal)
+# Trust region, in max steps around the best setting seen: grown on an improvement, halved on a step
+# that lands below half the best (a quadratic far from its readings is a guess).
+TRUST_START, TRUST_MIN, TRUST_MAX = 2.0, 0.5, 4.0
 VERTEX_CURVATURE = 0.05  # least curvature (per max step squared) the vertex step assumes: bounds flat moves
 ARRIVED = 0.25  # of a max step: closer than this to the vertex, read again instead of writing
 REPEATS_BEFORE_PROBE = 2  # readings at one setting before an exploratory step (curvature needs spread)
@@ -66,13 +72,15 @@ def fit_log_quadratic(
     Weights grow with the intensity (relative noise is constant near the top, the pedestal's
     absolute noise dominates far from it); the quadratic part is pulled toward the prior."""
     best = float(np.max(values))
-    use = values > max(FIT_FRACTION * best, PLATEAU_INTENSITY)
-    if use.sum() < 2:
+    floor = max(FIT_FRACTION * best, PLATEAU_INTENSITY)
+    if (values > floor).sum() < 2:
         return None
     n = states.shape[1]
-    d = (states[use] - centre) / scale
-    y = np.log(values[use])
-    w = np.sqrt(values[use] / best)
+    d = (states - centre) / scale
+    # readings below the floor (a tail, the dark) say "at most this": they enter at the floor, so a
+    # vertex in the dark is pulled back instead of being kept by the readings that were left out
+    y = np.log(np.maximum(values, floor))
+    w = np.sqrt(np.maximum(values, floor) / best)
     features = _features(d)
     rows, cols = np.triu_indices(n)
     prior_h = -((scale / PRIOR_WIDTH) ** 2) * (rows == cols)
@@ -122,6 +130,8 @@ def correct_with_peak_model(
         step = float(np.min(base.max_action))
         probes = 0
         repeats = 0
+        trust = TRUST_START
+        best_seen = log.best_intensity
         n = base.commanded_state.size
         axis = 0
         while not log.solved and log.evals < max_evals:
@@ -146,7 +156,10 @@ def correct_with_peak_model(
                 log.step_toward(here + step * rng.choice([-1.0, 1.0], size=n))
                 continue
             _, gradient, hessian = fit
-            goal = np.clip(centre + step * vertex(gradient, hessian, floor=VERTEX_CURVATURE), 0.0, 1.0)
+            # a trust region around the best setting seen: far from the readings the quadratic is a guess
+            # (a fit that sends the machine into the dark learns nothing there: those readings are left out)
+            jump = np.clip(vertex(gradient, hessian, floor=VERTEX_CURVATURE), -trust, trust)
+            goal = np.clip(centre + step * jump, 0.0, 1.0)
             if np.max(np.abs(goal - here)) < ARRIVED * step:
                 if repeats < REPEATS_BEFORE_PROBE:
                     log.measure()  # at the fitted top: read again (no write), the fit averages it in
@@ -155,7 +168,12 @@ def correct_with_peak_model(
                 # the same place read often enough: a small step aside teaches the fit its curvature
                 goal = np.clip(here + 0.5 * step * rng.choice([-1.0, 1.0], size=n), 0.0, 1.0)
             repeats = 0
-            log.step_toward(goal)
+            info = log.step_toward(goal)
+            value = float(info["estimate"])
+            if value > best_seen:  # the model led somewhere better: trust it further
+                best_seen, trust = value, min(trust * 1.5, TRUST_MAX)
+            elif value < 0.5 * best_seen:  # it led somewhere much worse: trust it less
+                trust = max(trust / 2.0, TRUST_MIN)
         return probes
 
     return _run_correction(env, METHOD, None, max_evals, on_step, drive, CorrectionLog)

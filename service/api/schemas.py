@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import datetime as dt
-from typing import Any, Generic, Literal, TypeVar
+from typing import Annotated, Any, Generic, Literal, TypeVar
 
+from fastapi import Query
 from pydantic import BaseModel, ConfigDict, Field
 
 T = TypeVar("T")
@@ -19,27 +20,44 @@ class Page(BaseModel, Generic[T]):
     offset: int
 
 
+# Bounds of the database's columns, the same on every backend: on PostgreSQL a value outside an
+# INTEGER (int4) column's range makes the query fail (NumericValueOutOfRange, a 500); SQLite took it.
+# Every id a request carries (path, query or body) is a `DbId`; service/db/models.py keys runs,
+# policies, datasets and schedules with Integer. Episode, transition and audit ids are BIGINT,
+# but no route takes one.
+INT32_MAX = 2**31 - 1
+INT64_MAX = 2**63 - 1
+DbId = Annotated[int, Field(ge=1, le=INT32_MAX, description="an id (1 to 2**31-1)")]
+# OFFSET is a bigint on PostgreSQL and a 64-bit integer on SQLite (beyond it, the driver's OverflowError).
+Offset = Annotated[int, Query(ge=0, le=INT64_MAX, description="rows to skip")]
+Limit = Annotated[int, Query(ge=1, le=1000)]
+# numpy's legacy seeding (SB3, gymnasium spaces) takes 0 .. 2**32-1; a larger or negative seed failed in the job.
+Seed = Annotated[int, Field(ge=0, le=2**32 - 1, description="random seed, 0 to 2**32-1")]
+# Counts stored in INTEGER columns (budget) or fed to range() by the jobs.
+Count = Annotated[int, Field(ge=1, le=10_000_000)]
+
+
 class RunCreate(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     kind: RunKind
     machine: str = Field(min_length=1)
     algorithm: str | None = Field(None, description="agent (train), or optimiser / 'policy' (correct)")
-    budget: int | None = Field(None, ge=1, le=10_000_000, description="steps (train, correct) or episodes (verify)")
+    budget: Count | None = Field(None, description="steps (train, correct) or episodes (verify)")
     params: dict[str, Any] = Field(default_factory=dict, description="the algorithm's config")
-    dataset: int | None = Field(None, description="dataset id: train offline on it")
-    policy: int | None = Field(None, description="policy id for verify / correct; default the active one")
-    seed: int | None = None
-    checkpoint_every: int | None = Field(None, ge=1)
+    dataset: DbId | None = Field(None, description="dataset id: train offline on it")
+    policy: DbId | None = Field(None, description="policy id for verify / correct; default the active one")
+    seed: Seed | None = None
+    checkpoint_every: Count | None = None
 
 
 class CorrectRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    policy: int | None = Field(None, description="policy id; default: the optimiser, or the active policy")
+    policy: DbId | None = Field(None, description="policy id; default: the optimiser, or the active policy")
     optimizer: str | None = Field(None, description="cobyla, nelder-mead, powell")
     max_steps: int = Field(100, ge=1, le=10_000)
-    seed: int | None = None
+    seed: Seed | None = None
 
 
 class RunOut(BaseModel):
@@ -132,7 +150,7 @@ class PolicyOut(BaseModel):
 class PromoteRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
-    policy: int
+    policy: DbId
 
 
 class DatasetOut(BaseModel):
@@ -152,9 +170,9 @@ class ScheduleCreate(BaseModel):
 
     name: str = Field(min_length=1, max_length=128)
     machine: str = Field(min_length=1)
-    cron: str = Field(description="five-field cron expression, UTC, e.g. '0 2 * * *'")
+    cron: str = Field(max_length=128, description="five-field cron expression, UTC, e.g. '0 2 * * *'")
     algorithm: str
-    budget: int = Field(ge=1, le=10_000_000)
+    budget: Count
     params: dict[str, Any] = Field(default_factory=dict)
     verify_episodes: int = Field(20, ge=1, le=1000)
     enabled: bool = True

@@ -119,5 +119,5 @@ def test_fuzz_findings_stay_fixed(api: TestClient, keys: dict[str, str]) -> None
     """Found by schemathesis: a 10**30 offset was a 500 (driver OverflowError); key dates lacked the UTC offset."""
     h = {"X-API-Key": keys["admin"]}
     r = api.get(f"{API}/runs", params={"offset": 10**30}, headers=h)
-    assert r.status_code == 422 and "out of range" in r.json()["detail"][0]["msg"]
+    assert r.status_code == 422 and r.json()["detail"][0]["loc"] == ["query", "offset"]  # bounded (schemas.Offset)
     assert api.get(f"{API}/keys", headers=h).json()[0]["created_at"].endswith(("Z", "+00:00"))

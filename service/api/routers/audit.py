@@ -15,7 +15,7 @@ from pydantic import BaseModel, ConfigDict
 from sqlalchemy import func, select
 
 from service.api.deps import SessionDep
-from service.api.schemas import Page
+from service.api.schemas import DbId, Limit, Offset, Page
 from service.db.models import AuditEvent
 
 router = APIRouter(prefix="/audit", tags=["audit"])
@@ -44,12 +44,12 @@ def _utc(value: dt.datetime | None) -> dt.datetime | None:
 def list_audit(
     session: SessionDep,
     machine: str | None = None,
-    run: Annotated[int | None, Query(ge=1, le=2**31 - 1, description="run id")] = None,
+    run: Annotated[DbId | None, Query(description="run id")] = None,
     key: Annotated[str | None, Query(description="API key name")] = None,
     since: Annotated[dt.datetime | None, Query(description="ISO time, inclusive")] = None,
     until: Annotated[dt.datetime | None, Query(description="ISO time, exclusive")] = None,
-    limit: Annotated[int, Query(ge=1, le=1000)] = 100,
-    offset: Annotated[int, Query(ge=0, le=2**62)] = 0,
+    limit: Limit = 100,
+    offset: Offset = 0,
 ) -> Page[AuditOut]:
     """Writes in the order they happened (oldest first), filtered, one page at a time."""
     since, until = _utc(since), _utc(until)

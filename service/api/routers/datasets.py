@@ -10,7 +10,7 @@ from sqlalchemy import select
 
 from service.api.deps import PrincipalDep, SessionDep, StateDep
 from service.api.errors import not_found
-from service.api.schemas import DatasetOut
+from service.api.schemas import DatasetOut, DbId
 from service.db.models import Dataset
 from service.store import create_dataset, load_transitions, to_csv, to_npz
 
@@ -44,7 +44,7 @@ def list_datasets(session: SessionDep) -> list[DatasetOut]:
 
 
 @router.get("/{dataset_id}")
-def get_dataset(dataset_id: int, session: SessionDep) -> DatasetOut:
+def get_dataset(dataset_id: DbId, session: SessionDep) -> DatasetOut:
     dataset = session.get(Dataset, dataset_id)
     if dataset is None:
         raise not_found("dataset", dataset_id)
@@ -53,7 +53,7 @@ def get_dataset(dataset_id: int, session: SessionDep) -> DatasetOut:
 
 @router.get("/{dataset_id}/export", response_class=Response)
 def export(
-    dataset_id: int, state: StateDep, session: SessionDep,
+    dataset_id: DbId, state: StateDep, session: SessionDep,
     format: Annotated[str, Query(pattern="^(csv|npz)$")] = "npz",
 ) -> Response:
     dataset = session.get(Dataset, dataset_id)

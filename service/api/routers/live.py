@@ -23,7 +23,7 @@ from machine_interface.safety import Window
 from service import series
 from service.api.deps import SessionDep, StateDep
 from service.api.errors import not_found
-from service.api.schemas import RunOut
+from service.api.schemas import DbId, RunOut
 from service.db.models import Episode, Run
 from service.plots import run_figure_png
 from service.runs import known_machines
@@ -41,13 +41,13 @@ def _run(session: Session, run_id: int) -> Run:
 
 
 @router.get("/runs/{run_id}/series")
-def run_series(run_id: int, session: SessionDep) -> dict[str, Any]:
+def run_series(run_id: DbId, session: SessionDep) -> dict[str, Any]:
     """Intensity per real step and the episode table (with real steps and rolling success rate)."""
     return series.run_series(session, _run(session, run_id))
 
 
 @router.get("/runs/{run_id}/plot.png", response_class=Response, responses={200: {"content": {"image/png": {}}}})
-def run_plot(run_id: int, session: SessionDep) -> Response:
+def run_plot(run_id: DbId, session: SessionDep) -> Response:
     """Learning curve (training) or intensity trace (correction, verification), as `beamtune runs plot` saves."""
     run = _run(session, run_id)
     png = run_figure_png(RunOut.model_validate(run).model_dump(mode="json"), series.run_series(session, run))
@@ -88,7 +88,7 @@ def event_stream(sessions: sessionmaker[Session], run_id: int, interval: float) 
 @router.get("/runs/{run_id}/events", response_class=StreamingResponse,
             responses={200: {"content": {"text/event-stream": {}}}})
 def run_events(
-    run_id: int, state: StateDep, session: SessionDep,
+    run_id: DbId, state: StateDep, session: SessionDep,
     interval: float = Query(0.5, ge=0.1, le=10, description="seconds between database reads"),
 ) -> StreamingResponse:
     """Server-sent events for a run's live view; the stream ends with `end` when the run does."""

@@ -10,7 +10,7 @@ from sqlalchemy import func, select
 
 from service.api.deps import SessionDep
 from service.api.errors import not_found
-from service.api.schemas import Page, PolicyOut
+from service.api.schemas import DbId, Limit, Offset, Page, PolicyOut
 from service.db.models import Policy
 
 router = APIRouter(prefix="/policies", tags=["policies"])
@@ -22,8 +22,8 @@ def list_policies(
     machine: str | None = None,
     kind: Annotated[str | None, Query(pattern="^(checkpoint|final)$")] = None,
     active: bool | None = None,
-    limit: Annotated[int, Query(ge=1, le=1000)] = 50,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    limit: Limit = 50,
+    offset: Offset = 0,
 ) -> Page[PolicyOut]:
     query = select(Policy)
     if machine:
@@ -38,7 +38,7 @@ def list_policies(
 
 
 @router.get("/{policy_id}")
-def get_policy(policy_id: int, session: SessionDep) -> PolicyOut:
+def get_policy(policy_id: DbId, session: SessionDep) -> PolicyOut:
     policy = session.get(Policy, policy_id)
     if policy is None:
         raise not_found("policy", policy_id)
@@ -46,7 +46,7 @@ def get_policy(policy_id: int, session: SessionDep) -> PolicyOut:
 
 
 @router.get("/{policy_id}/weights", response_class=Response)
-def weights(policy_id: int, session: SessionDep) -> Response:
+def weights(policy_id: DbId, session: SessionDep) -> Response:
     policy = session.get(Policy, policy_id)
     if policy is None:
         raise not_found("policy", policy_id)

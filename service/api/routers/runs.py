@@ -10,14 +10,23 @@ from sqlalchemy import func, select, update
 
 from service.api.deps import PrincipalDep, SessionDep, StateDep
 from service.api.errors import not_found
-from service.api.schemas import EpisodeOut, Page, RunCreate, RunKind, RunOut, RunStatus, TransitionOut
+from service.api.schemas import (
+    DbId,
+    EpisodeOut,
+    Limit,
+    Offset,
+    Page,
+    RunCreate,
+    RunKind,
+    RunOut,
+    RunStatus,
+    TransitionOut,
+)
 from service.db.models import Episode, Run, TransitionRow
 from service.runs import create_run, submit
 from service.store import load_transitions, to_csv, unpack
 
 router = APIRouter(prefix="/runs", tags=["runs"])
-Limit = Annotated[int, Query(ge=1, le=1000)]
-Offset = Annotated[int, Query(ge=0)]
 
 
 def _get(session: Any, run_id: int) -> Run:
@@ -61,14 +70,14 @@ def list_runs(
 
 
 @router.get("/{run_id}")
-def get_run(run_id: int, state: StateDep) -> RunOut:
+def get_run(run_id: DbId, state: StateDep) -> RunOut:
     """The status poll: one primary-key read on a short-lived session (no per-request session dependency)."""
     with state.sessions() as session:
         return RunOut.model_validate(_get(session, run_id))
 
 
 @router.get("/{run_id}/episodes")
-def episodes(run_id: int, session: SessionDep, limit: Limit = 100, offset: Offset = 0) -> Page[EpisodeOut]:
+def episodes(run_id: DbId, session: SessionDep, limit: Limit = 100, offset: Offset = 0) -> Page[EpisodeOut]:
     _get(session, run_id)
     total = session.scalar(select(func.count()).where(Episode.run_id == run_id)) or 0
     rows = session.scalars(
@@ -90,7 +99,7 @@ def transition_out(row: TransitionRow) -> TransitionOut:
 
 @router.get("/{run_id}/transitions", responses={200: {"content": {"text/csv": {}}}})
 def transitions(
-    run_id: int,
+    run_id: DbId,
     state: StateDep,
     session: SessionDep,
     limit: Limit = 100,
@@ -109,7 +118,7 @@ def transitions(
 
 
 @router.post("/{run_id}/cancel", status_code=202)
-def cancel(run_id: int, session: SessionDep, _: PrincipalDep) -> RunOut:
+def cancel(run_id: DbId, session: SessionDep, _: PrincipalDep) -> RunOut:
     """Queued: cancelled at once. Running: the job stops before its next machine step."""
     run = _get(session, run_id)
     if run.status not in ("queued", "running", "paused"):
@@ -122,7 +131,7 @@ def cancel(run_id: int, session: SessionDep, _: PrincipalDep) -> RunOut:
 
 
 @router.post("/{run_id}/resume", status_code=202)
-def resume(run_id: int, state: StateDep, session: SessionDep, _: PrincipalDep) -> RunOut:
+def resume(run_id: DbId, state: StateDep, session: SessionDep, _: PrincipalDep) -> RunOut:
     """Continue a failed or cancelled training from its last checkpoint and its stored transitions."""
     run = _get(session, run_id)
     if run.kind != "train" or run.status not in ("failed", "cancelled"):

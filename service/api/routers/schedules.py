@@ -7,7 +7,7 @@ from sqlalchemy import select, update
 
 from service.api.deps import PrincipalDep, SessionDep, StateDep
 from service.api.errors import not_found
-from service.api.schemas import ScheduleCreate, ScheduleOut
+from service.api.schemas import DbId, ScheduleCreate, ScheduleOut
 from service.db.models import Run, Schedule
 from service.runs import RunSpecError, known_machines, validate_params
 from service.scheduler import initial_due, valid_cron
@@ -40,7 +40,7 @@ def list_schedules(session: SessionDep) -> list[ScheduleOut]:
 
 
 @router.delete("/{schedule_id}", status_code=204)
-def delete_schedule(schedule_id: int, session: SessionDep, _: PrincipalDep) -> Response:
+def delete_schedule(schedule_id: DbId, session: SessionDep, _: PrincipalDep) -> Response:
     schedule = session.get(Schedule, schedule_id)
     if schedule is None:
         raise not_found("schedule", schedule_id)

@@ -1,0 +1,139 @@
+"""Bounded input (issue 11, cases 6, 7, 8 and 10): what PostgreSQL refused with a 500, or a job failed on
+later, or a small upload expanded into gigabytes, is a 4xx with a message at the API, the same on both
+backends, and nothing is stored.
+
+Embedded mode (jobs in threads of the API process) over SQLite and PostgreSQL (the `db_url` fixture).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from typing import Any
+
+import pytest
+from fastapi.testclient import TestClient
+
+from service.api.app import create_app
+from service.settings import Settings
+from tests.service import toy_agent
+
+toy_agent.register()
+API = "/api/v1"
+TRAIN = {"kind": "train", "machine": "fermi-sim", "algorithm": "quadfit", "budget": 5}
+INT32_MAX = 2**31 - 1  # PostgreSQL INTEGER, the id columns of runs, policies, datasets and schedules
+INT64_MAX = 2**63 - 1  # BIGINT: OFFSET
+
+
+def _client(db_url: str, **settings: Any) -> Iterator[TestClient]:
+    app = create_app(Settings(database_url=db_url, redis_url=None, **settings))
+    with TestClient(app) as c:
+        yield c
+
+
+@pytest.fixture
+def client(db_url: str) -> Iterator[TestClient]:
+    yield from _client(db_url)
+
+
+def _counts(client: TestClient) -> tuple[int, int, int]:
+    """Runs, datasets and schedules stored: a refused request must leave all three unchanged."""
+    return (client.get(f"{API}/runs").json()["total"], len(client.get(f"{API}/datasets").json()),
+            len(client.get(f"{API}/schedules").json()))
+
+
+def _loc(response: Any) -> list[Any]:
+    loc: list[Any] = response.json()["detail"][0]["loc"]
+    return loc
+
+
+# -- case 6: ids and offsets beyond the database's integer ranges ----------------------------------
+def _id_routes(client: TestClient) -> list[tuple[str, str, str]]:
+    """(method, path template, id parameter) of every operation with an integer path parameter."""
+    found = []
+    for path, operations in client.get("/openapi.json").json()["paths"].items():
+        for method, operation in operations.items():
+            for param in operation.get("parameters", []):
+                if param["in"] == "path" and param["schema"].get("type") == "integer":
+                    found.append((method.upper(), path, param["name"]))
+    return found
+
+
+def test_every_id_route_answers_422_beyond_int32_and_404_within(client: TestClient) -> None:
+    routes = _id_routes(client)
+    templates = {path for _, path, _ in routes}
+    # the routes of issue 11's list; a new id route is covered without being named here
+    assert {f"{API}/runs/{{run_id}}", f"{API}/runs/{{run_id}}/events", f"{API}/policies/{{policy_id}}",
+            f"{API}/datasets/{{dataset_id}}", f"{API}/schedules/{{schedule_id}}"} <= templates
+    for method, path, name in routes:
+        for value in (INT32_MAX + 1, 2**63, -1, 0):
+            r = client.request(method, path.replace(f"{{{name}}}", str(value)))
+            assert r.status_code == 422, (method, path, value, r.status_code, r.text)
+            assert ["path", name] in [e["loc"] for e in r.json()["detail"]], (method, path, r.text)
+        if method in ("GET", "DELETE"):
+            r = client.request(method, path.replace(f"{{{name}}}", str(INT32_MAX)))
+            assert r.status_code == 404, (method, path, r.status_code, r.text)
+
+
+def test_offsets_and_id_filters_are_bounded(client: TestClient) -> None:
+    for path in ("/runs", "/policies", "/audit", f"/runs/{INT32_MAX}/episodes"):
+        r = client.get(f"{API}{path}", params={"offset": INT64_MAX + 1})
+        assert r.status_code == 422 and _loc(r) == ["query", "offset"], (path, r.text)
+    for path in ("/runs", "/policies", "/audit"):
+        r = client.get(f"{API}{path}", params={"offset": INT64_MAX})
+        assert r.status_code == 200 and r.json()["items"] == [], (path, r.text)
+    r = client.get(f"{API}/audit", params={"run": INT32_MAX + 1})
+    assert r.status_code == 422 and _loc(r) == ["query", "run"]
+
+
+@pytest.mark.parametrize(("path", "body", "field"), [
+    ("/runs", {**TRAIN, "dataset": INT32_MAX + 1}, "dataset"),
+    ("/runs", {"kind": "verify", "machine": "fermi-sim", "policy": INT32_MAX + 1}, "policy"),
+    ("/runs", {**TRAIN, "budget": INT32_MAX + 1}, "budget"),
+    ("/runs", {**TRAIN, "checkpoint_every": 2**63}, "checkpoint_every"),
+    ("/machines/fermi-sim/correct", {"policy": INT32_MAX + 1}, "policy"),
+    ("/machines/fermi-sim/active-policy", {"policy": INT32_MAX + 1}, "policy"),
+])
+def test_ids_in_bodies_are_bounded(client: TestClient, path: str, body: dict[str, Any], field: str) -> None:
+    before = _counts(client)
+    r = client.post(f"{API}{path}", json=body)
+    assert r.status_code == 422 and _loc(r) == ["body", field], r.text
+    assert _counts(client) == before
+
+
+def test_every_integer_the_api_takes_has_a_maximum(client: TestClient) -> None:
+    """The schema guard: a new integer parameter or body field without bounds fails here, not on PostgreSQL."""
+    schema = client.get("/openapi.json").json()
+    components = schema["components"]["schemas"]
+    unbounded = []
+
+    def check(where: str, prop: dict[str, Any]) -> None:
+        for option in prop.get("anyOf", [prop]):
+            if option.get("type") == "integer" and "maximum" not in option:
+                unbounded.append(where)
+            if option.get("type") == "array":
+                check(f"{where}[]", option.get("items", {}))
+
+    request_models = set()
+    for path, operations in schema["paths"].items():
+        for method, operation in operations.items():
+            for param in operation.get("parameters", []):
+                check(f"{method} {path} {param['name']}", param["schema"])
+            for content in operation.get("requestBody", {}).get("content", {}).values():
+                ref = content["schema"].get("$ref", "")
+                request_models.add(ref.rsplit("/", 1)[-1])
+    for name in request_models - {""}:
+        for field, prop in components[name].get("properties", {}).items():
+            check(f"{name}.{field}", prop)
+    assert request_models >= {"RunCreate", "CorrectRequest", "PromoteRequest", "ScheduleCreate"}
+    assert unbounded == []
+
+
+@pytest.mark.parametrize("seed", [1e30, 10**30, -1, 2**32])
+def test_seeds_are_bounded(client: TestClient, seed: Any) -> None:
+    """Accepted before, the seed failed in the job (numpy and torch take 0 .. 2**32-1)."""
+    before = _counts(client)
+    for path, body in (("/runs", {**TRAIN, "seed": seed}),
+                       ("/machines/fermi-sim/correct", {"max_steps": 5, "seed": seed})):
+        r = client.post(f"{API}{path}", json=body)
+        assert r.status_code == 422 and _loc(r) == ["body", "seed"], (path, r.text)
+    assert _counts(client) == before

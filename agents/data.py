@@ -112,12 +112,21 @@ def transitions_from_fermi_dict(buffer: Any) -> Transitions:
         raise InvalidBufferError(f"missing key(s) {', '.join(missing)}; a FERMI buffer has {', '.join(FERMI_KEYS)}")
     try:
         arrays = {key: np.asarray(buffer[key], dtype=np.float64) for key in FERMI_KEYS}
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, OverflowError) as exc:
         raise InvalidBufferError(f"buffer values must be numeric arrays: {exc}") from None
     for key in FERMI_KEYS:
         if not np.all(np.isfinite(arrays[key])):
             raise InvalidBufferError(f"'{key}' contains NaN or infinite values")
     done = arrays["done"].reshape(-1) > 0.5
+    if len(done) == 0:
+        raise InvalidBufferError("the buffer holds no transitions ('done' is empty)")
+    for key in ("obs1", "acts", "rews", "obs2"):
+        rows = arrays[key].shape[0] if arrays[key].ndim else 1
+        if rows != len(done):
+            raise InvalidBufferError(f"'{key}' has {rows} rows and 'done' {len(done)}: "
+                                     "every array needs one row per transition")
+        if arrays[key].size == 0:
+            raise InvalidBufferError(f"'{key}' has rows of no values")
     return Transitions(
         obs=arrays["obs1"].reshape(len(done), -1),
         actions=arrays["acts"].reshape(len(done), -1),

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 from pydantic import ValidationError
@@ -46,8 +47,25 @@ def validate_params(algorithm: str, params: dict[str, Any]) -> dict[str, Any]:
     except ValidationError as exc:
         first = exc.errors()[0]
         raise RunSpecError(("body", "params", *first["loc"]), first["msg"]) from None
+    # Stored as JSON: PostgreSQL's JSON type refuses NaN and Infinity (a 500 after validation), whichever
+    # config let them through (the built-in agents' configs refuse them themselves).
+    where = _non_finite(config.model_dump(exclude_unset=True))
+    if where is not None:
+        raise RunSpecError(("body", "params", *where), "must be a finite number")
     dumped: dict[str, Any] = config.model_dump(mode="json", exclude_unset=True)
     return dumped
+
+
+def _non_finite(value: Any, path: tuple[str | int, ...] = ()) -> tuple[str | int, ...] | None:
+    """The path of the first NaN or infinite float in nested dicts and lists, or None."""
+    if isinstance(value, float):
+        return None if math.isfinite(value) else path
+    items = value.items() if isinstance(value, dict) else enumerate(value) if isinstance(value, list | tuple) else ()
+    for key, item in items:
+        found = _non_finite(item, (*path, key))
+        if found is not None:
+            return found
+    return None
 
 
 def create_run(

@@ -15,7 +15,7 @@ import threading
 from collections.abc import Callable
 from typing import Any
 
-from croniter import croniter
+from croniter import CroniterBadDateError, croniter
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -34,7 +34,19 @@ def next_due(cron: str, after: dt.datetime) -> dt.datetime:
 
 
 def valid_cron(cron: str) -> bool:
-    return bool(croniter.is_valid(cron)) and len(cron.split()) == 5
+    return cron_problem(cron) is None
+
+
+def cron_problem(cron: str) -> str | None:
+    """Why `cron` cannot drive a schedule, or None: not five fields, not cron, or a date that never comes
+    (`0 0 31 2 *`: croniter searches its 50-year window, then raises CroniterBadDateError)."""
+    if len(cron.split()) != 5 or not croniter.is_valid(cron):
+        return f"'{cron}' is not a five-field cron expression"
+    try:
+        next_due(cron, utcnow())
+    except CroniterBadDateError:
+        return f"'{cron}' never fires (no such date in the next 50 years)"
+    return None
 
 
 def _aware(value: dt.datetime | None) -> dt.datetime | None:

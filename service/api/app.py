@@ -66,5 +66,6 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(health.router)  # /health too, for load balancers
     metrics.install(app, state)
     web.install(app)
-    robust.install(app)
+    # a dataset upload is the largest body: its file plus the multipart framing and form fields
+    robust.install(app, max_json_bytes=settings.max_json_bytes, max_body_bytes=settings.max_upload_bytes + 64 * 1024)
     return app

@@ -7,15 +7,18 @@ Embedded mode (jobs in threads of the API process) over SQLite and PostgreSQL (t
 
 from __future__ import annotations
 
+import pickle
 from collections.abc import Iterator
 from typing import Any
 
+import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
 from service.api.app import create_app
 from service.settings import Settings
 from tests.service import toy_agent
+from tests.service.test_store import FERMI
 
 toy_agent.register()
 API = "/api/v1"
@@ -137,3 +140,71 @@ def test_seeds_are_bounded(client: TestClient, seed: Any) -> None:
         r = client.post(f"{API}{path}", json=body)
         assert r.status_code == 422 and _loc(r) == ["body", "seed"], (path, r.text)
     assert _counts(client) == before
+
+
+# -- case 7: other 500s ------------------------------------------------------------------------------
+@pytest.mark.parametrize("raw", [b"Infinity", b"-Infinity", b"NaN", b"1e999"])
+def test_non_finite_json_is_refused_everywhere(client: TestClient, raw: bytes) -> None:
+    before = _counts(client)
+    bodies = {
+        "/runs": b'{"kind": "train", "machine": "fermi-sim", "algorithm": "quadfit", "params": {"max_action": %s}}',
+        "/schedules": b'{"name": "n", "machine": "fermi-sim", "cron": "0 2 * * *", "algorithm": "quadfit", '
+                      b'"budget": 5, "params": {"explore_scale": %s}}',
+        "/machines/fermi-sim/correct": b'{"max_steps": 5, "seed": %s}',
+    }
+    for path, template in bodies.items():
+        r = client.post(f"{API}{path}", content=template % raw, headers={"content-type": "application/json"})
+        assert r.status_code == 422, (path, r.text)
+        assert "finite" in r.json()["detail"][0]["msg"], r.text
+    assert _counts(client) == before
+
+
+def test_non_finite_params_as_strings_are_refused_naming_the_field(client: TestClient) -> None:
+    """pydantic reads the string 'Infinity' as a float: the params check refuses what a config lets through."""
+    r = client.post(f"{API}/runs", json={**TRAIN, "params": {"max_action": "Infinity"}})  # the toy agent's config
+    assert r.status_code == 422 and _loc(r) == ["body", "params", "max_action"], r.text
+    r = client.post(f"{API}/runs", json={**TRAIN, "algorithm": "naf2", "params": {"reward_scale": "Infinity"}})
+    assert r.status_code == 422 and _loc(r) == ["body", "params", "reward_scale"], r.text
+    r = client.post(f"{API}/runs", json={**TRAIN, "params": {"max_action": 0.05}})
+    assert r.status_code == 202, r.text  # finite values still pass
+
+
+def test_names_and_lengths_are_checked_before_storing(client: TestClient) -> None:
+    before = _counts(client)
+    fermi = FERMI.read_bytes()
+    r = client.post(f"{API}/datasets", files={"file": ("x" * 300 + ".pkl", fermi)})
+    assert r.status_code == 422 and _loc(r) == ["body", "name"] and "304 characters" in r.text, r.text
+    r = client.post(f"{API}/datasets", files={"file": (FERMI.name, fermi)}, data={"machine": "m" * 200})
+    assert r.status_code == 422 and _loc(r) == ["body", "machine"], r.text
+    r = client.post(f"{API}/datasets", files={"file": (FERMI.name, fermi)}, data={"name": "n" * 257})
+    assert r.status_code == 422 and _loc(r) == ["body", "name"], r.text
+    r = client.post(f"{API}/schedules", json={"name": "s", "machine": "fermi-sim", "algorithm": "quadfit",
+                                              "budget": 5, "cron": "0 " + " " * 200 + "2 * * *"})
+    assert r.status_code == 422 and _loc(r) == ["body", "cron"], r.text
+    assert _counts(client) == before
+    r = client.post(f"{API}/datasets", files={"file": ("x" * 300 + ".pkl", fermi)}, data={"name": "short"})
+    assert r.status_code == 201, r.text  # a long file name is fine when a name is given
+
+
+@pytest.mark.parametrize("cron", ["0 0 31 2 *", "0 0 30 2 *", "0 0 31 4,6,9,11 *"])
+def test_a_cron_that_never_fires_is_422(client: TestClient, cron: str) -> None:
+    r = client.post(f"{API}/schedules", json={"name": "never", "machine": "fermi-sim", "algorithm": "quadfit",
+                                              "budget": 5, "cron": cron})
+    assert r.status_code == 422 and _loc(r) == ["body", "cron"] and "never fires" in r.text, r.text
+    assert client.get(f"{API}/schedules").json() == []
+    r = client.post(f"{API}/schedules", json={"name": "leap", "machine": "fermi-sim", "algorithm": "quadfit",
+                                              "budget": 5, "cron": "0 0 29 2 *"})
+    assert r.status_code == 201, r.text  # rare but real: every leap year
+
+
+def _fermi(rows: dict[str, int], width: int = 4) -> bytes:
+    return pickle.dumps({"obs1": np.zeros((rows.get("obs1", 3), width)), "acts": np.zeros((rows.get("acts", 3), width)),
+                         "rews": np.zeros(rows.get("rews", 3)), "obs2": np.zeros((rows.get("obs2", 3), width)),
+                         "done": np.zeros(rows.get("done", 3))})
+
+
+@pytest.mark.parametrize("key", ["obs1", "acts", "rews", "obs2", "done"])
+def test_fermi_pickle_with_unequal_row_counts_is_422(client: TestClient, key: str) -> None:
+    r = client.post(f"{API}/datasets", files={"file": ("rows.pkl", _fermi({key: 2}))})
+    assert r.status_code == 422 and "rows" in r.json()["detail"], r.text
+    assert client.get(f"{API}/datasets").json() == []

@@ -12,28 +12,43 @@ from service.api.deps import PrincipalDep, SessionDep, StateDep
 from service.api.errors import not_found
 from service.api.schemas import DatasetOut, DbId
 from service.db.models import Dataset
+from service.runs import RunSpecError, known_machines
 from service.store import create_dataset, load_transitions, to_csv, to_npz
 
 router = APIRouter(prefix="/datasets", tags=["datasets"])
-MAX_UPLOAD = 512 * 1024 * 1024
+NAME_LENGTH = 256  # datasets.name is VARCHAR(256)
+MACHINE_LENGTH = 128  # datasets.machine is VARCHAR(128)
 
 
-@router.post("", status_code=201)
+@router.post("", status_code=201, responses={413: {"description": "file too large"}})
 def upload(
     state: StateDep,
     session: SessionDep,
     _: PrincipalDep,
     file: Annotated[UploadFile, File(description="FERMI pickle (.pkl), .npz or .csv")],
-    name: Annotated[str | None, Form(max_length=256)] = None,
-    machine: Annotated[str | None, Form()] = None,
+    name: Annotated[str | None, Form(min_length=1, max_length=NAME_LENGTH)] = None,
+    machine: Annotated[str | None, Form(min_length=1, max_length=MACHINE_LENGTH,
+                                        description="the machine it was recorded on")] = None,
 ) -> DatasetOut:
+    """The name and the machine are checked before the file is read, its size before it is parsed."""
     filename = file.filename or "upload"
+    if name is None and len(filename) > NAME_LENGTH:
+        raise HTTPException(422, detail=[{"loc": ["body", "name"], "type": "value_error",
+                                          "msg": f"the file name has {len(filename)} characters and names the "
+                                                 f"dataset unless `name` is given: give a name of at most "
+                                                 f"{NAME_LENGTH}"}])
     name = name or filename
+    if machine is not None:
+        machines = known_machines(state.settings)
+        if machine not in machines:
+            known = ", ".join(sorted(machines))
+            raise RunSpecError(("body", "machine"), f"unknown machine '{machine}'; known: {known}")
     if session.scalar(select(Dataset.id).where(Dataset.name == name)) is not None:
         raise HTTPException(409, detail=f"a dataset named '{name}' exists already")
-    content = file.file.read(MAX_UPLOAD + 1)
-    if len(content) > MAX_UPLOAD:
-        raise HTTPException(413, detail=f"file larger than {MAX_UPLOAD} bytes")
+    limit = state.settings.max_upload_bytes
+    content = file.file.read(limit + 1)
+    if len(content) > limit:
+        raise HTTPException(413, detail=f"the file is larger than {limit} bytes (BEAMTUNE_MAX_UPLOAD_BYTES)")
     dataset = create_dataset(state.engine, state.sessions, name, content, filename, machine=machine)
     return DatasetOut.model_validate(dataset)
 

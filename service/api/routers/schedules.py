@@ -10,15 +10,16 @@ from service.api.errors import not_found
 from service.api.schemas import DbId, ScheduleCreate, ScheduleOut
 from service.db.models import Run, Schedule
 from service.runs import RunSpecError, known_machines, validate_params
-from service.scheduler import initial_due, valid_cron
+from service.scheduler import cron_problem, initial_due
 
 router = APIRouter(prefix="/schedules", tags=["schedules"])
 
 
 @router.post("", status_code=201)
 def create(body: ScheduleCreate, state: StateDep, session: SessionDep, _: PrincipalDep) -> ScheduleOut:
-    if not valid_cron(body.cron):
-        raise RunSpecError(("body", "cron"), f"'{body.cron}' is not a five-field cron expression")
+    problem = cron_problem(body.cron)
+    if problem is not None:
+        raise RunSpecError(("body", "cron"), problem)
     if body.machine not in known_machines(state.settings):
         raise RunSpecError(("body", "machine"), f"unknown machine '{body.machine}'")
     params = validate_params(body.algorithm, body.params)

@@ -45,6 +45,40 @@ class InvalidBufferError(ValueError):
     """The file is not a replay buffer of the expected shape."""
 
 
+class BufferTooLarge(InvalidBufferError):
+    """The buffer would decode to more numbers than the caller allows (checked before decoding)."""
+
+
+def decoded_size(value: Any) -> int:
+    """How many numbers `np.asarray(value)` would hold, found without building it.
+
+    A pickle can repeat references to one list: 11 KB of file became a (25, 1000, 1000) array. Nested
+    lists and tuples are followed through their first element, which gives a rectangular array's shape
+    (a ragged one numpy refuses before allocating anything); arrays report their own size.
+    """
+    size = 1
+    while True:
+        if isinstance(value, np.ndarray):
+            if value.dtype != object or value.size == 0:
+                return size * int(value.size)
+            size, value = size * int(value.size), value.flat[0]
+        elif isinstance(value, (list, tuple)):
+            if not value:
+                return 0
+            size, value = size * len(value), value[0]
+        else:
+            return size
+
+
+def check_decoded_size(arrays: dict[str, Any], max_values: int | None) -> None:
+    """Refuse, before decoding, a buffer whose arrays would hold more than `max_values` numbers in all."""
+    if max_values is None:
+        return
+    total = sum(decoded_size(value) for value in arrays.values())
+    if total > max_values:
+        raise BufferTooLarge(f"the buffer would decode to {total:,} numbers, more than the {max_values:,} allowed")
+
+
 class _RestrictedUnpickler(pickle.Unpickler):
     def find_class(self, module: str, name: str) -> Any:
         if (module, name) in _ALLOWED_GLOBALS:
@@ -103,13 +137,16 @@ class Transitions:
         return Transitions(*(getattr(self, f.name)[start:stop] for f in fields(self)))
 
 
-def transitions_from_fermi_dict(buffer: Any) -> Transitions:
-    """Arrays obs1/acts/rews/obs2/done (the 2020 FERMI format) as `Transitions`."""
+def transitions_from_fermi_dict(buffer: Any, max_values: int | None = None) -> Transitions:
+    """Arrays obs1/acts/rews/obs2/done (the 2020 FERMI format) as `Transitions`.
+
+    `max_values` bounds the numbers the arrays may hold in all, checked before any is converted."""
     if not isinstance(buffer, dict):
         raise InvalidBufferError(f"expected a dict of arrays, got {type(buffer).__name__}")
     missing = [key for key in FERMI_KEYS if key not in buffer]
     if missing:
         raise InvalidBufferError(f"missing key(s) {', '.join(missing)}; a FERMI buffer has {', '.join(FERMI_KEYS)}")
+    check_decoded_size({key: buffer[key] for key in FERMI_KEYS}, max_values)
     try:
         arrays = {key: np.asarray(buffer[key], dtype=np.float64) for key in FERMI_KEYS}
     except (TypeError, ValueError, OverflowError) as exc:
@@ -137,7 +174,8 @@ def transitions_from_fermi_dict(buffer: Any) -> Transitions:
     )
 
 
-def load_fermi_pickle(source: str | Path | bytes) -> Transitions:
-    """Load a FERMI-style pickled replay buffer without letting the file run code."""
+def load_fermi_pickle(source: str | Path | bytes, max_values: int | None = None) -> Transitions:
+    """Load a FERMI-style pickled replay buffer without letting the file run code (or, with
+    `max_values`, expand beyond that many numbers)."""
     data = source if isinstance(source, bytes) else Path(source).read_bytes()
-    return transitions_from_fermi_dict(restricted_loads(data))
+    return transitions_from_fermi_dict(restricted_loads(data), max_values=max_values)

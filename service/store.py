@@ -11,6 +11,9 @@ import csv
 import datetime as dt
 import hashlib
 import io
+import itertools
+import math
+import zipfile
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import fields
 from typing import Any
@@ -20,7 +23,7 @@ from numpy.typing import NDArray
 from sqlalchemy import Engine, func, insert, select, update
 from sqlalchemy.orm import Session, sessionmaker
 
-from agents.data import InvalidBufferError, Transitions, load_fermi_pickle
+from agents.data import BufferTooLarge, InvalidBufferError, Transitions, load_fermi_pickle
 from machine_interface.env import MachineEnv
 from service.db.models import AuditEvent, Dataset, Episode, Policy, Run, TransitionRow, utcnow
 
@@ -230,11 +233,12 @@ def insert_transitions(
     truncated = data.truncated.astype(bool).tolist()
     columns = ("run_id", "dataset_id", "machine", "step", "obs", "action", "reward", "next_obs", "terminated",
                "truncated", "source", "time")
-    records = [
+    # a generator: a row's bytes exist only while it is written, not a second copy of the whole dataset
+    records = (
         (run_id, dataset_id, machine, i, obs[i].tobytes(), actions[i].tobytes(), rewards[i], next_obs[i].tobytes(),
          terminated[i], truncated[i], source, now)
         for i in range(n)
-    ]
+    )
     if engine.dialect.name == "postgresql":
         raw = engine.raw_connection()
         try:
@@ -249,7 +253,8 @@ def insert_transitions(
             raw.close()
     else:
         with engine.begin() as connection:
-            connection.execute(insert(TransitionRow), [dict(zip(columns, r, strict=True)) for r in records])
+            while chunk := [dict(zip(columns, r, strict=True)) for r in itertools.islice(records, 10_000)]:
+                connection.execute(insert(TransitionRow), chunk)
     return n
 
 
@@ -260,10 +265,19 @@ def create_dataset(
     content: bytes,
     filename: str,
     machine: str | None = None,
+    *,
+    actuators: int | None = None,
+    max_values: int | None = None,
 ) -> Dataset:
-    """Parse an uploaded buffer (pickle, .npz or CSV) and store it as a dataset of imported transitions."""
+    """Parse an uploaded buffer (pickle, .npz or CSV) and store it as a dataset of imported transitions.
+
+    Everything is checked before anything is stored: the decoded size (`max_values` numbers, before
+    decoding), the values, and with `actuators` (the machine's count) the observation and action widths.
+    """
     fmt = detect_format(filename)
-    data = read_buffer(content, fmt)
+    data = read_buffer(content, fmt, max_values=max_values)
+    if actuators is not None:
+        check_width(data, actuators, f"machine '{machine}'" if machine else "the machine")
     with sessions() as session:
         dataset = Dataset(name=name, machine=machine, format=fmt, n_transitions=len(data),
                           sha256=hashlib.sha256(content).hexdigest())
@@ -284,14 +298,32 @@ def detect_format(filename: str) -> str:
     raise InvalidBufferError(f"cannot tell the format of '{filename}': use .pkl/.pickle, .npz or .csv")
 
 
-def read_buffer(content: bytes, fmt: str) -> Transitions:
+def read_buffer(content: bytes, fmt: str, max_values: int | None = None) -> Transitions:
+    """Decode a buffer file; with `max_values`, one that would hold more numbers is refused before decoding."""
     if fmt == "pickle":
-        return load_fermi_pickle(content)
+        return load_fermi_pickle(content, max_values=max_values)
     if fmt == "npz":
-        return from_npz(content)
+        return from_npz(content, max_values=max_values)
     if fmt == "csv":
-        return from_csv(content)
+        return from_csv(content, max_values=max_values)
     raise InvalidBufferError(f"unknown format '{fmt}'; one of {', '.join(FORMATS)}")
+
+
+def check_width(data: Transitions, actuators: int, machine: str) -> None:
+    """A machine's transitions have one observation and one action value per actuator."""
+    obs, act = data.obs.shape[1], data.actions.shape[1]
+    if obs != actuators or act != actuators:
+        raise InvalidBufferError(f"{machine} has {actuators} actuators, so {actuators} observation and action "
+                                 f"values per transition; the file has {obs} observation and {act} action values")
+
+
+def dataset_width(session: Session, dataset_id: int) -> tuple[int, int] | None:
+    """Observation and action widths of a stored dataset (from its first transition; None if it has none)."""
+    row = session.execute(select(TransitionRow.obs, TransitionRow.action).where(TransitionRow.dataset_id == dataset_id)
+                          .order_by(TransitionRow.id).limit(1)).first()
+    if row is None:
+        return None
+    return len(row.obs) // F64.itemsize, len(row.action) // F64.itemsize
 
 
 NPZ_KEYS = tuple(f.name for f in fields(Transitions))
@@ -303,22 +335,51 @@ def to_npz(data: Transitions) -> bytes:
     return out.getvalue()
 
 
-def from_npz(content: bytes) -> Transitions:
-    """`.npz` with the `Transitions` field names (or the FERMI keys); never unpickles objects."""
+def _npz_values(content: bytes, keys: Sequence[str]) -> int:
+    """Numbers the members `keys` of an .npz hold, from their .npy headers alone (a few bytes of each
+    member are decompressed: a 584 KB file used to expand to 600 MB before anything was checked)."""
+    total = 0
+    with zipfile.ZipFile(io.BytesIO(content)) as archive:
+        names = set(archive.namelist())
+        for key in keys:
+            with archive.open(f"{key}.npy" if f"{key}.npy" in names else key) as member:
+                version = np.lib.format.read_magic(member)
+                if version == (1, 0):
+                    shape, _, dtype = np.lib.format.read_array_header_1_0(member)
+                elif version == (2, 0):
+                    shape, _, dtype = np.lib.format.read_array_header_2_0(member)
+                else:
+                    raise InvalidBufferError(f"'{key}': .npy format {version} is not a plain array")
+            total += math.prod(shape) * math.prod(dtype.shape)
+    return total
+
+
+def from_npz(content: bytes, max_values: int | None = None) -> Transitions:
+    """`.npz` with the `Transitions` field names (or the FERMI keys); never unpickles objects.
+
+    Only the members it needs are read, and with `max_values` only after their headers say they fit."""
+    from agents.data import FERMI_KEYS, transitions_from_fermi_dict
+
     try:
         with np.load(io.BytesIO(content), allow_pickle=False) as archive:
-            arrays = {key: archive[key] for key in archive.files}
+            names = set(archive.files)
+            fermi = all(key in names for key in FERMI_KEYS)
+            keys = FERMI_KEYS if fermi else NPZ_KEYS
+            missing = [key for key in keys if key not in names]
+            if missing:
+                raise InvalidBufferError(f".npz lacks {', '.join(missing)}; expected {', '.join(NPZ_KEYS)}")
+            if max_values is not None and (total := _npz_values(content, keys)) > max_values:
+                raise BufferTooLarge(f"the .npz would decode to {total:,} numbers, more than the "
+                                     f"{max_values:,} allowed")
+            arrays = {key: archive[key] for key in keys}
+    except InvalidBufferError:
+        raise
     except ValueError as exc:
         raise InvalidBufferError(f"not a plain-array .npz file: {exc}") from None
     except Exception as exc:
         raise InvalidBufferError(f"not a readable .npz file: {exc}") from None
-    if all(key in arrays for key in ("obs1", "acts", "rews", "obs2", "done")):
-        from agents.data import transitions_from_fermi_dict
-
+    if fermi:
         return transitions_from_fermi_dict(arrays)
-    missing = [key for key in NPZ_KEYS if key not in arrays]
-    if missing:
-        raise InvalidBufferError(f".npz lacks {', '.join(missing)}; expected {', '.join(NPZ_KEYS)}")
     return _validated(arrays)
 
 
@@ -363,7 +424,9 @@ def to_csv(data: Transitions) -> str:
     return out.getvalue()
 
 
-def from_csv(content: bytes) -> Transitions:
+def from_csv(content: bytes, max_values: int | None = None) -> Transitions:
+    """CSV as `to_csv` writes it. The rows go straight into one float64 array, sized from the line count
+    and the header (and refused beyond `max_values` numbers) before any row is parsed."""
     try:
         text = content.decode("utf-8")
     except UnicodeDecodeError:
@@ -377,10 +440,22 @@ def from_csv(content: bytes) -> Transitions:
     expected = csv_header(obs_dim, action_dim)
     if header != expected or obs_dim == 0 or action_dim == 0:
         raise InvalidBufferError(f"CSV header must be {','.join(csv_header(4, 4))} (any obs/action width)")
-    try:
-        rows = np.array([[float(v) for v in row] for row in reader], dtype=np.float64).reshape(-1, len(expected))
-    except ValueError as exc:
-        raise InvalidBufferError(f"CSV has a non-numeric value or a short row: {exc}") from None
+    width = len(expected)
+    most = text.count("\n") + 1  # at least as many lines as rows (a quoted value may hold a newline)
+    if max_values is not None and (most - 1) * width > max_values:
+        raise BufferTooLarge(f"the CSV would decode to up to {(most - 1) * width:,} numbers, more than the "
+                             f"{max_values:,} allowed")
+    values = np.empty((most, width), dtype=np.float64)
+    n = 0
+    for row in reader:
+        if len(row) != width:
+            raise InvalidBufferError(f"CSV row {n + 1} has {len(row)} values; the header has {width}")
+        try:
+            values[n] = [float(v) for v in row]
+        except ValueError as exc:
+            raise InvalidBufferError(f"CSV row {n + 1} has a non-numeric value: {exc}") from None
+        n += 1
+    rows = values[:n]
     a, b, c = obs_dim, obs_dim + action_dim, obs_dim + action_dim + 1
     return _validated({
         "obs": rows[:, :a], "actions": rows[:, a:b], "rewards": rows[:, b], "next_obs": rows[:, c:c + obs_dim],

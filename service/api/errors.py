@@ -6,7 +6,7 @@ from fastapi import FastAPI, HTTPException, Request
 from fastapi.responses import JSONResponse
 from sqlalchemy.exc import IntegrityError
 
-from agents.data import InvalidBufferError, UnsafePickleError
+from agents.data import BufferTooLarge, InvalidBufferError, UnsafePickleError
 from machine_interface.errors import ConfigError
 from service.runs import RunSpecError
 
@@ -24,6 +24,10 @@ def install(app: FastAPI) -> None:
     @app.exception_handler(InvalidBufferError)
     async def _buffer(_: Request, exc: ValueError) -> JSONResponse:
         return JSONResponse(status_code=422, content={"detail": str(exc)})
+
+    @app.exception_handler(BufferTooLarge)
+    async def _too_large(_: Request, exc: BufferTooLarge) -> JSONResponse:
+        return JSONResponse(status_code=413, content={"detail": f"{exc} (BEAMTUNE_MAX_UPLOAD_VALUES)"})
 
     @app.exception_handler(ConfigError)
     async def _config(_: Request, exc: ConfigError) -> JSONResponse:

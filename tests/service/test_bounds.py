@@ -7,7 +7,10 @@ Embedded mode (jobs in threads of the API process) over SQLite and PostgreSQL (t
 
 from __future__ import annotations
 
+import io
 import pickle
+import tracemalloc
+import zipfile
 from collections.abc import Iterator
 from typing import Any
 
@@ -208,3 +211,96 @@ def test_fermi_pickle_with_unequal_row_counts_is_422(client: TestClient, key: st
     r = client.post(f"{API}/datasets", files={"file": ("rows.pkl", _fermi({key: 2}))})
     assert r.status_code == 422 and "rows" in r.json()["detail"], r.text
     assert client.get(f"{API}/datasets").json() == []
+
+
+# -- case 8: uploads bounded in bytes and in decoded size, widths checked against the machine ----------
+def _peak_mb(call: Any) -> tuple[Any, float]:
+    tracemalloc.start()
+    try:
+        result = call()
+        return result, tracemalloc.get_traced_memory()[1] / 1e6
+    finally:
+        tracemalloc.stop()
+
+
+def test_pickle_of_repeated_references_is_refused_before_it_expands(client: TestClient) -> None:
+    """11 KB of pickle that unpickled into a (25, 1000, 1000) array: 685 MB at peak, 69 MB stored."""
+    row = [0.0] * 1000
+    block = [row] * 1000
+    bomb = pickle.dumps({"obs1": [block] * 25, "acts": [block] * 25, "rews": [0.0] * 25, "obs2": [block] * 25,
+                         "done": [0.0] * 25})
+    assert len(bomb) < 20_000
+    r, peak = _peak_mb(lambda: client.post(f"{API}/datasets", files={"file": ("bomb.pkl", bomb)}))
+    assert r.status_code == 413 and "75,000,050 numbers" in r.json()["detail"], r.text
+    assert "BEAMTUNE_MAX_UPLOAD_VALUES" in r.json()["detail"]
+    assert peak < 50, f"{peak:.0f} MB at peak for a refused upload"
+    assert client.get(f"{API}/datasets").json() == []
+
+
+def _npz_bomb(values: int) -> bytes:
+    """An .npz whose obs member expands to `values` float64 zeros, written without holding them."""
+    out = io.BytesIO()
+    with zipfile.ZipFile(out, "w", zipfile.ZIP_DEFLATED) as archive:
+        for key, shape in (("obs", (values // 4, 4)), ("actions", (1, 4)), ("rewards", (1,)), ("next_obs", (1, 4)),
+                           ("terminated", (1,)), ("truncated", (1,))):
+            with archive.open(f"{key}.npy", "w", force_zip64=True) as member:
+                head = io.BytesIO()
+                np.lib.format.write_array_header_1_0(head, {"descr": "<f8", "fortran_order": False, "shape": shape})
+                member.write(head.getvalue())
+                left = int(np.prod(shape)) * 8
+                chunk = bytes(1 << 20)
+                while left:
+                    member.write(chunk[:min(left, len(chunk))])
+                    left -= min(left, len(chunk))
+    return out.getvalue()
+
+
+def test_npz_that_expands_is_refused_from_its_headers(client: TestClient) -> None:
+    """584 KB of .npz expanded to 600 MB before anything was checked."""
+    bomb = _npz_bomb(30_000_000)  # 240 MB of zeros
+    assert len(bomb) < 1_000_000
+    r, peak = _peak_mb(lambda: client.post(f"{API}/datasets", files={"file": ("bomb.npz", bomb)}))
+    assert r.status_code == 413 and "30,000,011 numbers" in r.json()["detail"], r.text
+    assert peak < 50, f"{peak:.0f} MB at peak for a refused upload"
+    assert client.get(f"{API}/datasets").json() == []
+
+
+def test_uploads_are_capped_in_bytes_and_csv_rows(db_url: str) -> None:
+    for client in _client(db_url, max_upload_bytes=20_000, max_upload_values=1_000, max_json_bytes=10_000):
+        csv = ("obs_0,action_0,reward,next_obs_0,terminated,truncated\n" + "0.5,0.1,-0.2,0.6,0,0\n" * 100).encode()
+        r = client.post(f"{API}/datasets", files={"file": ("rows.csv", csv)})  # 600 numbers: fits
+        assert r.status_code == 201 and r.json()["n_transitions"] == 100, r.text
+        r = client.post(f"{API}/datasets", files={"file": ("more.csv", csv + b"0.5,0.1,-0.2,0.6,0,0\n" * 100)})
+        assert r.status_code == 413 and "1,000 allowed" in r.json()["detail"], r.text
+        r = client.post(f"{API}/datasets", files={"file": ("big.csv", csv + b"0" * 20_000)})
+        assert r.status_code == 413 and "BEAMTUNE_MAX_UPLOAD_BYTES" in r.json()["detail"], r.text
+        # far beyond the cap: refused from the declared length, before the body is read
+        r = client.post(f"{API}/datasets", files={"file": ("huge.csv", csv + b"0" * 2_000_000)})
+        assert r.status_code == 413 and "BEAMTUNE_MAX_UPLOAD_BYTES" in r.json()["detail"], r.text
+        # chunked (no declared length): refused once the bytes read pass the cap
+        r = client.post(f"{API}/datasets", content=iter([b"0" * 65_536] * 32),
+                        headers={"content-type": "multipart/form-data; boundary=x"})
+        assert r.status_code == 413 and "BEAMTUNE_MAX_UPLOAD_BYTES" in r.json()["detail"], r.text
+        r = client.post(f"{API}/runs", json={**TRAIN, "params": {"explore_scale": 0.5}, "x": "y" * 50_000})
+        assert r.status_code == 413 and "BEAMTUNE_MAX_JSON_BYTES" in r.json()["detail"], r.text
+        r = client.post(f"{API}/runs", content=iter([b'{"kind": "train", "x": "', b"y" * 50_000, b'"}']),
+                        headers={"content-type": "application/json"})
+        assert r.status_code == 413 and "BEAMTUNE_MAX_JSON_BYTES" in r.json()["detail"], r.text
+        assert [d["name"] for d in client.get(f"{API}/datasets").json()] == ["rows.csv"]
+
+
+def test_widths_are_checked_against_the_machine(client: TestClient) -> None:
+    three = _fermi({}, width=3)
+    r = client.post(f"{API}/datasets", files={"file": ("three.pkl", three)}, data={"machine": "fermi-sim"})
+    assert r.status_code == 422 and "machine 'fermi-sim' has 4 actuators" in r.json()["detail"], r.text
+    r = client.post(f"{API}/datasets", files={"file": ("three.pkl", three)}, data={"machine": "nowhere"})
+    assert r.status_code == 422 and _loc(r) == ["body", "machine"], r.text  # case 10: a machine that does not exist
+    assert client.get(f"{API}/datasets").json() == []
+    # without a machine the widths are checked when a training run would use it
+    dataset = client.post(f"{API}/datasets", files={"file": ("three.pkl", three)}).json()
+    before = _counts(client)
+    r = client.post(f"{API}/runs", json={**TRAIN, "dataset": dataset["id"]})
+    assert r.status_code == 422 and _loc(r) == ["body", "dataset"] and "4 actuators" in r.text, r.text
+    assert _counts(client) == before
+    r = client.post(f"{API}/datasets", files={"file": (FERMI.name, FERMI.read_bytes())}, data={"machine": "fermi-sim"})
+    assert r.status_code == 201, r.text

@@ -20,7 +20,7 @@ NAME_LENGTH = 256  # datasets.name is VARCHAR(256)
 MACHINE_LENGTH = 128  # datasets.machine is VARCHAR(128)
 
 
-@router.post("", status_code=201, responses={413: {"description": "file too large"}})
+@router.post("", status_code=201, responses={413: {"description": "file or its decoded content too large"}})
 def upload(
     state: StateDep,
     session: SessionDep,
@@ -28,9 +28,10 @@ def upload(
     file: Annotated[UploadFile, File(description="FERMI pickle (.pkl), .npz or .csv")],
     name: Annotated[str | None, Form(min_length=1, max_length=NAME_LENGTH)] = None,
     machine: Annotated[str | None, Form(min_length=1, max_length=MACHINE_LENGTH,
-                                        description="the machine it was recorded on")] = None,
+                                        description="the machine it was recorded on (its widths are checked)")] = None,
 ) -> DatasetOut:
-    """The name and the machine are checked before the file is read, its size before it is parsed."""
+    """Everything is checked before anything is stored: the name, the machine, the size in bytes, the decoded
+    size (before decoding), the values and, for a machine, one observation and action value per actuator."""
     filename = file.filename or "upload"
     if name is None and len(filename) > NAME_LENGTH:
         raise HTTPException(422, detail=[{"loc": ["body", "name"], "type": "value_error",
@@ -38,18 +39,21 @@ def upload(
                                                  f"dataset unless `name` is given: give a name of at most "
                                                  f"{NAME_LENGTH}"}])
     name = name or filename
+    actuators = None
     if machine is not None:
         machines = known_machines(state.settings)
         if machine not in machines:
             known = ", ".join(sorted(machines))
             raise RunSpecError(("body", "machine"), f"unknown machine '{machine}'; known: {known}")
+        actuators = len(machines[machine].reference)
     if session.scalar(select(Dataset.id).where(Dataset.name == name)) is not None:
         raise HTTPException(409, detail=f"a dataset named '{name}' exists already")
     limit = state.settings.max_upload_bytes
     content = file.file.read(limit + 1)
     if len(content) > limit:
         raise HTTPException(413, detail=f"the file is larger than {limit} bytes (BEAMTUNE_MAX_UPLOAD_BYTES)")
-    dataset = create_dataset(state.engine, state.sessions, name, content, filename, machine=machine)
+    dataset = create_dataset(state.engine, state.sessions, name, content, filename, machine=machine,
+                             actuators=actuators, max_values=state.settings.max_upload_values)
     return DatasetOut.model_validate(dataset)
 
 

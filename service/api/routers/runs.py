@@ -23,8 +23,8 @@ from service.api.schemas import (
     TransitionOut,
 )
 from service.db.models import Episode, Run, TransitionRow
-from service.runs import create_run, submit
-from service.store import load_transitions, to_csv, unpack
+from service.runs import RunSpecError, create_run, known_machines, submit
+from service.store import dataset_width, load_transitions, to_csv, unpack
 
 router = APIRouter(prefix="/runs", tags=["runs"])
 
@@ -44,8 +44,23 @@ def create(body: RunCreate, state: StateDep, session: SessionDep, principal: Pri
         params=body.params, dataset=body.dataset, policy=body.policy, seed=body.seed,
         checkpoint_every=body.checkpoint_every, created_by=principal.name,
     )
+    if run.dataset_id is not None:
+        _check_dataset_fits(session, state, run.dataset_id, run.machine)
     submit(session, state.dispatcher, run)
     return RunOut.model_validate(run)
+
+
+def _check_dataset_fits(session: Any, state: StateDep, dataset_id: int, machine: str) -> None:
+    """Offline training on a dataset of another width fails in the job; refuse it here (nothing is committed:
+    the session that holds the new run closes without a commit)."""
+    actuators = len(known_machines(state.settings)[machine].reference)
+    width = dataset_width(session, dataset_id)
+    if width is None:
+        raise RunSpecError(("body", "dataset"), f"dataset {dataset_id} holds no transitions")
+    if width != (actuators, actuators):
+        raise RunSpecError(("body", "dataset"), f"dataset {dataset_id} has {width[0]} observation and {width[1]} "
+                                                f"action values per transition; machine '{machine}' has "
+                                                f"{actuators} actuators")
 
 
 @router.get("")

@@ -26,18 +26,18 @@ import io
 import json
 import time
 import zipfile
-from typing import Any, ClassVar, Literal, Self
+from typing import Annotated, Any, ClassVar, Literal, Self
 
 import gymnasium as gym
 import numpy as np
 import torch
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 from sb3_contrib import TRPO
 from stable_baselines3 import SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 
-from agents.base import Agent, Callback, Progress
+from agents.base import MAX_BUFFER, MAX_LAYERS, MAX_STEPS, Agent, Callback, LayerWidth, Progress
 from agents.data import Transitions, commanded_setting
 from agents.dynamics import AnchoredEnsemble, EnsembleConfig
 from agents.model_env import ModelVecEnv, UncertaintyMode, evaluate_on_members, unit_to_action
@@ -46,7 +46,7 @@ from agents.model_env import ModelVecEnv, UncertaintyMode, evaluate_on_members, 
 class AEDynaConfig(BaseModel):
     """What both variants share: data acquisition, the synthetic env and the validation rule."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     initial_steps: int = Field(100, ge=2, le=100_000, description="random-walk steps before the first fit (paper: 200)")
     batch_steps: int = Field(50, ge=1, le=100_000, description="real steps per batch (paper: 50; ME-TRPO 25)")
@@ -85,16 +85,25 @@ class AEDynaSACConfig(AEDynaConfig):
     max_epochs: int = Field(6, ge=1, le=1000, description="controller epochs per model fit at most")
     n_envs: int = Field(1, ge=1, le=4096, description="synthetic episodes run at once")
     learning_rate: float = Field(1e-3, gt=0, le=1)
-    net_arch: list[int] = Field(default_factory=lambda: [64, 64], min_length=1, max_length=4)
+    net_arch: list[LayerWidth] = Field(default_factory=lambda: [64, 64], min_length=1, max_length=MAX_LAYERS)
     batch_size: int = Field(128, ge=1, le=65_536)
     gradient_steps: int = Field(1, ge=1, le=1000, description="SAC updates per vectorised synthetic step")
     gamma: float = Field(0.95, gt=0, le=1)
     tau: float = Field(0.005, gt=0, le=1)
-    learning_starts: int = Field(256, ge=0)
-    ent_coef: float | Literal["auto"] = Field("auto", description="SAC entropy weight, or 'auto' (tuned)")
+    learning_starts: int = Field(256, ge=0, le=MAX_STEPS)
+    ent_coef: Annotated[float, Field(gt=0, le=100)] | Literal["auto"] = Field(
+        "auto", description="SAC entropy weight, or 'auto' (tuned)")
     target_entropy_per_dim: float = Field(
         -2.0, ge=-100, le=100, description="SAC's entropy target (ent_coef 'auto') per action dimension; SB3: -1"
     )
+
+    @model_validator(mode="after")
+    def _buffer_fits(self) -> AEDynaSACConfig:
+        """SAC preallocates a replay buffer of epoch_steps * max_epochs synthetic transitions."""
+        if self.epoch_steps * self.max_epochs > MAX_BUFFER:
+            raise ValueError(f"epoch_steps * max_epochs = {self.epoch_steps * self.max_epochs:,} synthetic "
+                             f"transitions would be preallocated; at most {MAX_BUFFER:,}")
+        return self
 
 
 class METRPOConfig(AEDynaConfig):
@@ -104,7 +113,7 @@ class METRPOConfig(AEDynaConfig):
     uncertainty: UncertaintyMode = "step"
     epoch_steps: int = Field(10_000, ge=1, le=10_000_000)
     learning_rate: float = Field(1e-3, gt=0, le=1, description="value-function learning rate")
-    net_arch: list[int] = Field(default_factory=lambda: [64, 64], min_length=1, max_length=4)
+    net_arch: list[LayerWidth] = Field(default_factory=lambda: [64, 64], min_length=1, max_length=MAX_LAYERS)
     n_steps: int = Field(64, ge=2, le=100_000, description="rollout length per synthetic env and update")
     target_kl: float = Field(0.01, gt=0, le=1)
     gamma: float = Field(0.95, gt=0, le=1)

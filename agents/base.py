@@ -11,11 +11,19 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import Any, Protocol, Self
+from typing import Annotated, Any, Protocol, Self
 
 import gymnasium as gym
 import numpy as np
 from numpy.typing import NDArray
+from pydantic import Field
+
+# Bounds the agents' configs share: a value outside them is refused, with the field's name, before a
+# run is queued, instead of failing (or exhausting the worker's memory) inside the job.
+LayerWidth = Annotated[int, Field(ge=1, le=4096, description="units of a hidden layer")]
+MAX_LAYERS = 4
+MAX_STEPS = 10_000_000  # the API's largest budget
+MAX_BUFFER = 1_000_000  # transitions a replay buffer preallocates
 
 
 @dataclass

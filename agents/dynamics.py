@@ -37,7 +37,7 @@ FloatArray = NDArray[np.float64]
 class EnsembleConfig(BaseModel):
     """Paper defaults: 3 members, two tanh layers of 15-25 units, patience ~20, 20 % validation."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
     n_members: int = Field(3, ge=1, le=32, description="ensemble size M")
     hidden_units: int = Field(20, ge=2, le=512)
@@ -52,7 +52,9 @@ class EnsembleConfig(BaseModel):
     max_epochs: int = Field(300, ge=1, le=100_000)
     patience: int = Field(20, ge=1, le=10_000, description="epochs without validation gain before a member stops")
     validation_fraction: float = Field(0.2, gt=0, lt=1)
-    loss_threshold: float = Field(0.0, ge=0, description="a member also stops once its validation MSE is below this")
+    loss_threshold: float = Field(
+        0.0, ge=0, le=1e6, description="a member also stops once its validation MSE is below this"
+    )
 
 
 class BatchedMLP(nn.Module):

@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
 from torch import nn
 
-from agents.base import Agent, Callback, Progress
+from agents.base import MAX_BUFFER, MAX_LAYERS, MAX_STEPS, Agent, Callback, LayerWidth, Progress
 from agents.data import Transitions, commanded_setting
 
 CHECKPOINT_FORMAT = 1
@@ -58,16 +58,18 @@ class NAFConfig(BaseModel):
     change alone: 500, 4.64). Under noise 0.03 and lag 0.3 use track_commands=True, reward_power=1.0.
     """
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
-    hidden_sizes: list[int] = Field(default_factory=lambda: [100, 100], min_length=1, description="tanh body")
+    hidden_sizes: list[LayerWidth] = Field(default_factory=lambda: [100, 100], min_length=1, max_length=MAX_LAYERS,
+                                           description="tanh body")
     learning_rate: float = Field(1e-3, gt=0, le=1)
     polyak: float = Field(0.995, ge=0, lt=1, description="target <- polyak * target + (1 - polyak) * online")
     gamma: float = Field(0.9, ge=0, le=1, description="discount")
-    batch_size: int = Field(100, ge=1)
-    gradient_steps: int = Field(10, ge=1, description="gradient steps per real environment step")
-    warmup_steps: int = Field(50, ge=0, description="real steps with uniformly random actions before learning")
-    buffer_size: int = Field(100_000, ge=1)
+    batch_size: int = Field(100, ge=1, le=65_536)
+    gradient_steps: int = Field(10, ge=1, le=1000, description="gradient steps per real environment step")
+    warmup_steps: int = Field(50, ge=0, le=MAX_STEPS,
+                              description="real steps with uniformly random actions before learning")
+    buffer_size: int = Field(100_000, ge=1, le=MAX_BUFFER)
     n_step: int = Field(
         1, ge=1, le=10, description="n-step TD targets: sum of n transformed rewards, then gamma^n V_targ (1: plain)"
     )
@@ -77,8 +79,8 @@ class NAFConfig(BaseModel):
     recent_fraction: float = Field(
         0.5, ge=0, le=1, description="share of each minibatch drawn from the last `recent_window` transitions"
     )
-    recent_window: int = Field(200, ge=1, description="size of the recent window for `recent_fraction`")
-    reward_scale: float = Field(1.0, gt=0, description="rewards are multiplied by this before learning")
+    recent_window: int = Field(200, ge=1, le=MAX_BUFFER, description="size of the recent window for `recent_fraction`")
+    reward_scale: float = Field(1.0, gt=0, le=1e6, description="rewards are multiplied by this before learning")
     reward_power: float = Field(
         0.5, gt=0, le=1, description="learn from sign(r) |r|^p: p < 1 sharpens the differences near r = 0"
     )
@@ -86,19 +88,19 @@ class NAFConfig(BaseModel):
     # the first 500 real steps (then constant 0.5) took the 5-seed median from 650 to 500 steps at
     # budget 800 (seeds 0-4: 500, 350, 500, -, 450; constant 0.5: 450, 400, 650, 700, 800); starting at
     # 1.0 (650) or decaying over 800 steps (450, but episodes of 5.4) was worse. benchmarks/README.md.
-    noise_sigma: float = Field(0.8, ge=0, description="Gaussian exploration noise (initial for decays)")
-    noise_final: float = Field(0.5, ge=0, description="noise at the end of a decay")
+    noise_sigma: float = Field(0.8, ge=0, le=100, description="Gaussian exploration noise (initial for decays)")
+    noise_final: float = Field(0.5, ge=0, le=100, description="noise at the end of a decay")
     noise_schedule: Literal["constant", "linear", "episode"] = Field(
         "linear", description="constant; linear from noise_sigma to noise_final over noise_decay_steps; "
         "episode: noise_sigma / (episode + 1), floored at noise_final"
     )
-    noise_decay_steps: int = Field(500, ge=1)
+    noise_decay_steps: int = Field(500, ge=1, le=MAX_STEPS)
     # Parameterisation of mu (units of the half action range): tanh squashes into [-mu_scale, mu_scale]
     # and the action is clipped to the box when acting; 'linear' leaves mu unbounded.
     mu_head: Literal["tanh", "linear"] = "tanh"
-    mu_scale: float = Field(1.5, gt=0, description="mu = mu_scale * tanh(.) for mu_head='tanh'")
-    log_diag_clamp: float = Field(5.0, gt=0, description="bound on log of L's diagonal, for stability")
-    grad_clip: float | None = Field(None, gt=0, description="max gradient norm; None: no clipping")
+    mu_scale: float = Field(1.5, gt=0, le=100, description="mu = mu_scale * tanh(.) for mu_head='tanh'")
+    log_diag_clamp: float = Field(5.0, gt=0, le=50, description="bound on log of L's diagonal, for stability")
+    grad_clip: float | None = Field(None, gt=0, le=1e6, description="max gradient norm; None: no clipping")
     # Stale read-backs (FERMI: ~30 % of steps): the env applies an action to the last *commanded*
     # setting, while the observation is the read-back, which is then the previous command. With
     # `track_commands` the agent keeps the command itself (command_0 = the reset observation,
@@ -117,7 +119,7 @@ class NAFConfig(BaseModel):
         False, description="bootstrap from V(s') on terminated transitions too (learn as if the episode went on)"
     )
     command_tolerance: float = Field(
-        1e-3, gt=0, description="a read-back within this (max over axes) of the tracked command, or of the one "
+        1e-3, gt=0, le=1, description="a read-back within this (max over axes) of the tracked command, or of the one "
         "before, confirms it; otherwise the command is resynced to the read-back",
     )
 
@@ -137,8 +139,8 @@ class NAF2Config(NAFConfig):
     reward transform mattered far more in every measurement.
     """
 
-    smoothing_sigma: float = Field(0.2, ge=0, description="smoothing noise std, units of the half action range")
-    smoothing_clip: float = Field(0.5, ge=0, description="the smoothing noise is clipped to +-this")
+    smoothing_sigma: float = Field(0.2, ge=0, le=100, description="smoothing noise std, units of the half action range")
+    smoothing_clip: float = Field(0.5, ge=0, le=100, description="the smoothing noise is clipped to +-this")
 
 
 class EnsembleLinear(nn.Module):

@@ -304,3 +304,36 @@ def test_widths_are_checked_against_the_machine(client: TestClient) -> None:
     assert _counts(client) == before
     r = client.post(f"{API}/datasets", files={"file": (FERMI.name, FERMI.read_bytes())}, data={"machine": "fermi-sim"})
     assert r.status_code == 201, r.text
+
+
+# -- case 10: accepted at the API, failing later --------------------------------------------------------
+@pytest.mark.parametrize(("body", "field"), [
+    ({"algorithm": "naf2", "params": {"hidden_sizes": [0]}}, ["body", "params", "hidden_sizes", 0]),
+    ({"algorithm": "naf2", "params": {"hidden_sizes": [-1]}}, ["body", "params", "hidden_sizes", 0]),
+    ({"algorithm": "naf2", "params": {"hidden_sizes": [1e7, 1e7]}}, ["body", "params", "hidden_sizes", 0]),
+    ({"algorithm": "naf2", "params": {"hidden_sizes": [8] * 5}}, ["body", "params", "hidden_sizes"]),
+    ({"algorithm": "naf2", "params": {"buffer_size": 1e15}}, ["body", "params", "buffer_size"]),
+    ({"algorithm": "naf", "params": {"batch_size": 10**9}}, ["body", "params", "batch_size"]),
+    ({"algorithm": "ae-dyna-sac", "params": {"net_arch": [10**7]}}, ["body", "params", "net_arch", 0]),
+    ({"algorithm": "ae-dyna-sac", "params": {"epoch_steps": 10**7, "max_epochs": 1000}}, ["body", "params"]),
+    ({"algorithm": "me-trpo", "params": {"net_arch": [0, 64]}}, ["body", "params", "net_arch", 0]),
+])
+def test_agent_params_are_range_checked_before_a_run_is_queued(
+    client: TestClient, body: dict[str, Any], field: list[Any]
+) -> None:
+    before = _counts(client)
+    r = client.post(f"{API}/runs", json={**TRAIN, **body})
+    assert r.status_code == 422, r.text
+    assert _loc(r) == field, r.text
+    assert _counts(client) == before
+
+
+def test_the_bounds_admit_every_default() -> None:
+    """pydantic does not validate defaults: a bound that excluded a tuned default would pass unnoticed,
+    and then refuse the default when it comes back as a param (a saved config, a schedule's params)."""
+    from agents.registry import ALGORITHMS, config_class
+
+    for name in ALGORITHMS:
+        cls = config_class(name)
+        defaults = cls().model_dump()
+        assert cls.model_validate(defaults).model_dump() == defaults, name

@@ -12,6 +12,7 @@ from sqlalchemy import Engine
 from sqlalchemy.orm import Session, sessionmaker
 
 from service import auth
+from service.api.streams import StreamSlots
 from service.jobs import Dispatcher
 from service.settings import Settings
 
@@ -26,6 +27,7 @@ class AppState:
     # sha256 of a presented key -> (principal, valid until): saves the keys-table read on every
     # poll; a revoked key stops working within KEY_CACHE_S.
     key_cache: dict[str, tuple[Principal, float]] = field(default_factory=dict)
+    streams: StreamSlots = field(default_factory=StreamSlots)  # open live event streams, per key
 
 
 KEY_CACHE_S = 2.0

@@ -52,12 +52,14 @@ ROOT = Path(__file__).resolve().parents[2]
 
 
 @contextlib.contextmanager
-def serve_api(workdir: Path, keys: dict[str, str]) -> Iterator[tuple[str, dict[str, str]]]:
+def serve_api(workdir: Path, keys: dict[str, str], database_url: str | None = None,
+              env: dict[str, str] | None = None) -> Iterator[tuple[str, dict[str, str]]]:
     """uvicorn on a free loopback port over a fresh migrated SQLite database (embedded mode, auth on).
 
-    `keys` maps a key name to its role; yields the base URL and each name's token.
+    `keys` maps a key name to its role; yields the base URL and each name's token. `database_url`
+    serves another (migrated) database instead, `env` adds BEAMTUNE_ settings.
     """
-    url = f"sqlite:///{workdir / 'beamtune.db'}"
+    url = database_url or f"sqlite:///{workdir / 'beamtune.db'}"
     migrate.upgrade(url)
     engine = make_engine(url)
     with make_sessionmaker(engine)() as session:
@@ -66,8 +68,9 @@ def serve_api(workdir: Path, keys: dict[str, str]) -> Iterator[tuple[str, dict[s
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = int(s.getsockname()[1])
+    settings = dict(env or {})
     env = {k: v for k, v in os.environ.items() if not k.startswith("BEAMTUNE_")}
-    env.update(PYTHONPATH=str(ROOT), BEAMTUNE_DATABASE_URL=url, OMP_NUM_THREADS="1")
+    env.update(PYTHONPATH=str(ROOT), BEAMTUNE_DATABASE_URL=url, OMP_NUM_THREADS="1", **settings)
     log_path = workdir / "server.log"
     with log_path.open("wb") as log:
         proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "--factory", "service.api.app:create_app",
@@ -86,4 +89,8 @@ def serve_api(workdir: Path, keys: dict[str, str]) -> Iterator[tuple[str, dict[s
         yield base, tokens
     finally:
         proc.terminate()
-        proc.wait(10)
+        try:
+            proc.wait(10)
+        except subprocess.TimeoutExpired:  # a server stuck in open streams must not hide the test's own failure
+            proc.kill()
+            proc.wait()

@@ -7,10 +7,10 @@ would do, without sending anything to the actuators.
 from __future__ import annotations
 
 import json
-import time
-from collections.abc import Iterator
+from collections.abc import AsyncIterator
 from typing import Any
 
+import anyio
 import numpy as np
 from fastapi import APIRouter, Query
 from fastapi.responses import Response, StreamingResponse
@@ -21,9 +21,10 @@ from sqlalchemy.orm import Session, sessionmaker
 from machine_interface.config import open_machine
 from machine_interface.safety import Window
 from service import series
-from service.api.deps import SessionDep, StateDep
+from service.api.deps import AppState, PrincipalDep, SessionDep, StateDep
 from service.api.errors import not_found
 from service.api.schemas import DbId, RunOut
+from service.api.streams import SlotStream
 from service.db.models import Episode, Run
 from service.plots import run_figure_png
 from service.runs import known_machines
@@ -58,43 +59,78 @@ def _sse(event: str, data: Any) -> str:
     return f"event: {event}\ndata: {json.dumps(data, default=str)}\n\n"
 
 
-def event_stream(sessions: sessionmaker[Session], run_id: int, interval: float) -> Iterator[str]:
-    """`run` (status, progress) every tick; `points` and `episodes` when new; `end` when the run ends."""
-    last_id, steps, episodes_seen = 0, 0, None
-    while True:
-        with sessions() as session:
+class _Updates:
+    """One stream's reads: each on a session of its own, opened and closed within the read."""
+
+    def __init__(self, sessions: sessionmaker[Session], run_id: int) -> None:
+        self.sessions, self.run_id = sessions, run_id
+        self.last_id, self.steps = 0, 0
+        self.episodes_seen: tuple[Any, ...] | None = None
+
+    def read(self) -> tuple[list[str], bool]:
+        """The events since the last read, and whether the stream ends with them."""
+        run_id = self.run_id
+        with self.sessions() as session:
             run = session.get(Run, run_id)
             if run is None:
-                yield _sse("end", {"status": "deleted"})
-                return
+                return [_sse("end", {"status": "deleted"})], True
             out = RunOut.model_validate(run).model_dump(mode="json")
-            new = series.points(session, run_id, last_id, steps)
+            new = series.points(session, run_id, self.last_id, self.steps)
             stamp = session.execute(select(func.count(), func.max(Episode.length), func.max(Episode.id))
                                     .where(Episode.run_id == run_id)).one()
-            episodes = series.episodes(session, run_id) if tuple(stamp) != episodes_seen else None
-            episodes_seen = tuple(stamp)
-        yield _sse("run", out)
+            episodes = series.episodes(session, run_id) if tuple(stamp) != self.episodes_seen else None
+            self.episodes_seen = tuple(stamp)
+        events = [_sse("run", out)]
         if new:
-            last_id, steps = new[-1]["id"], new[-1]["step"]
-            yield _sse("points", new)
+            self.last_id, self.steps = new[-1]["id"], new[-1]["step"]
+            events.append(_sse("points", new))
         if episodes is not None:
-            yield _sse("episodes", episodes)
+            events.append(_sse("episodes", episodes))
         if out["status"] in FINISHED:
-            yield _sse("end", {"status": out["status"]})
+            events.append(_sse("end", {"status": out["status"]}))
+            return events, True
+        return events, False
+
+
+async def event_stream(state: AppState, run_id: int, interval: float) -> AsyncIterator[str]:
+    """`run` (status, progress) every tick; `points` and `episodes` when new; `end` when the run ends.
+
+    Between ticks the stream holds no database connection and no thread: it sleeps on the event loop."""
+    updates = _Updates(state.sessions, run_id)
+    while True:
+        events, finished = await state.streams.read(updates.read)
+        for event in events:
+            yield event
+        if finished:
             return
-        time.sleep(interval)
+        await anyio.sleep(interval)
+
+
+def _exists(sessions: sessionmaker[Session], run_id: int) -> bool:
+    with sessions() as session:
+        return session.get(Run, run_id) is not None
 
 
 @router.get("/runs/{run_id}/events", response_class=StreamingResponse,
-            responses={200: {"content": {"text/event-stream": {}}}})
-def run_events(
-    run_id: DbId, state: StateDep, session: SessionDep,
+            responses={200: {"content": {"text/event-stream": {}}},
+                       429: {"description": "too many live streams open for this key, or in all"}})
+async def run_events(
+    run_id: DbId, state: StateDep, principal: PrincipalDep,
     interval: float = Query(0.5, ge=0.1, le=10, description="seconds between database reads"),
 ) -> StreamingResponse:
-    """Server-sent events for a run's live view; the stream ends with `end` when the run does."""
-    _run(session, run_id)
-    return StreamingResponse(event_stream(state.sessions, run_id, interval), media_type="text/event-stream",
-                             headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
+    """Server-sent events for a run's live view; the stream ends with `end` when the run does.
+
+    At most BEAMTUNE_MAX_STREAMS_PER_KEY streams per API key and BEAMTUNE_MAX_STREAMS in all (429 beyond)."""
+    settings = state.settings
+    state.streams.take(principal.name, settings.max_streams_per_key, settings.max_streams)
+    try:
+        if not await state.streams.read(lambda: _exists(state.sessions, run_id)):
+            raise not_found("run", run_id)
+    except BaseException:
+        state.streams.give_back(principal.name)
+        raise
+    return SlotStream(event_stream(state, run_id, interval), release=lambda: state.streams.give_back(principal.name),
+                      media_type="text/event-stream", headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
 
 
 class Advice(BaseModel):

@@ -2,6 +2,8 @@
 
 Runs by kind and status, real machine steps, corrections and their success, the latest
 intensity per machine, queue depth (RQ, or queued runs in embedded mode), request latency.
+During a database or Redis outage the scrape still answers: `beamtune_up{component}` is 0 and
+the families read from that component are left out until it is back.
 """
 
 from __future__ import annotations
@@ -13,7 +15,9 @@ from typing import Any
 from prometheus_client import CollectorRegistry, Histogram
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily, Metric
 from prometheus_client.exposition import CONTENT_TYPE_LATEST, generate_latest
+from redis.exceptions import RedisError
 from sqlalchemy import func, select
+from sqlalchemy.exc import SQLAlchemyError
 from starlette.requests import Request
 from starlette.responses import Response
 
@@ -33,6 +37,41 @@ class ServiceCollector:
         intensity = GaugeMetricFamily("beamtune_intensity", "Latest recorded intensity / reference per machine",
                                       labels=["machine"])
         queue = GaugeMetricFamily("beamtune_queue_depth", "Jobs waiting per queue", labels=["queue"])
+        up = GaugeMetricFamily("beamtune_up", "Whether the database and Redis answered this scrape (1) or not (0); "
+                               "the metrics read from one that did not are left out", labels=["component"])
+        sql: tuple[Metric, ...] = (runs, steps, corrections, intensity)
+        try:
+            queued = self._read_sql(runs, steps, corrections, intensity)
+        except SQLAlchemyError:  # an outage is reported, not raised: a 500 would hide every other metric
+            up.add_metric(["database"], 0)
+            sql, queued = (), None
+        else:
+            up.add_metric(["database"], 1)
+        settings = self.state.settings
+        if settings.redis_url:
+            from rq import Queue
+
+            from service.locks import redis_client
+
+            client = redis_client(settings.redis_url, socket_timeout=2, socket_connect_timeout=2)
+            try:
+                depths = [(name, len(Queue(name, connection=client)))
+                          for name in (settings.machine_queue, settings.offline_queue)]
+            except RedisError:
+                up.add_metric(["redis"], 0)
+            else:
+                up.add_metric(["redis"], 1)
+                for name, depth in depths:
+                    queue.add_metric([name], depth)
+            finally:
+                client.close()
+        elif queued is not None:
+            queue.add_metric(["embedded"], queued)
+        yield from (*sql, queue, up)
+
+    def _read_sql(self, runs: GaugeMetricFamily, steps: CounterMetricFamily, corrections: CounterMetricFamily,
+                  intensity: GaugeMetricFamily) -> int:
+        """The SQL-backed families, filled in place; returns the number of queued runs."""
         with self.state.sessions() as session:
             for kind, status, n in session.execute(select(Run.kind, Run.status, func.count()).group_by(Run.kind,
                                                                                                        Run.status)):
@@ -58,18 +97,7 @@ class ServiceCollector:
                                                   .join(TransitionRow, TransitionRow.id == last.c.id)):
                 intensity.add_metric([machine], float(value))
             queued = session.scalar(select(func.count()).where(Run.status == "queued")) or 0
-        settings = self.state.settings
-        if settings.redis_url:
-            from rq import Queue
-
-            from service.locks import redis_client
-
-            client = redis_client(settings.redis_url, socket_timeout=2)
-            for name in (settings.machine_queue, settings.offline_queue):
-                queue.add_metric([name], len(Queue(name, connection=client)))
-        else:
-            queue.add_metric(["embedded"], queued)
-        yield from (runs, steps, corrections, intensity, queue)
+        return int(queued)
 
 
 def install(app: Any, state: Any) -> CollectorRegistry:

@@ -3,12 +3,26 @@
 A SimpleWorker runs each job in the worker process itself (no fork per job): the engine
 pool and imports are reused, and killing the worker kills its job, which the heartbeat
 reaper then reports as failed.
+
+`BeamtuneWorker` also lives through a Redis outage. Redis runs without persistence here, so a
+restart forgets every worker, and an RQ worker never registers again: `/health` listed no workers
+while ours were alive and working. Ours checks its registration every `REGISTRATION_CHECK_S` (on a
+thread of its own, so also while a job runs) and writes it back when Redis has lost it; and the
+Redis calls of its work loop that would end the process on a connection error wait for Redis instead.
 """
 
 from __future__ import annotations
 
 import os
 import socket
+import threading
+import time
+from typing import Any
+
+import redis
+from rq import worker_registration
+from rq.utils import now, utcformat
+from rq.worker import SimpleWorker
 
 from service.db.engine import make_sessionmaker
 from service.db.migrate import check_current
@@ -17,11 +31,105 @@ from service.locks import redis_client
 from service.settings import Settings
 
 QUEUE_KINDS = ("machine", "offline")
+REGISTRATION_CHECK_S = 1.0
+REDIS_DOWN = (redis.exceptions.ConnectionError, redis.exceptions.TimeoutError)
+
+
+class BeamtuneWorker(SimpleWorker):
+    """A SimpleWorker that registers itself again after Redis lost its keys, and survives Redis outages."""
+
+    # rq doubles its wait for Redis up to this: after an outage, jobs are picked up within seconds, not a minute
+    max_connection_wait_time = 2.0
+
+    def __init__(self, *args: Any, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self._registration_stop = threading.Event()
+        self._registration_thread: threading.Thread | None = None
+
+    # -- registration --------------------------------------------------------------------------
+    def registered(self) -> bool:
+        """Whether Redis lists this worker with its queues (what `Worker.all`, and so `/health`, reads)."""
+        with self.connection.pipeline() as pipe:
+            pipe.sismember(self.redis_workers_keys, self.key)
+            pipe.hexists(self.key, "queues")
+            listed, described = pipe.execute()
+        return bool(listed) and bool(described)
+
+    def ensure_registered(self) -> bool:
+        """Write the worker's keys back if Redis lost them; True if it had to."""
+        if self.registered():
+            return False
+        self.birth_date = self.birth_date or now()
+        self.last_heartbeat = now()
+        with self.connection.pipeline() as pipe:
+            pipe.hset(self.key, mapping={**self.serialize(), "state": str(self.get_state())})
+            worker_registration.register(self, pipe)
+            pipe.expire(self.key, self.worker_ttl + 60)
+            pipe.execute()
+        self.log.warning("Worker %s: Redis had lost this worker's registration (restarted?): registered again at %s",
+                         self.name, utcformat(self.last_heartbeat))
+        return True
+
+    def _keep_registered(self) -> None:
+        while not self._registration_stop.wait(REGISTRATION_CHECK_S):
+            try:
+                self.ensure_registered()
+            except REDIS_DOWN:
+                pass  # Redis is down: try again next period
+            except Exception:  # never let the check end the thread: it is what /health relies on
+                self.log.exception("Worker %s: registration check failed", self.name)
+
+    def bootstrap(self, *args: Any, **kwargs: Any) -> None:
+        super().bootstrap(*args, **kwargs)
+        self._registration_thread = threading.Thread(target=self._keep_registered, name="rq-registration",
+                                                     daemon=True)
+        self._registration_thread.start()
+
+    def teardown(self) -> None:
+        self._registration_stop.set()  # before the death is registered, so nothing registers it again
+        if self._registration_thread is not None:
+            self._registration_thread.join(timeout=5)
+        try:
+            super().teardown()
+        except REDIS_DOWN as exc:
+            self.log.warning("Worker %s: could not register its death, Redis is down: %s", self.name, exc)
+
+    # -- the work loop's Redis calls, which end an RQ worker on a connection error ---------------
+    def _wait_for_redis(self, what: str, exc: Exception) -> None:
+        self.log.warning("Worker %s: Redis unavailable (%s): %s; waiting for it", self.name, what, exc)
+        time.sleep(REGISTRATION_CHECK_S)
+
+    def heartbeat(self, timeout: int | None = None, pipeline: Any = None) -> None:
+        if pipeline is not None:
+            super().heartbeat(timeout, pipeline)
+            return
+        try:
+            super().heartbeat(timeout)
+        except REDIS_DOWN as exc:
+            self._wait_for_redis("heartbeat", exc)
+
+    def check_for_suspension(self, burst: bool) -> None:
+        try:
+            super().check_for_suspension(burst)
+        except REDIS_DOWN as exc:
+            self._wait_for_redis("suspension check", exc)
+
+    def run_maintenance_tasks(self) -> None:
+        try:
+            super().run_maintenance_tasks()
+        except REDIS_DOWN as exc:
+            self._wait_for_redis("maintenance", exc)
+
+    def execute_job(self, job: Any, queue: Any) -> None:
+        """The run's own state is in SQL (the job commits it); what is lost here is RQ's bookkeeping of it."""
+        try:
+            super().execute_job(job, queue)
+        except REDIS_DOWN as exc:
+            self._wait_for_redis(f"bookkeeping of job {job.id}", exc)
 
 
 def run_worker(settings: Settings, queues: list[str], burst: bool = False, name: str | None = None) -> None:
     from rq import Queue
-    from rq.worker import SimpleWorker
 
     if settings.redis_url is None:
         raise ValueError("BEAMTUNE_REDIS_URL is not set: workers need Redis (without it, `beamtune serve` runs jobs)")
@@ -36,5 +144,5 @@ def run_worker(settings: Settings, queues: list[str], burst: bool = False, name:
     names = {"machine": settings.machine_queue, "offline": settings.offline_queue}
     connection = redis_client(settings.redis_url)
     rq_queues = [Queue(names[q], connection=connection) for q in queues]
-    worker = SimpleWorker(rq_queues, connection=connection, name=name or f"{socket.gethostname()}:{os.getpid()}")
+    worker = BeamtuneWorker(rq_queues, connection=connection, name=name or f"{socket.gethostname()}:{os.getpid()}")
     worker.work(burst=burst, logging_level="WARNING")

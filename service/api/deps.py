@@ -9,6 +9,7 @@ from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request
 from sqlalchemy import Engine
+from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
 from service import auth
@@ -31,6 +32,7 @@ class AppState:
 
 
 KEY_CACHE_S = 2.0
+OUTAGE_KEY_S = 600.0  # how long a checked key stays good while the database is unreachable
 
 
 @dataclass(frozen=True)
@@ -99,13 +101,21 @@ def current_principal(request: Request) -> Principal:
     if cached is not None and cached[1] > time.monotonic():
         principal = cached[0]
     else:
-        with state.sessions() as session:
-            row = auth.authenticate(session, token)
+        try:
+            with state.sessions() as session:
+                row = auth.authenticate(session, token)
+        except OperationalError:
+            # The database is unreachable: a key this server checked within OUTAGE_KEY_S still works (no key
+            # can be revoked meanwhile), so /metrics and the reads keep answering; others get the 503.
+            if cached is None or cached[1] - KEY_CACHE_S + OUTAGE_KEY_S < time.monotonic():
+                raise
+            principal = cached[0]
+        else:
             if row is None:
                 state.key_cache.pop(digest, None)
                 raise HTTPException(401, detail="unknown or revoked API key", headers=UNAUTHORIZED)
             principal = Principal(name=row.name, role=row.role)
-        state.key_cache[digest] = (principal, time.monotonic() + KEY_CACHE_S)
+            state.key_cache[digest] = (principal, time.monotonic() + KEY_CACHE_S)
     path = request.url.path  # the concrete path: a route's own template lacks its router prefixes
     needed = required_role(request.method, path)
     if not auth.allows(principal.role, needed):

@@ -46,26 +46,27 @@ def _free_port() -> int:
 
 
 class Stack:
-    def __init__(self, db_url: str, tmp: Path) -> None:
+    def __init__(self, db_url: str, tmp: Path, redis_url: str = REDIS_URL, workers: int = 2) -> None:
         self.prefix = f"bt-test-{os.getpid()}"
+        self.redis_url = redis_url
         self.env = {
-            **os.environ, "PYTHONPATH": str(ROOT), "BEAMTUNE_DATABASE_URL": db_url, "BEAMTUNE_REDIS_URL": REDIS_URL,
+            **os.environ, "PYTHONPATH": str(ROOT), "BEAMTUNE_DATABASE_URL": db_url, "BEAMTUNE_REDIS_URL": redis_url,
             "BEAMTUNE_QUEUE_PREFIX": self.prefix, "BEAMTUNE_HEARTBEAT_S": "0.5", "BEAMTUNE_STALE_AFTER_S": "3",
             "BEAMTUNE_LOCK_LEASE_S": "3", "OMP_NUM_THREADS": "1",
         }
-        self.settings = Settings(database_url=db_url, redis_url=REDIS_URL, queue_prefix=self.prefix,
+        self.settings = Settings(database_url=db_url, redis_url=redis_url, queue_prefix=self.prefix,
                                  stale_after_s=3, heartbeat_s=0.5, lock_lease_s=3)
         self.tmp = tmp
         self.port = _free_port()
         self.url = f"http://127.0.0.1:{self.port}"
         self.procs: list[subprocess.Popen[bytes]] = []
         self.api = self._spawn("api", "serve", str(self.port))
-        self.workers = [self.start_worker() for _ in range(2)]
+        self.workers = [self.start_worker() for _ in range(workers)]
         self.http = httpx.Client(base_url=self.url + API, timeout=30)
         deadline = time.monotonic() + 30
         while time.monotonic() < deadline:
             try:
-                if len(self.http.get("/health").json()["workers"]) >= 2:
+                if len(self.http.get("/health").json()["workers"]) >= workers:
                     break
             except httpx.HTTPError:
                 pass
@@ -93,7 +94,7 @@ class Stack:
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
-        client = redis.Redis.from_url(REDIS_URL)
+        client = redis.Redis.from_url(self.redis_url)
         for key in client.scan_iter(f"*{self.prefix}*"):
             client.delete(key)
         for member in client.smembers("rq:workers"):  # type: ignore[union-attr]

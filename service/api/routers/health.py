@@ -33,14 +33,18 @@ def health(state: StateDep) -> dict[str, Any]:
     try:
         from rq import Worker
 
-        client = redis_client(url, socket_timeout=2)
-        client.ping()
-        queues = {state.settings.machine_queue, state.settings.offline_queue}
-        workers = [
-            {"name": w.name, "queues": w.queue_names(), "state": str(w.get_state())}
-            for w in Worker.all(connection=client)
-            if queues & set(w.queue_names())
-        ]
+        client = redis_client(url, socket_timeout=2, socket_connect_timeout=2)
+        try:
+            client.ping()
+            queues = {state.settings.machine_queue, state.settings.offline_queue}
+            # after a Redis restart, workers register again within seconds (service.worker.BeamtuneWorker)
+            workers = [
+                {"name": w.name, "queues": w.queue_names(), "state": str(w.get_state())}
+                for w in Worker.all(connection=client)
+                if queues & set(w.queue_names())
+            ]
+        finally:
+            client.close()
         report["redis"] = {"ok": True, "mode": "rq"}
         report["workers"] = workers
         if not workers:

@@ -40,7 +40,7 @@ class MachineConfigBase(BaseModel):
 
     model_config = ConfigDict(extra="forbid", populate_by_name=True)
 
-    name: str = Field(min_length=1, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")
+    name: str = Field(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")  # runs.machine
     backend: str
     reference: list[float] = Field(default_factory=lambda: REFERENCE.tolist())
     half_range: float = Field(HALF_RANGE, gt=0)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 from pydantic import ValidationError
@@ -16,7 +17,7 @@ from service.db.models import ACTIVE_STATUSES, Dataset, Run, RunStatus, utcnow
 from service.db.models import Policy as PolicyRow
 from service.jobs import Dispatcher, uses_machine
 from service.settings import Settings
-from service.store import active_policy
+from service.store import active_policy, dataset_width
 
 DEFAULT_BUDGET = {"train": 500, "verify": 20, "correct": 100}
 
@@ -46,8 +47,36 @@ def validate_params(algorithm: str, params: dict[str, Any]) -> dict[str, Any]:
     except ValidationError as exc:
         first = exc.errors()[0]
         raise RunSpecError(("body", "params", *first["loc"]), first["msg"]) from None
+    # Stored as JSON: PostgreSQL's JSON type refuses NaN and Infinity (a 500 after validation), whichever
+    # config let them through (the built-in agents' configs refuse them themselves).
+    where = _non_finite(config.model_dump(exclude_unset=True))
+    if where is not None:
+        raise RunSpecError(("body", "params", *where), "must be a finite number")
     dumped: dict[str, Any] = config.model_dump(mode="json", exclude_unset=True)
     return dumped
+
+
+def _non_finite(value: Any, path: tuple[str | int, ...] = ()) -> tuple[str | int, ...] | None:
+    """The path of the first NaN or infinite float in nested dicts and lists, or None."""
+    if isinstance(value, float):
+        return None if math.isfinite(value) else path
+    items = value.items() if isinstance(value, dict) else enumerate(value) if isinstance(value, list | tuple) else ()
+    for key, item in items:
+        found = _non_finite(item, (*path, key))
+        if found is not None:
+            return found
+    return None
+
+
+def _check_dataset_fits(session: Session, dataset_id: int, machine: str, actuators: int) -> None:
+    """Offline training on a dataset of another width would fail in the job: refuse it here."""
+    width = dataset_width(session, dataset_id)
+    if width is None:
+        raise RunSpecError(("body", "dataset"), f"dataset {dataset_id} holds no transitions")
+    if width != (actuators, actuators):
+        raise RunSpecError(("body", "dataset"), f"dataset {dataset_id} has {width[0]} observation and {width[1]} "
+                                                f"action values per transition; machine '{machine}' has "
+                                                f"{actuators} actuators")
 
 
 def create_run(
@@ -95,6 +124,7 @@ def create_run(
             raise RunSpecError(("body", "dataset"), "a dataset is only used by offline training (kind 'train')")
         if session.get(Dataset, dataset) is None:
             raise RunSpecError(("body", "dataset"), f"no dataset with id {dataset}")
+        _check_dataset_fits(session, dataset, machine, len(machines[machine].reference))
     if policy is not None:
         row = session.get(PolicyRow, policy)
         if row is None:

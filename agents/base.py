@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
-from typing import Annotated, Any, Protocol, Self
+from typing import Annotated, Any, Protocol, Self, runtime_checkable
 
 import gymnasium as gym
 import numpy as np
@@ -54,6 +54,23 @@ class Policy(Protocol):
         episode_start: Any = None,
         deterministic: bool = True,
     ) -> tuple[NDArray[np.float32], Any]: ...
+
+
+@runtime_checkable
+class TracksCommands(Protocol):
+    """A policy whose recurrent state holds the command it believes the env sent (NAF's
+    `track_commands`). A Beamtune env reports the command it really sent (`info["commanded_state"]`:
+    the safety layer may hold a step short while a read-back is stale), and every loop that steps
+    such a policy hands it back with `sync_command` (`follow_command` below)."""
+
+    def sync_command(self, state: Any, command: NDArray[np.float64]) -> Any: ...
+
+
+def follow_command(policy: Policy, state: Any, info: dict[str, Any]) -> Any:
+    """The policy's recurrent state after a step, told the command the env really sent."""
+    if isinstance(policy, TracksCommands) and "commanded_state" in info:
+        return policy.sync_command(state, np.asarray(info["commanded_state"], dtype=np.float64))
+    return state
 
 
 class Agent(ABC):

@@ -25,7 +25,7 @@ from typing import Any, Literal
 import gymnasium as gym
 import numpy as np
 
-from agents.base import Callback, Policy, Progress
+from agents.base import Callback, Policy, Progress, follow_command
 
 VERIFY_SEED = 10_000  # starts of the periodic verifications
 FINAL_SEED = 20_000  # starts of the final check: other seeds than any verification
@@ -80,6 +80,7 @@ def run_episode(
     while not measured and steps < max_steps:
         action, state = policy.predict(obs, state=state, episode_start=np.array([steps == 0]), deterministic=True)
         obs, _, terminated, truncated, info = env.step(action)
+        state = follow_command(policy, state, info)
         steps += 1
         intensities.append(float(info["intensity"]))
         success, measured = _success(info)

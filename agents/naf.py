@@ -426,6 +426,14 @@ class NAF(Agent):
             return action, None
         return action, (acting_on.astype(np.float64), self.next_command(acting_on, action))
 
+    def sync_command(self, state: Any, command: NDArray[np.float64]) -> Any:
+        """`TracksCommands`: after a step, the command the env reports it really sent replaces the
+        predicted one (the safety layer may have held the step short)."""
+        if not self.config.track_commands or state is None:
+            return state
+        previous, _ = state
+        return previous, np.asarray(command, dtype=np.float64).reshape(np.shape(previous))
+
     # -- learning -------------------------------------------------------------------------------
     def transform_reward(self, rewards: torch.Tensor) -> torch.Tensor:
         """sign(r) |r|^p (reward_power), before scaling and discounting."""

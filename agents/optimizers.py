@@ -25,7 +25,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import minimize
 
-from agents.base import Policy
+from agents.base import Policy, follow_command
 from machine_interface.env import MachineEnv
 from machine_interface.protocol import ObjectiveReading
 
@@ -359,7 +359,8 @@ def correct_with_policy(
         while not objective.solved and objective.evals < max_steps:
             first = np.array([objective.evals == 0])
             action, state = policy.predict(obs, state=state, episode_start=first, deterministic=True)
-            obs, _ = objective.step(action)
+            obs, info = objective.step(action)
+            state = follow_command(policy, state, info)
         return 0
 
     return _run_correction(env, method, max_steps, max_steps, on_step, drive)

@@ -229,7 +229,7 @@ class FermiTwinOptions(BaseModel):
     # Off by default: the safety layer checks the read-back before every write of a ramp and takes one
     # that is several commands behind for a move from outside (MovedFromOutside), which would stop a
     # quarter of the resets. On, the twin replays July's reset read-backs for whoever wants to test that.
-    reset_stale: bool = Field(False, description="replay July's reset read-backs that return the previous state")
+    reset_stale: bool = Field(True, description="replay July's reset read-backs that return the previous state")
     settle_s: float = Field(0.0, ge=0)
     seed: int | None = None
 

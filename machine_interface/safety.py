@@ -25,6 +25,7 @@ On top of that, for every backend alike (`SafetyPolicy` holds the settings):
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import time
 from collections.abc import Callable, Iterator, Sequence
@@ -44,6 +45,7 @@ StateListener = Callable[[str, "str | None"], None]
 WindowMode = Literal["reference", "current"]
 OnAbort = Literal["restore_start", "go_to_best", "hold"]
 OutsideLimits = Literal["ramp_in", "refuse"]
+RECENT_COMMANDS = 64  # commands a stale read-back may still repeat (an episode and its reset ramp)
 # Errors after which the run must not move the machine again (no restore, no dial-in).
 HANDS_OFF = (FencedOut, MovedFromOutside)
 
@@ -254,9 +256,9 @@ class SafeMachine:
         self._checked_command: FloatArray | None = None  # command whose read-back was already checked
         self._restoring = False
         self.write_guard: WriteGuard | None = None
-        self._readback: FloatArray | None = None  # the latest read-back taken since the last write
+        self._fresh: FloatArray | None = None  # the latest read-back that agreed with its command
         # Settings the machine may be at: the last agreeing read-back and every command since it.
-        self._positions: list[FloatArray] = []
+        self._positions: collections.deque[FloatArray] = collections.deque(maxlen=RECENT_COMMANDS)
 
     @property
     def actuators(self) -> tuple[ActuatorSpec, ...]:
@@ -283,15 +285,15 @@ class SafeMachine:
             raise LimitViolation(f"set-points must be finite numbers, got {values.tolist()}")
         current = self.current_command()
         low, high = current - self.max_step, current + self.max_step
-        readback = self._readback
-        if readback is not None:
+        fresh = self._fresh  # where a read-back last confirmed the machine was
+        if fresh is not None:
             slack = self.policy.readback_tolerance
-            low = np.maximum(low, readback - self.max_step - slack)
-            high = np.minimum(high, readback + self.max_step + slack)
+            low = np.maximum(low, fresh - self.max_step - slack)
+            high = np.minimum(high, fresh + self.max_step + slack)
             if np.any(low > high):
                 raise MovedFromOutside(
-                    f"the machine was moved from outside: read-back {readback.tolist()} is more than a step from "
-                    f"the command {current.tolist()}"
+                    f"the machine was moved from outside: its last confirmed setting {fresh.tolist()} is more than "
+                    f"a step from the command {current.tolist()}"
                 )
         # Outside the limits, only a move toward them is allowed (never further out, never a jump in).
         inside = np.clip(values, np.minimum(self.lower, current), np.maximum(self.upper, current))
@@ -311,7 +313,6 @@ class SafeMachine:
             self.inner.write_actuators(target)
         self.last_command = target
         self._checked_command = None
-        self._readback = None
         self._positions.append(target)
         self.writes += 1
         for listener in self.listeners:
@@ -343,7 +344,9 @@ class SafeMachine:
         outside the limits: the next write's step is measured from where the machine really is)."""
         if self.last_command is None:
             raw = np.asarray(self.inner.read_actuators(), dtype=np.float64)
-            self.last_command, self._readback, self._positions = raw, raw, [raw]
+            self.last_command, self._fresh = raw, raw
+            self._positions.clear()
+            self._positions.append(raw)
             self._checked_command = raw
         return self.last_command.copy()
 
@@ -358,9 +361,8 @@ class SafeMachine:
             self._checked_command = command
             raw = self._check_stale(raw, command)
         self._check_explained(raw)
-        self._readback = raw
         if self._agrees(raw, command):
-            self._positions = [command]
+            self._fresh = raw
         return raw
 
     def _check_stale(self, raw: FloatArray, command: FloatArray) -> FloatArray:
@@ -379,16 +381,20 @@ class SafeMachine:
         return raw
 
     def _check_explained(self, raw: FloatArray) -> None:
-        """A read-back must lie within the span of the settings the machine may be at (the last
-        agreeing read-back and the commands since), up to `moved_tolerance` of a step."""
+        """A read-back must be one of the recent commands (a stale read-back, however old: July 2020's
+        resets read back the previous episode's end) or lie between the last two (a piezo on its way),
+        up to `moved_tolerance` of a step. Anything else is someone else's move."""
         if not self._positions:
             return
-        span = np.vstack(self._positions)
         slack = np.maximum(self.policy.moved_tolerance * self.max_step, self.policy.readback_tolerance)
-        if np.all(raw >= span.min(axis=0) - slack) and np.all(raw <= span.max(axis=0) + slack):
+        recent = np.vstack(self._positions)
+        if np.any(np.all(np.abs(recent - raw) <= slack, axis=1)):
+            return
+        moving = recent[-2:]
+        if np.all(raw >= moving.min(axis=0) - slack) and np.all(raw <= moving.max(axis=0) + slack):
             return
         reason = (f"the machine was moved from outside: read-back {np.round(raw, 3).tolist()} is neither the command "
-                  f"{np.round(span[-1], 3).tolist()} nor an earlier one")
+                  f"{np.round(recent[-1], 3).tolist()} nor an earlier one")
         if self.run_record is not None and self.run_record.state in ("running", "paused"):
             self._set_state(self.run_record, "aborted", reason)
             self.run_record.aborted_with = "hold"

@@ -9,7 +9,7 @@ from pydantic import ValidationError
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session
 
-from agents.optimizers import OPTIMIZERS
+from agents.optimizers import DEFAULT_METHOD, OPTIMIZERS
 from agents.registry import ALGORITHMS, config_class
 from machine_interface.config import load_machines
 from machine_interface.errors import ConfigError
@@ -147,7 +147,7 @@ def create_run(
             raise RunSpecError(("body", "algorithm"), "give either a policy or an optimiser, not both")
         if policy is not None:
             algorithm = "policy"
-        algorithm = algorithm or "cobyla"
+        algorithm = algorithm or DEFAULT_METHOD
         if algorithm == "policy" and policy is None and active_policy(session, machine) is None:
             raise RunSpecError(("body", "policy"), f"machine '{machine}' has no active policy")
         if algorithm != "policy" and algorithm not in OPTIMIZERS:

@@ -13,6 +13,7 @@ import torch
 from pydantic import ValidationError
 from typer.testing import CliRunner
 
+from agents.base import follow_command
 from agents.data import Transitions, load_fermi_pickle
 from agents.evaluation import evaluate
 from agents.naf import NAF, NAF2, NAF2Config, NAFConfig, NAFNetwork
@@ -246,17 +247,18 @@ def test_track_commands_predict_carries_the_command_as_state() -> None:
     env = make_sim_env(0.0, 0.5, seed=1)
     agent = _setup(make_agent("naf2", FAST | {"track_commands": True}, seed=1))
     obs, _ = env.reset(options={"state": [0.1, 0.9, 0.2, 0.8]})
-    # start from a wrong command (as after a stale reset read-back): the first fresh read-back resyncs
-    state: Any = (obs, obs + 0.05)  # consistent with a stale read-back, so nothing tells it yet
+    # start from a wrong command (as after a stale reset read-back); every loop then hands back the
+    # command the env really sent (the safety layer may hold a step short while a read-back is stale,
+    # which no prediction can know), so the tracking is right after every step, stale or not
+    state: Any = (obs, obs + 0.05)
     stale, right = 0, []
-    # (the safety layer may hold a step short while a read-back is stale: the tracking can then need
-    # the next fresh read-back to resync, so it is judged over the second half of 20 steps)
     for _ in range(20):
         action, state = agent.predict(obs, state)
-        obs, *_ = env.step(action)
-        right.append(bool(np.abs(state[1] - env.commanded_state).max() < 1e-3))
+        obs, _, _, _, info = env.step(action)
+        state = follow_command(agent, state, info)
+        right.append(bool(np.abs(state[1] - env.commanded_state).max() < 1e-6))
         stale += int(np.abs(obs - env.commanded_state).max() > 1e-3)
-    assert stale > 0 and not right[0] and all(right[-10:]), right
+    assert stale > 0 and all(right), right
     # the action is the one for the tracked command, not for the read-back
     assert np.array_equal(agent.predict(obs, state)[0], agent.predict(state[1].astype(np.float32))[0])
     # a new episode starts from its observation, whatever state is passed in

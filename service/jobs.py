@@ -624,6 +624,11 @@ class RQDispatcher:
         except NoSuchJobError:
             return None
         status = job.get_status(refresh=False)
+        if status == JobStatus.QUEUED and job.get_position() is None:
+            return None  # taken off the queue by a worker that died before it could start it
+        if status == JobStatus.STARTED and job.started_at is not None and (
+                utcnow() - job.started_at).total_seconds() > self.settings.stale_after_s:
+            return None  # started by a worker that died before it claimed the run (the claim comes first)
         if status in (JobStatus.FAILED, JobStatus.STOPPED, JobStatus.CANCELED):
             info = (job.latest_result().exc_string if job.latest_result() else None) or str(status)  # type: ignore[union-attr]
             return f"failed: {info.strip().splitlines()[-1]}"

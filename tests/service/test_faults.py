@@ -6,6 +6,7 @@ is created, and a run that was committed but never enqueued."""
 
 from __future__ import annotations
 
+import datetime as dt
 import itertools
 import os
 import signal
@@ -164,3 +165,33 @@ def test_a_run_committed_but_never_enqueued_is_reconciled(stack: Stack) -> None:
         stranded = run.id
     done = stack.wait(stranded, timeout=40)
     assert done["status"] in ("succeeded", "not_reached") and done["attempts"] == 1, done
+
+
+def test_a_job_taken_by_a_worker_that_died_before_claiming_is_reconciled(pg_clean: str) -> None:
+    """A worker killed between taking the job off the queue and claiming the run (the soak's kills hit
+    it): the queue no longer holds the job, no worker runs it; the reconciler enqueues it again.
+    The dead worker is played by hand (popping the job id as its BLPOP would): the window is
+    milliseconds wide and cannot be hit on purpose otherwise."""
+    from service.jobs import RQDispatcher, reconcile_queued
+    from service.settings import Settings
+    from tests.service.conftest import REDIS_URL
+
+    settings = Settings(database_url=pg_clean, redis_url=REDIS_URL, queue_prefix=f"bt-reconcile-{os.getpid()}")
+    dispatcher = RQDispatcher(settings)
+    sessions = make_sessionmaker(make_engine(pg_clean))
+    try:
+        with sessions() as s:
+            run = Run(kind="correct", machine="fermi-sim", algorithm="cobyla", budget=5)
+            s.add(run)
+            s.commit()
+            dispatcher.enqueue(run)
+            assert dispatcher.job_state(run) == "pending"
+            queue = dispatcher.queues[settings.machine_queue]
+            assert dispatcher.redis.lpop(queue.key) is not None  # the worker took it, then died
+            assert dispatcher.job_state(run) is None
+        later = run.created_at + dt.timedelta(seconds=10)
+        assert reconcile_queued(sessions, dispatcher, now=later)["requeued"] == [run.id]
+        assert dispatcher.job_state(run) == "pending" and queue.count == 1
+    finally:
+        for key in dispatcher.redis.scan_iter(f"*{settings.queue_prefix}*"):
+            dispatcher.redis.delete(key)

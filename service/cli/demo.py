@@ -17,7 +17,7 @@ from rich.console import Console
 from rich.table import Table
 
 from agents.evaluation import FINAL_SEED, VerificationCallback, random_starts
-from agents.optimizers import CorrectionResult, correct_with_optimizer, correct_with_policy
+from agents.optimizers import DEFAULT_METHOD, CorrectionResult, correct_with_optimizer, correct_with_policy
 from agents.oracles import StraightLineOracle, TimeOptimalOracle
 from agents.registry import ALGORITHMS, make_agent
 from machine_interface.config import FermiSimConfig, make_env
@@ -79,7 +79,8 @@ def demo(
     env = make_env(FermiSimConfig(name="fermi-sim"))
     controllers["time-optimal oracle"] = TimeOptimalOracle(env)
     controllers["straight-line oracle"] = StraightLineOracle(env)
-    controllers["cobyla"] = None
+    optimizers = (DEFAULT_METHOD, "cobyla")  # the default "correct now" without a policy, and its classic peer
+    controllers.update({method: method for method in optimizers})
     table = Table(
         "controller",
         "success",
@@ -95,8 +96,8 @@ def demo(
         results = []
         for i, start in enumerate(random_starts(starts, FINAL_SEED + seed)):
             env.reset(options={"state": start.tolist()})
-            if controller is None:
-                results.append(correct_with_optimizer(env, "cobyla", max_evals=200, seed=seed + i))
+            if isinstance(controller, str):
+                results.append(correct_with_optimizer(env, controller, max_evals=200, seed=seed + i))
             else:
                 results.append(correct_with_policy(env, controller, max_steps=10, method=name))
         _row(table, name, results, time.perf_counter() - t0)

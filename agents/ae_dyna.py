@@ -26,7 +26,7 @@ import io
 import json
 import time
 import zipfile
-from typing import Annotated, Any, ClassVar, Literal, Self
+from typing import Annotated, Any, ClassVar, Literal, Self, cast
 
 import gymnasium as gym
 import numpy as np
@@ -39,7 +39,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 
 from agents.base import MAX_BUFFER, MAX_LAYERS, MAX_STEPS, Agent, Callback, LayerWidth, Progress
 from agents.data import Transitions, commanded_setting
-from agents.dynamics import AnchoredEnsemble, EnsembleConfig
+from agents.dynamics import AnchoredEnsemble, EnsembleConfig, FloatArray
 from agents.model_env import ModelVecEnv, UncertaintyMode, evaluate_on_members, unit_to_action
 
 
@@ -141,28 +141,33 @@ def _box(d: dict[str, list[float]]) -> gym.spaces.Box:
     return gym.spaces.Box(np.asarray(d["low"], np.float32), np.asarray(d["high"], np.float32), dtype=np.float32)
 
 
-class AEDyna(Agent):
+def spaces_from_data(data: Transitions) -> tuple[gym.spaces.Box, gym.spaces.Box]:
+    """The FERMI convention read off a dataset with no env at hand: states in [0, 1] (or the data's
+    range) and symmetric action limits at the largest action seen."""
+    both = np.concatenate([data.obs, data.next_obs])
+    low = np.minimum(both.min(axis=0), 0.0) if both.min() >= 0 else both.min(axis=0)
+    high = np.maximum(both.max(axis=0), 1.0) if both.max() <= 1 else both.max(axis=0)
+    m = np.abs(data.actions).max(axis=0)
+    return (gym.spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32),
+            gym.spaces.Box((-m).astype(np.float32), m.astype(np.float32), dtype=np.float32))
+
+
+class AEDyna(Agent[AEDynaConfig]):
     """The shared loop; subclasses choose the controller and whether it is reset on refit."""
 
-    config_class: ClassVar[type[AEDynaConfig]] = AEDynaConfig
+    config_class: ClassVar[type[BaseModel]] = AEDynaConfig
     controller_class: ClassVar[type[BaseAlgorithm]]
     reset_controller: ClassVar[bool]
-    algorithm = "ae-dyna"
+    algorithm: ClassVar[str] = "ae-dyna"
 
     def __init__(self, config: AEDynaConfig | None = None, seed: int | None = None) -> None:
-        self.config = config if config is not None else self.config_class()
-        if not isinstance(self.config, self.config_class):
-            raise TypeError(f"{type(self).__name__} needs a {self.config_class.__name__}, "
-                            f"got {type(self.config).__name__}")
-        self.seed = seed
-        self.rng = np.random.default_rng(seed)
-        self.compute_seconds = 0.0
+        super().__init__(config, seed)
         self.model: AnchoredEnsemble | None = None
         self.controller: BaseAlgorithm | None = None
         self.model_env: ModelVecEnv | None = None
-        self.observation_space: gym.spaces.Box | None = None
-        self.action_space: gym.spaces.Box | None = None
-        self.data: Transitions | None = None
+        self.data: Transitions | None = None  # every real transition learned from, states as learned
+        self._pending: list[tuple[Any, ...]] = []  # rows of the running batch, not yet in `data`
+        self.since_fit = 0  # rows added since the last model fit
         self.fits = 0
         self.history: list[dict[str, Any]] = []  # per fit: data size, model losses, member scores, epochs
 
@@ -171,68 +176,118 @@ class AEDyna(Agent):
         raise NotImplementedError
 
     # -- set-up ------------------------------------------------------------------------------------
-    def _setup(self, observation_space: gym.spaces.Space[Any], action_space: gym.spaces.Space[Any]) -> None:
-        if not isinstance(observation_space, gym.spaces.Box) or not isinstance(action_space, gym.spaces.Box):
-            raise TypeError("AE-DYNA needs Box observation and action spaces")
-        if self.observation_space is not None and self.observation_space.shape != observation_space.shape:
-            raise ValueError("this agent was trained on another observation space")
-        self.observation_space, self.action_space = observation_space, action_space
+    def _build(self, observation_space: gym.spaces.Box, action_space: gym.spaces.Box) -> None:
         obs_dim, act_dim = int(np.prod(observation_space.shape)), int(np.prod(action_space.shape))
-        if self.data is None:
-            self.data = Transitions.empty(obs_dim, act_dim)
-        if self.model is None:
-            obs_bounds = (np.asarray(observation_space.low, float), np.asarray(observation_space.high, float))
-            if not np.all(np.isfinite(obs_bounds[0])) or not np.all(np.isfinite(obs_bounds[1])):
-                obs_bounds = None  # type: ignore[assignment]  # infinite boxes: bounds from the data
-            act_bounds = (np.asarray(action_space.low, float), np.asarray(action_space.high, float))
-            self.model = AnchoredEnsemble(obs_dim, act_dim, self.config.ensemble,
-                                          seed=int(self.rng.integers(2**31)), obs_bounds=obs_bounds,
-                                          action_bounds=act_bounds)
+        self.data = Transitions.empty(obs_dim, act_dim)
+        obs_bounds: tuple[FloatArray, FloatArray] | None = (
+            np.asarray(observation_space.low, float), np.asarray(observation_space.high, float))
+        if obs_bounds is not None and not (np.all(np.isfinite(obs_bounds[0])) and np.all(np.isfinite(obs_bounds[1]))):
+            obs_bounds = None  # infinite boxes: bounds from the data
+        act_bounds = (np.asarray(action_space.low, float), np.asarray(action_space.high, float))
+        self.model = AnchoredEnsemble(obs_dim, act_dim, self.config.ensemble, seed=int(self.rng.integers(2**31)),
+                                      obs_bounds=obs_bounds, action_bounds=act_bounds)
+
+    def _spaces(self) -> tuple[gym.spaces.Box, gym.spaces.Box]:
+        if self.observation_space is None or self.action_space is None:
+            raise RuntimeError(f"the {self.algorithm} agent has no spaces yet: call setup(obs_space, action_space) "
+                               "or learn(env, ...) first")
+        return self.observation_space, self.action_space
+
+    # -- data --------------------------------------------------------------------------------------
+    def _all_data(self) -> Transitions:
+        """`data` with the running batch's rows folded in (a checkpoint and a fit see every row)."""
+        assert self.data is not None
+        if self._pending:
+            cols = list(zip(*self._pending, strict=True))
+            batch = Transitions(
+                np.asarray(cols[0], np.float64), np.asarray(cols[1], np.float64), np.asarray(cols[2], np.float64),
+                np.asarray(cols[3], np.float64), np.asarray(cols[4], bool), np.asarray(cols[5], bool),
+            )
+            self.data = self.data.concat(batch)
+            self._pending = []
+        return self.data
+
+    def add_transitions(self, data: Transitions) -> None:
+        """Recorded transitions into the model's data (with `track_commands`, their commanded settings
+        as the states when known); the next `learn` / `learn_offline` refits on them."""
+        self._check_width(data)
+        if not len(data):
+            return
+        obs, next_obs = data.states(self.config.track_commands)
+        learned = Transitions(obs, data.actions, data.rewards, next_obs, data.terminated, data.truncated)
+        self.data = self._all_data().concat(learned)
+        self.since_fit += len(data)
+
+    def _rows_to_next_fit(self) -> int:
+        """Rows still to collect before the next refit: the random walk first, then a batch."""
+        if self.fits == 0:
+            return self.config.initial_steps - len(self._all_data())
+        return self.config.batch_steps - self.since_fit
 
     # -- the model-based part ------------------------------------------------------------------------
-    def _fit_and_train(self, max_epochs: int | None = None) -> dict[str, float]:
-        """Refit the ensemble on all data, then train the controller epoch by epoch on it."""
-        assert self.model is not None and self.data is not None and self.action_space is not None
-        assert self.observation_space is not None
+    def _fit_model(self) -> dict[str, float]:
+        """Refit the ensemble on all data; a new (AE-DYNA-SAC) or the kept (ME-TRPO) controller."""
+        assert self.model is not None
+        observation_space, action_space = self._spaces()
         c = self.config
-        t0 = time.perf_counter()
-        d = self.data
-        reports = self.model.fit(d.obs, d.actions, d.rewards, d.next_obs)
-        t_fit = time.perf_counter() - t0
+        with self.computing():
+            t0 = time.perf_counter()
+            d = self._all_data()
+            if len(d) < 2:
+                raise ValueError(f"{self.algorithm} needs at least 2 transitions to fit its model, has {len(d)}")
+            reports = self.model.fit(d.obs, d.actions, d.rewards, d.next_obs)
+            starts = np.concatenate([d.obs, d.next_obs])
+            if self.model_env is None:
+                self.model_env = ModelVecEnv(self.model, starts, observation_space, action_space,
+                                             num_envs=c.n_envs, horizon=c.horizon, terminate_above=c.terminate_above,
+                                             uncertainty=c.uncertainty, seed=int(self.rng.integers(2**31)))
+            else:
+                self.model_env.set_starts(starts)
+            if self.controller is not None and self.controller.get_env() is None:
+                self.controller.set_env(self.model_env)  # a kept controller restored from a checkpoint
+            self.fits += 1
+            self.since_fit = 0
+            if self.controller is None or self.reset_controller:
+                self.controller = self._new_controller(self.model_env, int(self.rng.integers(2**31)))
+        return {"data": float(len(d)), "fit_seconds": time.perf_counter() - t0,
+                "model_val_mse": float(np.mean([np.mean(r.val_mse) for r in reports.values()]))}
+
+    def _validate(self, val_starts: FloatArray) -> FloatArray:
+        """The controller's mean return on every member separately (the paper's validation)."""
+        assert self.model is not None and self.controller is not None
+        _, action_space = self._spaces()
+        c = self.config
+        policy = _RealUnits(self.controller, action_space)
+        return evaluate_on_members(policy, self.model, val_starts, action_space, c.horizon, c.terminate_above)
+
+    def _val_starts(self) -> FloatArray:
+        d = self._all_data()
         starts = np.concatenate([d.obs, d.next_obs])
-        if self.model_env is None:
-            self.model_env = ModelVecEnv(self.model, starts, self.observation_space, self.action_space,
-                                         num_envs=c.n_envs, horizon=c.horizon, terminate_above=c.terminate_above,
-                                         uncertainty=c.uncertainty, seed=int(self.rng.integers(2**31)))
-        else:
-            self.model_env.set_starts(starts)
-        self.fits += 1
-        if self.controller is None or self.reset_controller:
-            self.controller = self._new_controller(self.model_env, int(self.rng.integers(2**31)))
-        val_starts = starts[self.rng.integers(len(starts), size=c.validation_starts)]
-        policy = _RealUnits(self.controller, self.action_space)
-        best = evaluate_on_members(policy, self.model, val_starts, self.action_space, c.horizon, c.terminate_above)
-        majority = self.model.config.n_members // 2 + 1
-        epochs = 0
-        for _ in range(max_epochs or c.max_epochs):
-            self.controller.learn(total_timesteps=c.epoch_steps, reset_num_timesteps=False)
-            epochs += 1
-            scores = evaluate_on_members(policy, self.model, val_starts, self.action_space, c.horizon,
-                                         c.terminate_above)
-            improved = int(np.sum(scores > best))
-            best = np.maximum(best, scores)
-            if improved < majority:
-                break  # no longer improving on most members: time for real data
-        elapsed = time.perf_counter() - t0
-        self.compute_seconds += elapsed
-        summary = {
-            "data": float(len(d)),
-            "fit_seconds": t_fit,
-            "train_seconds": elapsed - t_fit,
-            "controller_epochs": float(epochs),
-            "model_val_mse": float(np.mean([np.mean(r.val_mse) for r in reports.values()])),
-            "member_score_mean": float(np.mean(best)),
-        }
+        return starts[self.rng.integers(len(starts), size=self.config.validation_starts)]
+
+    def _fit_and_train(self, max_epochs: int | None = None) -> dict[str, float]:
+        """Refit the ensemble on all data, then train the controller epoch by epoch on it while it
+        improves on a majority of the members."""
+        summary = self._fit_model()
+        assert self.model is not None and self.controller is not None
+        c = self.config
+        with self.computing():
+            t0 = time.perf_counter()
+            val_starts = self._val_starts()
+            best = self._validate(val_starts)
+            majority = self.model.config.n_members // 2 + 1
+            epochs = 0
+            for _ in range(max_epochs or c.max_epochs):
+                self.controller.learn(total_timesteps=c.epoch_steps, reset_num_timesteps=False)
+                self.updates += c.epoch_steps
+                epochs += 1
+                scores = self._validate(val_starts)
+                improved = int(np.sum(scores > best))
+                best = np.maximum(best, scores)
+                if improved < majority:
+                    break  # no longer improving on most members: time for real data
+        summary.update(train_seconds=time.perf_counter() - t0, controller_epochs=float(epochs),
+                       member_score_mean=float(np.mean(best)))
         self.history.append(summary)
         return summary
 
@@ -246,38 +301,46 @@ class AEDyna(Agent):
         return _RealUnits(self.controller, self.action_space).predict(observation, deterministic=deterministic)
 
     def _explore(self, obs: NDArray[np.float32]) -> NDArray[np.float64]:
-        assert self.action_space is not None
+        _, action_space = self._spaces()
         if self.controller is None:
-            return self.action_space.sample().astype(np.float64)
+            return action_space.sample().astype(np.float64)
         unit, _ = self.controller.predict(obs, deterministic=True)
         unit = unit + self.rng.normal(0.0, self.config.exploration_noise, size=np.shape(unit))
-        return unit_to_action(unit, self.action_space)
+        return unit_to_action(unit, action_space)
 
     # -- online training ---------------------------------------------------------------------------
     def learn(self, env: gym.Env[Any, Any], budget: int, callback: Callback | None = None) -> Self:
+        """Online: random walk, then batches of real steps between refits. Data the agent already holds
+        (a checkpoint, `add_transitions`) counts toward the random walk and the running batch."""
         if budget < 1:
             raise ValueError("budget must be >= 1 real step")
-        self._setup(env.observation_space, env.action_space)
-        self.action_space.seed(int(self.rng.integers(2**31)))  # type: ignore[union-attr]
+        self.setup(env.observation_space, env.action_space)
+        observation_space, action_space = self._spaces()
+        action_space.seed(int(self.rng.integers(2**31)))
         c = self.config
         obs, info = env.reset(seed=int(self.rng.integers(2**31)))
         command = np.asarray(info.get("commanded_state", obs), np.float64)  # what the env last sent (track_commands)
-        low, high = self.observation_space.low, self.observation_space.high  # type: ignore[union-attr]
-        action_low, action_high = self.action_space.low, self.action_space.high  # type: ignore[union-attr]
+        low, high = observation_space.low, observation_space.high
         steps, episodes = 0, 0
-        next_fit = min(c.initial_steps, budget)
-        rows: list[tuple[Any, ...]] = []
+        if self._rows_to_next_fit() <= 0:  # enough data before the first step (stored, or a resumed tail)
+            self._fit_and_train()
         while steps < budget:
-            action = self._explore(obs)
+            with self.computing():
+                action = self._explore(obs)
             next_obs, reward, terminated, truncated, info = env.step(action.astype(np.float32))
             if c.track_commands:
                 next_command = (np.asarray(info["commanded_state"], np.float64) if "commanded_state" in info  # sent
-                                else commanded_setting(command, action, action_low, action_high, low, high))
-                rows.append((command, action, float(reward), next_command, bool(terminated), bool(truncated)))
+                                else commanded_setting(command, action, action_space.low, action_space.high, low,
+                                                       high))
+                row = (command, action, float(reward), next_command, bool(terminated), bool(truncated))
             else:
                 next_command = np.asarray(next_obs, np.float64)
-                rows.append((obs, action, float(reward), next_obs, bool(terminated), bool(truncated)))
+                row = (obs, action, float(reward), next_obs, bool(terminated), bool(truncated))
+            if info.get("learnable", True):  # like NAF: a step the safety layer paused is not learned from
+                self._pending.append(row)
+                self.since_fit += 1
             steps += 1
+            self.steps += 1
             if terminated or truncated:
                 episodes += 1
                 obs, info = env.reset()
@@ -285,56 +348,44 @@ class AEDyna(Agent):
             else:
                 obs, command = next_obs, next_command
             metrics: dict[str, float] = {"compute_seconds": self.compute_seconds}
-            if steps == next_fit:
-                self._append(rows)
-                rows = []
+            if self._rows_to_next_fit() <= 0 or (steps == budget and self.since_fit > 0):
                 metrics.update(self._fit_and_train())
-                next_fit = min(steps + c.batch_steps, budget)
             if callback is not None and not callback(
                 self, Progress(steps, budget, episodes, float(reward), dict(info), metrics)
             ):
                 break
-        self._append(rows)
+        self._all_data()
         return self
 
-    def _append(self, rows: list[tuple[Any, ...]]) -> None:
-        assert self.data is not None
-        if not rows:
-            return
-        cols = list(zip(*rows, strict=True))
-        batch = Transitions(
-            np.asarray(cols[0], np.float64), np.asarray(cols[1], np.float64), np.asarray(cols[2], np.float64),
-            np.asarray(cols[3], np.float64), np.asarray(cols[4], bool), np.asarray(cols[5], bool),
-        )
-        self.data = self.data.concat(batch)
-
     # -- offline training ---------------------------------------------------------------------------
-    def learn_offline(
-        self,
-        transitions: Transitions,
-        epochs: int | None = None,
-        observation_space: gym.spaces.Box | None = None,
-        action_space: gym.spaces.Box | None = None,
-    ) -> Self:
-        """Fit the model on stored transitions and train a controller on it: no machine involved.
+    def learn_offline(self, data: Transitions, budget: int, callback: Callback | None = None) -> Self:
+        """Fit the model on all data (after adding `data`), then `budget` synthetic controller steps on it,
+        in epochs of `epoch_steps`, each validated on every member (the callback sees the scores).
 
-        Spaces default to the FERMI convention read off the data: states in [0, 1] (or the data's
-        range) and symmetric action limits at the largest action seen.
-        """
-        if len(transitions) < 2:
-            raise ValueError("offline training needs at least 2 transitions")
-        if observation_space is None:
-            both = np.concatenate([transitions.obs, transitions.next_obs])
-            low = np.minimum(both.min(axis=0), 0.0) if both.min() >= 0 else both.min(axis=0)
-            high = np.maximum(both.max(axis=0), 1.0) if both.max() <= 1 else both.max(axis=0)
-            observation_space = gym.spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
-        if action_space is None:
-            m = np.abs(transitions.actions).max(axis=0)
-            action_space = gym.spaces.Box((-m).astype(np.float32), m.astype(np.float32), dtype=np.float32)
-        self._setup(observation_space, action_space)
-        assert self.data is not None
-        self.data = self.data.concat(transitions)
-        self._fit_and_train(max_epochs=epochs)
+        Without `setup`, the spaces are read off the data (`spaces_from_data`)."""
+        if budget < 0:
+            raise ValueError("budget must be >= 0")
+        if not self.is_setup:
+            if not len(data):
+                raise ValueError("offline training of an agent without spaces needs transitions")
+            self.setup(*spaces_from_data(data))
+        self.add_transitions(data)
+        summary = self._fit_model()
+        assert self.controller is not None
+        val_starts = self._val_starts()
+        done = 0
+        while done < budget:
+            n = min(self.config.epoch_steps, budget - done)
+            with self.computing():
+                self.controller.learn(total_timesteps=n, reset_num_timesteps=False)
+                scores = self._validate(val_starts)
+            done += n
+            self.updates += n
+            summary.update(member_score_mean=float(np.mean(scores)), member_score_min=float(np.min(scores)),
+                           compute_seconds=self.compute_seconds)
+            if callback is not None and not callback(self, Progress(done, budget, 0, 0.0, {}, dict(summary))):
+                break
+        self.history.append({**summary, "offline_steps": float(done)})
         return self
 
     # -- persistence -------------------------------------------------------------------------------
@@ -347,6 +398,8 @@ class AEDyna(Agent):
                 "config": self.config.model_dump(mode="json"),
                 "seed": self.seed,
                 "compute_seconds": self.compute_seconds,
+                "counters": [self.steps, self.updates, self.since_fit],
+                "rng": self.rng.bit_generator.state,
                 "fits": self.fits,
                 "history": self.history,
             }
@@ -363,8 +416,9 @@ class AEDyna(Agent):
                 self.controller.save(ctrl, exclude=["env", "replay_buffer", "rollout_buffer"])
                 z.writestr("controller.zip", ctrl.getvalue())
             if self.data is not None:
+                data = self._all_data()
                 arrays = io.BytesIO()
-                np.savez(arrays, **{k: getattr(self.data, k) for k in
+                np.savez(arrays, **{k: getattr(data, k) for k in
                                     ("obs", "actions", "rewards", "next_obs", "terminated", "truncated")})
                 z.writestr("data.npz", arrays.getvalue())
         return buf.getvalue()
@@ -378,13 +432,17 @@ class AEDyna(Agent):
             raise ValueError(f"not a saved {cls.algorithm} agent: {exc}") from None
         if meta.get("algorithm") != cls.algorithm:
             raise ValueError(f"saved agent is '{meta.get('algorithm')}', not '{cls.algorithm}'")
-        agent = cls(cls.config_class.model_validate(meta["config"]), seed=meta["seed"])
+        agent = cls(cast(AEDynaConfig, cls.config_class.model_validate(meta["config"])), seed=meta["seed"])
         agent.compute_seconds = float(meta["compute_seconds"])
+        if "counters" in meta:
+            agent.steps, agent.updates, agent.since_fit = (int(x) for x in meta["counters"])
+        if "rng" in meta:
+            agent.rng.bit_generator.state = meta["rng"]
         agent.fits = int(meta["fits"])
         agent.history = list(meta["history"])
         names = set(z.namelist())
         if "observation_space" in meta:
-            agent._setup(_box(meta["observation_space"]), _box(meta["action_space"]))
+            agent.setup(_box(meta["observation_space"]), _box(meta["action_space"]))
         if "model.pt" in names and agent.model is not None:
             state = torch.load(io.BytesIO(z.read("model.pt")), weights_only=True)
             agent.model.load_state_dict(state)
@@ -400,10 +458,10 @@ class AEDyna(Agent):
 class AEDynaSAC(AEDyna):
     """AE-DYNA-SAC: SAC trained from scratch on every new model, one random member per episode."""
 
-    config_class: ClassVar[type[AEDynaConfig]] = AEDynaSACConfig
+    config_class: ClassVar[type[BaseModel]] = AEDynaSACConfig
     controller_class: ClassVar[type[BaseAlgorithm]] = SAC
     reset_controller = True
-    algorithm = "ae-dyna-sac"
+    algorithm: ClassVar[str] = "ae-dyna-sac"
 
     def _new_controller(self, env: ModelVecEnv, seed: int) -> BaseAlgorithm:
         c = self.config
@@ -421,10 +479,10 @@ class AEDynaSAC(AEDyna):
 class METRPO(AEDyna):
     """ME-TRPO: one TRPO policy improved across all refits, a random member per synthetic step."""
 
-    config_class: ClassVar[type[AEDynaConfig]] = METRPOConfig
+    config_class: ClassVar[type[BaseModel]] = METRPOConfig
     controller_class: ClassVar[type[BaseAlgorithm]] = TRPO
     reset_controller = False
-    algorithm = "me-trpo"
+    algorithm: ClassVar[str] = "me-trpo"
 
     def _new_controller(self, env: ModelVecEnv, seed: int) -> BaseAlgorithm:
         c = self.config

@@ -1,22 +1,39 @@
 """The interface every Beamtune algorithm offers, in the shape Stable-Baselines3 users know.
 
-`learn(env, budget, callback)` trains on any gymnasium env for `budget` real steps;
-`predict(obs, deterministic=True)` returns `(action, None)` exactly like SB3, so SB3
-models and Beamtune agents are interchangeable in evaluation code; `save()` returns the
-whole agent as bytes and `load(bytes)` restores an identical policy.
+One base class, like SB3's `BaseAlgorithm`, so that the service, the CLI and the benchmarks
+drive every algorithm the same way and never probe for methods:
+- `Agent(config, seed)`: built from a typed pydantic config (`config_class`, the paper's defaults);
+- `setup(observation_space, action_space)`: builds the networks once (`learn` does it itself; call
+  it before `add_transitions` / `learn_offline` when no env is at hand);
+- `learn(env, budget, callback)`: online, for at most `budget` real steps of `env`;
+- `learn_offline(data, budget, callback)`: on stored transitions only, for `budget` updates (the
+  algorithm's own unit: NAF's gradient steps, AE-DYNA's synthetic controller steps); no env at all;
+- `add_transitions(data)`: recorded transitions into the agent's data (a resumed run's tail, a
+  machine's store), learned from by the next `learn` / `learn_offline`;
+- `predict(obs, deterministic=True)` returns `(action, state)` exactly like SB3, so SB3 models and
+  Beamtune agents are interchangeable in evaluation code;
+- `save() -> bytes` / `load(bytes)` restore an identical agent (tensors and plain data only);
+- compute accounting: `steps` (real steps learned from), `updates` and `compute_seconds` (the wall
+  time an algorithm spends thinking, the cost the paper names as model-based RL's weakness).
 Agents know nothing of HTTP or SQL.
 """
 
 from __future__ import annotations
 
+import contextlib
+import time
 from abc import ABC, abstractmethod
+from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import Annotated, Any, Protocol, Self
+from typing import Annotated, Any, ClassVar, Generic, Protocol, Self, TypeVar, cast
 
 import gymnasium as gym
 import numpy as np
+from gymnasium import spaces
 from numpy.typing import NDArray
-from pydantic import Field
+from pydantic import BaseModel, Field
+
+from agents.data import Transitions
 
 # Bounds the agents' configs share: a value outside them is refused, with the field's name, before a
 # run is queued, instead of failing (or exhausting the worker's memory) inside the job.
@@ -28,18 +45,19 @@ MAX_BUFFER = 1_000_000  # transitions a replay buffer preallocates
 
 @dataclass
 class Progress:
-    """What an agent reports after every real environment step."""
+    """What an agent reports while it learns: after every real step online, after every chunk of
+    updates offline (`steps` then counts updates, in the unit of `learn_offline`'s budget)."""
 
-    steps: int  # real environment steps used for training so far
+    steps: int  # units of this call's budget done so far
     budget: int
-    episodes: int  # finished training episodes
+    episodes: int  # finished training episodes (0 offline)
     last_reward: float
     last_info: dict[str, Any] = field(default_factory=dict)
     metrics: dict[str, float] = field(default_factory=dict)  # algorithm-specific (losses, ...)
 
 
 class Callback(Protocol):
-    """Called after every real step; returning False stops training (cancel, solved)."""
+    """Called by `learn` / `learn_offline`; returning False stops training (cancel, solved)."""
 
     def __call__(self, agent: Policy, progress: Progress) -> bool: ...
 
@@ -56,14 +74,89 @@ class Policy(Protocol):
     ) -> tuple[NDArray[np.float32], Any]: ...
 
 
-class Agent(ABC):
+ConfigT = TypeVar("ConfigT", bound=BaseModel)
+
+
+class Agent(ABC, Generic[ConfigT]):
     """Base class of the trainable algorithms (NAF, NAF2, AE-DYNA-SAC, ME-TRPO)."""
 
-    algorithm: str
+    algorithm: ClassVar[str]
+    config_class: ClassVar[type[BaseModel]]
 
+    def __init__(self, config: ConfigT | None = None, seed: int | None = None) -> None:
+        built = config if config is not None else self.config_class()
+        if not isinstance(built, self.config_class):
+            raise TypeError(f"{type(self).__name__} needs a {self.config_class.__name__}, got {type(built).__name__}")
+        self.config: ConfigT = cast(ConfigT, built)  # checked against config_class just above
+        self.seed = seed
+        self.rng = np.random.default_rng(seed)
+        self.observation_space: spaces.Box | None = None
+        self.action_space: spaces.Box | None = None
+        self.steps = 0  # real environment steps learned from, over the agent's life
+        self.updates = 0  # learning updates (the unit of an offline budget), over the agent's life
+        self.compute_seconds = 0.0  # wall time spent fitting, updating and choosing actions
+
+    # -- spaces ---------------------------------------------------------------------------------
+    @property
+    def is_setup(self) -> bool:
+        return self.observation_space is not None
+
+    def setup(self, observation_space: gym.Space[Any], action_space: gym.Space[Any]) -> None:
+        """Build the agent for these spaces (once; later calls only check that they agree)."""
+        if not isinstance(observation_space, spaces.Box) or not isinstance(action_space, spaces.Box):
+            raise TypeError(f"{self.algorithm} needs Box observation and action spaces")
+        if self.observation_space is not None and self.action_space is not None:
+            same = (observation_space.shape == self.observation_space.shape
+                    and action_space.shape == self.action_space.shape
+                    and np.allclose(action_space.low, self.action_space.low)
+                    and np.allclose(action_space.high, self.action_space.high))
+            if not same:
+                raise ValueError("the env's spaces differ from those the agent was built for")
+            return
+        self._build(observation_space, action_space)
+        self.observation_space, self.action_space = observation_space, action_space
+
+    @abstractmethod
+    def _build(self, observation_space: spaces.Box, action_space: spaces.Box) -> None:
+        """Create networks and buffers for the spaces (called once, by `setup`)."""
+
+    def _check_width(self, data: Transitions) -> None:
+        if self.observation_space is None or self.action_space is None:
+            raise RuntimeError(f"the {self.algorithm} agent has no spaces yet: call setup(obs_space, action_space) "
+                               "or learn(env, ...) first")
+        obs_dim = int(np.prod(self.observation_space.shape))
+        act_dim = int(np.prod(self.action_space.shape))
+        if data.obs.shape[1] != obs_dim or data.actions.shape[1] != act_dim:
+            raise ValueError(f"transitions have obs dim {data.obs.shape[1]} and action dim {data.actions.shape[1]}; "
+                             f"the agent has {obs_dim} and {act_dim}")
+
+    # -- compute accounting ---------------------------------------------------------------------
+    @contextlib.contextmanager
+    def computing(self) -> Iterator[None]:
+        """Count the wall time of the block as compute."""
+        tick = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.compute_seconds += time.perf_counter() - tick
+
+    def accounting(self) -> dict[str, float]:
+        """What this agent has cost so far: real steps, updates and compute seconds."""
+        return {"agent_steps": float(self.steps), "agent_updates": float(self.updates),
+                "compute_seconds": float(self.compute_seconds)}
+
+    # -- the contract ---------------------------------------------------------------------------
     @abstractmethod
     def learn(self, env: gym.Env[Any, Any], budget: int, callback: Callback | None = None) -> Self:
         """Train online for at most `budget` real steps of `env`."""
+
+    @abstractmethod
+    def learn_offline(self, data: Transitions, budget: int, callback: Callback | None = None) -> Self:
+        """Add `data` (may be empty: train on what the agent holds), then `budget` updates on it; no env."""
+
+    @abstractmethod
+    def add_transitions(self, data: Transitions) -> None:
+        """Recorded transitions (actions in env units) into the agent's data, learned from later."""
 
     @abstractmethod
     def predict(

@@ -98,7 +98,13 @@ def restricted_loads(data: bytes) -> Any:
 
 @dataclass
 class Transitions:
-    """A batch of transitions in time order (float64 arrays, boolean flags)."""
+    """A batch of transitions in time order (float64 arrays, boolean flags).
+
+    `obs` / `next_obs` are the read-backs. `command` / `next_command`, when known (recorded by the
+    service since migration 0004; FERMI's 2020 buffers lack them), are the normalised settings the
+    env had commanded before and after the action: with stale read-backs they are where the machine
+    really was, so agents that track commands learn from them (`states(track_commands=True)`).
+    """
 
     obs: NDArray[np.float64]
     actions: NDArray[np.float64]
@@ -106,18 +112,36 @@ class Transitions:
     next_obs: NDArray[np.float64]
     terminated: NDArray[np.bool_]
     truncated: NDArray[np.bool_]
+    command: NDArray[np.float64] | None = None
+    next_command: NDArray[np.float64] | None = None
 
     def __post_init__(self) -> None:
         n = len(self.rewards)
         for f in fields(self):
             value = getattr(self, f.name)
-            if len(value) != n:
+            if value is not None and len(value) != n:
                 raise InvalidBufferError(f"'{f.name}' has {len(value)} rows, 'rewards' has {n}")
         if self.obs.ndim != 2 or self.next_obs.shape != self.obs.shape or self.actions.ndim != 2:
             raise InvalidBufferError("obs, next_obs and actions must be 2-D arrays, obs and next_obs of equal shape")
+        if (self.command is None) != (self.next_command is None):
+            raise InvalidBufferError("give both 'command' and 'next_command', or neither")
+        if self.command is not None and self.next_command is not None and (
+                self.command.shape != self.obs.shape or self.next_command.shape != self.obs.shape):
+            raise InvalidBufferError("'command' and 'next_command' must have the shape of 'obs'")
 
     def __len__(self) -> int:
         return len(self.rewards)
+
+    @property
+    def has_commands(self) -> bool:
+        return self.command is not None
+
+    def states(self, track_commands: bool) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(state, next state) to learn from: the commanded settings when asked for and known, else
+        the read-backs."""
+        if track_commands and self.command is not None and self.next_command is not None:
+            return self.command, self.next_command
+        return self.obs, self.next_obs
 
     @classmethod
     def empty(cls, obs_dim: int, action_dim: int) -> Transitions:
@@ -131,10 +155,26 @@ class Transitions:
         )
 
     def concat(self, other: Transitions) -> Transitions:
-        return Transitions(*(np.concatenate([getattr(self, f.name), getattr(other, f.name)]) for f in fields(self)))
+        """Both batches in order; the commands survive only when both (or an empty side) have them."""
+        if not len(other):
+            return self
+        if not len(self):
+            return other
+        keep = self.has_commands and other.has_commands
+        joined: dict[str, Any] = {
+            f.name: None if f.name in COMMAND_FIELDS and not keep
+            else np.concatenate([getattr(self, f.name), getattr(other, f.name)])
+            for f in fields(self)
+        }
+        return Transitions(**joined)
 
     def slice(self, start: int | None = None, stop: int | None = None) -> Transitions:
-        return Transitions(*(getattr(self, f.name)[start:stop] for f in fields(self)))
+        rows: dict[str, Any] = {f.name: None if (v := getattr(self, f.name)) is None else v[start:stop]
+                                for f in fields(self)}
+        return Transitions(**rows)
+
+
+COMMAND_FIELDS = ("command", "next_command")
 
 
 def transitions_from_fermi_dict(buffer: Any, max_values: int | None = None) -> Transitions:

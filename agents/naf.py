@@ -18,7 +18,7 @@ from __future__ import annotations
 import io
 import json
 import time
-from typing import Any, ClassVar, Literal, Self
+from typing import Any, ClassVar, Literal, Self, cast
 
 import gymnasium as gym
 import numpy as np
@@ -288,20 +288,16 @@ class _ReplayBuffer:
         self.count, self.pos = int(state["count"]), int(state["pos"])
 
 
-class NAF(Agent):
+class NAF(Agent[NAFConfig]):
     """Single-network NAF (Gu et al. 2016) behind the SB3-style agent interface."""
 
-    algorithm: ClassVar[str] = "naf"  # type: ignore[misc]
-    config_class: ClassVar[type[NAFConfig]] = NAFConfig
+    algorithm: ClassVar[str] = "naf"
+    config_class: ClassVar[type[BaseModel]] = NAFConfig
     twin: ClassVar[bool] = False
+    offline_report_every: ClassVar[int] = 50  # gradient steps between offline progress callbacks
 
     def __init__(self, config: NAFConfig | None = None, seed: int | None = None) -> None:
-        self.config = config if config is not None else self.config_class()
-        if not isinstance(self.config, self.config_class):
-            wanted, got = self.config_class.__name__, type(self.config).__name__
-            raise TypeError(f"{type(self).__name__} needs a {wanted}, got {got}")
-        self.seed = seed
-        self.rng = np.random.default_rng(seed)
+        super().__init__(config, seed)
         self.torch_gen = torch.Generator().manual_seed(seed if seed is not None else int(self.rng.integers(2**31)))
         self.obs_dim: int | None = None
         self.action_high: NDArray[np.float64] | None = None
@@ -311,31 +307,18 @@ class NAF(Agent):
         self.target: NAFNetwork | None = None
         self.optimizer: torch.optim.Optimizer | None = None
         self.buffer: _ReplayBuffer | None = None
-        self.steps = 0  # real environment steps trained on (online)
         self.episodes = 0
-        self.updates = 0
-        self.compute_seconds = 0.0  # time spent in action selection and gradient steps
         self._seeded_env = False
         self._params: list[torch.Tensor] = []
         self._target_params: list[torch.Tensor] = []
 
     # -- set-up ---------------------------------------------------------------------------------
-    @property
-    def is_setup(self) -> bool:
-        return self.network is not None
-
-    def setup(self, observation_space: gym.Space[Any], action_space: gym.Space[Any]) -> None:
-        """Build the networks for these spaces (done by `learn`; call it yourself to pretrain first)."""
-        if not isinstance(action_space, spaces.Box) or not isinstance(observation_space, spaces.Box):
-            raise TypeError("NAF needs Box observation and action spaces")
+    def _build(self, observation_space: spaces.Box, action_space: spaces.Box) -> None:
+        """The networks, their targets, the optimiser and the replay buffer for these spaces."""
         high = np.asarray(action_space.high, dtype=np.float64).reshape(-1)
         if not np.allclose(np.asarray(action_space.low, dtype=np.float64).reshape(-1), -high) or np.any(high <= 0):
             raise ValueError("NAF needs a symmetric action box (low = -high)")
         obs_dim = int(np.prod(observation_space.shape))
-        if self.is_setup:
-            if obs_dim != self.obs_dim or self.action_high is None or not np.allclose(high, self.action_high):
-                raise ValueError("the env's spaces differ from those the agent was built for")
-            return
         self.obs_dim, self.action_high = obs_dim, high
         self.obs_low = np.asarray(observation_space.low, dtype=np.float64).reshape(-1)
         self.obs_high = np.asarray(observation_space.high, dtype=np.float64).reshape(-1)
@@ -343,7 +326,7 @@ class NAF(Agent):
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(int(self.rng.integers(2**31)))
             members = 2 if self.twin else 1
-            bounds = (np.asarray(observation_space.low).reshape(-1), np.asarray(observation_space.high).reshape(-1))
+            bounds = (self.obs_low, self.obs_high)
             self.network = NAFNetwork(obs_dim, act_dim, self.config, members, *bounds)
             self.target = NAFNetwork(obs_dim, act_dim, self.config, members, *bounds)
             self.target.load_state_dict(self.network.state_dict())
@@ -490,18 +473,16 @@ class NAF(Agent):
             s0, a0, r0 = pending.pop(0)
             buffer.add(s0, a0, r0, next_state, terminated, horizon=len(rewards), returns=ret)
 
-    def add_transitions(self, transitions: Transitions) -> None:
-        """Put recorded transitions (actions in env units) into the replay buffer."""
+    def add_transitions(self, data: Transitions) -> None:
+        """Put recorded transitions (actions in env units) into the replay buffer; with `track_commands`
+        the commanded settings are the states, when the data has them (a stale read-back is not where
+        the machine was)."""
         buffer, high = self._require_setup()
-        if transitions.obs.shape[1] != self.obs_dim or transitions.actions.shape[1] != high.size:
-            raise ValueError(
-                f"transitions have obs dim {transitions.obs.shape[1]} and action dim {transitions.actions.shape[1]}; "
-                f"the agent has {self.obs_dim} and {high.size}"
-            )
-        scaled = np.clip(transitions.actions / high, -1.0, 1.0)
-        for i in range(len(transitions)):
-            buffer.add(transitions.obs[i], scaled[i], float(transitions.rewards[i]), transitions.next_obs[i],
-                       bool(transitions.terminated[i]))
+        self._check_width(data)
+        obs, next_obs = data.states(self.config.track_commands)
+        scaled = np.clip(data.actions / high, -1.0, 1.0)
+        for i in range(len(data)):
+            buffer.add(obs[i], scaled[i], float(data.rewards[i]), next_obs[i], bool(data.terminated[i]))
 
     def pretrain(self, transitions: Transitions | None = None, gradient_steps: int = 1000) -> dict[str, float]:
         """Offline training: add `transitions` (if given), then `gradient_steps` updates on the buffer."""
@@ -511,11 +492,26 @@ class NAF(Agent):
         if len(buffer) == 0:
             raise ValueError("pretraining needs transitions: the replay buffer is empty")
         metrics: dict[str, float] = {}
-        start = time.perf_counter()
-        for _ in range(gradient_steps):
-            metrics = self.update()
-        self.compute_seconds += time.perf_counter() - start
+        with self.computing():
+            for _ in range(gradient_steps):
+                metrics = self.update()
         return metrics
+
+    def learn_offline(self, data: Transitions, budget: int, callback: Callback | None = None) -> Self:
+        """`budget` gradient steps on the replay buffer after adding `data`; the callback runs every
+        `offline_report_every` steps (and after the last)."""
+        if budget < 0:
+            raise ValueError("budget must be >= 0")
+        if len(data):
+            self.add_transitions(data)
+        done = 0
+        while done < budget:
+            n = min(self.offline_report_every, budget - done)
+            metrics = self.pretrain(None, gradient_steps=n)
+            done += n
+            if callback is not None and not callback(self, Progress(done, budget, 0, 0.0, {}, dict(metrics))):
+                break
+        return self
 
     def learn(self, env: gym.Env[Any, Any], budget: int, callback: Callback | None = None) -> Self:
         """Online training for at most `budget` real steps; the callback runs after every step."""
@@ -592,6 +588,7 @@ class NAF(Agent):
             "config": self.config.model_dump_json(),
             "seed": self.seed,
             "counters": [self.steps, self.episodes, self.updates],
+            "compute_seconds": float(self.compute_seconds),
             "rng": json.dumps(self.rng.bit_generator.state),
             "torch_gen": self.torch_gen.get_state(),
         }
@@ -622,8 +619,9 @@ class NAF(Agent):
             raise ValueError(f"not a {cls.algorithm} checkpoint (unknown format)")
         if state["algorithm"] != cls.algorithm:
             raise ValueError(f"checkpoint is for '{state['algorithm']}', not '{cls.algorithm}'")
-        agent = cls(config=cls.config_class.model_validate_json(state["config"]), seed=state["seed"])
+        agent = cls(config=cast(NAFConfig, cls.config_class.model_validate_json(state["config"])), seed=state["seed"])
         agent.steps, agent.episodes, agent.updates = (int(x) for x in state["counters"])
+        agent.compute_seconds = float(state.get("compute_seconds", 0.0))
         agent._seeded_env = True
         if "network" in state:
             high = state["action_high"].numpy()
@@ -645,8 +643,8 @@ class NAF(Agent):
 class NAF2(NAF):
     """NAF2: twin networks with a min target, policy from network 1, target smoothing."""
 
-    algorithm: ClassVar[str] = "naf2"  # type: ignore[misc]
-    config_class: ClassVar[type[NAFConfig]] = NAF2Config
+    algorithm: ClassVar[str] = "naf2"
+    config_class: ClassVar[type[BaseModel]] = NAF2Config
     twin: ClassVar[bool] = True
 
     def _replayed_actions(self, actions: torch.Tensor) -> torch.Tensor:

@@ -26,7 +26,7 @@ class UnknownAlgorithm(ValueError):
     pass
 
 
-def agent_class(name: str) -> type[Agent]:
+def agent_class(name: str) -> type[Agent[Any]]:
     try:
         target = ALGORITHMS[name]
     except KeyError:
@@ -34,22 +34,22 @@ def agent_class(name: str) -> type[Agent]:
             f"unknown algorithm '{name}'; known: {', '.join(sorted(ALGORITHMS)) or 'none'}"
         ) from None
     module, _, cls = target.partition(":")
-    result: type[Agent] = getattr(importlib.import_module(module), cls)
+    result = getattr(importlib.import_module(module), cls)
+    if not (isinstance(result, type) and issubclass(result, Agent)):
+        raise UnknownAlgorithm(f"'{target}' is not an agents.base.Agent")
     return result
 
 
 def config_class(name: str) -> type[BaseModel]:
-    cls: type[BaseModel] = agent_class(name).config_class  # type: ignore[attr-defined]
-    return cls
+    return agent_class(name).config_class
 
 
-def make_agent(name: str, params: dict[str, Any] | None = None, seed: int | None = None) -> Agent:
+def make_agent(name: str, params: dict[str, Any] | None = None, seed: int | None = None) -> Agent[Any]:
     """Build an agent; `params` are validated against its config (pydantic ValidationError names the field)."""
     cls = agent_class(name)
-    config = config_class(name).model_validate(params or {})
-    agent: Agent = cls(config=config, seed=seed)  # type: ignore[call-arg]
-    return agent
+    config = cls.config_class.model_validate(params or {})
+    return cls(config=config, seed=seed)
 
 
-def load_agent(name: str, data: bytes) -> Agent:
+def load_agent(name: str, data: bytes) -> Agent[Any]:
     return agent_class(name).load(data)

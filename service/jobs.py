@@ -68,10 +68,6 @@ def uses_machine(run: Run) -> bool:
     return not (run.kind == "train" and run.dataset_id is not None)
 
 
-class OfflineLearner(Protocol):
-    def learn_offline(self, data: Transitions, budget: int, callback: Any = None) -> Any: ...
-
-
 # -- liveness ----------------------------------------------------------------------------------
 class Heartbeat:
     """A thread that writes heartbeat and latest progress to the run row and renews the machine lock.
@@ -385,23 +381,20 @@ class RunJob:
         env, _ = self._env(run) if not offline else (make_env(get_machine_config(run.machine, self.settings.machines)),
                                                      None)
         try:
-            setup = getattr(agent, "setup", None)
-            if callable(setup) and not getattr(agent, "is_setup", True):
-                setup(env.observation_space, env.action_space)
-            add = getattr(agent, "add_transitions", None)
+            agent.setup(env.observation_space, env.action_space)
             if offline:
                 self.steps_offset = last_ckpt.steps if last_ckpt else 0
             else:
                 self.steps_offset = int(done)
                 # transitions recorded after the last checkpoint (all, without one) go back into the agent's buffer
                 since = last_ckpt.steps if last_ckpt else 0
-                if done > since and callable(add):
-                    add(self._run_tail(run.id, since))
+                if done > since:
+                    agent.add_transitions(self._run_tail(run.id, since))
                 if run.options.get("use_stored_data") and last_ckpt is None and done == 0:
                     # scheduled re-training: start from everything the machine has recorded, then add fresh steps
                     stored = load_transitions(self.engine, machine=run.machine, source="real", learnable_only=True)
-                    if len(stored) and callable(add):
-                        add(stored)
+                    if len(stored):
+                        agent.add_transitions(stored)
                     self.set_progress(stored_transitions=len(stored))
             remaining = max(0, run.budget - self.steps_offset)
             episodes_offset = int(run.progress.get("episodes", 0)) if self.steps_offset else 0
@@ -418,8 +411,11 @@ class RunJob:
 
             self.set_progress(steps=self.steps_offset, budget=run.budget)
             if offline:
-                data = load_transitions(self.engine, dataset_ids=[run.dataset_id])  # type: ignore[list-item]
-                self._learn_offline(run, agent, data, remaining, callback)
+                # a resumed offline run's checkpoint holds the dataset already: it trains on what it holds
+                data = (load_transitions(self.engine, dataset_ids=[run.dataset_id])  # type: ignore[list-item]
+                        if last_ckpt is None else Transitions.empty(len(env.window.reference),
+                                                                    len(env.window.reference)))
+                agent.learn_offline(data, remaining, callback)
             else:
                 # failure or cancel inside the run applies the machine's on_abort (default: back to the start)
                 with env.machine.run():
@@ -458,23 +454,6 @@ class RunJob:
                     .offset(skip - 1).limit(1)
                 )
         return load_transitions(self.engine, run_ids=[run_id], learnable_only=True, after_id=last_id)
-
-    def _learn_offline(self, run: Run, agent: Agent, data: Transitions, budget: int, callback: Any) -> None:
-        """`budget` gradient steps on stored data: `learn_offline` if the agent has it, else NAF's `pretrain`."""
-        learn_offline = getattr(agent, "learn_offline", None)
-        if callable(learn_offline):
-            learn_offline(data, budget, callback)
-            return
-        pretrain = getattr(agent, "pretrain", None)
-        if not callable(pretrain):
-            raise ValueError(f"algorithm '{run.algorithm}' cannot train offline on a dataset")
-        chunk, done, first = 50, 0, True
-        while done < budget:
-            n = min(chunk, budget - done)
-            metrics = pretrain(data if first else None, gradient_steps=n)
-            first, done = False, done + n
-            if not callback(agent, Progress(done, budget, 0, 0.0, {}, dict(metrics or {}))):
-                break
 
     def _policy_for(self, run: Run) -> tuple[PolicyRow, Agent]:
         with self.sessions() as session:

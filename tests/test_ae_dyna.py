@@ -186,7 +186,8 @@ def test_offline_training_on_a_shared_buffer_never_touches_a_machine() -> None:
         ),
         seed=0,
     )
-    agent.learn_offline(data, observation_space=env.observation_space, action_space=env.action_space)
+    agent.setup(env.observation_space, env.action_space)
+    agent.learn_offline(data, budget=512)
     action, _ = agent.predict(data.obs[:5].astype(np.float32))
     assert action.shape == (5, 4) and np.all(np.abs(action) <= 1 / 12 + 1e-6)
     assert agent.model is not None and agent.model.fitted and agent.controller is not None
@@ -195,7 +196,7 @@ def test_offline_training_on_a_shared_buffer_never_touches_a_machine() -> None:
         AEDynaSACConfig.model_validate({**TINY, "epoch_steps": 200, "max_epochs": 1, "ensemble": {"max_epochs": 40}}),
         seed=0,
     )
-    agent2.learn_offline(data)
+    agent2.learn_offline(data, budget=200)
     assert agent2.action_space is not None and np.allclose(agent2.action_space.high, np.abs(data.actions).max(0))
 
 
@@ -205,7 +206,7 @@ def test_save_load_round_trip() -> None:
         seed=0,
     )
     data = load_fermi_pickle(BUFFER).slice(0, 100)
-    agent.learn_offline(data)
+    agent.learn_offline(data, budget=200)
     restored = AEDynaSAC.load(agent.save())
     obs = data.obs[:10].astype(np.float32)
     np.testing.assert_allclose(restored.predict(obs)[0], agent.predict(obs)[0], atol=1e-6)

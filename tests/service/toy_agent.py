@@ -13,7 +13,7 @@ import io
 import itertools
 import json
 import time
-from typing import Any, Self
+from typing import Any, ClassVar, Self
 
 import gymnasium as gym
 import numpy as np
@@ -34,17 +34,19 @@ class QuadFitConfig(BaseModel):
     target_offset: float = Field(0.0, ge=-1.0, le=1.0)
 
 
-class QuadFit(Agent):
-    algorithm = "quadfit"
-    config_class = QuadFitConfig
+class QuadFit(Agent[QuadFitConfig]):
+    algorithm: ClassVar[str] = "quadfit"
+    config_class: ClassVar[type[BaseModel]] = QuadFitConfig
 
     def __init__(self, config: QuadFitConfig | None = None, seed: int | None = None) -> None:
-        self.config = config or QuadFitConfig()
-        self.rng = np.random.default_rng(seed)
+        super().__init__(config, seed)
         self.states = np.zeros((0, 4))
         self.intensities = np.zeros(0)
         self.target = np.full(4, 0.5)
         self.fitted = False
+
+    def _build(self, observation_space: gym.spaces.Box, action_space: gym.spaces.Box) -> None:
+        """Nothing to build: the model is a least-squares fit."""
 
     # data and model
     def add_transitions(self, data: Transitions) -> None:

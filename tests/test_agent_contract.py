@@ -1,0 +1,148 @@
+"""One agent contract (agents.base.Agent), honoured for real by NAF, NAF2, AE-DYNA-SAC and ME-TRPO.
+
+The service drives every algorithm through exactly these methods; a method that exists but
+does nothing useful (or has another signature) fails here, not inside a worker.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+
+from agents.ae_dyna import AEDyna
+from agents.base import Agent, Progress
+from agents.data import Transitions
+from agents.evaluation import evaluate
+from agents.naf import NAF
+from agents.registry import ALGORITHMS, agent_class, config_class, load_agent, make_agent
+from machine_interface.config import make_fermi_sim_env
+
+torch.set_num_threads(1)
+
+# Small networks and budgets that still learn offline from a random walk (measured: success 0 -> 0.45-0.6
+# and mean final intensity ~0.13 -> 0.85-0.94 over 20 seeded starts, each algorithm; a few seconds each).
+OFFLINE: dict[str, tuple[dict[str, Any], int, int]] = {  # params, transitions, budget (updates)
+    "naf": ({"hidden_sizes": [32, 32], "batch_size": 64, "recent_fraction": 0.0, "gamma": 0.5,
+             "learning_rate": 3e-3}, 600, 2000),
+    "naf2": ({"hidden_sizes": [32, 32], "batch_size": 64, "recent_fraction": 0.0, "gamma": 0.5,
+              "learning_rate": 3e-3}, 600, 2000),
+    "ae-dyna-sac": ({"net_arch": [32, 32], "ensemble": {"max_epochs": 100}}, 300, 3000),
+    "me-trpo": ({"net_arch": [32, 32], "n_envs": 8, "ensemble": {"max_epochs": 100}}, 300, 15000),
+}
+
+
+def random_walk(n: int, seed: int, lag: float = 0.0) -> Transitions:
+    """`n` transitions of uniformly random actions on the simulated FERMI, with the commanded settings."""
+    env = make_fermi_sim_env(max_episode_steps=10, lag=lag, seed=seed)
+    rng = np.random.default_rng(seed)
+    obs, info = env.reset(seed=seed)
+    command = np.asarray(info["commanded_state"])
+    rows: list[tuple[Any, ...]] = []
+    for _ in range(n):
+        action = rng.uniform(-1, 1, 4) * env.max_action
+        next_obs, reward, terminated, truncated, info = env.step(action.astype(np.float32))
+        next_command = np.asarray(info["commanded_state"])
+        rows.append((obs, action, reward, next_obs, terminated, truncated, command, next_command))
+        obs, command = next_obs, next_command
+        if terminated or truncated:
+            obs, info = env.reset()
+            command = np.asarray(info["commanded_state"])
+    cols = list(zip(*rows, strict=True))
+    return Transitions(*(np.asarray(c, dtype=bool if i in (4, 5) else np.float64) for i, c in enumerate(cols)))
+
+
+def _fresh(name: str, params: dict[str, Any] | None = None, seed: int = 0) -> Agent[Any]:
+    agent = make_agent(name, params or OFFLINE[name][0], seed=seed)
+    env = make_fermi_sim_env(max_episode_steps=10)
+    agent.setup(env.observation_space, env.action_space)
+    return agent
+
+
+def test_the_registry_builds_every_algorithm_from_its_typed_config() -> None:
+    for name in ALGORITHMS:
+        cls = agent_class(name)
+        assert issubclass(cls, Agent) and cls.algorithm == name and config_class(name) is cls.config_class
+        agent = make_agent(name, {}, seed=3)
+        assert isinstance(agent.config, cls.config_class) and agent.seed == 3 and not agent.is_setup
+        with pytest.raises(TypeError, match=cls.config_class.__name__):
+            cls(config=config_class("naf" if name != "naf" else "me-trpo")(), seed=0)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("name", list(OFFLINE))
+def test_offline_training_improves_verification_over_the_untrained_agent(name: str) -> None:
+    """learn_offline(data, budget, callback) on a random walk: no env is touched, and the trained agent
+    verifies better on the simulated machine than the same agent untrained."""
+    params, n, budget = OFFLINE[name]
+    data = random_walk(n, seed=0)
+    agent = _fresh(name, params)
+    env = make_fermi_sim_env(max_episode_steps=10)
+    before = evaluate(agent, env, n_episodes=20, seed=123)
+    seen: list[Progress] = []
+    agent.learn_offline(data, budget, lambda _a, p: seen.append(p) or True)
+    after = evaluate(agent, env, n_episodes=20, seed=123)
+    assert seen and seen[-1].steps == budget and all(p.budget == budget for p in seen)
+    assert [p.steps for p in seen] == sorted({p.steps for p in seen})  # progress only goes forward
+    assert agent.updates >= budget and agent.steps == 0 and agent.compute_seconds > 0  # offline: no real steps
+
+    def final(result: Any) -> float:
+        return float(np.mean([e.final_intensity for e in result.episodes]))
+
+    assert after.success_rate > before.success_rate, (before.summary(), after.summary())
+    assert final(after) > final(before) + 0.3, (final(before), final(after))
+    # the callback stops it: one report, then no more updates
+    stopped = _fresh(name, params)
+    calls: list[int] = []
+    stopped.learn_offline(data, budget, lambda _a, p: calls.append(p.steps) or False)
+    assert len(calls) == 1 and calls[0] < budget
+
+
+@pytest.mark.parametrize("name", list(ALGORITHMS))
+def test_add_transitions_save_and_load_keep_the_data_and_the_policy(name: str) -> None:
+    """Recorded transitions go into the agent's data, with their commanded settings when it tracks commands;
+    save/load restores the same data, counters and actions."""
+    data = random_walk(40, seed=1, lag=0.5)
+    assert data.command is not None and not np.allclose(data.command, data.obs)  # stale read-backs happened
+    for track in (False, True):
+        params = {**OFFLINE[name][0], "track_commands": track}
+        agent = _fresh(name, params)
+        agent.add_transitions(data)
+        agent.learn_offline(Transitions.empty(4, 4), 100)  # on what it holds
+        restored = load_agent(name, agent.save())
+        states = held_states(restored)
+        expected = data.command if track else data.obs
+        np.testing.assert_allclose(states[:len(data)], expected, atol=1e-6)
+        obs = data.obs[:5].astype(np.float32)
+        np.testing.assert_allclose(restored.predict(obs)[0], agent.predict(obs)[0], atol=1e-5)
+        assert (restored.steps, restored.updates) == (agent.steps, agent.updates) and restored.updates >= 100
+        assert restored.compute_seconds == pytest.approx(agent.compute_seconds)
+    with pytest.raises(ValueError, match="action dim"):
+        agent.add_transitions(Transitions.empty(4, 3))
+    with pytest.raises(RuntimeError, match=r"no (spaces|networks) yet"):
+        make_agent(name, {}).add_transitions(data)
+
+
+def held_states(agent: Agent[Any]) -> np.ndarray:
+    """The states the agent holds to learn from, in the order they were added."""
+    if isinstance(agent, NAF):
+        assert agent.buffer is not None
+        return agent.buffer.obs[: len(agent.buffer)].numpy().astype(np.float64)
+    assert isinstance(agent, AEDyna) and agent.data is not None
+    return agent.data.obs
+
+
+@pytest.mark.parametrize("name", ["ae-dyna-sac", "me-trpo"])
+def test_model_based_agents_learn_online_from_stored_data_without_a_second_random_walk(name: str) -> None:
+    """Data the agent already holds counts toward its random walk: with enough of it, the model is fitted
+    before the first real step, and the agent acts with its controller from the start."""
+    params = {**OFFLINE[name][0], "initial_steps": 30, "batch_steps": 10, "max_epochs": 1, "epoch_steps": 256}
+    agent = _fresh(name, params)
+    agent.add_transitions(random_walk(30, seed=2))
+    fits_at_first_step: list[int] = []
+    agent.learn(make_fermi_sim_env(max_episode_steps=10, seed=5), 10,
+                lambda a, p: fits_at_first_step.append(a.fits) or True)  # type: ignore[attr-defined]
+    assert isinstance(agent, AEDyna)
+    assert fits_at_first_step[0] == 1 and agent.history[0]["data"] == 30
+    assert agent.fits == 2 and agent.history[-1]["data"] == 40 and agent.steps == 10

@@ -182,7 +182,12 @@ class TransitionRow(Base):
     next_obs: Mapped[bytes] = mapped_column(LargeBinary)
     terminated: Mapped[bool] = mapped_column(Boolean)
     truncated: Mapped[bool] = mapped_column(Boolean)
-    raw_actuators: Mapped[bytes | None] = mapped_column(LargeBinary)
+    raw_actuators: Mapped[bytes | None] = mapped_column(LargeBinary)  # read-back after the action
+    # The normalised settings the env had commanded before and after the action, and the raw set-point
+    # it sent (0004): with a stale read-back these, not obs/next_obs, are where the machine was.
+    command: Mapped[bytes | None] = mapped_column(LargeBinary)
+    next_command: Mapped[bytes | None] = mapped_column(LargeBinary)
+    commanded_raw: Mapped[bytes | None] = mapped_column(LargeBinary)
     intensity: Mapped[float | None] = mapped_column(Float)
     shots: Mapped[bytes | None] = mapped_column(LargeBinary)
     source: Mapped[str] = mapped_column(String(16))  # real | imported

@@ -186,3 +186,51 @@ def test_paused_steps_are_stored_but_not_learned_from(db_url: str) -> None:
     recorder.uninstall()
     assert len(load_transitions(engine, run_ids=[run.id])) == 3
     assert len(load_transitions(engine, run_ids=[run.id], learnable_only=True)) == 2
+
+
+def test_recorder_stores_the_commanded_settings_beside_stale_read_backs(db_url: str) -> None:
+    """With stale read-backs the stored obs are not where the machine was; the stored commands are, and
+    they come back with the transitions (and through .npz and CSV) for agents that track commands."""
+    engine, sessions, run = _training_run(db_url)
+    config = get_machine_config("fermi-sim")
+    env = make_env(config.model_copy(update={"sim": config.sim.model_copy(update={"lag": 0.5})}))
+    recorder = Recorder(env, sessions, run.id, "fermi-sim")
+    _, info = env.reset(seed=4)
+    commands, raws = [info["commanded_state"]], []
+    rng = np.random.default_rng(1)
+    for _ in range(30):
+        _, _, terminated, truncated, info = env.step(rng.uniform(-1 / 12, 1 / 12, 4).astype(np.float32))
+        commands.append(info["commanded_state"])
+        raws.append(info["commanded_raw"])
+        if terminated or truncated:
+            _, info = env.reset()
+            commands.append(info["commanded_state"])
+    recorder.uninstall()
+    data = load_transitions(engine, run_ids=[run.id])
+    assert data.command is not None and data.next_command is not None and len(data) == 30
+    assert not np.allclose(data.obs, data.command)  # some read-backs were stale
+    going_on = ~(data.terminated | data.truncated)[:-1]  # within an episode each step starts where the last ended
+    np.testing.assert_array_equal(data.next_command[:-1][going_on], data.command[1:][going_on])
+    k = 0  # index into what the env reported: reset, step, step, ..., reset, step, ...
+    for i in range(30):
+        np.testing.assert_allclose(data.command[i], commands[k])
+        np.testing.assert_allclose(data.next_command[i], commands[k + 1])
+        k += 2 if data.terminated[i] or data.truncated[i] else 1  # the reset's command starts the next episode
+    with sessions() as s:
+        stored = s.scalars(select(TransitionRow.commanded_raw).where(TransitionRow.run_id == run.id)
+                           .order_by(TransitionRow.id)).all()
+    np.testing.assert_array_equal([np.frombuffer(r) for r in stored], raws)
+    for again in (from_npz(to_npz(data)), from_csv(to_csv(data).encode())):
+        np.testing.assert_array_equal(again.command, data.command)
+        np.testing.assert_array_equal(again.next_command, data.next_command)
+    # an import with commands keeps them; a machine's store mixing rows with and without them fills the
+    # missing ones with their read-backs
+    dataset = create_dataset(engine, sessions, "with-commands", to_npz(data), "cmd.npz", machine="fermi-sim")
+    imported = load_transitions(engine, dataset_ids=[dataset.id])
+    np.testing.assert_array_equal(imported.command, data.command)
+    plain = create_dataset(engine, sessions, "fermi", FERMI.read_bytes(), FERMI.name, machine="fermi-sim")
+    assert load_transitions(engine, dataset_ids=[plain.id]).command is None
+    mixed = load_transitions(engine, machine="fermi-sim")
+    assert mixed.command is not None and len(mixed) == 30 + 30 + 938
+    np.testing.assert_array_equal(mixed.command[-938:], mixed.obs[-938:])
+    np.testing.assert_array_equal(mixed.command[:30], data.command)

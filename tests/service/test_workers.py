@@ -360,7 +360,8 @@ def test_cli_client_commands(stack: Stack, tmp_path: Path) -> None:
     dataset = json.loads(result.output)
     out = tmp_path / "export.npz"
     assert runner.invoke(app, ["export", str(out), "--dataset", str(dataset["id"])], env=env).exit_code == 0
-    from service.store import from_npz, load_fermi_pickle
+    from agents.data import load_fermi_pickle
+    from service.store import from_npz
 
     assert (from_npz(out.read_bytes()).obs == load_fermi_pickle(FERMI).obs).all()
     # bad input: one line, exit 2, no traceback

@@ -1,4 +1,4 @@
-"""Datasets of imported transitions: upload (multipart), list, get, export (CSV or .npz)."""
+"""Datasets of imported transitions: upload (multipart), list, get, export (CSV or .npz), delete."""
 
 from __future__ import annotations
 
@@ -6,14 +6,22 @@ from typing import Annotated
 
 from fastapi import APIRouter, File, Form, HTTPException, Query, UploadFile
 from fastapi.responses import Response
-from sqlalchemy import select
 
 from service.api.deps import PrincipalDep, SessionDep, StateDep
 from service.api.errors import not_found
 from service.api.schemas import DatasetOut, DbId
-from service.db.models import Dataset
 from service.runs import RunSpecError, known_machines
-from service.store import create_dataset, load_transitions, to_csv, to_npz
+from service.store import (
+    DatasetInUse,
+    create_dataset,
+    dataset_named,
+    delete_dataset,
+    get_dataset,
+    list_datasets,
+    load_transitions,
+    to_csv,
+    to_npz,
+)
 
 router = APIRouter(prefix="/datasets", tags=["datasets"])
 NAME_LENGTH = 256  # datasets.name is VARCHAR(256)
@@ -46,7 +54,7 @@ def upload(
             known = ", ".join(sorted(machines))
             raise RunSpecError(("body", "machine"), f"unknown machine '{machine}'; known: {known}")
         actuators = len(machines[machine].reference)
-    if session.scalar(select(Dataset.id).where(Dataset.name == name)) is not None:
+    if dataset_named(session, name) is not None:
         raise HTTPException(409, detail=f"a dataset named '{name}' exists already")
     limit = state.settings.max_upload_bytes
     content = file.file.read(limit + 1)
@@ -58,16 +66,29 @@ def upload(
 
 
 @router.get("")
-def list_datasets(session: SessionDep) -> list[DatasetOut]:
-    return [DatasetOut.model_validate(d) for d in session.scalars(select(Dataset).order_by(Dataset.id)).all()]
+def list_all(session: SessionDep) -> list[DatasetOut]:
+    return [DatasetOut.model_validate(d) for d in list_datasets(session)]
 
 
 @router.get("/{dataset_id}")
-def get_dataset(dataset_id: DbId, session: SessionDep) -> DatasetOut:
-    dataset = session.get(Dataset, dataset_id)
+def get_one(dataset_id: DbId, session: SessionDep) -> DatasetOut:
+    dataset = get_dataset(session, dataset_id)
     if dataset is None:
         raise not_found("dataset", dataset_id)
     return DatasetOut.model_validate(dataset)
+
+
+@router.delete("/{dataset_id}", status_code=204)
+def delete(dataset_id: DbId, session: SessionDep, _: PrincipalDep) -> Response:
+    """The dataset and its transitions go; runs that trained on it keep their record. 409 while one reads it."""
+    try:
+        deleted = delete_dataset(session, dataset_id)
+    except DatasetInUse as exc:
+        raise HTTPException(409, detail=str(exc)) from None
+    if not deleted:
+        raise not_found("dataset", dataset_id)
+    session.commit()
+    return Response(status_code=204)
 
 
 @router.get("/{dataset_id}/export", response_class=Response)
@@ -75,8 +96,7 @@ def export(
     dataset_id: DbId, state: StateDep, session: SessionDep,
     format: Annotated[str, Query(pattern="^(csv|npz)$")] = "npz",
 ) -> Response:
-    dataset = session.get(Dataset, dataset_id)
-    if dataset is None:
+    if get_dataset(session, dataset_id) is None:
         raise not_found("dataset", dataset_id)
     data = load_transitions(state.engine, dataset_ids=[dataset_id])
     disposition = {"Content-Disposition": f'attachment; filename="dataset-{dataset_id}.{format}"'}

@@ -6,18 +6,17 @@ from typing import Annotated
 
 from fastapi import APIRouter, Query
 from fastapi.responses import Response
-from sqlalchemy import func, select
 
 from service.api.deps import SessionDep
 from service.api.errors import not_found
 from service.api.schemas import DbId, Limit, Offset, Page, PolicyOut
-from service.db.models import Policy
+from service.store import get_policy, list_policies
 
 router = APIRouter(prefix="/policies", tags=["policies"])
 
 
 @router.get("")
-def list_policies(
+def list_all(
     session: SessionDep,
     machine: str | None = None,
     kind: Annotated[str | None, Query(pattern="^(checkpoint|final)$")] = None,
@@ -25,21 +24,13 @@ def list_policies(
     limit: Limit = 50,
     offset: Offset = 0,
 ) -> Page[PolicyOut]:
-    query = select(Policy)
-    if machine:
-        query = query.where(Policy.machine == machine)
-    if kind:
-        query = query.where(Policy.kind == kind)
-    if active is not None:
-        query = query.where(Policy.active.is_(active))
-    total = session.scalar(select(func.count()).select_from(query.subquery())) or 0
-    rows = session.scalars(query.order_by(Policy.id.desc()).limit(limit).offset(offset)).all()
+    rows, total = list_policies(session, machine=machine, kind=kind, active=active, limit=limit, offset=offset)
     return Page[PolicyOut](items=[PolicyOut.model_validate(r) for r in rows], total=total, limit=limit, offset=offset)
 
 
 @router.get("/{policy_id}")
-def get_policy(policy_id: DbId, session: SessionDep) -> PolicyOut:
-    policy = session.get(Policy, policy_id)
+def get_one(policy_id: DbId, session: SessionDep) -> PolicyOut:
+    policy = get_policy(session, policy_id)
     if policy is None:
         raise not_found("policy", policy_id)
     return PolicyOut.model_validate(policy)
@@ -47,7 +38,7 @@ def get_policy(policy_id: DbId, session: SessionDep) -> PolicyOut:
 
 @router.get("/{policy_id}/weights", response_class=Response)
 def weights(policy_id: DbId, session: SessionDep) -> Response:
-    policy = session.get(Policy, policy_id)
+    policy = get_policy(session, policy_id)
     if policy is None:
         raise not_found("policy", policy_id)
     return Response(policy.weights, media_type="application/octet-stream", headers={"X-SHA256": policy.sha256})

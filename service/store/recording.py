@@ -1,0 +1,142 @@
+"""Recording: one committed row per real step of a run, and the audit listener.
+
+Every real transition is committed before the next action goes to the machine, so a
+worker that dies loses at most the step in flight. A row keeps the read-backs the agent
+saw *and* the settings the env had commanded (before and after the action, and the raw
+set-point): with stale read-backs only the commands say where the machine was.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from sqlalchemy import Engine, func, insert, select, update
+from sqlalchemy.orm import Session, sessionmaker
+
+from machine_interface.env import MachineEnv
+from service.db.models import AuditEvent, Episode, Run, TransitionRow, utcnow
+from service.store.codec import pack
+
+
+class RunCancelled(Exception):
+    """Raised inside a job when its run was asked to stop; the job ends the run as cancelled."""
+
+
+class Recorder:
+    """Writes one row per real step of a `MachineEnv` and commits it before the step returns.
+
+    It wraps the env *instance's* `reset` and `step` rather than being a gymnasium wrapper
+    because the classical optimisers drive `env.unwrapped` directly; this way nothing that
+    moves the machine escapes the store. Before each action it checks the run's cancel flag.
+    """
+
+    def __init__(
+        self,
+        env: MachineEnv,
+        sessions: sessionmaker[Session],
+        run_id: int,
+        machine: str,
+        on_step: Callable[[dict[str, Any]], None] | None = None,
+        durable: bool = True,
+    ) -> None:
+        self.env, self.sessions, self.run_id, self.machine = env, sessions, run_id, machine
+        self.on_step = on_step
+        engine: Engine = sessions.kw["bind"]
+        # One connection for the recorder's life: a step costs its statements and one commit, no pool round trips.
+        self.connection = engine.connect()
+        if not durable and engine.dialect.name == "postgresql":
+            # Commits stay atomic and visible before the next action; only the disk flush is deferred
+            # (a PostgreSQL *server* crash may lose the last ~0.6 s; a worker crash loses nothing).
+            self.connection.exec_driver_sql("SET synchronous_commit TO off")
+            self.connection.commit()
+        with sessions() as session:
+            self.episode_index = session.scalar(select(func.count()).where(Episode.run_id == run_id)) or 0
+            self.steps = session.scalar(select(func.count()).where(TransitionRow.run_id == run_id)) or 0
+        self.episode_id: int | None = None
+        self.episode_steps = 0
+        self.last_obs: NDArray[np.float32] | None = None
+        self.last_command: list[float] | None = None  # normalised setting commanded before the next action
+        self._reset, self._step = env.reset, env.step
+        env.reset = self.reset  # type: ignore[method-assign]
+        env.step = self.step  # type: ignore[method-assign]
+
+    def cancel_requested(self) -> bool:
+        flag = self.connection.scalar(select(Run.cancel_requested).where(Run.id == self.run_id))
+        self.connection.commit()
+        return bool(flag)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
+        if self.cancel_requested():
+            raise RunCancelled()
+        obs, info = self._reset(seed=seed, options=options)
+        self.episode_id = self.connection.scalar(
+            insert(Episode).values(
+                run_id=self.run_id, index=self.episode_index, initial_intensity=float(info["intensity"]),
+                final_intensity=float(info["intensity"]), success=bool(info["success"]), started_at=utcnow(),
+            ).returning(Episode.id)
+        )
+        self.connection.commit()
+        self.episode_index += 1
+        self.episode_steps = 0
+        self.last_obs = np.asarray(obs)
+        self.last_command = info.get("commanded_state")
+        return obs, info
+
+    def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
+        if self.cancel_requested():
+            raise RunCancelled()
+        if self.last_obs is None:
+            raise RuntimeError("step() before reset()")
+        obs, reward, terminated, truncated, info = self._step(action)
+        now = utcnow()
+        command, next_command = self.last_command, info.get("commanded_state")
+        row = {
+            "run_id": self.run_id, "episode_id": self.episode_id, "machine": self.machine, "step": self.episode_steps,
+            "obs": pack(self.last_obs), "action": pack(np.asarray(action).reshape(-1)), "reward": float(reward),
+            "next_obs": pack(obs), "terminated": bool(terminated), "truncated": bool(truncated),
+            "raw_actuators": pack(info["raw_actuators"]), "intensity": float(info["intensity"]),
+            "shots": pack(info.get("shots") or []), "source": "real", "time": now,
+            "learnable": bool(info.get("learnable", True)),
+            "command": pack(command) if command is not None and next_command is not None else None,
+            "next_command": pack(next_command) if command is not None and next_command is not None else None,
+            "commanded_raw": pack(info["commanded_raw"]) if "commanded_raw" in info else None,
+        }
+        self.episode_steps += 1
+        self.connection.execute(insert(TransitionRow), [row])
+        self.connection.execute(
+            update(Episode).where(Episode.id == self.episode_id).values(
+                length=self.episode_steps, final_intensity=float(info["intensity"]), success=bool(info["success"]),
+                ended_at=now if (terminated or truncated) else None,
+            )
+        )
+        self.connection.commit()
+        self.steps += 1
+        self.last_obs = np.asarray(obs)
+        self.last_command = next_command
+        if self.on_step is not None:
+            self.on_step(info)
+        return obs, reward, terminated, truncated, info
+
+    def uninstall(self) -> None:
+        self.env.reset, self.env.step = self._reset, self._step  # type: ignore[method-assign]
+        self.connection.close()
+
+
+class AuditListener:
+    """A `SafeMachine` write listener: one committed audit row per actuator write."""
+
+    def __init__(
+        self, sessions: sessionmaker[Session], machine: str, run_id: int | None, api_key_name: str | None
+    ) -> None:
+        self.sessions, self.machine, self.run_id, self.api_key_name = sessions, machine, run_id, api_key_name
+
+    def __call__(self, old: NDArray[np.float64], new: NDArray[np.float64]) -> None:
+        with self.sessions() as session:
+            session.add(AuditEvent(
+                machine=self.machine, run_id=self.run_id, api_key_name=self.api_key_name,
+                old_raw=[float(v) for v in old], new_raw=[float(v) for v in new],
+            ))
+            session.commit()

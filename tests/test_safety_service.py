@@ -12,7 +12,7 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Iterator
-from typing import Any, Self
+from typing import Any, ClassVar, Self
 
 import gymnasium as gym
 import numpy as np
@@ -23,6 +23,7 @@ from sqlalchemy import func, select
 
 from agents import registry
 from agents.base import Agent, Callback, Progress
+from agents.data import Transitions
 from machine_interface.config import AnyMachineConfig, EpicsConfig, TangoConfig, open_machine
 from service import auth
 from service.api.app import create_app
@@ -50,14 +51,21 @@ class HostileConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
-class Hostile(Agent):
-    """A test agent that asks for absurd moves: huge actions, and raw writes far outside the limits."""
+class Hostile(Agent[HostileConfig]):
+    """A test agent that asks for absurd moves: huge actions, and raw writes far outside the limits.
+    It only ever trains online (that is where it can hurt a machine)."""
 
-    algorithm = "hostile"
-    config_class = HostileConfig
+    algorithm: ClassVar[str] = "hostile"
+    config_class: ClassVar[type[BaseModel]] = HostileConfig
 
-    def __init__(self, config: HostileConfig | None = None, seed: int | None = None) -> None:
-        self.config = config or HostileConfig()
+    def _build(self, observation_space: gym.spaces.Box, action_space: gym.spaces.Box) -> None:
+        """Nothing to build."""
+
+    def add_transitions(self, data: Transitions) -> None:
+        """It learns nothing."""
+
+    def learn_offline(self, data: Transitions, budget: int, callback: Callback | None = None) -> Self:
+        raise NotImplementedError("the hostile test agent only trains online, on the machine")
 
     def learn(self, env: gym.Env[Any, Any], budget: int, callback: Callback | None = None) -> Self:
         env.reset()

@@ -27,10 +27,12 @@ def load_transitions(
     source: str | None = None,
     learnable_only: bool = False,
     after_id: int | None = None,
+    until_id: int | None = None,
 ) -> Transitions:
     """All matching transitions in insertion order, as arrays, with one query.
 
-    `learnable_only` leaves out steps the safety layer paused (beam off): training uses it.
+    `learnable_only` leaves out steps the safety layer paused (beam off): training uses it. `after_id` and
+    `until_id` bound the row ids (a run's tail after its checkpoint; a machine's store as it was at a time).
     The commanded settings come back when any row has them; a row recorded without them (before
     migration 0004, or imported) takes its read-backs in their place.
     """
@@ -50,6 +52,8 @@ def load_transitions(
         query = query.where(TransitionRow.learnable.is_(True))
     if after_id is not None:
         query = query.where(TransitionRow.id > after_id)
+    if until_id is not None:
+        query = query.where(TransitionRow.id <= until_id)
     if engine.dialect.name == "postgresql":
         # psycopg's binary protocol hands bytea over as-is (no hex text to decode): ~2x faster for 100k rows.
         compiled = query.compile(dialect=engine.dialect, compile_kwargs={"render_postcompile": True})

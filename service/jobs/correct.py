@@ -1,0 +1,45 @@
+"""The correction handler: a policy or an optimiser brings the machine back, from where it is."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any, ClassVar
+
+from service.db.models import Run
+from service.jobs.verify import policy_for
+
+if TYPE_CHECKING:
+    from service.jobs.lifecycle import RunJob
+
+
+class Correct:
+    name: ClassVar[str] = "correct"
+
+    def handle(self, job: RunJob, run: Run) -> dict[str, Any]:
+        from agents.optimizers import correct_with_optimizer, correct_with_policy
+
+        env = job.machine_env(run)
+        max_steps = int(run.budget or 100)
+        seed = run.options.get("seed")
+        try:
+            config = job.machine_config(run)
+            if config.backend.startswith("fermi"):
+                # A simulator has no history: put it at a seeded random setting, as if it had drifted.
+                env.reset(seed=int(seed or 0))
+            # Both run inside `env.machine.run()` (agents.optimizers): cancel or failure applies on_abort.
+            if run.algorithm == "policy":
+                _, agent = policy_for(job, run)
+                result = correct_with_policy(env, agent, max_steps=max_steps)
+            else:
+                result = correct_with_optimizer(env, run.algorithm, max_evals=max_steps, seed=seed)
+            safety = job.safety_report(env)
+        finally:
+            env.machine.close()
+        data = result.to_dict()
+        data["safety"] = safety
+        data["trace"] = [{"step": s["step"], "state": s["state"], "intensity": s["intensity"]} for s in data["trace"]]
+        return data
+
+
+def correction_summary(metrics: dict[str, Any]) -> dict[str, Any]:
+    keys = ("success", "steps", "initial_intensity", "final_intensity")
+    return {key: metrics.get(key) for key in keys}

@@ -1,0 +1,114 @@
+"""Dispatch: how a committed run reaches a worker (RQ on Redis, or a thread in embedded mode), and the
+reconciler that re-enqueues runs the queue lost."""
+
+from __future__ import annotations
+
+import datetime as dt
+import threading
+from collections.abc import Callable
+from typing import Protocol
+
+from sqlalchemy import select, update
+from sqlalchemy.orm import Session, sessionmaker
+
+from service.db.models import Run, RunStatus, utcnow
+from service.jobs.lifecycle import execute_run, uses_machine
+from service.locks import redis_client
+from service.settings import Settings
+
+
+class Dispatcher(Protocol):
+    def enqueue(self, run: Run) -> None: ...
+
+    def job_state(self, run: Run) -> str | None:
+        """What the queue knows of the run's job: None (nothing: lost), "pending" or "failed: why"."""
+        ...
+
+
+def reconcile_queued(sessions: sessionmaker[Session], dispatcher: Dispatcher, older_than_s: float = 5.0,
+                     now: dt.datetime | None = None) -> dict[str, list[int]]:
+    """Queued runs the queue does not know (an API that died between commit and enqueue, a Redis
+    restart without persistence) are enqueued again; runs whose job failed before it could claim
+    them are failed with the queue's reason. Nothing stays queued that no worker will run."""
+    now = now or utcnow()
+    cutoff = now - dt.timedelta(seconds=older_than_s)
+    report: dict[str, list[int]] = {"requeued": [], "failed": []}
+    with sessions() as session:
+        stranded = session.scalars(
+            select(Run).where(Run.status == RunStatus.QUEUED, Run.created_at < cutoff).order_by(Run.id)
+        ).all()
+        for run in stranded:
+            state = dispatcher.job_state(run)
+            if state is None:
+                dispatcher.enqueue(run)
+                report["requeued"].append(run.id)
+            elif state.startswith("failed"):
+                session.execute(update(Run).where(Run.id == run.id, Run.status == RunStatus.QUEUED).values(
+                    status=RunStatus.FAILED, finished_at=now, error=f"the worker could not start the job ({state})"))
+                report["failed"].append(run.id)
+        session.commit()
+    return report
+
+
+class RQDispatcher:
+    """Workers elsewhere: Redis carries only the run id, on the machine or the offline queue."""
+
+    def __init__(self, settings: Settings) -> None:
+        from rq import Queue
+
+        assert settings.redis_url
+        self.settings = settings
+        self.redis = redis_client(settings.redis_url)
+        names = (settings.machine_queue, settings.offline_queue)
+        self.queues = {name: Queue(name, connection=self.redis) for name in names}
+
+    def job_id(self, run: Run) -> str:
+        return f"{self.settings.queue_prefix}-run-{run.id}-{run.attempts}"
+
+    def enqueue(self, run: Run) -> None:
+        queue = self.settings.machine_queue if uses_machine(run) else self.settings.offline_queue
+        self.queues[queue].enqueue(
+            "service.jobs.execute_run", run.id, job_id=self.job_id(run),
+            job_timeout=-1, result_ttl=3600, failure_ttl=86400,
+        )
+
+    def job_state(self, run: Run) -> str | None:
+        from rq.exceptions import NoSuchJobError
+        from rq.job import Job, JobStatus
+
+        try:
+            job = Job.fetch(self.job_id(run), connection=self.redis)
+        except NoSuchJobError:
+            return None
+        status = job.get_status(refresh=False)
+        if status in (JobStatus.FAILED, JobStatus.STOPPED, JobStatus.CANCELED):
+            info = (job.latest_result().exc_string if job.latest_result() else None) or str(status)  # type: ignore[union-attr]
+            return f"failed: {info.strip().splitlines()[-1]}"
+        return "pending"
+
+
+class EmbeddedDispatcher:
+    """No Redis: the same job code in a thread of this process (a laptop, the demo)."""
+
+    def __init__(self, settings: Settings, on_done: Callable[[int, str], None] | None = None) -> None:
+        self.settings = settings
+        self.threads: list[threading.Thread] = []
+        self.on_done = on_done
+
+    def enqueue(self, run: Run) -> None:
+        def target() -> None:
+            status = execute_run(run.id, self.settings.database_url, self.settings)
+            if self.on_done:
+                self.on_done(run.id, status)
+
+        thread = threading.Thread(target=target, name=f"run-{run.id}", daemon=True)
+        self.threads = [t for t in self.threads if t.is_alive()] + [thread]
+        thread.start()
+
+    def job_state(self, run: Run) -> str | None:
+        alive = any(t.name == f"run-{run.id}" and t.is_alive() for t in self.threads)
+        return "pending" if alive else None
+
+
+def make_dispatcher(settings: Settings) -> Dispatcher:
+    return RQDispatcher(settings) if settings.redis_url else EmbeddedDispatcher(settings)

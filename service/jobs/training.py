@@ -1,0 +1,209 @@
+"""The training handlers: online, offline, resume and scheduled re-training.
+
+Each builds or restores its agent and its data, then trains through the agent contract
+(agents.base.Agent) only; the lifecycle (service.jobs.lifecycle) claims, locks, beats and
+finishes around it. Online kinds end with a closing verification on the machine, which
+decides succeeded / not_reached; offline training touches no machine at all.
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any, ClassVar
+
+from sqlalchemy import func, select
+
+from agents.base import Agent, Policy, Progress
+from agents.data import Transitions
+from agents.evaluation import FINAL_SEED, evaluate
+from agents.registry import load_agent, make_agent
+from machine_interface.config import open_machine
+from machine_interface.env import MachineEnv
+from service.db.models import Policy as PolicyRow
+from service.db.models import Run, TransitionRow
+from service.store import latest_checkpoint, load_transitions
+
+if TYPE_CHECKING:
+    from service.jobs.lifecycle import RunJob
+
+DEFAULT_CHECKPOINT_EVERY = 100  # real steps (offline: updates) between stored checkpoints of a training run
+DEFAULT_TRAIN_VERIFY_EPISODES = 20  # a training ends with this verification on the machine (0: none)
+DEFAULT_TARGET_SUCCESS_RATE = 1.0  # the paper's rule: every verification episode succeeds
+
+
+class TrainingCallback:
+    """Progress to the run row, checkpoints every `checkpoint_every` units, and the stop signal."""
+
+    def __init__(self, job: RunJob, run: Run, agent: Agent[Any], steps_done: int, episodes_done: int) -> None:
+        self.job, self.run, self.agent = job, run, agent
+        self.steps_done, self.episodes_done = steps_done, episodes_done
+        self.every = int(run.options.get("checkpoint_every", DEFAULT_CHECKPOINT_EVERY))
+        self.last = steps_done
+
+    def __call__(self, agent: Policy, progress: Progress) -> bool:
+        steps = self.steps_done + progress.steps
+        self.job.set_progress(
+            steps=steps, budget=self.run.budget, episodes=self.episodes_done + progress.episodes,
+            last_reward=float(progress.last_reward), **{k: float(v) for k, v in progress.metrics.items()},
+            **self.agent.accounting(),
+        )
+        if self.every and steps // self.every > self.last // self.every and steps < self.run.budget:
+            self.job.checkpoint(self.run, "checkpoint")
+        self.last = steps
+        return not self.job.should_stop()
+
+
+def new_agent(run: Run) -> Agent[Any]:
+    return make_agent(run.algorithm, run.params, seed=run.options.get("seed"))
+
+
+def train_on_machine(job: RunJob, run: Run, agent: Agent[Any], env: MachineEnv, steps_done: int) -> dict[str, Any]:
+    """Online training for the rest of the budget, then the closing verification, then the final policy.
+
+    Failure or cancel inside the run applies the machine's on_abort (default: back to the start)."""
+    job.agent, job.steps_offset = agent, steps_done
+    verify_episodes = int(run.options.get("verify_episodes", DEFAULT_TRAIN_VERIFY_EPISODES))
+    target = float(run.options.get("target_success_rate", DEFAULT_TARGET_SUCCESS_RATE))
+    remaining = max(0, run.budget - steps_done)
+    episodes_done = int(run.progress.get("episodes", 0)) if steps_done else 0
+    callback = TrainingCallback(job, run, agent, steps_done, episodes_done)
+    verification: dict[str, Any] | None = None
+    job.set_progress(steps=steps_done, budget=run.budget)
+    try:
+        with env.machine.run():
+            if remaining:
+                agent.learn(env, remaining, callback)
+            if job.cancel_requested():
+                env.machine.abort("cancelled on request")
+            elif verify_episodes and not job.heartbeat.lost:
+                job.set_progress(phase="verifying", verify_episodes=verify_episodes)
+                summary = evaluate(agent, env, n_episodes=verify_episodes, seed=FINAL_SEED).summary()
+                verification = {**summary, "n_episodes": verify_episodes, "target": target}
+                job.set_progress(verification_success_rate=verification["success_rate"])
+        safety = job.safety_report(env)
+    finally:
+        env.machine.close()
+    job.check_lease()
+    cancelled = job.cancel_requested()
+    policy_id = job.checkpoint(run, "checkpoint" if cancelled else "final",
+                               {"verification": {**verification, "run_id": run.id}} if verification else None)
+    metrics: dict[str, Any] = {"steps": int(job.heartbeat.progress.get("steps", steps_done)), "policy_id": policy_id,
+                               "safety": safety, "compute": agent.accounting()}
+    if verification is not None:
+        metrics["verification"] = verification
+    return metrics
+
+
+def stored_machine_data(job: RunJob, run: Run, until_id: int | None) -> Transitions:
+    """The machine's real, learnable transitions recorded before this run (ids up to `until_id`)."""
+    return load_transitions(job.engine, machine=run.machine, source="real", learnable_only=True, until_id=until_id)
+
+
+def last_transition_id(job: RunJob) -> int:
+    with job.sessions() as session:
+        return int(session.scalar(select(func.max(TransitionRow.id))) or 0)
+
+
+class TrainOnline:
+    """A fresh agent trained on the machine from its first step."""
+
+    name: ClassVar[str] = "train-online"
+
+    def handle(self, job: RunJob, run: Run) -> dict[str, Any]:
+        agent = new_agent(run)
+        env = job.machine_env(run)
+        agent.setup(env.observation_space, env.action_space)
+        return train_on_machine(job, run, agent, env, steps_done=0)
+
+
+class ScheduledRetrain:
+    """A schedule's re-training (`use_stored_data`): a fresh agent that starts from everything the machine
+    has recorded, then adds fresh steps. The stored data's extent is kept in the run's progress, so a
+    resume starts from exactly the same data."""
+
+    name: ClassVar[str] = "scheduled-retrain"
+
+    def handle(self, job: RunJob, run: Run) -> dict[str, Any]:
+        agent = new_agent(run)
+        env = job.machine_env(run)
+        agent.setup(env.observation_space, env.action_space)
+        until = last_transition_id(job)
+        stored = stored_machine_data(job, run, until)
+        agent.add_transitions(stored)
+        job.set_progress(stored_transitions=len(stored), stored_until_id=until)
+        return train_on_machine(job, run, agent, env, steps_done=0)
+
+
+class Resume:
+    """A training that ran before (failed, cancelled, killed): its last checkpoint (else a fresh agent with
+    the schedule's stored data), plus every transition it recorded after that checkpoint, then the rest."""
+
+    name: ClassVar[str] = "resume"
+
+    def handle(self, job: RunJob, run: Run) -> dict[str, Any]:
+        with job.sessions() as session:
+            checkpoint = latest_checkpoint(session, run.id)
+        done = job.recorded_steps()
+        env = job.machine_env(run)
+        if checkpoint is not None:
+            agent, since = load_agent(run.algorithm, checkpoint.weights), checkpoint.steps
+            agent.setup(env.observation_space, env.action_space)
+        else:
+            agent, since = new_agent(run), 0
+            agent.setup(env.observation_space, env.action_space)
+            if run.options.get("use_stored_data"):
+                until = run.progress.get("stored_until_id")
+                stored = stored_machine_data(job, run, int(until) if until is not None else last_transition_id(job))
+                agent.add_transitions(stored)
+                job.set_progress(stored_transitions=len(stored))
+        tail = run_tail(job, run.id, since)
+        agent.add_transitions(tail)
+        job.set_progress(resumed_from_policy=checkpoint.id if checkpoint else None, resumed_tail=len(tail))
+        return train_on_machine(job, run, agent, env, steps_done=done)
+
+
+def run_tail(job: RunJob, run_id: int, skip: int) -> Transitions:
+    """The run's learnable transitions after its first `skip` (those the checkpoint already holds)."""
+    last_id = None
+    if skip:
+        with job.sessions() as session:
+            last_id = session.scalar(
+                select(TransitionRow.id).where(TransitionRow.run_id == run_id).order_by(TransitionRow.id)
+                .offset(skip - 1).limit(1)
+            )
+    return load_transitions(job.engine, run_ids=[run_id], learnable_only=True, after_id=last_id)
+
+
+class TrainOffline:
+    """`budget` updates on a stored dataset (`learn_offline`); the machine is never opened for I/O. A resumed
+    offline run goes on from its checkpoint, which already holds the dataset."""
+
+    name: ClassVar[str] = "train-offline"
+
+    def handle(self, job: RunJob, run: Run) -> dict[str, Any]:
+        assert run.dataset_id is not None
+        with job.sessions() as session:
+            checkpoint: PolicyRow | None = latest_checkpoint(session, run.id)
+        config = job.machine_config(run)
+        machine = open_machine(config)  # adapters connect lazily: building the env's spaces does no I/O
+        try:
+            spaces = MachineEnv(machine, config.window())
+            observation_space, action_space = spaces.observation_space, spaces.action_space
+        finally:
+            machine.close()
+        if checkpoint is not None:
+            agent, done = load_agent(run.algorithm, checkpoint.weights), checkpoint.steps
+            data = Transitions.empty(len(config.reference), len(config.reference))
+        else:
+            agent, done = new_agent(run), 0
+            data = load_transitions(job.engine, dataset_ids=[run.dataset_id])
+        agent.setup(observation_space, action_space)
+        job.agent, job.steps_offset = agent, done
+        job.set_progress(steps=done, budget=run.budget, dataset_transitions=len(data) if checkpoint is None else None)
+        remaining = max(0, run.budget - done)
+        if remaining:
+            agent.learn_offline(data, remaining, TrainingCallback(job, run, agent, done, 0))
+        job.check_lease()
+        cancelled = job.cancel_requested()
+        policy_id = job.checkpoint(run, "checkpoint" if cancelled else "final")
+        return {"steps": int(job.heartbeat.progress.get("steps", done)), "policy_id": policy_id,
+                "compute": agent.accounting()}

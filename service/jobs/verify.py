@@ -1,0 +1,50 @@
+"""The verification handler: a policy's episodes on the machine from seeded starts, and its verdict."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any, ClassVar
+
+from agents.base import Agent
+from agents.evaluation import FINAL_SEED, evaluate
+from agents.registry import load_agent
+from service.db.models import Policy as PolicyRow
+from service.db.models import Run
+from service.jobs.training import DEFAULT_TARGET_SUCCESS_RATE
+from service.store import active_policy, get_policy
+
+if TYPE_CHECKING:
+    from service.jobs.lifecycle import RunJob
+
+
+def policy_for(job: RunJob, run: Run) -> tuple[PolicyRow, Agent[Any]]:
+    """The run's policy (or the machine's active one) and its agent."""
+    with job.sessions() as session:
+        row = get_policy(session, run.policy_id) if run.policy_id else active_policy(session, run.machine)
+    if row is None:
+        raise ValueError(f"machine '{run.machine}' has no active policy; give a policy id")
+    return row, load_agent(row.algorithm, row.weights)
+
+
+class Verify:
+    name: ClassVar[str] = "verify"
+
+    def handle(self, job: RunJob, run: Run) -> dict[str, Any]:
+        row, agent = policy_for(job, run)
+        env = job.machine_env(run)
+        episodes = int(run.budget or 20)
+        job.set_progress(policy_id=row.id, episodes=episodes)
+        try:
+            with env.machine.run():
+                result = evaluate(agent, env, n_episodes=episodes, seed=int(run.options.get("seed", FINAL_SEED)))
+            safety = job.safety_report(env)
+        finally:
+            env.machine.close()
+        summary: dict[str, Any] = dict(result.summary())
+        summary.update(policy_id=row.id, n_episodes=episodes,
+                       target=float(run.options.get("target_success_rate", DEFAULT_TARGET_SUCCESS_RATE)))
+        with job.sessions() as session:
+            policy = session.get_one(PolicyRow, row.id)
+            policy.metrics = {**policy.metrics, "verification": {**summary, "run_id": run.id}}
+            session.commit()
+        job.set_progress(success_rate=summary["success_rate"], mean_episode_length=summary["mean_episode_length"])
+        return {**summary, "safety": safety}

@@ -15,7 +15,7 @@ class Correct:
     name: ClassVar[str] = "correct"
 
     def handle(self, job: RunJob, run: Run) -> dict[str, Any]:
-        from agents.optimizers import correct_with_optimizer, correct_with_policy
+        from agents.optimizers import correct, correct_with_policy
 
         env = job.machine_env(run)
         max_steps = int(run.budget or 100)
@@ -26,11 +26,12 @@ class Correct:
                 # A simulator has no history: put it at a seeded random setting, as if it had drifted.
                 env.reset(seed=int(seed or 0))
             # Both run inside `env.machine.run()` (agents.optimizers): cancel or failure applies on_abort.
+            # `success` in the metrics is a *confirmed* success (machine_interface.success).
             if run.algorithm == "policy":
                 _, agent = policy_for(job, run)
                 result = correct_with_policy(env, agent, max_steps=max_steps)
             else:
-                result = correct_with_optimizer(env, run.algorithm, max_evals=max_steps, seed=seed)
+                result = correct(env, run.algorithm, max_evals=max_steps, seed=seed)
             safety = job.safety_report(env)
         finally:
             env.machine.close()
@@ -41,5 +42,11 @@ class Correct:
 
 
 def correction_summary(metrics: dict[str, Any]) -> dict[str, Any]:
-    keys = ("success", "steps", "initial_intensity", "final_intensity")
-    return {key: metrics.get(key) for key in keys}
+    """What the API answers for a finished correction; `success` means a confirmed success."""
+    from agents.optimizers import correction_verdict
+
+    keys = ("success", "steps", "initial_intensity", "final_intensity", "confirmed", "writes", "readings",
+            "true_final_intensity", "success_rule")
+    summary = {key: metrics.get(key) for key in keys}
+    summary["summary"] = metrics.get("summary") or correction_verdict(metrics)
+    return summary

@@ -21,6 +21,7 @@ from agents.registry import ALGORITHMS, agent_class, config_class, load_agent, m
 from machine_interface.config import make_fermi_sim_env
 
 torch.set_num_threads(1)
+BUILT_IN = ("naf", "naf2", "ae-dyna-sac", "me-trpo")  # ALGORITHMS may also hold the service tests' agents
 
 # Small networks and budgets that still learn offline from a random walk (measured: success 0 -> 0.45-0.6
 # and mean final intensity ~0.13 -> 0.85-0.94 over 20 seeded starts, each algorithm; a few seconds each).
@@ -62,7 +63,8 @@ def _fresh(name: str, params: dict[str, Any] | None = None, seed: int = 0) -> Ag
 
 
 def test_the_registry_builds_every_algorithm_from_its_typed_config() -> None:
-    for name in ALGORITHMS:
+    assert set(BUILT_IN) <= set(ALGORITHMS)
+    for name in BUILT_IN:
         cls = agent_class(name)
         assert issubclass(cls, Agent) and cls.algorithm == name and config_class(name) is cls.config_class
         agent = make_agent(name, {}, seed=3)
@@ -71,7 +73,7 @@ def test_the_registry_builds_every_algorithm_from_its_typed_config() -> None:
             cls(config=config_class("naf" if name != "naf" else "me-trpo")(), seed=0)  # type: ignore[arg-type]
 
 
-@pytest.mark.parametrize("name", list(OFFLINE))
+@pytest.mark.parametrize("name", BUILT_IN)
 def test_offline_training_improves_verification_over_the_untrained_agent(name: str) -> None:
     """learn_offline(data, budget, callback) on a random walk: no env is touched, and the trained agent
     verifies better on the simulated machine than the same agent untrained."""
@@ -99,7 +101,7 @@ def test_offline_training_improves_verification_over_the_untrained_agent(name: s
     assert len(calls) == 1 and calls[0] < budget
 
 
-@pytest.mark.parametrize("name", list(ALGORITHMS))
+@pytest.mark.parametrize("name", BUILT_IN)
 def test_add_transitions_save_and_load_keep_the_data_and_the_policy(name: str) -> None:
     """Recorded transitions go into the agent's data, with their commanded settings when it tracks commands;
     save/load restores the same data, counters and actions."""

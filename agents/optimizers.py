@@ -96,7 +96,8 @@ class CorrectionLog:
 
     def __init__(self, env: MachineEnv, max_evals: int,
                  on_step: Callable[[CorrectionStep], None] | None = None) -> None:
-        self.env = env
+        self.env = env  # the machine env: where the correction reads commands, limits and the window
+        self.stepper: gym.Env[Any, Any] = env  # what it steps: the env it was given, with its wrappers (recording)
         self.max_evals = max_evals
         self.on_step = on_step
         self.evals = 0
@@ -122,7 +123,7 @@ class CorrectionLog:
 
     def step(self, action: NDArray[Any]) -> tuple[NDArray[np.float32], dict[str, Any]]:
         """One write (the env clips it to the limits and the maximal step), counted and recorded."""
-        obs, _, _, _, info = self.env.step(np.asarray(action, dtype=np.float32))
+        obs, _, _, _, info = self.stepper.step(np.asarray(action, dtype=np.float32))
         self.evals += 1
         self.record(info)
         return obs, info
@@ -253,8 +254,9 @@ def _run_correction(
     writes, readings = machine.writes, machine.readings
     try:
         with machine.run():
-            obs, info = base.reset(options={"from_current": True})
+            obs, info = env.reset(options={"from_current": True})  # through its wrappers: a recorder sees it
             objective = (log_factory or _MachineObjective)(base, max_evals, on_step)
+            objective.stepper = env
             objective.record(info)
             initial_intensity = float(info["intensity"])
             restarts = drive(base, objective, obs)

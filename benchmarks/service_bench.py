@@ -88,15 +88,15 @@ def bench_online(url: str, n: int, seed: int) -> dict[str, Any]:
         session.commit()
     recorder = Recorder(env, sessions, run2.id, "fermi-sim")
     rng = np.random.default_rng(seed)
-    env.reset(seed=seed)
+    recorder.reset(seed=seed)
     steps = n // 2
     start = time.perf_counter()
     for _ in range(steps):
-        _, _, terminated, truncated, _ = env.step(rng.uniform(-1 / 12, 1 / 12, 4).astype(np.float32))
+        _, _, terminated, truncated, _ = recorder.step(rng.uniform(-1 / 12, 1 / 12, 4).astype(np.float32))
         if terminated or truncated:
-            env.reset()
+            recorder.reset()
     recorder_elapsed = time.perf_counter() - start
-    recorder.uninstall()
+    recorder.release()
     engine.dispose()
     result.update(recorder_steps=steps, recorder_seconds=recorder_elapsed,
                   recorder_steps_per_s=steps / recorder_elapsed)

@@ -28,6 +28,7 @@ from machine_interface.safety import (
     WindowMode,
     run_window,
 )
+from machine_interface.shared import SharedMachine, Snapshottable, StateStore
 from machine_interface.success import SuccessConfig
 
 MACHINES_ENV_VAR = "BEAMTUNE_MACHINES"
@@ -322,16 +323,22 @@ BACKENDS: dict[str, MachineFactory] = {
 }
 
 
-def open_machine(config: MachineConfigBase) -> SafeMachine:
-    """Connect to the configured backend, behind the safety layer."""
+def open_machine(config: MachineConfigBase, state_store: StateStore | None = None) -> SafeMachine:
+    """Connect to the configured backend, behind the safety layer. With a `state_store`, a simulated
+    backend keeps its state there, so every process that opens the machine sees the same one
+    (machine_interface.shared); real adapters ignore it."""
     factory = BACKENDS.get(config.backend)
     if factory is None:
         raise ConfigError(f"machine '{config.name}': backend '{config.backend}' is not available")
-    return SafeMachine(factory(config), limits=config.limits, max_step=config.max_step, policy=config.safety_policy())
+    backend = factory(config)
+    if state_store is not None and isinstance(backend, Snapshottable):
+        backend = SharedMachine(config.name, backend, state_store)
+    return SafeMachine(backend, limits=config.limits, max_step=config.max_step, policy=config.safety_policy())
 
 
-def make_env(config: MachineConfigBase, *, max_episode_steps: int | None = None) -> MachineEnv:
-    machine = open_machine(config)
+def make_env(config: MachineConfigBase, *, max_episode_steps: int | None = None,
+             state_store: StateStore | None = None) -> MachineEnv:
+    machine = open_machine(config, state_store)
     return MachineEnv(
         machine,
         run_window(machine, config.window_mode, config.reference, config.half_range),

@@ -98,11 +98,7 @@ class MachineEnv(gym.Env[Obs, Obs]):
         return obs, info
 
     def step(self, action: Obs) -> tuple[Obs, SupportsFloat, bool, bool, dict[str, Any]]:
-        delta = np.clip(
-            np.asarray(action, dtype=np.float64).reshape(self._command.shape), -self.max_action, self.max_action
-        )
-        target = self._clip_state(self._command + delta)
-        self.machine.write_actuators(self.window.to_raw(target))
+        self.machine.write_actuators(self.set_point_for(action))
         self._command = self._clip_state(self.window.to_state(self.machine.current_command()))
         self._steps += 1
         pauses, stale, readings = self.machine.pauses, self.machine.readback.stale, self.machine.readings
@@ -131,6 +127,16 @@ class MachineEnv(gym.Env[Obs, Obs]):
         return info
 
     # -- helpers ----------------------------------------------------------------------------
+    def clip_action(self, action: Any) -> FloatArray:
+        """The normalised change a step really applies: the action clipped to +-max_action."""
+        return np.clip(np.asarray(action, dtype=np.float64).reshape(self._command.shape), -self.max_action,
+                       self.max_action)
+
+    def set_point_for(self, action: Any) -> FloatArray:
+        """The raw set-point a step with `action` asks the safety layer for (which may hold it shorter:
+        `machine.safe_target`); the one mapping from actions to the machine, for steps and advice alike."""
+        return self.window.to_raw(self._clip_state(self._command + self.clip_action(action)))
+
     @property
     def commanded_state(self) -> FloatArray:
         """The normalised setting last sent (not the possibly stale read-back)."""

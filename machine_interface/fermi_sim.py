@@ -20,6 +20,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from machine_interface.errors import BeamUnavailable, ReadTimeout, WriteRejected
 from machine_interface.protocol import ActuatorSpec, FloatArray, ObjectiveReading
+from machine_interface.shared import restore_fields, snapshot_fields
 
 RAW_MIN = 0.0
 RAW_MAX = 262144.0
@@ -113,12 +114,34 @@ class FermiSim:
     def actuators(self) -> tuple[ActuatorSpec, ...]:
         return self._actuators
 
+    # -- one state across processes (machine_interface.shared) -------------------------
+    _STATE = ("_rng", "optimum_raw", "peak", "_setting", "_previous_command", "_readback_stale", "_last_reading",
+              "_beam_lost_for", "_forced_timeouts", "_forced_rejections", "writes")
+
+    def snapshot(self) -> dict[str, Any]:
+        """Everything that changes while the machine runs, as JSON-able data (options stay in the config)."""
+        return snapshot_fields(self, self._STATE)
+
+    def restore(self, state: dict[str, Any]) -> None:
+        restore_fields(self, state)
+
+    def reseed_noise(self, seed: int | None) -> None:
+        """Restart the random processes only; setting, drift and pending faults stay."""
+        self._rng = np.random.default_rng(seed)
+
     # -- fault injection (deterministic, for tests) -------------------------------------
     def inject_beam_loss(self, events: int) -> None:
         """The beam is off now; it returns after `events` writes or availability polls."""
         if events < 1:
             raise ValueError("a beam loss lasts at least one event")
         self._beam_lost_for = max(self._beam_lost_for, events)
+
+    def inject_setting(self, values: FloatArray) -> None:
+        """Someone else moved the machine (or it drifted there): the setting is now `values`, read back fresh."""
+        command = np.clip(np.rint(np.asarray(values, dtype=np.float64)), RAW_MIN, RAW_MAX)
+        if command.shape != (4,):
+            raise ValueError(f"expected 4 set-points, got shape {command.shape}")
+        self._setting, self._previous_command, self._readback_stale = command, command.copy(), False
 
     def inject_read_timeouts(self, count: int) -> None:
         self._forced_timeouts += count

@@ -27,6 +27,7 @@ from scipy.optimize import least_squares
 
 from machine_interface.fermi_sim import HALF_RANGE, MAX_STEP, RAW_MAX, RAW_MIN, REFERENCE
 from machine_interface.protocol import ActuatorSpec, FloatArray, ObjectiveReading
+from machine_interface.shared import restore_fields, snapshot_fields
 
 DEFAULT_PARAMS = Path(__file__).with_name("data") / "fermi_2020_twin.json"
 STALE_TOLERANCE = 5e-4  # normalised; the read-back noise is ~1.5e-4 (about one raw count)
@@ -261,6 +262,26 @@ class FermiTwin:
         self._writes_since_reading = 0
         self._reset_stale = False
         self._reset_value = self._setting.copy()
+
+    # -- one state across processes (machine_interface.shared) -------------------------
+    _STATE = ("_rng", "_setting", "_previous", "_stale", "_last", "_measured", "_writes_since_reading",
+              "_reset_stale", "_reset_value")
+
+    def snapshot(self) -> dict[str, Any]:
+        """Everything that changes while the twin runs, as JSON-able data (the fit stays in its file)."""
+        return snapshot_fields(self, self._STATE)
+
+    def restore(self, state: dict[str, Any]) -> None:
+        restore_fields(self, state)
+
+    def reseed_noise(self, seed: int | None) -> None:
+        """Restart the random processes only; the setting stays."""
+        self._rng = np.random.default_rng(seed)
+
+    def inject_setting(self, values: FloatArray) -> None:
+        """Someone else moved the machine: the setting is now `values`, read back fresh."""
+        command = np.clip(np.rint(np.asarray(values, dtype=np.float64)), RAW_MIN, RAW_MAX)
+        self._setting, self._previous, self._stale, self._reset_stale = command, command.copy(), False, False
 
     def to_state(self, raw: FloatArray) -> FloatArray:
         return (np.asarray(raw, dtype=np.float64) - self._reference) / self._scale + 0.5

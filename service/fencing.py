@@ -24,6 +24,7 @@ from sqlalchemy import Connection, Engine, insert, select, update
 from sqlalchemy.exc import IntegrityError, OperationalError, SQLAlchemyError
 
 from machine_interface.errors import FencedOut
+from service.db.ambient import Ambient, within
 from service.db.models import AuditEvent, MachineLease, utcnow
 
 CLAIM_LOCK_TIMEOUT_MS = 1000  # a claim waits this long behind a writer's open transaction, then retries
@@ -108,8 +109,10 @@ class SqlWriteGuard:
                 f"the machine now belongs to run {holder[1] if holder else None} with token "
                 f"{holder[0] if holder else None})"
             )
+        ambient = Ambient(connection)
         try:
-            yield  # the backend write
+            with within(ambient):
+                yield  # the backend write (a simulator's shared state is written in this transaction)
             connection.execute(insert(AuditEvent).values(
                 time=utcnow(), machine=self.machine, run_id=self.run_id, api_key_name=self.api_key_name,
                 old_raw=[float(v) for v in old], new_raw=[float(v) for v in new],
@@ -118,6 +121,9 @@ class SqlWriteGuard:
         except BaseException:
             if transaction.is_active:
                 transaction.rollback()
+            for store_anyway in ambient.after_rollback:  # what the backend did happened, audited or not
+                with contextlib.suppress(Exception):
+                    store_anyway()
             raise
 
     def close(self) -> None:

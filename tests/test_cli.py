@@ -4,6 +4,7 @@ import json
 import os
 import subprocess
 import sys
+from typing import Any
 
 import pytest
 
@@ -32,6 +33,14 @@ def test_correct_local_beside_a_service_is_a_run_with_the_lock_and_token(tmp_pat
 
     url = f"sqlite:///{tmp_path / 'service.db'}"
     migrate.upgrade(url)
+    from machine_interface.config import get_machine_config
+    from service.machine_state import FaultRequest, inject_fault
+
+    # the service's machine drifted (a fault injection, audited): the correction starts where it is
+    inject_fault(make_engine(url), get_machine_config("fermi-sim"), FaultRequest(kind="setting", seed=1), "test")
+    refused = beamtune("correct", "fermi-sim", "--local", "--detune", "1",
+                       env={**os.environ, "BEAMTUNE_DATABASE_URL": url})
+    assert refused.returncode == 2 and "beamtune fault" in refused.stderr  # the shared machine: no private detune
     out = beamtune("correct", "fermi-sim", "--local", "--seed", "1", "--json",
                    env={**os.environ, "BEAMTUNE_DATABASE_URL": url})
     assert out.returncode == 0, out.stderr
@@ -43,13 +52,28 @@ def test_correct_local_beside_a_service_is_a_run_with_the_lock_and_token(tmp_pat
         audited = s.scalar(select(func.count()).select_from(AuditEvent).where(AuditEvent.run_id == run.id))
     assert result["success"] and audited == result["safety"]["writes"] > 0
     assert current_holder(engine, "fermi-sim") == (1, run.id)
-    standalone = json.loads(beamtune("correct", "fermi-sim", "--local", "--seed", "1", "--json").stdout)
+    assert run.metrics["safety"]["run"]["start_setting"] == inject_fault_setting(engine)
+    standalone = json.loads(beamtune("correct", "fermi-sim", "--local", "--seed", "1", "--detune", "1",
+                                     "--json").stdout)
     assert {k: standalone[k] for k in ("success", "steps", "final_intensity")} == {
         k: result[k] for k in ("success", "steps", "final_intensity")}  # the same correction either way
 
 
+def inject_fault_setting(engine: Any) -> list[float]:
+    """Where the last injected fault put the machine (its audit row)."""
+    from sqlalchemy import select
+
+    from service.db.engine import make_sessionmaker
+    from service.db.models import AuditEvent
+
+    with make_sessionmaker(engine)() as s:
+        row = s.scalars(select(AuditEvent).where(AuditEvent.event == "fault:setting").order_by(AuditEvent.id)).all()
+    return list(row[-1].new_raw)
+
+
 def test_correct_local_json():
-    out = beamtune("correct", "fermi-sim", "--local", "--optimizer", "cobyla", "--seed", "1", "--json")
+    out = beamtune("correct", "fermi-sim", "--local", "--optimizer", "cobyla", "--seed", "1", "--detune", "1",
+                   "--json")
     assert out.returncode == 0, out.stderr
     result = json.loads(out.stdout)
     assert result["success"] is True and result["confirmed"] is True  # success means a confirmed success
@@ -57,14 +81,14 @@ def test_correct_local_json():
         assert key in result
     assert result["final_intensity"] > 0.95 and result["readings"] == result["writes"] + 1  # exact readings
     again = json.loads(beamtune("correct", "fermi-sim", "--local", "--optimizer", "cobyla", "--seed", "1",
-                                "--json").stdout)
+                                "--detune", "1", "--json").stdout)
     assert again == result  # seeded
-    default = json.loads(beamtune("correct", "fermi-sim", "--local", "--seed", "1", "--json").stdout)
+    default = json.loads(beamtune("correct", "fermi-sim", "--local", "--seed", "1", "--detune", "1", "--json").stdout)
     assert default["method"] == "peak-model" and default["success"]
 
 
 def test_correct_local_table():
-    out = beamtune("correct", "fermi-sim", "--local", "--optimizer", "nelder-mead", "--seed", "2")
+    out = beamtune("correct", "fermi-sim", "--local", "--optimizer", "nelder-mead", "--seed", "2", "--detune", "2")
     assert out.returncode == 0, out.stderr
     assert "intensity" in out.stdout and "reached the target (confirmed by" in out.stdout
 

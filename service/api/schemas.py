@@ -218,6 +218,17 @@ class MachineOut(BaseModel):
     active_policy: int | None
 
 
+class FaultOut(BaseModel):
+    """An injected fault: where the machine was and is (raw, and normalised to the window)."""
+
+    machine: str
+    kind: str
+    old_raw: list[float]
+    new_raw: list[float]
+    state: list[float]
+    events: int | None = None
+
+
 class MachineState(BaseModel):
     name: str
     state: list[float]

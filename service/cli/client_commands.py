@@ -234,3 +234,35 @@ def export(
             response = client.request("GET", f"/runs/{run}/transitions", params={"format": "csv"})
     out.write_bytes(response.content)
     typer.echo(f"wrote {out} ({len(response.content)} bytes)")
+
+
+@app.command()
+def fault(
+    machine: Annotated[str, typer.Argument(help="A simulated machine (fermi_sim or fermi_twin backend).")],
+    kind: Annotated[str, typer.Argument(help="'setting': put the machine at another setting; 'beam-loss': "
+                                             "knock the beam off.")],
+    seed: Annotated[int | None, typer.Option(help="setting: a seeded uniform setting in the window.")] = None,
+    state: Annotated[str | None, typer.Option(help="setting: this normalised setting, e.g. 0.1,0.9,0.5,0.5.")] = None,
+    events: Annotated[int, typer.Option(min=1, help="beam-loss: writes or beam polls without beam.")] = 5,
+    as_json: AsJson = False,
+    url: Url = DEFAULT_URL,
+) -> None:
+    """Inject a fault into a simulated machine, audited under your key: the demo's and benchmarks' way to
+    detune a machine (a correction itself never moves it before its first step)."""
+    kinds = {"setting": "setting", "beam-loss": "beam_loss", "beam_loss": "beam_loss"}
+    if kind not in kinds:
+        raise typer.BadParameter("'setting' or 'beam-loss'", param_hint="KIND")
+    body: dict[str, Any] = {"kind": kinds[kind], "events": events, "seed": seed}
+    if state is not None:
+        try:
+            body["state"] = [float(v) for v in state.split(",")]
+        except ValueError:
+            raise typer.BadParameter("comma-separated numbers in [0, 1]", param_hint="--state") from None
+    with _api(url) as client:
+        result = client.json("POST", f"/machines/{machine}/faults", json=body)
+    if as_json:
+        typer.echo(json.dumps(result))
+    elif result["kind"] == "beam_loss":
+        typer.echo(f"{machine}: beam off for {result['events']} writes or polls")
+    else:
+        typer.echo(f"{machine}: moved from {result['old_raw']} to {result['new_raw']} (state {result['state']})")

@@ -15,6 +15,7 @@ from sqlalchemy import make_url
 
 from agents.optimizers import DEFAULT_METHOD, OPTIMIZERS, CorrectionResult, CorrectionStep, correct_with_optimizer
 from machine_interface.config import get_machine_config, make_env
+from machine_interface.env import MachineEnv
 from service.cli.app import app, machines_path
 from service.client import DEFAULT_URL, ApiError, correct_via_api
 from service.db.engine import make_sessionmaker
@@ -56,7 +57,10 @@ def correct(
     ),
     policy: int | None = typer.Option(None, "--policy", help="Policy id to correct with (API only)."),
     max_steps: int = typer.Option(100, "--max-steps", min=1, help="Maximal machine evaluations."),
-    seed: int = typer.Option(0, "--seed", help="Seed of the simulator's random start and of restarts."),
+    seed: int = typer.Option(0, "--seed", help="Seed of the optimiser's restarts."),
+    detune: int | None = typer.Option(
+        None, "--detune", help="--local on a simulator without a service: first put it at the setting this seed "
+        "draws (a fault injection; with a service use `beamtune fault NAME setting --seed N`)."),
     wait: bool = typer.Option(False, "--wait", help="Through the API: block with a live progress bar until done."),
     url: str = typer.Option(DEFAULT_URL, "--url", envvar="BEAMTUNE_URL", help="Beamtune API base URL."),
     as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
@@ -72,15 +76,18 @@ def correct(
     config = get_machine_config(machine, machines_path(ctx))
     settings = get_settings()
     if service_database_exists(settings.database_url):
+        if detune is not None:
+            raise typer.BadParameter("beside a service the machine is shared: inject the fault with "
+                                     f"`beamtune fault {machine} setting --seed {detune}`", param_hint="--detune")
         # A service may drive this machine: take its lock and fencing token like any run, or wait for them.
         _correct_as_a_run(settings.model_copy(update={"machines": machines_path(ctx) or settings.machines}),
                           machine, optimizer or DEFAULT_METHOD, max_steps, seed, as_json)
         return
     env = make_env(config)
     try:
-        if config.backend.startswith("fermi"):
-            # A simulator has no history: put it at a seeded random setting, as if it had drifted.
-            env.reset(seed=seed)
+        if detune is not None:
+            # An explicit fault, not part of the correction: the simulator starts at a seeded random setting.
+            detune_simulator(env, detune)
         table = Table("step", "state (normalised)", "intensity")
 
         def show(step: CorrectionStep) -> None:
@@ -99,6 +106,15 @@ def correct(
         print_result(result)
     if not result.success:
         raise typer.Exit(1)
+
+
+def detune_simulator(env: MachineEnv, seed: int) -> None:
+    """Put a private simulator at a seeded uniform setting in its window, as if it had drifted there."""
+    inner = env.machine.inner
+    if not hasattr(inner, "inject_setting"):
+        raise typer.BadParameter("--detune needs a simulated machine", param_hint="--detune")
+    inner.inject_setting(env.window.to_raw(np.random.default_rng(seed).uniform(0.0, 1.0, len(env.window.reference))))
+    env.machine.last_command = None  # the safety layer re-reads where the machine now is
 
 
 def service_database_exists(url: str) -> bool:

@@ -225,6 +225,23 @@ class AuditEvent(Base):
     api_key_name: Mapped[str | None] = mapped_column(String(128))
     old_raw: Mapped[list[Any]] = mapped_column()
     new_raw: Mapped[list[Any]] = mapped_column()
+    # 'write' (a run's actuator write) or 'fault:<kind>' (an injected fault on a simulated machine) (0005)
+    event: Mapped[str] = mapped_column(String(32), default="write", server_default="write")
+
+
+class MachineStateRow(Base):
+    """The one state of a simulated machine, shared by every API process and worker (0005).
+
+    `state` is the simulator's snapshot as JSON (machine_interface.shared); every access increments
+    `version` first, which row-locks it (PostgreSQL) or takes the write lock (SQLite) until commit."""
+
+    __tablename__ = "machine_states"
+
+    machine: Mapped[str] = mapped_column(String(128), primary_key=True)
+    backend: Mapped[str] = mapped_column(String(64))
+    state: Mapped[str | None] = mapped_column(Text)
+    version: Mapped[int] = mapped_column(BigInteger, default=0)
+    updated_at: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True))
 
 
 class MachineLease(Base):

@@ -21,11 +21,9 @@ class Correct:
         max_steps = int(run.budget or 100)
         seed = run.options.get("seed")
         try:
-            config = job.machine_config(run)
-            if config.backend.startswith("fermi"):
-                # A simulator has no history: put it at a seeded random setting, as if it had drifted.
-                env.reset(seed=int(seed or 0))
-            # Both run inside `env.machine.run()` (agents.optimizers): cancel or failure applies on_abort.
+            # From where the machine is (a simulated one too: its one shared state, service.machine_state):
+            # nothing is written before the first step. Both run inside `env.machine.run()`
+            # (agents.optimizers): cancel or failure applies on_abort.
             # `success` in the metrics is a *confirmed* success (machine_interface.success).
             if run.algorithm == "policy":
                 _, agent = policy_for(job, run)

@@ -26,14 +26,14 @@ from sqlalchemy import Engine, func, or_, select, update
 from sqlalchemy.orm import Session, sessionmaker
 
 from agents.base import Agent
-from machine_interface.config import AnyMachineConfig, get_machine_config, make_env
-from machine_interface.env import MachineEnv
+from machine_interface.config import AnyMachineConfig, get_machine_config
 from machine_interface.errors import FencedOut
 from service.db.engine import make_engine, make_sessionmaker
 from service.db.models import ACTIVE_STATUSES, LIVE_STATUSES, Run, RunStatus, TransitionRow, utcnow
 from service.fencing import LeaseLost, SqlWriteGuard, claim_machine
 from service.locks import LocalMachineLock, MachineLock, RedisMachineLock, redis_client
 from service.logs import job_context
+from service.machine_state import make_shared_env
 from service.settings import Settings, get_settings
 from service.store import Recorder, RunCancelled, save_policy
 
@@ -280,7 +280,7 @@ class RunJob:
             return RunStatus.FAILED
         finally:
             for recorder in self.recorders:
-                recorder.uninstall()
+                recorder.release()
             for guard in self.guards:
                 guard.close()
             if lock is not None:
@@ -314,12 +314,13 @@ class RunJob:
     def machine_config(self, run: Run) -> AnyMachineConfig:
         return get_machine_config(run.machine, self.settings.machines)
 
-    def machine_env(self, run: Run) -> MachineEnv:
+    def machine_env(self, run: Run) -> Recorder:
         """The machine as this run may drive it: every write checked against the run's fencing token
-        and audited in the same transaction, every real step recorded before the next one."""
-        env = make_env(self.machine_config(run))
+        and audited in the same transaction, every real step recorded before the next one (the env is
+        wrapped in the `Recorder`; step and reset through it)."""
         if self.token is None:
             raise FencedOut(f"run {run.id} holds no fencing token for machine '{run.machine}'")
+        env = make_shared_env(self.machine_config(run), self.engine, self.settings.durable_commits)
         guard = SqlWriteGuard(self.engine, run.machine, run.id, self.token, run.created_by,
                               lambda: self.heartbeat.lost_reason)
         self.guards.append(guard)
@@ -328,7 +329,7 @@ class RunJob:
         recorder = Recorder(env, self.sessions, run.id, run.machine, on_step=self._on_machine_step,
                             durable=self.settings.durable_commits)
         self.recorders.append(recorder)
-        return env
+        return recorder
 
     def _on_safety_state(self, state: str, reason: str | None) -> None:
         """The safety layer paused the run (beam off) or resumed it: the run row says so at once."""
@@ -345,7 +346,7 @@ class RunJob:
                 progress=dict(self.heartbeat.progress), heartbeat_at=utcnow(), **values))
             session.commit()
 
-    def safety_report(self, env: MachineEnv) -> dict[str, Any]:
+    def safety_report(self, env: Recorder) -> dict[str, Any]:
         """The safety layer's counters (writes, clipped requests, pauses, stale read-backs) for the metrics."""
         report = env.machine.report()
         self.set_progress(readback_stale=report["readback"]["stale"], readback_checks=report["readback"]["checks"])

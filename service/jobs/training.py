@@ -20,7 +20,7 @@ from machine_interface.config import open_machine
 from machine_interface.env import MachineEnv
 from service.db.models import Policy as PolicyRow
 from service.db.models import Run, TransitionRow
-from service.store import latest_checkpoint, load_transitions
+from service.store import Recorder, latest_checkpoint, load_transitions
 
 if TYPE_CHECKING:
     from service.jobs.lifecycle import RunJob
@@ -56,7 +56,7 @@ def new_agent(run: Run) -> Agent[Any]:
     return make_agent(run.algorithm, run.params, seed=run.options.get("seed"))
 
 
-def train_on_machine(job: RunJob, run: Run, agent: Agent[Any], env: MachineEnv, steps_done: int) -> dict[str, Any]:
+def train_on_machine(job: RunJob, run: Run, agent: Agent[Any], env: Recorder, steps_done: int) -> dict[str, Any]:
     """Online training for the rest of the budget, then the closing verification, then the final policy.
 
     Failure or cancel inside the run applies the machine's on_abort (default: back to the start)."""

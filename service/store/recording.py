@@ -9,14 +9,16 @@ set-point): with stale read-backs only the commands say where the machine was.
 from __future__ import annotations
 
 from collections.abc import Callable
-from typing import Any
+from typing import Any, SupportsFloat
 
+import gymnasium as gym
 import numpy as np
 from numpy.typing import NDArray
 from sqlalchemy import Engine, func, insert, select, update
 from sqlalchemy.orm import Session, sessionmaker
 
-from machine_interface.env import MachineEnv
+from machine_interface.env import MachineEnv, Obs
+from machine_interface.safety import SafeMachine, Window
 from service.db.models import AuditEvent, Episode, Run, TransitionRow, utcnow
 from service.store.codec import pack
 
@@ -25,12 +27,14 @@ class RunCancelled(Exception):
     """Raised inside a job when its run was asked to stop; the job ends the run as cancelled."""
 
 
-class Recorder:
-    """Writes one row per real step of a `MachineEnv` and commits it before the step returns.
+class Recorder(gym.Wrapper[Obs, Obs, Obs, Obs]):
+    """A gymnasium wrapper that writes one row per real step of a `MachineEnv` and commits it before
+    the step returns; before each action it checks the run's cancel flag.
 
-    It wraps the env *instance's* `reset` and `step` rather than being a gymnasium wrapper
-    because the classical optimisers drive `env.unwrapped` directly; this way nothing that
-    moves the machine escapes the store. Before each action it checks the run's cancel flag.
+    Everything that drives a run steps through it: agents' `learn`, the verification, and the
+    corrections (agents.optimizers steps the env it is given and reads attributes off `unwrapped`).
+    Writes that are no step (a ramp to an episode's start, a restore on abort, the dial-in) are
+    audited by the fencing guard, not recorded as transitions.
     """
 
     def __init__(
@@ -42,7 +46,8 @@ class Recorder:
         on_step: Callable[[dict[str, Any]], None] | None = None,
         durable: bool = True,
     ) -> None:
-        self.env, self.sessions, self.run_id, self.machine = env, sessions, run_id, machine
+        super().__init__(env)
+        self.sessions, self.run_id, self.machine_name = sessions, run_id, machine
         self.on_step = on_step
         engine: Engine = sessions.kw["bind"]
         # One connection for the recorder's life: a step costs its statements and one commit, no pool round trips.
@@ -59,9 +64,21 @@ class Recorder:
         self.episode_steps = 0
         self.last_obs: NDArray[np.float32] | None = None
         self.last_command: list[float] | None = None  # normalised setting commanded before the next action
-        self._reset, self._step = env.reset, env.step
-        env.reset = self.reset  # type: ignore[method-assign]
-        env.step = self.step  # type: ignore[method-assign]
+
+    @property
+    def base(self) -> MachineEnv:
+        base = self.env.unwrapped
+        assert isinstance(base, MachineEnv)
+        return base
+
+    @property
+    def machine(self) -> SafeMachine:
+        """The safety layer of the recorded machine (runs, aborts and reports go to it)."""
+        return self.base.machine
+
+    @property
+    def window(self) -> Window:
+        return self.base.window
 
     def cancel_requested(self) -> bool:
         flag = self.connection.scalar(select(Run.cancel_requested).where(Run.id == self.run_id))
@@ -71,7 +88,7 @@ class Recorder:
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict[str, Any]]:
         if self.cancel_requested():
             raise RunCancelled()
-        obs, info = self._reset(seed=seed, options=options)
+        obs, info = self.env.reset(seed=seed, options=options)
         self.episode_id = self.connection.scalar(
             insert(Episode).values(
                 run_id=self.run_id, index=self.episode_index, initial_intensity=float(info["intensity"]),
@@ -85,16 +102,17 @@ class Recorder:
         self.last_command = info.get("commanded_state")
         return obs, info
 
-    def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
+    def step(self, action: Any) -> tuple[Any, SupportsFloat, bool, bool, dict[str, Any]]:
         if self.cancel_requested():
             raise RunCancelled()
         if self.last_obs is None:
             raise RuntimeError("step() before reset()")
-        obs, reward, terminated, truncated, info = self._step(action)
+        obs, reward, terminated, truncated, info = self.env.step(action)
         now = utcnow()
         command, next_command = self.last_command, info.get("commanded_state")
         row = {
-            "run_id": self.run_id, "episode_id": self.episode_id, "machine": self.machine, "step": self.episode_steps,
+            "run_id": self.run_id, "episode_id": self.episode_id, "machine": self.machine_name,
+            "step": self.episode_steps,
             "obs": pack(self.last_obs), "action": pack(np.asarray(action).reshape(-1)), "reward": float(reward),
             "next_obs": pack(obs), "terminated": bool(terminated), "truncated": bool(truncated),
             "raw_actuators": pack(info["raw_actuators"]), "intensity": float(info["intensity"]),
@@ -120,8 +138,8 @@ class Recorder:
             self.on_step(info)
         return obs, reward, terminated, truncated, info
 
-    def uninstall(self) -> None:
-        self.env.reset, self.env.step = self._reset, self._step  # type: ignore[method-assign]
+    def release(self) -> None:
+        """Close the recorder's connection (the env stays open: the caller closes its machine)."""
         self.connection.close()
 
 

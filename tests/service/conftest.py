@@ -41,7 +41,7 @@ def pg_url() -> Iterator[str]:
 
 def _truncate(engine: Engine) -> None:
     tables = ["audit_events", "transitions", "episodes", "runs", "policies", "datasets", "schedules", "machines",
-              "machine_leases", "api_keys"]
+              "machine_leases", "machine_states", "api_keys"]
     with engine.begin() as conn:
         if engine.dialect.name == "postgresql":
             conn.execute(text(f"TRUNCATE {', '.join(tables)} RESTART IDENTITY CASCADE"))

@@ -166,6 +166,8 @@ def test_cancel_running_training(client: TestClient) -> None:
 
 
 def test_correction_on_the_twin_reports_its_confirmation(client: TestClient) -> None:
+    fault = client.post(f"{API}/machines/fermi-2020-twin/faults", json={"kind": "setting", "seed": 3})
+    assert fault.status_code == 200, fault.text  # the twin drifted away: a correction starts where it is
     r = client.post(f"{API}/machines/fermi-2020-twin/correct", params={"wait": 60},
                     json={"max_steps": 100, "seed": 3, "optimizer": "peak-model"})
     assert r.status_code == 200, r.text
@@ -175,3 +177,6 @@ def test_correction_on_the_twin_reports_its_confirmation(client: TestClient) -> 
     assert body["summary"] == f"reached the target (confirmed by {readings} readings)" and readings >= 2
     assert body["readings"] > body["writes"] >= body["steps"] > 0
     assert body["run"]["metrics"]["safety"]["success_rule"].startswith("confirmed success")
+    # it started where the fault left the twin (read back with the twin's read-back noise)
+    start = body["run"]["metrics"]["safety"]["run"]["start_setting"]
+    assert max(abs(a - b) for a, b in zip(start, fault.json()["new_raw"], strict=True)) < 20

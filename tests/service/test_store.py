@@ -63,7 +63,7 @@ def test_recorder_commits_every_step_and_loads_back(db_url: str) -> None:
     seen: list[int] = []
     recorder = Recorder(env, sessions, run.id, "fermi-sim")
     obs_log, act_log, rew_log = [], [], []
-    obs, _ = env.reset(seed=3)
+    obs, _ = recorder.reset(seed=3)
     writes_before_steps = env.machine.writes
     rng = np.random.default_rng(0)
     for _ in range(12):
@@ -71,13 +71,13 @@ def test_recorder_commits_every_step_and_loads_back(db_url: str) -> None:
         # the previous transition is already committed when the next action is chosen
         with sessions() as s:
             seen.append(s.scalar(select(func.count()).select_from(TransitionRow)) or 0)
-        next_obs, reward, terminated, truncated, _ = env.step(action)
+        next_obs, reward, terminated, truncated, _ = recorder.step(action)
         obs_log.append(obs)
         act_log.append(action)
         rew_log.append(reward)
         obs = next_obs
         if terminated or truncated:
-            obs, _ = env.reset()
+            obs, _ = recorder.reset()
     assert seen == list(range(12))
     data = load_transitions(engine, run_ids=[run.id])
     assert len(data) == 12
@@ -93,9 +93,9 @@ def test_recorder_commits_every_step_and_loads_back(db_url: str) -> None:
         s.commit()
     writes = env.machine.writes
     with pytest.raises(RunCancelled):
-        env.step(np.zeros(4, dtype=np.float32))
+        recorder.step(np.zeros(4, dtype=np.float32))
     assert env.machine.writes == writes
-    recorder.uninstall()
+    recorder.release()
 
 
 def test_import_export_round_trip_is_exact(db_url: str) -> None:
@@ -164,12 +164,12 @@ def test_recorder_with_deferred_flush_still_commits_each_step(pg_clean: str) -> 
     env = make_env(get_machine_config("fermi-sim"))
     recorder = Recorder(env, sessions, run.id, "fermi-sim", durable=False)
     assert recorder.connection.exec_driver_sql("SHOW synchronous_commit").scalar() == "off"
-    env.reset(seed=0)
+    recorder.reset(seed=0)
     for i in range(3):
-        env.step(np.zeros(4, dtype=np.float32))
+        recorder.step(np.zeros(4, dtype=np.float32))
         with sessions() as s:  # visible to another connection at once
             assert s.scalar(select(func.count()).where(TransitionRow.run_id == run.id)) == i + 1
-    recorder.uninstall()
+    recorder.release()
 
 
 def test_paused_steps_are_stored_but_not_learned_from(db_url: str) -> None:
@@ -177,13 +177,13 @@ def test_paused_steps_are_stored_but_not_learned_from(db_url: str) -> None:
     config = get_machine_config("fermi-sim").model_copy(update={"beam_poll_s": 0.0})
     env = make_env(config)
     recorder = Recorder(env, sessions, run.id, "fermi-sim")
-    env.reset(seed=1)
-    env.step(np.zeros(4, dtype=np.float32))
+    recorder.reset(seed=1)
+    recorder.step(np.zeros(4, dtype=np.float32))
     env.machine.inner.inject_beam_loss(2)  # the simulator's beam goes off; the safety layer pauses the step
-    _, _, _, _, info = env.step(np.zeros(4, dtype=np.float32))
+    _, _, _, _, info = recorder.step(np.zeros(4, dtype=np.float32))
     assert info["paused"] and not info["learnable"]
-    env.step(np.zeros(4, dtype=np.float32))
-    recorder.uninstall()
+    recorder.step(np.zeros(4, dtype=np.float32))
+    recorder.release()
     assert len(load_transitions(engine, run_ids=[run.id])) == 3
     assert len(load_transitions(engine, run_ids=[run.id], learnable_only=True)) == 2
 
@@ -195,17 +195,17 @@ def test_recorder_stores_the_commanded_settings_beside_stale_read_backs(db_url: 
     config = get_machine_config("fermi-sim")
     env = make_env(config.model_copy(update={"sim": config.sim.model_copy(update={"lag": 0.5})}))
     recorder = Recorder(env, sessions, run.id, "fermi-sim")
-    _, info = env.reset(seed=4)
+    _, info = recorder.reset(seed=4)
     commands, raws = [info["commanded_state"]], []
     rng = np.random.default_rng(1)
     for _ in range(30):
-        _, _, terminated, truncated, info = env.step(rng.uniform(-1 / 12, 1 / 12, 4).astype(np.float32))
+        _, _, terminated, truncated, info = recorder.step(rng.uniform(-1 / 12, 1 / 12, 4).astype(np.float32))
         commands.append(info["commanded_state"])
         raws.append(info["commanded_raw"])
         if terminated or truncated:
-            _, info = env.reset()
+            _, info = recorder.reset()
             commands.append(info["commanded_state"])
-    recorder.uninstall()
+    recorder.release()
     data = load_transitions(engine, run_ids=[run.id])
     assert data.command is not None and data.next_command is not None and len(data) == 30
     assert not np.allclose(data.obs, data.command)  # some read-backs were stale

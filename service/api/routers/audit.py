@@ -1,4 +1,5 @@
-"""The audit log: every actuator write, by which run and API key, from which raw setting to which.
+"""The audit log: every actuator write, by which run and API key, from which raw setting to which,
+and every fault injected into a simulated machine (`event` 'fault:<kind>', no run).
 
 Viewer role (deps.required_role: a GET): the control room must be able to see who moved the
 machine; rows hold key *names*, never keys. Rows are written by `service.store.AuditListener`,
@@ -31,6 +32,7 @@ class AuditOut(BaseModel):
     api_key_name: str | None
     old_raw: list[float]
     new_raw: list[float]
+    event: str = "write"  # a run's write, or 'fault:<kind>' for an injected fault (simulators)
 
 
 def _utc(value: dt.datetime | None) -> dt.datetime | None:

@@ -11,21 +11,19 @@ from collections.abc import AsyncIterator
 from typing import Any
 
 import anyio
-import numpy as np
 from fastapi import APIRouter, Query
 from fastapi.responses import Response, StreamingResponse
 from pydantic import BaseModel, Field
 from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 
-from machine_interface.config import open_machine
-from machine_interface.safety import Window
 from service import series
 from service.api.deps import AppState, PrincipalDep, SessionDep, StateDep
 from service.api.errors import not_found
 from service.api.schemas import DbId, RunOut
 from service.api.streams import SlotStream
 from service.db.models import FINISHED_STATUSES, Episode, Run
+from service.machine_state import make_shared_env
 from service.plots import run_figure_png
 from service.runs import known_machines
 from service.store import active_policy
@@ -143,7 +141,8 @@ class Advice(BaseModel):
     state: list[float] | None = Field(None, description="present setting, normalised to the window [0, 1]")
     intensity: float | None = Field(None, description="present intensity / reference intensity")
     current_raw: list[float] | None = None
-    action: list[float] | None = Field(None, description="the policy's action (normalised delta, clipped to +-1/12)")
+    action: list[float] | None = Field(None, description="the policy's action (normalised delta, clipped to the "
+                                                          "machine's max step)")
     proposed_raw: list[float] | None = Field(None, description="the set-point a step would send (limits and max step)")
     proposed_state: list[float] | None = Field(None, description="proposed_raw normalised to the window")
 
@@ -167,20 +166,18 @@ def advise(name: str, state: StateDep, session: SessionDep) -> Advice:
         return Advice(machine=name, policy=None, message=f"machine '{name}' has no active policy")
     config = machines[name]
     agent = load_agent(policy.algorithm, policy.weights)
-    machine = open_machine(config)
+    env = make_shared_env(config, state.engine)  # the env's own window and action mapping, as a run uses them
     try:
-        raw = machine.read_actuators()
-        intensity = float(machine.read_objective().value / config.reference_intensity)
-        window = config.window() if config.window_mode == "reference" else Window(raw.tolist(), config.half_range)
-        obs = np.clip(window.to_state(raw), 0, 1).astype(np.float32)
+        obs, info = env.reset(options={"from_current": True})  # writes nothing: reads where the machine is
         predicted, _ = agent.predict(obs, deterministic=True)
-        action = np.clip(np.asarray(predicted, dtype=np.float64).reshape(-1), -1 / 12, 1 / 12)
-        proposed = machine.safe_target(machine.current_command() + window.delta_to_raw(action))
+        action = env.clip_action(predicted)
+        proposed = env.machine.safe_target(env.set_point_for(predicted))
     finally:
-        machine.close()
+        env.machine.close()
     return Advice(
-        machine=name, policy=policy.id, algorithm=policy.algorithm, state=obs.tolist(), intensity=intensity,
-        action=action.tolist(), current_raw=[float(v) for v in raw], proposed_raw=[float(v) for v in proposed],
-        proposed_state=[float(v) for v in window.to_state(proposed)],
+        machine=name, policy=policy.id, algorithm=policy.algorithm, state=[float(v) for v in obs],
+        intensity=float(info["intensity"]), action=action.tolist(),
+        current_raw=[float(v) for v in info["raw_actuators"]],
+        proposed_raw=[float(v) for v in proposed], proposed_state=[float(v) for v in env.window.to_state(proposed)],
         message="advisory only: nothing was sent to the machine",
     )

@@ -1,4 +1,4 @@
-"""Machines: list, live state, "correct now" and promotion of the active policy."""
+"""Machines: list, live state, "correct now", fault injection (simulators) and the active policy."""
 
 from __future__ import annotations
 
@@ -7,12 +7,12 @@ from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Query, Response
 
-from machine_interface.config import open_machine
 from service.api.deps import PrincipalDep, SessionDep, StateDep
 from service.api.errors import not_found
 from service.api.schemas import (
     CorrectionOut,
     CorrectRequest,
+    FaultOut,
     MachineOut,
     MachineState,
     PolicyOut,
@@ -21,6 +21,7 @@ from service.api.schemas import (
 )
 from service.db.models import FINISHED_STATUSES, Policy, Run, RunStatus
 from service.jobs import correction_summary
+from service.machine_state import FaultRequest, NotSimulated, inject_fault, open_shared_machine
 from service.runs import create_run, known_machines, machine_busy, submit
 from service.store import activate_policy, active_policy
 
@@ -41,12 +42,13 @@ def list_machines(state: StateDep, session: SessionDep) -> list[MachineOut]:
 
 @router.get("/{name}/state")
 def machine_state(name: str, state: StateDep) -> MachineState:
-    """Read-only: actuators (raw and normalised), intensity and beam; nothing is written."""
+    """Read-only: actuators (raw and normalised), intensity and beam; nothing is written. A simulated
+    machine is its one shared state (service.machine_state): what the last run or fault left."""
     machines = known_machines(state.settings)
     if name not in machines:
         raise not_found("machine", name)
     config = machines[name]
-    machine = open_machine(config)
+    machine = open_shared_machine(config, state.engine)
     try:
         raw = machine.read_actuators()
         reading = machine.read_objective()
@@ -98,6 +100,27 @@ def correct_now(
         response.status_code = 200
     summary = correction_summary(run.metrics) if run.status in (RunStatus.SUCCEEDED, RunStatus.NOT_REACHED) else {}
     return CorrectionOut(run=RunOut.model_validate(run), done=done, **summary)
+
+
+@router.post("/{name}/faults")
+def inject(name: str, body: FaultRequest, state: StateDep, session: SessionDep, principal: PrincipalDep) -> FaultOut:
+    """Fault injection on a simulated machine, audited (event 'fault:<kind>', the key's name): knock the
+    beam off for `events` writes or polls, or put the machine at a setting (seeded, or given) from outside.
+    A setting is refused (409) while a run drives or waits for the machine: it would be a move from outside."""
+    machines = known_machines(state.settings)
+    if name not in machines:
+        raise not_found("machine", name)
+    if body.kind == "setting":
+        busy = machine_busy(session, name)
+        if busy is not None:
+            raise HTTPException(409, detail=f"machine '{name}' is busy with run {busy.id} ({busy.kind}, {busy.status})")
+    try:
+        result = inject_fault(state.engine, machines[name], body, principal.name)
+    except NotSimulated as exc:
+        raise HTTPException(409, detail=str(exc)) from None
+    except ValueError as exc:
+        raise HTTPException(422, detail=[{"loc": ["body", "state"], "msg": str(exc), "type": "value_error"}]) from None
+    return FaultOut(**result)
 
 
 @router.post("/{name}/active-policy")

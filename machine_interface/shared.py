@@ -1,0 +1,156 @@
+"""One simulated machine, however many processes open it.
+
+A real machine has one state: every process that reads it sees the same setting. A simulator
+built afresh per process would not (each API process and worker would start at the reference),
+so a simulated backend that can `snapshot()` and `restore()` its whole state (setting, drift,
+faults, random streams) is opened through `SharedMachine`: every call restores the stored
+state, runs, and stores the result, inside one `StateStore.transact`, which serialises the
+processes (the service's store is a row in SQL, service.machine_state). Real adapters need none
+of this; their state lives in the machine.
+
+`reseed` on a shared machine restarts only its random streams: seeding must not teleport a
+machine that other processes see (`inject_setting` is the explicit, audited way to move it).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import astuple
+from typing import Any, Protocol, TypeVar, runtime_checkable
+
+import numpy as np
+
+from machine_interface.protocol import ActuatorSpec, FloatArray, ObjectiveReading
+
+T = TypeVar("T")
+State = dict[str, Any]
+
+
+@runtime_checkable
+class Snapshottable(Protocol):
+    """A simulated backend whose whole state is plain data (JSON after `encode`)."""
+
+    def snapshot(self) -> State: ...
+
+    def restore(self, state: State) -> None: ...
+
+    def reseed_noise(self, seed: int | None) -> None: ...
+
+
+class StateStore(Protocol):
+    """Where shared machine states live; `transact` runs `body` on the stored state (None: never stored)
+    with every other process's `transact` of the same machine waiting, and stores what it returns."""
+
+    def transact(self, machine: str, body: Callable[[State | None], tuple[State, T]]) -> T: ...
+
+
+def encode(value: Any) -> Any:
+    """numpy arrays, readings and generators as JSON-able values (see `decode`)."""
+    if isinstance(value, np.ndarray):
+        return {"__array__": value.tolist()}
+    if isinstance(value, ObjectiveReading):
+        return {"__reading__": list(astuple(value))}
+    if isinstance(value, np.random.Generator):
+        return {"__rng__": value.bit_generator.state}
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+def decode(value: Any) -> Any:
+    if isinstance(value, dict) and "__array__" in value:
+        return np.asarray(value["__array__"], dtype=np.float64)
+    if isinstance(value, dict) and "__reading__" in value:
+        v, shots, true = value["__reading__"]
+        return ObjectiveReading(value=v, shots=tuple(shots), true_value=true)
+    if isinstance(value, dict) and "__rng__" in value:
+        rng = np.random.default_rng()
+        rng.bit_generator.state = value["__rng__"]
+        return rng
+    return value
+
+
+def snapshot_fields(obj: object, names: tuple[str, ...]) -> State:
+    return {name: encode(getattr(obj, name)) for name in names}
+
+
+def restore_fields(obj: object, state: State) -> None:
+    for name, value in state.items():
+        setattr(obj, name, decode(value))
+
+
+class SharedMachine:
+    """A `Machine` whose state lives in a `StateStore`: every process sees one machine."""
+
+    def __init__(self, name: str, inner: Any, store: StateStore) -> None:
+        if not isinstance(inner, Snapshottable):
+            raise TypeError(f"{type(inner).__name__} cannot share its state (no snapshot/restore)")
+        self.name, self.store = name, store
+        self.inner: Any = inner  # a simulator: the extras below are its own (setting, faults)
+
+    def _do(self, call: Callable[[], T]) -> T:
+        """Run `call` on the stored state and store the state it leaves, errors included (an injected
+        fault that fired is used up, whatever the caller does with the exception)."""
+
+        def body(state: State | None) -> tuple[State, tuple[bool, Any]]:
+            if state is not None:
+                self.inner.restore(state)
+            try:
+                outcome: tuple[bool, Any] = (True, call())
+            except Exception as exc:
+                outcome = (False, exc)
+            return self.inner.snapshot(), outcome
+
+        ok, value = self.store.transact(self.name, body)
+        if not ok:
+            raise value
+        result: T = value
+        return result
+
+    # the Machine protocol
+    @property
+    def actuators(self) -> tuple[ActuatorSpec, ...]:
+        specs: tuple[ActuatorSpec, ...] = self.inner.actuators
+        return specs
+
+    def read_actuators(self) -> FloatArray:
+        return self._do(self.inner.read_actuators)
+
+    def write_actuators(self, values: FloatArray) -> None:
+        self._do(lambda: self.inner.write_actuators(values))
+
+    def read_objective(self) -> ObjectiveReading:
+        return self._do(self.inner.read_objective)
+
+    def beam_available(self) -> bool:
+        return self._do(self.inner.beam_available)
+
+    def close(self) -> None:
+        self.inner.close()
+
+    # simulator extras, on the shared state
+    def reseed(self, seed: int | None) -> None:
+        """Restart the random streams only: the setting, drift and faults stay where they are."""
+        self._do(lambda: self.inner.reseed_noise(seed))
+
+    def inject_beam_loss(self, events: int) -> None:
+        self._do(lambda: self.inner.inject_beam_loss(events))
+
+    def inject_setting(self, values: FloatArray) -> FloatArray:
+        """Put the machine at `values` (raw) from outside, as drift or a hand on a knob would; returns
+        where it was. The caller audits it: this is a fault injection, not a write of a run."""
+        def move() -> FloatArray:
+            old: FloatArray = self.inner.setting
+            self.inner.inject_setting(values)
+            return old
+
+        return self._do(move)
+
+    @property
+    def setting(self) -> FloatArray:
+        value: FloatArray = self._do(lambda: self.inner.setting)
+        return value
+
+    def true_intensity(self, raw: FloatArray | None = None) -> float:
+        value: float = self._do(lambda: self.inner.true_intensity(raw))
+        return value

@@ -41,11 +41,9 @@ class TrainingCallback:
 
     def __call__(self, agent: Policy, progress: Progress) -> bool:
         steps = self.steps_done + progress.steps
-        self.job.set_progress(
-            steps=steps, budget=self.run.budget, episodes=self.episodes_done + progress.episodes,
-            last_reward=float(progress.last_reward), **{k: float(v) for k, v in progress.metrics.items()},
-            **self.agent.accounting(),
-        )
+        metrics = {**{k: float(v) for k, v in progress.metrics.items()}, **self.agent.accounting()}
+        self.job.set_progress(**metrics, steps=steps, budget=self.run.budget,
+                              episodes=self.episodes_done + progress.episodes, last_reward=float(progress.last_reward))
         if self.every and steps // self.every > self.last // self.every and steps < self.run.budget:
             self.job.checkpoint(self.run, "checkpoint")
         self.last = steps

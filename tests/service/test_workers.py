@@ -86,6 +86,19 @@ class Stack:
     def start_worker(self) -> subprocess.Popen[bytes]:
         return self._spawn("worker", "worker", "machine,offline")
 
+    def start_api(self) -> httpx.Client:
+        """Another API process on the same database and Redis, as a scaled-out deployment runs them."""
+        port = _free_port()
+        self._spawn("api", "serve", str(port))
+        client = httpx.Client(base_url=f"http://127.0.0.1:{port}{API}", timeout=30)
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            with contextlib.suppress(httpx.HTTPError):
+                if client.get("/health").status_code == 200:
+                    return client
+            time.sleep(0.2)
+        raise RuntimeError(f"the second API did not start; see {self.tmp}")
+
     def close(self) -> None:
         for proc in self.procs:  # idle workers have nothing to finish: kill them; let the API shut down
             if proc.poll() is None:

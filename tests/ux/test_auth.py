@@ -63,13 +63,17 @@ def test_keys_over_http_and_revocation(api: TestClient, keys: dict[str, str]) ->
 
 
 def test_audit_names_the_key(api: TestClient, keys: dict[str, str], sqlite_url: str) -> None:
+    detune = {"kind": "setting", "seed": 3}  # the simulated machine drifts off (a fault, audited too)
+    assert api.post(f"{API}/machines/fermi-sim/faults", json=detune, headers=hdr(keys["viewer"])).status_code == 403
+    assert api.post(f"{API}/machines/fermi-sim/faults", json=detune, headers=hdr(keys["operator"])).status_code == 200
     r = api.post(f"{API}/machines/fermi-sim/correct", params={"wait": 60},
                  json={"optimizer": "cobyla", "max_steps": 5, "seed": 3}, headers=hdr(keys["operator"]))
     assert r.status_code == 200, r.text
     assert r.json()["run"]["created_by"] == "operator"
     with make_sessionmaker(make_engine(sqlite_url))() as session:
         names = set(session.scalars(select(AuditEvent.api_key_name)).all())
-    assert names == {"operator"}
+        events = set(session.scalars(select(AuditEvent.event)).all())
+    assert names == {"operator"} and events == {"fault:setting", "write"}
 
 
 def test_cli_keys_store_only_a_hash(sqlite_url: str, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -1,7 +1,8 @@
 """The control-room page in a real headless Chromium (Debian's package), driven by playwright-python.
 
 A uvicorn server (embedded mode: SQLite, jobs in-process, auth on) on a free loopback port;
-the test enters an operator key, presses "Correct now" on fermi-sim, and watches the chart
+the test detunes the simulated fermi-sim (an audited fault), checks the page shows that state, enters
+an operator key, presses "Correct now", and watches the chart
 fill from server-sent events until the run ends as succeeded. Screenshots go to the test's
 tmp dir (and to $BEAMTUNE_SCREENSHOTS if set, for a person to look at).
 """
@@ -35,6 +36,11 @@ def test_correct_now_in_the_browser(server: tuple[str, dict[str, str]], tmp_path
     from playwright.sync_api import expect, sync_playwright
 
     base, tokens = server
+    # the simulated machine has drifted off (an explicit, audited fault): the page must show where it is
+    fault = httpx.post(f"{base}/api/v1/machines/fermi-sim/faults", json={"kind": "setting", "seed": 3},
+                       headers={"X-API-Key": tokens["operator"]})
+    assert fault.status_code == 200, fault.text
+    state = httpx.get(f"{base}/api/v1/machines/fermi-sim/state", headers={"X-API-Key": tokens["viewer"]}).json()
     shots = Path(os.environ.get("BEAMTUNE_SCREENSHOTS", tmp_path))
     shots.mkdir(parents=True, exist_ok=True)
     with sync_playwright() as p:
@@ -49,6 +55,8 @@ def test_correct_now_in_the_browser(server: tuple[str, dict[str, str]], tmp_path
         page.click("#key-save")
         row = page.locator("#machines tr[data-machine='fermi-sim']")
         expect(row.locator(".intensity")).not_to_have_text("…")
+        shown = row.locator(".intensity").inner_text()
+        assert float(shown) == pytest.approx(state["intensity"], abs=1e-3) and state["intensity"] < 0.95, shown
         row.locator("button[data-action=correct]").click()
         expect(page.locator("#message")).to_contain_text("not allowed for this key")
         page.screenshot(path=str(shots / "01-viewer-refused.png"))

@@ -26,8 +26,16 @@ def wait(api: TestClient, headers: dict[str, str], run_id: int) -> dict[str, Any
     raise AssertionError(run)
 
 
+def detune(api: TestClient, keys: dict[str, str], seed: int) -> None:
+    """The simulated machine drifts off (an explicit, audited fault): a correction has work to do."""
+    r = api.post(f"{API}/machines/fermi-sim/faults", json={"kind": "setting", "seed": seed},
+                 headers={"X-API-Key": keys["operator"]})
+    assert r.status_code == 200, r.text
+
+
 @pytest.fixture
 def corrected(api: TestClient, keys: dict[str, str]) -> dict[str, Any]:
+    detune(api, keys, 2)
     r = api.post(f"{API}/machines/fermi-sim/correct", params={"wait": 60},
                  json={"optimizer": "cobyla", "max_steps": 40, "seed": 2}, headers={"X-API-Key": keys["operator"]})
     assert r.status_code == 200, r.text
@@ -55,6 +63,7 @@ def test_series_plot_and_events(api: TestClient, keys: dict[str, str], corrected
 
 def test_events_follow_a_running_correction(api: TestClient, keys: dict[str, str]) -> None:
     """The stream delivers points while the run is still going, then ends with it."""
+    detune(api, keys, 4)
     r = api.post(f"{API}/machines/fermi-sim/correct", json={"optimizer": "nelder-mead", "max_steps": 60, "seed": 4},
                  headers={"X-API-Key": keys["operator"]})
     run_id = r.json()["run"]["id"]

@@ -1,8 +1,10 @@
 """The service as deployed: a uvicorn API, real `rq` worker processes, PostgreSQL and Redis (DB 5).
 
 Every test talks HTTP to the API; workers are `beamtune worker` subprocesses (SimpleWorker:
-the job runs in the worker process, so kill -9 of the worker kills the job). The train path
-uses the test agent `quadfit` (tests/service/toy_agent.py) until NAF2 is merged.
+the job runs in the worker process, so kill -9 of the worker kills the job). Where a test needs a
+policy that verifies at 100 % after 100 steps, a step delay (cancel and kill windows) or a knob that
+makes a re-training worse, it uses the test agent `quadfit` (tests/service/toy_agent.py): no real
+agent offers those within a test's budget. The real agents' service paths are in test_agents_service.
 """
 
 from __future__ import annotations
@@ -217,8 +219,9 @@ def test_offline_jobs_run_in_parallel_on_two_workers(stack: Stack) -> None:
         dataset = stack.post("/datasets", files={"file": (FERMI.name, f)}, data={"name": "fermi-offline"}).json()
     runs = []
     for _ in range(2):
-        r = stack.post("/runs", json={"kind": "train", "machine": "fermi-sim", "algorithm": "quadfit", "budget": 15,
-                                      "dataset": dataset["id"], "params": {"step_delay_s": 0.1}})
+        # NAF2 (the real agent): 1500 gradient steps on the 2020 buffer take a few seconds on each worker
+        r = stack.post("/runs", json={"kind": "train", "machine": "fermi-sim", "algorithm": "naf2", "budget": 1500,
+                                      "dataset": dataset["id"], "seed": 0})
         runs.append(r.json()["id"])
     done = [stack.wait(run_id) for run_id in runs]
     assert all(d["status"] == "succeeded" for d in done), done

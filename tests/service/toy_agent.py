@@ -1,10 +1,12 @@
 """A small but real agent for the service tests, registered only by the tests (and their workers).
 
-NAF2 lives on another branch; until it is merged the service's train path is exercised
-with this one: it explores with random actions, fits log-intensity with a quadratic in
-the state (exact for a Gaussian response), and steers towards the fitted maximum.
-It learns only from the data it is given (online or from a dataset), so a test that trains
-it and then sees it solve the task checks the whole data path.
+It explores with random actions, fits log-intensity with a quadratic in the state (exact for a
+Gaussian response), and steers towards the fitted maximum. It stays beside the real agents (which
+tests/service/test_agents_service.py drives through the same service paths) for what they cannot
+give a test in seconds: a policy that verifies at 100 % after 100 steps (NAF2 needs ~550), a step
+delay that opens cancel, kill and interleaving windows, and a knob (`target_offset`) that makes a
+scheduled re-training deliberately worse. It learns only from the data it is given (online or from
+a dataset), so a test that trains it and then sees it solve the task checks the whole data path.
 """
 
 from __future__ import annotations

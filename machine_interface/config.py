@@ -1,113 +1,43 @@
 """The machine registry: machines are named and configured in a file, not in code.
 
 A machines file (TOML) holds `[[machines]]` tables; each has a `name` and a `backend`.
-Without a file, the built-in default is the simulated FERMI as `fermi-sim`.
+Without a file, the built-in default is the simulated FERMI as `fermi-sim`. The keys every
+entry shares are in machine_interface.machine_config; the simulators' entries are here, the
+TANGO and EPICS entries beside their adapters (tango_backend, epics_backend).
 """
 
 from __future__ import annotations
 
 import os
 import tomllib
-from collections.abc import Callable, Sequence
+from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, ClassVar, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from machine_interface.env import MachineEnv
+from machine_interface.epics_backend import EpicsActuator, EpicsBeam, EpicsConfig, EpicsMachine, EpicsObjective
 from machine_interface.errors import ConfigError
-from machine_interface.fermi_sim import HALF_RANGE, MAX_STEP, RAW_MAX, RAW_MIN, REFERENCE, FermiSim, FermiSimOptions
+from machine_interface.fermi_sim import FermiSim, FermiSimOptions
 from machine_interface.fermi_twin import FermiTwin, FermiTwinOptions
+from machine_interface.machine_config import ControlSystemConfig, MachineConfigBase
 from machine_interface.protocol import Machine
-from machine_interface.safety import (
-    OnAbort,
-    OutsideLimits,
-    SafeMachine,
-    SafetyPolicy,
-    Window,
-    WindowMode,
-    run_window,
-)
+from machine_interface.safety import SafeMachine, run_window
 from machine_interface.shared import SharedMachine, Snapshottable, StateStore
 from machine_interface.success import SuccessConfig
+from machine_interface.tango_backend import TangoActuator, TangoBeam, TangoConfig, TangoMachine, TangoObjective
+
+__all__ = [
+    "DEFAULT_MACHINE", "MACHINES_ENV_VAR", "TWIN_MACHINE", "AnyMachineConfig", "ControlSystemConfig", "EpicsActuator",
+    "EpicsBeam", "EpicsConfig", "EpicsObjective", "FermiSimConfig", "FermiTwinConfig", "MachineConfigBase",
+    "MachinesFile", "TangoActuator", "TangoBeam", "TangoConfig", "TangoObjective", "default_machines",
+    "get_machine_config", "load_machines", "make_env", "make_fermi_sim_env", "make_fermi_twin_env", "open_machine",
+]
 
 MACHINES_ENV_VAR = "BEAMTUNE_MACHINES"
 DEFAULT_MACHINE = "fermi-sim"
 TWIN_MACHINE = "fermi-2020-twin"
-
-
-class MachineConfigBase(BaseModel):
-    """Keys every backend shares: the window, the limits, the episode and the safety layer."""
-
-    model_config = ConfigDict(extra="forbid", populate_by_name=True)
-
-    name: str = Field(min_length=1, max_length=128, pattern=r"^[A-Za-z0-9][A-Za-z0-9_.-]*$")  # runs.machine
-    backend: str
-    reference: list[float] = Field(default_factory=lambda: REFERENCE.tolist())
-    half_range: float = Field(HALF_RANGE, gt=0)
-    max_step: float = Field(MAX_STEP, gt=0)
-    limits: list[tuple[float, float]] = Field(default_factory=lambda: [(RAW_MIN, RAW_MAX)] * 4)
-    settle_s: float = Field(0.0, ge=0)
-    max_episode_steps: int = Field(10, ge=1)
-    threshold: float = Field(0.95, gt=0)
-    reference_intensity: float = Field(1.0, gt=0)
-    # The safety layer (machine_interface.safety.SafetyPolicy), in the machines file as `window = ...`.
-    window_mode: WindowMode = Field(
-        "reference", alias="window", description="centre on 'reference' or on the setting at the run's start"
-    )
-    on_abort: OnAbort = "restore_start"
-    floor: float | None = Field(None, ge=0, lt=1)
-    beam_wait_timeout_s: float = Field(600.0, ge=0)
-    beam_poll_s: float = Field(1.0, ge=0)
-    beam_settle_s: float = Field(0.0, ge=0)
-    readback_tolerance: float = Field(2.0, ge=0)
-    readback_retries: int = Field(3, ge=0)
-    readback_wait_s: float = Field(0.25, ge=0)
-    dial_in_tolerance: float = Field(0.05, ge=0)
-    outside_limits: OutsideLimits = "ramp_in"
-    moved_tolerance: float = Field(0.1, gt=0, le=1)
-    # `[machines.success]`: how a success is confirmed (machine_interface.success); on by default.
-    success: SuccessConfig = Field(default_factory=SuccessConfig)
-
-    @model_validator(mode="after")
-    def _consistent(self) -> MachineConfigBase:
-        if len(self.limits) != len(self.reference):
-            raise ValueError(f"{len(self.limits)} limit pairs for {len(self.reference)} reference values")
-        for i, (lo, hi) in enumerate(self.limits):
-            if lo >= hi:
-                raise ValueError(f"limits[{i}]: lower {lo} is not below upper {hi}")
-            if not lo <= self.reference[i] <= hi:
-                raise ValueError(f"reference[{i}] = {self.reference[i]} lies outside limits [{lo}, {hi}]")
-        return self
-
-    def window(self) -> Window:
-        return Window(self.reference, self.half_range)
-
-    def safety_policy(self) -> SafetyPolicy:
-        return SafetyPolicy(
-            on_abort=self.on_abort,
-            floor=self.floor,
-            beam_wait_timeout_s=self.beam_wait_timeout_s,
-            beam_poll_s=self.beam_poll_s,
-            beam_settle_s=self.beam_settle_s,
-            readback_tolerance=self.readback_tolerance,
-            readback_retries=self.readback_retries,
-            readback_wait_s=self.readback_wait_s,
-            dial_in_tolerance=self.dial_in_tolerance,
-            outside_limits=self.outside_limits,
-            moved_tolerance=self.moved_tolerance,
-            success=self.success_config(),
-        )
-
-    def success_config(self) -> SuccessConfig:
-        """The success rule as configured; simulators fill in what they know about their own noise."""
-        return self.success
-
-    def _noise_free(self, noise_free: bool) -> SuccessConfig:
-        """A simulator without noise returns exact readings: one reading decides (unless configured)."""
-        if noise_free and self.success.noise is None:
-            return self.success.model_copy(update={"noise": 0.0})
-        return self.success
 
 
 class FermiSimConfig(MachineConfigBase):
@@ -117,110 +47,10 @@ class FermiSimConfig(MachineConfigBase):
     sim: FermiSimOptions = Field(default_factory=FermiSimOptions)
     # A simulated read-back stays stale until the next write and a simulated beam returns
     # after polls, not seconds: re-reading or waiting would only cost time (and random draws).
-    readback_retries: int = Field(0, ge=0)
-    readback_wait_s: float = Field(0.0, ge=0)
-    beam_poll_s: float = Field(0.0, ge=0)
+    SAFETY_DEFAULTS: ClassVar[dict[str, Any]] = {"readback_retries": 0, "readback_wait_s": 0.0, "beam_poll_s": 0.0}
 
     def success_config(self) -> SuccessConfig:
         return self._noise_free(self.sim.noise == 0)
-
-
-class ControlSystemConfig(MachineConfigBase):
-    """What the TANGO and EPICS entries share: one actuator per axis, and the beam's settle time."""
-
-    actuators: Sequence[Any]
-    beam: Any = None
-    reconnect_attempts: int = Field(3, ge=0, description="reconnections tried when the server or IOC has gone away")
-    reconnect_wait_s: float = Field(1.0, ge=0)
-
-    @model_validator(mode="after")
-    def _one_actuator_per_axis(self) -> ControlSystemConfig:
-        if len(self.actuators) != len(self.reference):
-            raise ValueError(f"{len(self.actuators)} actuators for {len(self.reference)} reference values")
-        return self
-
-    def safety_policy(self) -> SafetyPolicy:
-        policy = super().safety_policy()
-        if self.beam is not None:
-            settle = max(policy.beam_settle_s, self.beam.wait_after_return_s)
-            policy = policy.model_copy(update={"beam_settle_s": settle})
-        return policy
-
-
-# -- TANGO (machine_interface.tango_backend) -------------------------------------------------
-
-class TangoActuator(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-    device: str = Field(min_length=1, description="any name PyTango accepts, incl. tango://host:port/a/b/c#dbase=no")
-    attribute: str = Field(min_length=1)
-
-
-class TangoObjective(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-    device: str = Field(min_length=1)
-    command: str | None = Field(None, min_length=1, description="returns the last `shots` shots; the median is used")
-    shots: int = Field(25, ge=1)
-    attribute: str | None = Field(None, min_length=1, description="a scalar attribute, instead of a command")
-
-    @model_validator(mode="after")
-    def _one_source(self) -> TangoObjective:
-        if (self.command is None) == (self.attribute is None):
-            raise ValueError("give exactly one of 'command' and 'attribute'")
-        return self
-
-
-class TangoBeam(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-    device: str = Field(min_length=1)
-    attribute: str = Field(min_length=1)
-    threshold: float = Field(description="below it the beam is unavailable")
-    wait_after_return_s: float = Field(60.0, ge=0, description="settle time once the beam is back")
-
-
-class TangoConfig(ControlSystemConfig):
-    backend: Literal["tango"] = "tango"
-    actuators: list[TangoActuator] = Field(min_length=1)
-    objective: TangoObjective
-    beam: TangoBeam | None = None
-    timeout_s: float = Field(3.0, gt=0, description="per call; a slower answer is a ReadTimeout")
-
-
-
-
-# -- EPICS Channel Access (machine_interface.epics_backend) --------------------------------
-
-
-class EpicsActuator(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-    setpoint: str = Field(min_length=1)
-    readback: str | None = Field(None, min_length=1, description="the set-point is read back if absent")
-
-
-class EpicsObjective(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-    pv: str = Field(min_length=1, description="a scalar, or a waveform of shots (the median is used)")
-
-
-class EpicsBeam(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-    pv: str = Field(min_length=1)
-    threshold: float = Field(description="below it the beam is unavailable")
-    wait_after_return_s: float = Field(0.0, ge=0, description="settle time once the beam is back")
-
-
-class EpicsConfig(ControlSystemConfig):
-    backend: Literal["epics"] = "epics"
-    actuators: list[EpicsActuator] = Field(min_length=1)
-    objective: EpicsObjective
-    beam: EpicsBeam | None = None
-    timeout_s: float = Field(2.0, gt=0, description="per read or write; a slower answer is a ReadTimeout")
-
 
 
 # -- the FERMI twin fitted to real data (machine_interface.fermi_twin) -----------------------
@@ -232,9 +62,7 @@ class FermiTwinConfig(MachineConfigBase):
     backend: Literal["fermi_twin"] = "fermi_twin"
     twin: FermiTwinOptions = Field(default_factory=FermiTwinOptions)
     # Like the simulator, a twin's stale read-back lasts until the next write: count, do not wait.
-    readback_retries: int = Field(0, ge=0)
-    readback_wait_s: float = Field(0.0, ge=0)
-    beam_poll_s: float = Field(0.0, ge=0)
+    SAFETY_DEFAULTS: ClassVar[dict[str, Any]] = {"readback_retries": 0, "readback_wait_s": 0.0, "beam_poll_s": 0.0}
 
     def success_config(self) -> SuccessConfig:
         return self._noise_free(not self.twin.noise)
@@ -299,24 +127,12 @@ def get_machine_config(name: str, path: str | Path | None = None) -> AnyMachineC
 MachineFactory = Callable[[Any], Machine]
 
 
-def _open_tango(config: TangoConfig) -> Machine:
-    from machine_interface.tango_backend import TangoMachine  # needs PyTango only when used
-
-    return TangoMachine(config)
-
-
-def _open_epics(config: EpicsConfig) -> Machine:
-    from machine_interface.epics_backend import EpicsMachine  # needs caproto only when used
-
-    return EpicsMachine(config)
-
-
 BACKENDS: dict[str, MachineFactory] = {
     "fermi_sim": lambda config: FermiSim(
         config.sim.model_copy(update={"settle_s": max(config.settle_s, config.sim.settle_s)})
     ),
-    "tango": _open_tango,
-    "epics": _open_epics,
+    "tango": TangoMachine,  # PyTango and caproto are imported when a machine is opened, not here
+    "epics": EpicsMachine,
     "fermi_twin": lambda config: FermiTwin(
         config.twin.model_copy(update={"settle_s": max(config.settle_s, config.twin.settle_s)})
     ),

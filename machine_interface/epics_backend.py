@@ -11,16 +11,47 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from typing import Any, TypeVar
+from typing import Any, Literal, TypeVar
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
 
-from machine_interface.config import EpicsConfig
 from machine_interface.errors import BeamUnavailable, MachineError, ReadTimeout, WriteRejected
+from machine_interface.machine_config import ControlSystemConfig
 from machine_interface.protocol import ActuatorSpec, FloatArray, ObjectiveReading
 from machine_interface.safety import check_hard_limits
 
 T = TypeVar("T")
+
+
+# -- the machines-file entry (backend = "epics") -----------------------------------------------------
+class EpicsActuator(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    setpoint: str = Field(min_length=1)
+    readback: str | None = Field(None, min_length=1, description="the set-point is read back if absent")
+
+
+class EpicsObjective(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    pv: str = Field(min_length=1, description="a scalar, or a waveform of shots (the median is used)")
+
+
+class EpicsBeam(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    pv: str = Field(min_length=1)
+    threshold: float = Field(description="below it the beam is unavailable")
+    wait_after_return_s: float = Field(0.0, ge=0, description="settle time once the beam is back")
+
+
+class EpicsConfig(ControlSystemConfig):
+    backend: Literal["epics"] = "epics"
+    actuators: list[EpicsActuator] = Field(min_length=1)
+    objective: EpicsObjective
+    beam: EpicsBeam | None = None
+    timeout_s: float = Field(2.0, gt=0, description="per read or write; a slower answer is a ReadTimeout")
 
 
 class EpicsMachine:

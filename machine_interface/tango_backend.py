@@ -12,12 +12,13 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable
-from typing import Any, TypeVar
+from typing import Any, Literal, TypeVar
 
 import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from machine_interface.config import TangoConfig
 from machine_interface.errors import BeamUnavailable, MachineError, ReadTimeout, WriteRejected
+from machine_interface.machine_config import ControlSystemConfig
 from machine_interface.protocol import ActuatorSpec, FloatArray, ObjectiveReading
 from machine_interface.safety import check_hard_limits
 
@@ -34,6 +35,46 @@ def _reason(exc: BaseException) -> str:
     if args and hasattr(args[0], "reason"):
         return " / ".join(f"{err.reason}: {err.desc.strip()}" for err in args[:2])
     return str(exc)
+
+
+# -- the machines-file entry (backend = "tango") -----------------------------------------------------
+class TangoActuator(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    device: str = Field(min_length=1, description="any name PyTango accepts, incl. tango://host:port/a/b/c#dbase=no")
+    attribute: str = Field(min_length=1)
+
+
+class TangoObjective(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    device: str = Field(min_length=1)
+    command: str | None = Field(None, min_length=1, description="returns the last `shots` shots; the median is used")
+    shots: int = Field(25, ge=1)
+    attribute: str | None = Field(None, min_length=1, description="a scalar attribute, instead of a command")
+
+    @model_validator(mode="after")
+    def _one_source(self) -> TangoObjective:
+        if (self.command is None) == (self.attribute is None):
+            raise ValueError("give exactly one of 'command' and 'attribute'")
+        return self
+
+
+class TangoBeam(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    device: str = Field(min_length=1)
+    attribute: str = Field(min_length=1)
+    threshold: float = Field(description="below it the beam is unavailable")
+    wait_after_return_s: float = Field(60.0, ge=0, description="settle time once the beam is back")
+
+
+class TangoConfig(ControlSystemConfig):
+    backend: Literal["tango"] = "tango"
+    actuators: list[TangoActuator] = Field(min_length=1)
+    objective: TangoObjective
+    beam: TangoBeam | None = None
+    timeout_s: float = Field(3.0, gt=0, description="per call; a slower answer is a ReadTimeout")
 
 
 class TangoMachine:

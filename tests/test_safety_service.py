@@ -212,6 +212,8 @@ def test_advise_writes_nothing_on_the_simulator_and_on_tango(stack: dict[str, An
     # the policy steers to the centre: the proposal moves, within one safety-layer step
     assert np.abs(proposed - current).max() > 0 and np.abs(proposed - current).max() <= MAX_STEP + 1e-9
     np.testing.assert_allclose(np.array(advice["proposed_state"]), (proposed - REF + 3000) / 6000)
+    # the env's own action mapping: this machine's max step is 300 counts = 0.05 of the window, not 1/12
+    assert max(abs(v) for v in advice["action"]) == pytest.approx(MAX_STEP / 6000)
 
 
 # -- services on real adapters; the audit log; limits under a hostile agent --------------------

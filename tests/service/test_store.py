@@ -174,7 +174,8 @@ def test_recorder_with_deferred_flush_still_commits_each_step(pg_clean: str) -> 
 
 def test_paused_steps_are_stored_but_not_learned_from(db_url: str) -> None:
     engine, sessions, run = _training_run(db_url)
-    config = get_machine_config("fermi-sim").model_copy(update={"beam_poll_s": 0.0})
+    config = get_machine_config("fermi-sim")
+    config = config.model_copy(update={"safety": config.safety.model_copy(update={"beam_poll_s": 0.0})})
     env = make_env(config)
     recorder = Recorder(env, sessions, run.id, "fermi-sim")
     recorder.reset(seed=1)

@@ -230,8 +230,10 @@ class FaultOut(BaseModel):
 
 
 class MachineState(BaseModel):
+    """What the machine shows now; a simulated one is its one shared state (what runs and faults left)."""
+
     name: str
     state: list[float]
     raw_actuators: list[float]
-    intensity: float
+    intensity: float | None = Field(description="intensity / reference intensity; null while the beam is off")
     beam_available: bool

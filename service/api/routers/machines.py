@@ -7,6 +7,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Query, Response
 
+from machine_interface.errors import BeamUnavailable
 from service.api.deps import PrincipalDep, SessionDep, StateDep
 from service.api.errors import not_found
 from service.api.schemas import (
@@ -51,14 +52,17 @@ def machine_state(name: str, state: StateDep) -> MachineState:
     machine = open_shared_machine(config, state.engine)
     try:
         raw = machine.read_actuators()
-        reading = machine.read_objective()
+        try:
+            intensity: float | None = float(machine.read_objective().value / config.reference_intensity)
+        except BeamUnavailable:
+            intensity = None  # no beam, no reading: the page says so instead of failing
         beam = machine.beam_available()
     finally:
         machine.close()
     window = config.window()
     return MachineState(
         name=name, state=[float(v) for v in window.to_state(raw)], raw_actuators=[float(v) for v in raw],
-        intensity=float(reading.value / config.reference_intensity), beam_available=bool(beam),
+        intensity=intensity, beam_available=bool(beam) and intensity is not None,
     )
 
 

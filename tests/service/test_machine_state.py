@@ -1,0 +1,102 @@
+"""One state per simulated machine (service.machine_state) on SQLite and PostgreSQL: every opener sees the
+same machine, a write's state commits with its audit row, a refused write still uses its fault up, and
+faults are injected explicitly, audited, through the API."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+from sqlalchemy import select
+
+from machine_interface.config import get_machine_config
+from machine_interface.errors import WriteRejected
+from machine_interface.fermi_sim import REFERENCE
+from service.api.app import create_app
+from service.db.engine import make_engine, make_sessionmaker
+from service.db.models import AuditEvent, MachineStateRow, Run
+from service.fencing import SqlWriteGuard, claim_machine
+from service.machine_state import FaultRequest, inject_fault, make_shared_env, open_shared_machine
+from service.settings import Settings
+from tests.control_systems import toml_file
+
+API = "/api/v1"
+
+
+def test_every_opener_sees_one_machine_and_seeding_does_not_move_it(db_url: str) -> None:
+    engine = make_engine(db_url)
+    config = get_machine_config("fermi-sim")
+    first, second = open_shared_machine(config, engine), open_shared_machine(config, engine)
+    np.testing.assert_array_equal(first.read_actuators(), REFERENCE)
+    first.move_to(REFERENCE + 1200)  # three ramped writes by one opener ...
+    np.testing.assert_array_equal(second.read_actuators(), REFERENCE + 1200)  # ... seen by the other
+    assert second.read_objective().value == pytest.approx(first.inner.true_intensity())
+    env = make_shared_env(config, engine)
+    env.machine.reseed(7)  # what env.reset(seed=...) does first: random streams only, no teleport
+    np.testing.assert_array_equal(env.machine.read_actuators(), REFERENCE + 1200)
+    with make_sessionmaker(engine)() as s:
+        row = s.get_one(MachineStateRow, "fermi-sim")
+        assert row.backend == "fermi_sim" and row.version >= 6 and row.state is not None
+
+
+def test_a_guarded_write_commits_state_and_audit_together_and_a_refused_one_uses_its_fault_up(db_url: str) -> None:
+    engine = make_engine(db_url)
+    with make_sessionmaker(engine)() as s:
+        run = Run(kind="train", machine="fermi-sim", algorithm="x", status="running")
+        s.add(run)
+        s.commit()
+    token = claim_machine(engine, "fermi-sim", run.id, "test")
+    assert token is not None
+    machine = open_shared_machine(get_machine_config("fermi-sim"), engine)
+    machine.write_guard = SqlWriteGuard(engine, "fermi-sim", run.id, token, "tester", lambda: None)
+    machine.write_actuators(REFERENCE + 300)
+    with make_sessionmaker(engine)() as s:
+        audit = s.scalars(select(AuditEvent)).all()
+    assert len(audit) == 1 and audit[0].new_raw == (REFERENCE + 300).tolist()
+    assert open_shared_machine(get_machine_config("fermi-sim"), engine).inner.setting.tolist() == audit[0].new_raw
+    machine.inner._do(lambda: machine.inner.inner.inject_write_rejections(1))  # one injected refusal
+    with pytest.raises(WriteRejected):
+        machine.write_actuators(REFERENCE + 600)
+    machine.write_actuators(REFERENCE + 600)  # the refusal was used up although its transaction rolled back
+    other = open_shared_machine(get_machine_config("fermi-sim"), engine)
+    np.testing.assert_array_equal(other.read_actuators(), REFERENCE + 600)
+    with make_sessionmaker(engine)() as s:
+        assert [a.new_raw for a in s.scalars(select(AuditEvent).order_by(AuditEvent.id))] == [
+            (REFERENCE + 300).tolist(), (REFERENCE + 600).tolist()]  # no audit row for the refused write
+
+
+def test_faults_are_explicit_audited_and_refused_where_they_make_no_sense(db_url: str, tmp_path: Path) -> None:
+    machines = toml_file(tmp_path / "machines.toml", [
+        {"name": "fermi-sim", "backend": "fermi_sim"},
+        {"name": "fermi-epics", "backend": "epics", "actuators": [{"setpoint": f"X:{i}"} for i in range(4)],
+         "objective": {"pv": "X:I0"}},
+    ])
+    settings = Settings(database_url=db_url, redis_url=None, machines=str(machines))
+    with TestClient(create_app(settings)) as client:
+        r = client.post(f"{API}/machines/fermi-sim/faults", json={"kind": "setting", "state": [0.1, 0.9, 0.2, 0.8]})
+        assert r.status_code == 200, r.text
+        state = client.get(f"{API}/machines/fermi-sim/state").json()
+        assert state["state"] == pytest.approx([0.1, 0.9, 0.2, 0.8], abs=1e-3) and state["intensity"] < 0.5
+        assert state["raw_actuators"] == r.json()["new_raw"]
+        beam = client.post(f"{API}/machines/fermi-sim/faults", json={"kind": "beam_loss", "events": 3})
+        assert beam.status_code == 200 and beam.json()["events"] == 3
+        off = client.get(f"{API}/machines/fermi-sim/state").json()  # the beam is off now: no reading, no 500
+        assert off["intensity"] is None and not off["beam_available"] and off["raw_actuators"] == state["raw_actuators"]
+        audit = client.get(f"{API}/audit", params={"machine": "fermi-sim"}).json()["items"]
+        assert [(a["event"], a["run_id"]) for a in audit] == [("fault:setting", None), ("fault:beam_loss", None)]
+        real = client.post(f"{API}/machines/fermi-epics/faults", json={"kind": "setting", "seed": 1})
+        assert real.status_code == 409 and "not simulated" in real.json()["detail"]
+        bad = client.post(f"{API}/machines/fermi-sim/faults", json={"kind": "setting", "state": [2, 0, 0, 0]})
+        assert bad.status_code == 422
+        assert client.post(f"{API}/machines/nowhere/faults", json={"kind": "beam_loss"}).status_code == 404
+    with make_sessionmaker(make_engine(db_url))() as s:
+        s.add(Run(kind="train", machine="fermi-sim", algorithm="naf2", status="running"))
+        s.commit()
+    with pytest.raises(ValueError, match="not simulated"):
+        inject_fault(make_engine(db_url), get_machine_config("fermi-epics", machines), FaultRequest(kind="setting"),
+                     "x")
+    with TestClient(create_app(settings)) as client:
+        busy = client.post(f"{API}/machines/fermi-sim/faults", json={"kind": "setting", "seed": 2})
+        assert busy.status_code == 409 and "busy" in busy.json()["detail"]  # a move from outside mid-run: no

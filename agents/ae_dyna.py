@@ -16,8 +16,11 @@ controller that has learned from exactly the real steps counted so far.
 AE-DYNA-SAC resets SAC after every refit (fresh exploration on the new model) and picks
 one random member per synthetic episode; ME-TRPO keeps the TRPO policy across refits
 (monotone improvement) and picks a random member per step.
-Only real steps count as `Progress.steps`; `compute_seconds` is the wall time spent
-fitting models and training controllers, the cost the paper names as its weakness.
+Online, only real steps count as `Progress.steps`; offline (`learn_offline`: one model fit on the
+data, then synthetic controller steps) the budget and the progress are controller steps. Data the
+agent holds (`add_transitions`, a checkpoint) counts toward the random walk and the running batch,
+so a resumed or re-trained agent refits at once instead of walking again. `compute_seconds` is the
+wall time spent fitting models and training controllers, the cost the paper names as its weakness.
 """
 
 from __future__ import annotations

@@ -9,8 +9,10 @@ exponentiated diagonal (Gu et al. 2016). One network: a shared tanh body and thr
 Truncation is not termination: a truncated transition still bootstraps.
 
 Actions are handled in units of the half action range (the net sees and emits [-1, 1]^n); the env
-gets them scaled back. Transitions can be added before or between `learn` calls (`add_transitions`,
-`pretrain`), so a buffer recorded on the machine (agents.data.Transitions) starts the training.
+gets them scaled back. Transitions can be added before or between `learn` calls (`add_transitions`),
+and `learn_offline(data, budget)` is `budget` gradient steps on them, so a buffer recorded on the
+machine (agents.data.Transitions) starts the training; with `track_commands` the recorded commanded
+settings are the states.
 """
 
 from __future__ import annotations

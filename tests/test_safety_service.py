@@ -12,7 +12,7 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Iterator
-from typing import Any, Self
+from typing import Any, ClassVar, Self
 
 import gymnasium as gym
 import numpy as np
@@ -23,6 +23,7 @@ from sqlalchemy import func, select
 
 from agents import registry
 from agents.base import Agent, Callback, Progress
+from agents.data import Transitions
 from machine_interface.config import AnyMachineConfig, EpicsConfig, TangoConfig, open_machine
 from service import auth
 from service.api.app import create_app
@@ -50,14 +51,21 @@ class HostileConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
-class Hostile(Agent):
-    """A test agent that asks for absurd moves: huge actions, and raw writes far outside the limits."""
+class Hostile(Agent[HostileConfig]):
+    """A test agent that asks for absurd moves: huge actions, and raw writes far outside the limits.
+    It only ever trains online (that is where it can hurt a machine)."""
 
-    algorithm = "hostile"
-    config_class = HostileConfig
+    algorithm: ClassVar[str] = "hostile"
+    config_class: ClassVar[type[BaseModel]] = HostileConfig
 
-    def __init__(self, config: HostileConfig | None = None, seed: int | None = None) -> None:
-        self.config = config or HostileConfig()
+    def _build(self, observation_space: gym.spaces.Box, action_space: gym.spaces.Box) -> None:
+        """Nothing to build."""
+
+    def add_transitions(self, data: Transitions) -> None:
+        """It learns nothing."""
+
+    def learn_offline(self, data: Transitions, budget: int, callback: Callback | None = None) -> Self:
+        raise NotImplementedError("the hostile test agent only trains online, on the machine")
 
     def learn(self, env: gym.Env[Any, Any], budget: int, callback: Callback | None = None) -> Self:
         env.reset()
@@ -204,6 +212,8 @@ def test_advise_writes_nothing_on_the_simulator_and_on_tango(stack: dict[str, An
     # the policy steers to the centre: the proposal moves, within one safety-layer step
     assert np.abs(proposed - current).max() > 0 and np.abs(proposed - current).max() <= MAX_STEP + 1e-9
     np.testing.assert_allclose(np.array(advice["proposed_state"]), (proposed - REF + 3000) / 6000)
+    # the env's own action mapping: this machine's max step is 300 counts = 0.05 of the window, not 1/12
+    assert max(abs(v) for v in advice["action"]) == pytest.approx(MAX_STEP / 6000)
 
 
 # -- services on real adapters; the audit log; limits under a hostile agent --------------------

@@ -218,9 +218,22 @@ class MachineOut(BaseModel):
     active_policy: int | None
 
 
+class FaultOut(BaseModel):
+    """An injected fault: where the machine was and is (raw, and normalised to the window)."""
+
+    machine: str
+    kind: str
+    old_raw: list[float]
+    new_raw: list[float]
+    state: list[float]
+    events: int | None = None
+
+
 class MachineState(BaseModel):
+    """What the machine shows now; a simulated one is its one shared state (what runs and faults left)."""
+
     name: str
     state: list[float]
     raw_actuators: list[float]
-    intensity: float
+    intensity: float | None = Field(description="intensity / reference intensity; null while the beam is off")
     beam_available: bool

@@ -1,10 +1,12 @@
 """A small but real agent for the service tests, registered only by the tests (and their workers).
 
-NAF2 lives on another branch; until it is merged the service's train path is exercised
-with this one: it explores with random actions, fits log-intensity with a quadratic in
-the state (exact for a Gaussian response), and steers towards the fitted maximum.
-It learns only from the data it is given (online or from a dataset), so a test that trains
-it and then sees it solve the task checks the whole data path.
+It explores with random actions, fits log-intensity with a quadratic in the state (exact for a
+Gaussian response), and steers towards the fitted maximum. It stays beside the real agents (which
+tests/service/test_agents_service.py drives through the same service paths) for what they cannot
+give a test in seconds: a policy that verifies at 100 % after 100 steps (NAF2 needs ~550), a step
+delay that opens cancel, kill and interleaving windows, and a knob (`target_offset`) that makes a
+scheduled re-training deliberately worse. It learns only from the data it is given (online or from
+a dataset), so a test that trains it and then sees it solve the task checks the whole data path.
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ import io
 import itertools
 import json
 import time
-from typing import Any, Self
+from typing import Any, ClassVar, Self
 
 import gymnasium as gym
 import numpy as np
@@ -34,17 +36,19 @@ class QuadFitConfig(BaseModel):
     target_offset: float = Field(0.0, ge=-1.0, le=1.0)
 
 
-class QuadFit(Agent):
-    algorithm = "quadfit"
-    config_class = QuadFitConfig
+class QuadFit(Agent[QuadFitConfig]):
+    algorithm: ClassVar[str] = "quadfit"
+    config_class: ClassVar[type[BaseModel]] = QuadFitConfig
 
     def __init__(self, config: QuadFitConfig | None = None, seed: int | None = None) -> None:
-        self.config = config or QuadFitConfig()
-        self.rng = np.random.default_rng(seed)
+        super().__init__(config, seed)
         self.states = np.zeros((0, 4))
         self.intensities = np.zeros(0)
         self.target = np.full(4, 0.5)
         self.fitted = False
+
+    def _build(self, observation_space: gym.spaces.Box, action_space: gym.spaces.Box) -> None:
+        """Nothing to build: the model is a least-squares fit."""
 
     # data and model
     def add_transitions(self, data: Transitions) -> None:

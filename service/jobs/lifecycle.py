@@ -1,0 +1,393 @@
+"""One run lifecycle for every kind: claim, heartbeat, machine lock and fencing token, checkpoint, finish.
+
+`execute_run(run_id)` is what RQ calls on a worker and what embedded mode calls in a
+thread of the API process: the same code either way. A job claims its run, keeps a
+heartbeat (and its progress) in the run row, holds the machine lock and the machine's
+fencing token while it drives a machine (every write is checked against the token, see
+service.fencing), and hands the run to its kind's handler (service.jobs.handlers), which
+records every real transition through the replay store and checkpoints the agent. The run
+ends as succeeded (it did what it was asked), not_reached (a clean run that missed its
+target), failed (with the reason) or cancelled. A run that lost its lease or was fenced out
+writes nothing more, restores nothing and saves no policy.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as dt
+import logging
+import os
+import socket
+import threading
+import traceback
+from typing import Any
+
+from sqlalchemy import Engine, func, or_, select, update
+from sqlalchemy.orm import Session, sessionmaker
+
+from agents.base import Agent
+from machine_interface.config import AnyMachineConfig, get_machine_config
+from machine_interface.errors import FencedOut
+from service.db.engine import make_engine, make_sessionmaker
+from service.db.models import ACTIVE_STATUSES, LIVE_STATUSES, Run, RunStatus, TransitionRow, utcnow
+from service.fencing import LeaseLost, SqlWriteGuard, claim_machine
+from service.locks import LocalMachineLock, MachineLock, RedisMachineLock, redis_client
+from service.logs import job_context
+from service.machine_state import make_shared_env
+from service.settings import Settings, get_settings
+from service.store import Recorder, RunCancelled, save_policy
+
+log = logging.getLogger("beamtune.jobs")
+LIVE = LIVE_STATUSES  # a claimed run whose job is alive (paused: the safety layer waits for the beam)
+
+_ENGINES: dict[str, Engine] = {}
+_ENGINES_GUARD = threading.Lock()
+
+
+def engine_for(url: str) -> Engine:
+    """One engine (connection pool) per database per process."""
+    with _ENGINES_GUARD:
+        if url not in _ENGINES:
+            _ENGINES[url] = make_engine(url)
+        return _ENGINES[url]
+
+
+def worker_name() -> str:
+    return f"{socket.gethostname()}:{os.getpid()}:{threading.current_thread().name}"
+
+
+def uses_machine(run: Run) -> bool:
+    """Offline training (on a dataset) is the only kind that leaves the machine alone."""
+    return not (run.kind == "train" and run.dataset_id is not None)
+
+
+# -- liveness ----------------------------------------------------------------------------------
+class Heartbeat:
+    """A thread that writes heartbeat and latest progress to the run row and renews the machine lock.
+
+    The first renewal that fails (Redis gone, or its key lost in a restart) or a beat that finds
+    the run no longer ours (reaped) marks the lease lost: the run writes nothing more."""
+
+    def __init__(self, sessions: sessionmaker[Session], run_id: int, settings: Settings) -> None:
+        self.sessions, self.run_id, self.period = sessions, run_id, settings.heartbeat_s
+        self.progress: dict[str, Any] = {}
+        self.lock: MachineLock | None = None
+        self.claim: tuple[str, int] | None = None  # (worker, attempt) of this job's claim of the run
+        self.lost_reason: str | None = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._loop, name=f"heartbeat-{run_id}", daemon=True)
+
+    @property
+    def lost(self) -> bool:
+        return self.lost_reason is not None
+
+    def __enter__(self) -> Heartbeat:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join()
+        with contextlib.suppress(Exception):  # a last beat; the job's end writes the row anyway
+            self.beat()
+
+    def beat(self) -> None:
+        if self.lock is not None and self.lost_reason is None:
+            try:
+                renewed = self.lock.renew()
+            except Exception as exc:
+                renewed, why = False, f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+            else:
+                why = "the lock had expired or belongs to another run"
+            if not renewed:
+                self.lost_reason = f"the machine lease could not be renewed ({why})"
+        with self.sessions() as session:
+            result = session.execute(
+                update(Run).where(Run.id == self.run_id, Run.status.in_(LIVE), *self._mine())
+                .values(heartbeat_at=utcnow(), progress=dict(self.progress))
+            )
+            session.commit()
+        if result.rowcount == 0 and self.lost_reason is None:  # type: ignore[attr-defined]
+            self.lost_reason = "the run was taken from this worker (its heartbeat lapsed and it was reaped)"
+
+    def _mine(self) -> tuple[Any, ...]:
+        if self.claim is None:
+            return ()
+        worker, attempt = self.claim
+        return (Run.worker == worker, Run.attempts == attempt)
+
+    def _loop(self) -> None:
+        while not self._stop.wait(self.period):
+            try:
+                self.beat()
+            except Exception:  # a database hiccup must not kill the job; the next beat retries
+                traceback.print_exc()
+
+
+def reap_stale_runs(sessions: sessionmaker[Session], stale_after_s: float, now: dt.datetime | None = None) -> list[int]:
+    """Mark running runs whose heartbeat stopped as failed: their worker died (kill -9, host loss)."""
+    now = now or utcnow()
+    cutoff = now - dt.timedelta(seconds=stale_after_s)
+    with sessions() as session:
+        stale = session.scalars(
+            select(Run).where(
+                Run.status.in_(LIVE),
+                or_(Run.heartbeat_at < cutoff, (Run.heartbeat_at.is_(None)) & (Run.started_at < cutoff)),
+            ).with_for_update(skip_locked=True)
+        ).all()
+        for run in stale:
+            run.status = RunStatus.FAILED
+            run.finished_at = now
+            last = run.heartbeat_at.isoformat() if run.heartbeat_at else "never"
+            run.error = (
+                f"worker {run.worker} stopped sending heartbeats (last at {last}); presumed dead. "
+                "Recorded transitions and checkpoints are kept; POST /runs/{id}/resume continues a training."
+            )
+        session.commit()
+        return [run.id for run in stale]
+
+
+# -- the job -----------------------------------------------------------------------------------
+def execute_run(run_id: int, database_url: str | None = None, settings: Settings | None = None) -> str:
+    """Run one run to its end; returns its final status. RQ and embedded mode both call this.
+
+    RQ workers read their settings from the environment; embedded mode passes the API's own
+    (so a machines file given to the app is the one its jobs drive)."""
+    settings = settings or get_settings()
+    if database_url:
+        settings = settings.model_copy(update={"database_url": database_url})
+    engine = engine_for(settings.database_url)
+    job = RunJob(run_id, engine, settings)
+    with job.sessions() as session:
+        row = session.get(Run, run_id)
+        machine, kind = (row.machine, row.kind) if row is not None else (None, None)
+    with job_context(run_id, machine):
+        log.info("run started", extra={"kind": kind, "worker": worker_name()})
+        status = job.execute()
+        log.info("run ended: %s", status, extra={"kind": kind, "status": status})
+        return status
+
+
+class RunJob:
+    """The lifecycle of one attempt at one run; the handler of its kind does the work in between."""
+
+    def __init__(self, run_id: int, engine: Engine, settings: Settings) -> None:
+        self.run_id, self.engine, self.settings = run_id, engine, settings
+        self.sessions = make_sessionmaker(engine)
+        self.heartbeat = Heartbeat(self.sessions, run_id, settings)
+        self.agent: Agent[Any] | None = None  # what `checkpoint` saves (training handlers set it)
+        self.steps_offset = 0  # steps of the run done before this attempt (a resume)
+        self.machine_steps = 0  # real steps this attempt sent to the machine (all kinds)
+        self.recorders: list[Recorder] = []
+        self.guards: list[SqlWriteGuard] = []
+        self.token: int | None = None  # the machine's fencing token while this job holds it
+
+    # state helpers
+    def run(self) -> Run:
+        with self.sessions() as session:
+            return session.get_one(Run, self.run_id)
+
+    def cancel_requested(self) -> bool:
+        with self.sessions() as session:
+            return bool(session.scalar(select(Run.cancel_requested).where(Run.id == self.run_id)))
+
+    def should_stop(self) -> bool:
+        """Cancelled, or the lease is gone: a handler's loop ends before its next step."""
+        return self.heartbeat.lost or self.cancel_requested()
+
+    def check_lease(self) -> None:
+        if self.heartbeat.lost:
+            raise LeaseLost(f"run stopped: {self.heartbeat.lost_reason}")
+
+    def set_progress(self, **values: Any) -> None:
+        """Latest progress, written to the run row by the heartbeat thread (every `heartbeat_s`)."""
+        self.heartbeat.progress = {**self.heartbeat.progress, **values, "updated_at": utcnow().isoformat()}
+
+    def recorded_steps(self, run_id: int | None = None) -> int:
+        with self.sessions() as session:
+            return int(session.scalar(select(func.count()).where(TransitionRow.run_id == (run_id or self.run_id)))
+                       or 0)
+
+    def claim(self) -> bool:
+        me = worker_name()
+        with self.sessions() as session:
+            result = session.execute(
+                update(Run).where(Run.id == self.run_id, Run.status == RunStatus.QUEUED).values(
+                    status=RunStatus.RUNNING, worker=me, started_at=utcnow(), heartbeat_at=utcnow(),
+                    attempts=Run.attempts + 1, error=None, finished_at=None,
+                )
+            )
+            session.commit()
+            if not result.rowcount:  # type: ignore[attr-defined]
+                return False
+            attempt = session.scalar(select(Run.attempts).where(Run.id == self.run_id))
+        self.heartbeat.claim = (me, int(attempt or 0))
+        return True
+
+    def finish(self, status: RunStatus, error: str | None = None, **values: Any) -> None:
+        """End this job's claim of the run. A fenced-out job whose run was already reaped adds its
+        reason to the reaper's; it never overwrites a later attempt's state."""
+        worker, attempt = self.heartbeat.claim or (None, None)
+        mine = (Run.worker == worker, Run.attempts == attempt)
+        with self.sessions() as session:
+            ended = session.execute(
+                update(Run).where(Run.id == self.run_id, Run.status.in_(LIVE), *mine).values(
+                    status=status, error=error, finished_at=utcnow(), progress=dict(self.heartbeat.progress), **values
+                )
+            ).rowcount  # type: ignore[attr-defined]
+            if not ended and status == RunStatus.FAILED and error:
+                reaped = session.get(Run, self.run_id)
+                if reaped is not None and reaped.status == RunStatus.FAILED and (reaped.worker, reaped.attempts) == (
+                        worker, attempt) and "woke up" not in (reaped.error or ""):
+                    reaped.error = f"{reaped.error or ''} The job woke up after it was reaped: {error}".strip()
+            session.commit()
+
+    def execute(self) -> str:
+        from service.jobs.handlers import handler_for
+
+        if not self.claim():
+            return self.run().status  # cancelled while queued, or another worker has it
+        run = self.run()
+        lock: MachineLock | None = None
+        try:
+            with self.heartbeat:
+                if uses_machine(run):
+                    lock = self._machine_lock(run)
+                    self.set_progress(phase="waiting for the machine")
+                    lock.acquire(self.cancel_requested, lambda: self._my_turn(run))
+                    self.heartbeat.lock = lock
+                    self.token = self._claim_token(run)
+                self.set_progress(phase="running")
+                handler = handler_for(run, self)
+                self.set_progress(handler=handler.name)
+                metrics = handler.handle(self, run)
+                status = RunStatus.CANCELLED if self.cancel_requested() else outcome(run, metrics)
+                self.set_progress(phase="done")
+            self.check_lease()
+            self.finish(status, metrics=metrics)
+            return status
+        except FencedOut as exc:  # incl. a lost lease: hands off, no policy, no restore (the safety layer held)
+            self.finish(RunStatus.FAILED, error=f"{type(exc).__name__}: {exc}")
+            return RunStatus.FAILED
+        except (RunCancelled, InterruptedError):
+            self.checkpoint(run, "checkpoint")
+            self.finish(RunStatus.CANCELLED, error=None)
+            return RunStatus.CANCELLED
+        except Exception as exc:
+            traceback.print_exc()
+            self.checkpoint(run, "checkpoint")
+            self.finish(RunStatus.FAILED, error=f"{type(exc).__name__}: {exc}")
+            return RunStatus.FAILED
+        finally:
+            for recorder in self.recorders:
+                recorder.release()
+            for guard in self.guards:
+                guard.close()
+            if lock is not None:
+                lock.release()
+
+    def _claim_token(self, run: Run) -> int:
+        """The machine's next fencing token; waits while a paused old holder is inside a write."""
+        while True:
+            token = claim_machine(self.engine, run.machine, run.id, worker_name())
+            if token is not None:
+                return token
+            if self.cancel_requested():
+                raise InterruptedError("stopped while waiting for the machine")
+            self.check_lease()
+
+    def _machine_lock(self, run: Run) -> MachineLock:
+        if self.settings.redis_url:
+            client = redis_client(self.settings.redis_url)
+            return RedisMachineLock(client, self.settings.queue_prefix, run.machine, run.id, self.settings.lock_lease_s)
+        return LocalMachineLock(run.machine, run.id)
+
+    def _my_turn(self, run: Run) -> bool:
+        """No earlier machine run of this machine is still queued or running (creation order, across workers)."""
+        with self.sessions() as session:
+            earlier = session.scalars(
+                select(Run).where(Run.machine == run.machine, Run.id < run.id, Run.status.in_(ACTIVE_STATUSES))
+            ).all()
+        return not any(uses_machine(other) for other in earlier)
+
+    # machine access
+    def machine_config(self, run: Run) -> AnyMachineConfig:
+        return get_machine_config(run.machine, self.settings.machines)
+
+    def machine_env(self, run: Run) -> Recorder:
+        """The machine as this run may drive it: every write checked against the run's fencing token
+        and audited in the same transaction, every real step recorded before the next one (the env is
+        wrapped in the `Recorder`; step and reset through it)."""
+        if self.token is None:
+            raise FencedOut(f"run {run.id} holds no fencing token for machine '{run.machine}'")
+        env = make_shared_env(self.machine_config(run), self.engine, self.settings.durable_commits)
+        guard = SqlWriteGuard(self.engine, run.machine, run.id, self.token, run.created_by,
+                              lambda: self.heartbeat.lost_reason)
+        self.guards.append(guard)
+        env.machine.write_guard = guard  # every write: token check and audit row, just before the backend
+        env.machine.state_listeners.append(self._on_safety_state)
+        recorder = Recorder(env, self.sessions, run.id, run.machine, on_step=self._on_machine_step,
+                            durable=self.settings.durable_commits)
+        self.recorders.append(recorder)
+        return recorder
+
+    def _on_safety_state(self, state: str, reason: str | None) -> None:
+        """The safety layer paused the run (beam off) or resumed it: the run row says so at once."""
+        if state == "paused":
+            self.set_progress(phase="paused", paused_reason=reason)
+            values, where = {"status": RunStatus.PAUSED}, RunStatus.RUNNING
+        elif state == "running":
+            self.set_progress(phase="running", paused_reason=None)
+            values, where = {"status": RunStatus.RUNNING}, RunStatus.PAUSED
+        else:
+            return  # aborted / finished: the exception or the job's end says it
+        with self.sessions() as session:
+            session.execute(update(Run).where(Run.id == self.run_id, Run.status == where).values(
+                progress=dict(self.heartbeat.progress), heartbeat_at=utcnow(), **values))
+            session.commit()
+
+    def safety_report(self, env: Recorder) -> dict[str, Any]:
+        """The safety layer's counters (writes, clipped requests, pauses, stale read-backs) for the metrics."""
+        report = env.machine.report()
+        self.set_progress(readback_stale=report["readback"]["stale"], readback_checks=report["readback"]["checks"])
+        return report
+
+    def _on_machine_step(self, info: dict[str, Any]) -> None:
+        self.machine_steps += 1
+        self.set_progress(intensity=float(info["intensity"]), machine_steps=self.machine_steps)
+        if self.heartbeat.lost:
+            raise LeaseLost(f"run stopped before its next write: {self.heartbeat.lost_reason}")
+
+    def checkpoint(self, run: Run, kind: str, metrics: dict[str, Any] | None = None) -> int | None:
+        """Store the agent's weights as a policy of the run (`checkpoint` or `final`); its id."""
+        if run.kind != "train" or self.agent is None or self.heartbeat.lost:
+            return None  # a run that lost its lease saves nothing: another run may own the machine now
+        try:
+            weights = self.agent.save()
+        except Exception:
+            traceback.print_exc()
+            return None
+        steps = int(self.heartbeat.progress.get("steps", self.steps_offset))
+        with self.sessions() as session:
+            policy = save_policy(session, machine=run.machine, algorithm=run.algorithm, weights=weights, run_id=run.id,
+                                 kind=kind, steps=steps, metrics=metrics or {})
+            session.execute(update(Run).where(Run.id == run.id).values(result_policy_id=policy.id))
+            session.commit()
+            return policy.id
+
+
+def outcome(run: Run, metrics: dict[str, Any]) -> RunStatus:
+    """Did a clean run do what it was asked? A correction: reach the target (confirmed); a
+    verification: meet its target success rate; a training: pass its closing verification
+    (without one, use its whole budget)."""
+    if run.kind == "correct":
+        reached = bool(metrics.get("success"))
+    elif run.kind == "verify":
+        reached = float(metrics["success_rate"]) >= float(metrics["target"])
+    else:
+        verification = metrics.get("verification")
+        if verification is not None:
+            reached = float(verification["success_rate"]) >= float(verification["target"])
+        else:
+            reached = int(metrics.get("steps", 0)) >= run.budget
+    return RunStatus.SUCCEEDED if reached else RunStatus.NOT_REACHED

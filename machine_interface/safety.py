@@ -257,6 +257,7 @@ class SafeMachine:
         self._restoring = False
         self.write_guard: WriteGuard | None = None
         self._fresh: FloatArray | None = None  # the latest read-back that agreed with its command
+        self._adopted: FloatArray | None = None  # the first read-back, until one of our writes reads back
         # Settings the machine may be at: the last agreeing read-back and every command since it.
         self._positions: collections.deque[FloatArray] = collections.deque(maxlen=RECENT_COMMANDS)
 
@@ -348,6 +349,9 @@ class SafeMachine:
             self._positions.clear()
             self._positions.append(raw)
             self._checked_command = raw
+            # Until a read-back agrees with one of our own writes, the adopted read-back may itself be
+            # stale (the setting before it came from another run or process): a step around it is explained.
+            self._adopted = raw
         return self.last_command.copy()
 
     def read_actuators(self) -> FloatArray:
@@ -363,6 +367,8 @@ class SafeMachine:
         self._check_explained(raw)
         if self._agrees(raw, command):
             self._fresh = raw
+            if command is not self._adopted:
+                self._adopted = None  # synced: our own command read back
         return raw
 
     def _check_stale(self, raw: FloatArray, command: FloatArray) -> FloatArray:
@@ -392,6 +398,8 @@ class SafeMachine:
             return
         moving = recent[-2:]
         if np.all(raw >= moving.min(axis=0) - slack) and np.all(raw <= moving.max(axis=0) + slack):
+            return
+        if self._adopted is not None and np.all(np.abs(raw - self._adopted) <= self.max_step + slack):
             return
         reason = (f"the machine was moved from outside: read-back {np.round(raw, 3).tolist()} is neither the command "
                   f"{np.round(recent[-1], 3).tolist()} nor an earlier one")

@@ -115,7 +115,9 @@ class FermiSim:
         return self._actuators
 
     # -- one state across processes (machine_interface.shared) -------------------------
-    _STATE = ("_rng", "optimum_raw", "peak", "_setting", "_previous_command", "_readback_stale", "_last_reading",
+    # Not shared: whether *this* opener's read-back is stale. A stale read-back is a reading taken too
+    # soon after one's own write; another process, or a later run, reads a settled one.
+    _STATE = ("_rng", "optimum_raw", "peak", "_setting", "_previous_command", "_last_reading",
               "_beam_lost_for", "_forced_timeouts", "_forced_rejections", "writes")
 
     def snapshot(self) -> dict[str, Any]:

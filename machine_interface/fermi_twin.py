@@ -264,8 +264,8 @@ class FermiTwin:
         self._reset_value = self._setting.copy()
 
     # -- one state across processes (machine_interface.shared) -------------------------
-    _STATE = ("_rng", "_setting", "_previous", "_stale", "_last", "_measured", "_writes_since_reading",
-              "_reset_stale", "_reset_value")
+    # Not shared: this opener's stale read-backs (`_stale`, `_reset_stale`), as for the simulator.
+    _STATE = ("_rng", "_setting", "_previous", "_last", "_measured", "_writes_since_reading", "_reset_value")
 
     def snapshot(self) -> dict[str, Any]:
         """Everything that changes while the twin runs, as JSON-able data (the fit stays in its file)."""

@@ -266,11 +266,14 @@ class SafeMachine:
         )
 
     def reseed(self, seed: int | None) -> None:
-        """Forward a seed to simulated backends; real machines ignore it."""
+        """Forward a seed to simulated backends; real machines ignore it. A private simulator goes back
+        to its reference (the last command is void); a shared one only restarts its random streams
+        (`reseed_moves` False: the machine stays where it is, and so does the last command)."""
         reseed = getattr(self.inner, "reseed", None)
         if callable(reseed):
             reseed(seed)
-            self.last_command = None
+            if getattr(self.inner, "reseed_moves", True):
+                self.last_command = None
 
     def safe_target(self, values: FloatArray) -> FloatArray:
         """The set-point a write of `values` would really send: inside the limits, and within

@@ -10,13 +10,15 @@ of this; their state lives in the machine.
 
 `reseed` on a shared machine restarts only its random streams: seeding must not teleport a
 machine that other processes see (`inject_setting` is the explicit, audited way to move it).
+What a simulator keeps per opener (a read-back taken too soon after one's own write is stale;
+another process, or a later run, reads a settled one) stays out of the snapshot.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import astuple
-from typing import Any, Protocol, TypeVar, runtime_checkable
+from typing import Any, ClassVar, Protocol, TypeVar, runtime_checkable
 
 import numpy as np
 
@@ -81,6 +83,8 @@ def restore_fields(obj: object, state: State) -> None:
 
 class SharedMachine:
     """A `Machine` whose state lives in a `StateStore`: every process sees one machine."""
+
+    reseed_moves: ClassVar[bool] = False  # SafeMachine keeps its last command across a reseed
 
     def __init__(self, name: str, inner: Any, store: StateStore) -> None:
         if not isinstance(inner, Snapshottable):

@@ -94,11 +94,12 @@ def test_offline_training_improves_verification_over_the_untrained_agent(name: s
 
     assert after.success_rate > before.success_rate, (before.summary(), after.summary())
     assert final(after) > final(before) + 0.3, (final(before), final(after))
-    # the callback stops it: one report, then no more updates
-    stopped = _fresh(name, params)
+    # the callback stops it: one report, then no more updates (a cheap model and short epochs suffice here)
+    quick = {"epoch_steps": 64, "ensemble": {"max_epochs": 5}} if name in ("ae-dyna-sac", "me-trpo") else {}
+    stopped = _fresh(name, {**params, **quick})
     calls: list[int] = []
     stopped.learn_offline(data, budget, lambda _a, p: calls.append(p.steps) or False)
-    assert len(calls) == 1 and calls[0] < budget
+    assert len(calls) == 1 and calls[0] < budget and stopped.updates == calls[0]
 
 
 @pytest.mark.parametrize("name", BUILT_IN)

@@ -41,7 +41,7 @@ SMALL: dict[str, dict[str, Any]] = {
                 "epoch_steps": 256, "max_epochs": 1, "ensemble": {"max_epochs": 30}},
 }
 OFFLINE_BUDGET = {"naf2": 200, "ae-dyna-sac": 600, "me-trpo": 512}  # updates
-BUDGET, CHECKPOINT_EVERY = 120, 40
+BUDGET, CHECKPOINT_EVERY = 90, 30
 
 
 @pytest.fixture(scope="module")

@@ -100,3 +100,28 @@ def test_faults_are_explicit_audited_and_refused_where_they_make_no_sense(db_url
     with TestClient(create_app(settings)) as client:
         busy = client.post(f"{API}/machines/fermi-sim/faults", json={"kind": "setting", "seed": 2})
         assert busy.status_code == 409 and "busy" in busy.json()["detail"]  # a move from outside mid-run: no
+
+
+def test_a_stale_read_back_is_the_writers_own_and_a_reseed_keeps_the_command(db_url: str) -> None:
+    """Stale read-backs are a reading taken too soon after one's own write: another opener (an API process,
+    the next run) reads the settled setting; and seeding a shared machine leaves the safety layer's last
+    command alone (it used to forget it, and a stale read-back then looked like a move from outside)."""
+    from machine_interface.config import FermiSimConfig
+    from machine_interface.fermi_sim import FermiSimOptions
+
+    engine = make_engine(db_url)
+    config = FermiSimConfig(name="fermi-sim", sim=FermiSimOptions(lag=0.9, lag_persistence=0.9, seed=0))
+    writer = open_shared_machine(config, engine)
+    for k in range(1, 20):
+        writer.write_actuators(REFERENCE + 100 * k)
+        if writer.inner.inner._readback_stale:
+            break
+    assert writer.inner.inner._readback_stale, "no stale read-back in 19 writes at lag 0.9"
+    setting = REFERENCE + 100 * k
+    assert not np.allclose(writer.inner.read_actuators(), setting)  # the writer's own read-back lags ...
+    np.testing.assert_array_equal(open_shared_machine(config, engine).read_actuators(), setting)  # ... no one else's
+    command = writer.current_command()
+    writer.reseed(3)
+    np.testing.assert_array_equal(writer.last_command, command)
+    writer.move_to(setting + 400)  # anchored on the real command: no MovedFromOutside
+    np.testing.assert_array_equal(open_shared_machine(config, engine).read_actuators(), setting + 400)

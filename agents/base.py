@@ -25,7 +25,7 @@ import time
 from abc import ABC, abstractmethod
 from collections.abc import Iterator
 from dataclasses import dataclass, field
-from typing import Annotated, Any, ClassVar, Generic, Protocol, Self, TypeVar, cast
+from typing import Annotated, Any, ClassVar, Generic, Protocol, Self, TypeVar, cast, runtime_checkable
 
 import gymnasium as gym
 import numpy as np
@@ -72,6 +72,23 @@ class Policy(Protocol):
         episode_start: Any = None,
         deterministic: bool = True,
     ) -> tuple[NDArray[np.float32], Any]: ...
+
+
+@runtime_checkable
+class TracksCommands(Protocol):
+    """A policy whose recurrent state holds the command it believes the env sent (NAF's
+    `track_commands`). A Beamtune env reports the command it really sent (`info["commanded_state"]`:
+    the safety layer may hold a step short while a read-back is stale), and every loop that steps
+    such a policy hands it back with `sync_command` (`follow_command` below)."""
+
+    def sync_command(self, state: Any, command: NDArray[np.float64]) -> Any: ...
+
+
+def follow_command(policy: Policy, state: Any, info: dict[str, Any]) -> Any:
+    """The policy's recurrent state after a step, told the command the env really sent."""
+    if isinstance(policy, TracksCommands) and "commanded_state" in info:
+        return policy.sync_command(state, np.asarray(info["commanded_state"], dtype=np.float64))
+    return state
 
 
 ConfigT = TypeVar("ConfigT", bound=BaseModel)

@@ -20,7 +20,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from machine_interface.errors import BeamUnavailable, ReadTimeout, WriteRejected
 from machine_interface.protocol import ActuatorSpec, FloatArray, ObjectiveReading
-from machine_interface.shared import restore_fields, snapshot_fields
+from machine_interface.shared import SharedState
 
 RAW_MIN = 0.0
 RAW_MAX = 262144.0
@@ -81,7 +81,7 @@ class FermiSimOptions(BaseModel):
     seed: int | None = None
 
 
-class FermiSim:
+class FermiSim(SharedState):
     """The simulated FERMI backend; implements `machine_interface.protocol.Machine`."""
 
     def __init__(self, options: FermiSimOptions | None = None, **kwargs: Any) -> None:
@@ -119,17 +119,6 @@ class FermiSim:
     # soon after one's own write; another process, or a later run, reads a settled one.
     _STATE = ("_rng", "optimum_raw", "peak", "_setting", "_previous_command", "_last_reading",
               "_beam_lost_for", "_forced_timeouts", "_forced_rejections", "writes")
-
-    def snapshot(self) -> dict[str, Any]:
-        """Everything that changes while the machine runs, as JSON-able data (options stay in the config)."""
-        return snapshot_fields(self, self._STATE)
-
-    def restore(self, state: dict[str, Any]) -> None:
-        restore_fields(self, state)
-
-    def reseed_noise(self, seed: int | None) -> None:
-        """Restart the random processes only; setting, drift and pending faults stay."""
-        self._rng = np.random.default_rng(seed)
 
     # -- fault injection (deterministic, for tests) -------------------------------------
     def inject_beam_loss(self, events: int) -> None:

@@ -27,7 +27,7 @@ from scipy.optimize import least_squares
 
 from machine_interface.fermi_sim import HALF_RANGE, MAX_STEP, RAW_MAX, RAW_MIN, REFERENCE
 from machine_interface.protocol import ActuatorSpec, FloatArray, ObjectiveReading
-from machine_interface.shared import restore_fields, snapshot_fields
+from machine_interface.shared import SharedState
 
 DEFAULT_PARAMS = Path(__file__).with_name("data") / "fermi_2020_twin.json"
 STALE_TOLERANCE = 5e-4  # normalised; the read-back noise is ~1.5e-4 (about one raw count)
@@ -235,7 +235,7 @@ class FermiTwinOptions(BaseModel):
     seed: int | None = None
 
 
-class FermiTwin:
+class FermiTwin(SharedState):
     """The fitted twin as a `Machine`: raw counts in, the fitted intensity (with noise) out."""
 
     def __init__(self, options: FermiTwinOptions | None = None, params: TwinParams | None = None) -> None:
@@ -266,17 +266,6 @@ class FermiTwin:
     # -- one state across processes (machine_interface.shared) -------------------------
     # Not shared: this opener's stale read-backs (`_stale`, `_reset_stale`), as for the simulator.
     _STATE = ("_rng", "_setting", "_previous", "_last", "_measured", "_writes_since_reading", "_reset_value")
-
-    def snapshot(self) -> dict[str, Any]:
-        """Everything that changes while the twin runs, as JSON-able data (the fit stays in its file)."""
-        return snapshot_fields(self, self._STATE)
-
-    def restore(self, state: dict[str, Any]) -> None:
-        restore_fields(self, state)
-
-    def reseed_noise(self, seed: int | None) -> None:
-        """Restart the random processes only; the setting stays."""
-        self._rng = np.random.default_rng(seed)
 
     def inject_setting(self, values: FloatArray) -> None:
         """Someone else moved the machine: the setting is now `values`, read back fresh."""

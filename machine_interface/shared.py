@@ -81,6 +81,25 @@ def restore_fields(obj: object, state: State) -> None:
         setattr(obj, name, decode(value))
 
 
+class SharedState:
+    """What a simulator shares across processes: the attributes it names in `_STATE` (its options
+    stay in the config); `_rng` holds its random processes."""
+
+    _STATE: tuple[str, ...] = ()
+    _rng: np.random.Generator
+
+    def snapshot(self) -> State:
+        """Everything that changes while the machine runs, as JSON-able data."""
+        return snapshot_fields(self, self._STATE)
+
+    def restore(self, state: State) -> None:
+        restore_fields(self, state)
+
+    def reseed_noise(self, seed: int | None) -> None:
+        """Restart the random processes only; setting, drift and pending faults stay."""
+        self._rng = np.random.default_rng(seed)
+
+
 class SharedMachine:
     """A `Machine` whose state lives in a `StateStore`: every process sees one machine."""
 

@@ -40,7 +40,7 @@ from sb3_contrib import TRPO
 from stable_baselines3 import SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 
-from agents.base import MAX_BUFFER, MAX_LAYERS, MAX_STEPS, Agent, Callback, LayerWidth, Progress
+from agents.base import MAX_BUFFER, MAX_LAYERS, MAX_STEPS, Agent, Callback, CommandTracker, LayerWidth, Progress
 from agents.data import Transitions, commanded_setting
 from agents.dynamics import AnchoredEnsemble, EnsembleConfig, FloatArray
 from agents.model_env import ModelVecEnv, UncertaintyMode, evaluate_on_members, unit_to_action
@@ -63,8 +63,13 @@ class AEDynaConfig(BaseModel):
     terminate_above: float | None = Field(-0.05, description="reward ending an episode (I > 0.95); None: never")
     track_commands: bool = Field(
         False,
-        description="learn from the commanded states clip(command + a) instead of the read-backs: right for "
-        "envs whose action is a change of the last command (FERMI), whose read-backs can be stale",
+        description="learn from and act on the commanded states clip(command + a) instead of the read-backs: "
+        "right for envs whose action is a change of the last command (FERMI), whose read-backs can be stale "
+        "(predict carries the command as the SB3 recurrent state)",
+    )
+    command_tolerance: float = Field(
+        1e-3, gt=0, le=1, description="a read-back within this (max over axes) of the tracked command, or of the one "
+        "before, confirms it; otherwise the command is resynced to the read-back (when the env does not say)",
     )
     ensemble: EnsembleConfig = Field(default_factory=EnsembleConfig)
 
@@ -155,7 +160,7 @@ def spaces_from_data(data: Transitions) -> tuple[gym.spaces.Box, gym.spaces.Box]
             gym.spaces.Box((-m).astype(np.float32), m.astype(np.float32), dtype=np.float32))
 
 
-class AEDyna(Agent[AEDynaConfig]):
+class AEDyna(CommandTracker, Agent[AEDynaConfig]):
     """The shared loop; subclasses choose the controller and whether it is reset on refit."""
 
     config_class: ClassVar[type[BaseModel]] = AEDynaConfig
@@ -295,13 +300,26 @@ class AEDyna(Agent[AEDynaConfig]):
         return summary
 
     # -- acting ------------------------------------------------------------------------------------
+    def _tracking(self) -> tuple[bool, float]:
+        return self.config.track_commands, self.config.command_tolerance
+
+    def _command_bounds(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        observation_space, action_space = self._spaces()
+        return (np.asarray(action_space.high, np.float64), np.asarray(observation_space.low, np.float64),
+                np.asarray(observation_space.high, np.float64))
+
     def predict(self, observation: NDArray[np.float32], state: Any = None, episode_start: Any = None,
                 deterministic: bool = True) -> tuple[NDArray[np.float32], Any]:
+        """SB3-style. With `track_commands`, `state` is the tracked command (agents.base.CommandTracker):
+        pass it back each step; otherwise it is None."""
         if self.controller is None or self.action_space is None:
             # Untrained: stay where we are (a zero change is always inside the limits).
             shape = np.shape(observation)
-            return np.zeros(shape, dtype=np.float32), None  # obs and action dims agree at FERMI
-        return _RealUnits(self.controller, self.action_space).predict(observation, deterministic=deterministic)
+            zero = np.zeros(shape, dtype=np.float32)  # obs and action dims agree at FERMI
+            return zero, (self.tracked_state(np.asarray(observation), zero) if self.is_setup else None)
+        acting_on = self.acting_on(observation, state, episode_start)
+        action, _ = _RealUnits(self.controller, self.action_space).predict(acting_on, deterministic=deterministic)
+        return action, self.tracked_state(acting_on, action)
 
     def _explore(self, obs: NDArray[np.float32]) -> NDArray[np.float64]:
         _, action_space = self._spaces()
@@ -329,7 +347,7 @@ class AEDyna(Agent[AEDynaConfig]):
             self._fit_and_train()
         while steps < budget:
             with self.computing():
-                action = self._explore(obs)
+                action = self._explore((command if c.track_commands else obs).astype(np.float32))
             next_obs, reward, terminated, truncated, info = env.step(action.astype(np.float32))
             if c.track_commands:
                 next_command = (np.asarray(info["commanded_state"], np.float64) if "commanded_state" in info  # sent
@@ -346,8 +364,8 @@ class AEDyna(Agent[AEDynaConfig]):
             self.steps += 1
             if terminated or truncated:
                 episodes += 1
-                obs, info = env.reset()
-                command = np.asarray(info.get("commanded_state", obs), np.float64)
+                obs, start_info = env.reset()  # `info` stays the step's, for the callback
+                command = np.asarray(start_info.get("commanded_state", obs), np.float64)
             else:
                 obs, command = next_obs, next_command
             metrics: dict[str, float] = {"compute_seconds": self.compute_seconds}

@@ -33,7 +33,7 @@ from gymnasium import spaces
 from numpy.typing import NDArray
 from pydantic import BaseModel, Field
 
-from agents.data import Transitions
+from agents.data import Transitions, commanded_setting
 
 # Bounds the agents' configs share: a value outside them is refused, with the field's name, before a
 # run is queued, instead of failing (or exhausting the worker's memory) inside the job.
@@ -85,10 +85,74 @@ class TracksCommands(Protocol):
 
 
 def follow_command(policy: Policy, state: Any, info: dict[str, Any]) -> Any:
-    """The policy's recurrent state after a step, told the command the env really sent."""
+    """The policy's recurrent state after a step (or a reset: `state` None), told the command the env
+    really sent."""
     if isinstance(policy, TracksCommands) and "commanded_state" in info:
         return policy.sync_command(state, np.asarray(info["commanded_state"], dtype=np.float64))
     return state
+
+
+class CommandTracker:
+    """The `track_commands` option of NAF and AE-DYNA, in one place: act on the command last sent,
+    not on the read-back (stale in ~30 % of FERMI's steps, and after July 2020's resets).
+
+    The recurrent state is (command before the last action, command now, told). Told: the env said
+    what it sent (`sync_command`), so the command stands whatever the read-back. Otherwise a fresh
+    read-back equals the command, a stale one the command before, and a read-back that is neither
+    (the tracking went wrong) resyncs the command to it. Subclasses give the bounds."""
+
+    def _tracking(self) -> tuple[bool, float]:
+        """(track_commands, command_tolerance) of the agent's config."""
+        raise NotImplementedError
+
+    def _command_bounds(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        """(action high, observation low, observation high), as the env clips them."""
+        raise NotImplementedError
+
+    def next_command(self, command: NDArray[Any], action: NDArray[Any]) -> NDArray[np.float64]:
+        """The setting the env commands after `action` (env units) from `command`: both clipped as the env does."""
+        high, low_obs, high_obs = self._command_bounds()
+        return commanded_setting(command, action, -high, high, low_obs, high_obs)
+
+    def resync(self, previous: NDArray[Any], predicted: NDArray[Any], readback: NDArray[Any]) -> NDArray[np.float64]:
+        """The tracked command after a step: `predicted` when the read-back equals it (fresh) or the
+        command before (`previous`, stale); otherwise the read-back (the tracking had gone wrong)."""
+        readback = np.asarray(readback, dtype=np.float64)
+        tol = self._tracking()[1]
+        fresh = np.abs(readback - predicted).max(axis=-1, keepdims=True) <= tol
+        stale = np.abs(readback - previous).max(axis=-1, keepdims=True) <= tol
+        return np.where(fresh | stale, np.asarray(predicted, dtype=np.float64), readback)
+
+    def acting_on(self, observation: NDArray[Any], state: Any, episode_start: Any) -> NDArray[np.float32]:
+        """What `predict` acts on: the tracked command when tracking with a state, else the observation.
+        Rows whose episode starts now (`episode_start` True) with no synced state begin from it."""
+        obs = np.asarray(observation, dtype=np.float32)
+        if not self._tracking()[0] or state is None:
+            return obs
+        previous, predicted = (np.asarray(x, dtype=np.float64).reshape(obs.shape) for x in state[:2])
+        told = len(state) > 2 and bool(state[2])
+        command = predicted if told else self.resync(previous, predicted, obs)
+        if episode_start is not None:
+            fresh = np.asarray(episode_start, dtype=bool)
+            command = np.where(fresh.reshape(-1, 1) if obs.ndim > 1 else fresh, obs, command)
+        return command.astype(np.float32)
+
+    def tracked_state(self, acting_on: NDArray[Any], action: NDArray[Any]) -> Any:
+        """The recurrent state `predict` returns: None unless tracking."""
+        if not self._tracking()[0]:
+            return None
+        return np.asarray(acting_on, dtype=np.float64), self.next_command(acting_on, action), False
+
+    def sync_command(self, state: Any, command: NDArray[np.float64]) -> Any:
+        """`TracksCommands`: the command the env reports it really sent replaces the predicted one (the
+        safety layer may have held the step short); after a reset (`state` None) it starts the tracking."""
+        if not self._tracking()[0]:
+            return state
+        if state is None:
+            command = np.asarray(command, dtype=np.float64)
+            return command.copy(), command.copy(), True
+        previous = state[0]
+        return previous, np.asarray(command, dtype=np.float64).reshape(np.shape(previous)), True
 
 
 ConfigT = TypeVar("ConfigT", bound=BaseModel)

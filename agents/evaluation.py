@@ -39,6 +39,11 @@ class EpisodeResult:
     initial_intensity: float
     final_intensity: float
     intensities: list[float] = field(default_factory=list)
+    # Machine time of the episode as a correction would spend it: actuator writes after the start
+    # (the reset's ramp is the protocol's, not the policy's) and objective readings from the start's
+    # own reading on, confirmations included. None when the env is not a machine's.
+    writes: int | None = None
+    readings: int | None = None
 
 
 @dataclass
@@ -49,13 +54,21 @@ class EvaluationResult:
     std_episode_length: float
     episodes: list[EpisodeResult]
 
+    @property
+    def machine_time(self) -> list[int]:
+        """Writes + readings of each episode (empty when the env does not count them)."""
+        return [e.writes + e.readings for e in self.episodes if e.writes is not None and e.readings is not None]
+
     def summary(self) -> dict[str, float]:
-        return {
+        out = {
             "success_rate": self.success_rate,
             "measured_success_rate": self.measured_success_rate,
             "mean_episode_length": self.mean_episode_length,
             "std_episode_length": self.std_episode_length,
         }
+        if self.machine_time:
+            out["median_machine_time"] = float(np.median(self.machine_time))
+        return out
 
 
 def random_starts(n: int, seed: int, dim: int = 4) -> np.ndarray:
@@ -73,12 +86,20 @@ def run_episode(
 ) -> EpisodeResult:
     options = {"state": list(map(float, start))} if start is not None else None
     obs, info = env.reset(options=options)
+    machine: Any = getattr(env.unwrapped, "machine", None)  # the SafeMachine of a MachineEnv counts both
+    counted = hasattr(machine, "writes") and hasattr(machine, "readings")
+    writes0 = machine.writes if counted else 0
+    readings0 = machine.readings - int(info.get("readings", 1)) if counted else 0
     intensities = [float(info["intensity"])]
     success, measured = _success(info)
     steps = 0
-    state: Any = None  # a recurrent policy's state (NAF's tracked command), passed back each step
+    # a recurrent policy's state (the tracked command), started from the command the reset sent (its
+    # read-back may be stale) and passed back each step
+    state: Any = follow_command(policy, None, info)
+    start_unknown = state is None
     while not measured and steps < max_steps:
-        action, state = policy.predict(obs, state=state, episode_start=np.array([steps == 0]), deterministic=True)
+        first = np.array([steps == 0 and start_unknown])
+        action, state = policy.predict(obs, state=state, episode_start=first, deterministic=True)
         obs, _, terminated, truncated, info = env.step(action)
         state = follow_command(policy, state, info)
         steps += 1
@@ -86,7 +107,9 @@ def run_episode(
         success, measured = _success(info)
         if terminated or truncated:
             break
-    return EpisodeResult(steps, success, measured, intensities[0], intensities[-1], intensities)
+    return EpisodeResult(steps, success, measured, intensities[0], intensities[-1], intensities,
+                         writes=machine.writes - writes0 if counted else None,
+                         readings=machine.readings - readings0 if counted else None)
 
 
 def evaluate(

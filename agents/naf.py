@@ -30,8 +30,8 @@ from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
 from torch import nn
 
-from agents.base import MAX_BUFFER, MAX_LAYERS, MAX_STEPS, Agent, Callback, LayerWidth, Progress
-from agents.data import Transitions, commanded_setting
+from agents.base import MAX_BUFFER, MAX_LAYERS, MAX_STEPS, Agent, Callback, CommandTracker, LayerWidth, Progress
+from agents.data import Transitions
 
 CHECKPOINT_FORMAT = 1
 
@@ -290,7 +290,7 @@ class _ReplayBuffer:
         self.count, self.pos = int(state["count"]), int(state["pos"])
 
 
-class NAF(Agent[NAFConfig]):
+class NAF(CommandTracker, Agent[NAFConfig]):
     """Single-network NAF (Gu et al. 2016) behind the SB3-style agent interface."""
 
     algorithm: ClassVar[str] = "naf"
@@ -357,12 +357,14 @@ class NAF(Agent[NAFConfig]):
             _, mu, _ = network(obs)
         return np.clip(mu[0].numpy().astype(np.float64), -1.0, 1.0)
 
-    def next_command(self, command: NDArray[Any], action: NDArray[Any]) -> NDArray[np.float64]:
-        """The setting the env commands after `action` (env units) from `command`: both clipped as the env does."""
+    def _tracking(self) -> tuple[bool, float]:
+        return self.config.track_commands, self.config.command_tolerance
+
+    def _command_bounds(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
         _, high = self._require_setup()
-        low_obs = self.obs_low if self.obs_low is not None else -np.inf
-        high_obs = self.obs_high if self.obs_high is not None else np.inf
-        return commanded_setting(command, action, -high, high, low_obs, high_obs)
+        low_obs = self.obs_low if self.obs_low is not None else np.full(high.shape, -np.inf)
+        high_obs = self.obs_high if self.obs_high is not None else np.full(high.shape, np.inf)
+        return high, low_obs, high_obs
 
     def _start_state(self, obs: NDArray[Any], info: dict[str, Any]) -> NDArray[np.float64]:
         """An episode starts from the command the env really sent when it says so (`track_commands`):
@@ -370,15 +372,6 @@ class NAF(Agent[NAFConfig]):
         if self.config.track_commands and "commanded_state" in info:
             return np.asarray(info["commanded_state"], dtype=np.float64)
         return np.asarray(obs, dtype=np.float64)
-
-    def resync(self, previous: NDArray[Any], predicted: NDArray[Any], readback: NDArray[Any]) -> NDArray[np.float64]:
-        """The tracked command after a step: `predicted` when the read-back equals it (fresh) or the
-        command before (`previous`, stale); otherwise the read-back (the tracking had gone wrong)."""
-        readback = np.asarray(readback, dtype=np.float64)
-        tol = self.config.command_tolerance
-        fresh = np.abs(readback - predicted).max(axis=-1, keepdims=True) <= tol
-        stale = np.abs(readback - previous).max(axis=-1, keepdims=True) <= tol
-        return np.where(fresh | stale, np.asarray(predicted, dtype=np.float64), readback)
 
     def predict(
         self,
@@ -392,32 +385,14 @@ class NAF(Agent[NAFConfig]):
         of an episode: the observation is then taken as the command). Otherwise the state is None."""
         _, high = self._require_setup()
         obs = np.asarray(observation, dtype=np.float32)
-        if self.config.track_commands and state is not None:
-            previous, predicted = (np.asarray(x, dtype=np.float64).reshape(obs.shape) for x in state)
-            command = self.resync(previous, predicted, obs)
-            if episode_start is not None:  # rows whose episode starts now begin from their observation
-                fresh = np.asarray(episode_start, dtype=bool)
-                command = np.where(fresh.reshape(-1, 1) if obs.ndim > 1 else fresh, obs, command)
-            acting_on = command.astype(np.float32)
-        else:
-            acting_on = obs
+        acting_on = self.acting_on(obs, state, episode_start)
         mu = self._mu(acting_on)
         if not deterministic:
             sigma = self.config.noise_at(self.steps, self.episodes)
             mu = np.clip(mu + sigma * self.rng.standard_normal(mu.shape), -1.0, 1.0)
         action = (mu * high).astype(np.float32)
         action = action[0] if obs.ndim == 1 else action
-        if not self.config.track_commands:
-            return action, None
-        return action, (acting_on.astype(np.float64), self.next_command(acting_on, action))
-
-    def sync_command(self, state: Any, command: NDArray[np.float64]) -> Any:
-        """`TracksCommands`: after a step, the command the env reports it really sent replaces the
-        predicted one (the safety layer may have held the step short)."""
-        if not self.config.track_commands or state is None:
-            return state
-        previous, _ = state
-        return previous, np.asarray(command, dtype=np.float64).reshape(np.shape(previous))
+        return action, self.tracked_state(acting_on, action)
 
     # -- learning -------------------------------------------------------------------------------
     def transform_reward(self, rewards: torch.Tensor) -> torch.Tensor:
@@ -575,8 +550,8 @@ class NAF(Agent[NAFConfig]):
             self.compute_seconds += time.perf_counter() - tick
             if terminated or truncated:
                 self.episodes += 1
-                obs, info = env.reset()
-                state = self._start_state(obs, info)
+                obs, start_info = env.reset()  # `info` stays the step's, for the callback
+                state = self._start_state(obs, start_info)
             else:
                 state = next_state
             if callback is not None:

@@ -357,9 +357,11 @@ def correct_with_policy(
     """One correction driven by a trained policy (or an oracle), from the present setting."""
 
     def drive(base: MachineEnv, objective: _MachineObjective, obs: NDArray[np.float32]) -> int:
-        state: Any = None  # a recurrent policy's state (NAF's tracked command), passed back each step
+        # a recurrent policy's state (the tracked command), from the command in force, passed back each step
+        state: Any = follow_command(policy, None, {"commanded_state": base.commanded_state.tolist()})
+        start_unknown = state is None
         while not objective.solved and objective.evals < max_steps:
-            first = np.array([objective.evals == 0])
+            first = np.array([objective.evals == 0 and start_unknown])
             action, state = policy.predict(obs, state=state, episode_start=first, deterministic=True)
             obs, info = objective.step(action)
             state = follow_command(policy, state, info)

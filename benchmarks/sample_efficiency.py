@@ -37,10 +37,16 @@ from agents.base import Policy, Progress
 from agents.evaluation import FINAL_SEED, VERIFY_SEED, VerificationCallback, evaluate
 from agents.oracles import TimeOptimalOracle
 from agents.registry import ALGORITHMS, make_agent
-from machine_interface.config import DEFAULT_MACHINE, TWIN_MACHINE, FermiSimConfig, FermiTwinConfig, make_env
+from machine_interface.config import (
+    DEFAULT_MACHINE,
+    TWIN_MACHINE,
+    FermiSimConfig,
+    FermiTwinConfig,
+    default_machines,
+    make_env,
+)
 from machine_interface.env import MachineEnv
 from machine_interface.fermi_sim import FermiSimOptions
-from machine_interface.fermi_twin import FermiTwinOptions
 
 SB3_ALGOS = ("sb3-td3", "sb3-sac")
 EXTRA_ALGOS = (*SB3_ALGOS, "oracle")
@@ -58,20 +64,28 @@ def known_algorithms() -> list[str]:
 ENVS = ("sim", "twin")
 
 
+def machine_config(noise: float, lag: float, seed: int, env_name: str = "sim") -> FermiSimConfig | FermiTwinConfig:
+    """The built-in machine entry (`fermi-sim` or `fermi-2020-twin`, as `make_env` opens it for the
+    service), with only the simulator's noise, lag and seed set: the same safety and success settings."""
+    built_in = default_machines()
+    if env_name == "twin":
+        twin = built_in[TWIN_MACHINE]
+        assert isinstance(twin, FermiTwinConfig)
+        return twin.model_copy(update={"twin": twin.twin.model_copy(update={"seed": seed})})
+    if env_name == "sim":
+        sim = built_in[DEFAULT_MACHINE]
+        assert isinstance(sim, FermiSimConfig)
+        return sim.model_copy(update={"sim": FermiSimOptions(noise=noise, lag=lag, seed=seed)})
+    raise ValueError(f"unknown env '{env_name}'; choose one of {', '.join(ENVS)}")
+
+
 def make_sim_env(noise: float, lag: float, seed: int, env_name: str = "sim") -> MachineEnv:
     """The simulated FERMI with intensity noise `noise` (relative) and read-back lag `lag`, 10-step episodes.
 
     `env_name="twin"`: the FERMI twin fitted to the July 2020 data (`beamtune/FermiSeedLaserTwin-v0`),
     with its measured noise, bursty lag and frozen readings; `noise` and `lag` do not apply to it.
     """
-    config: FermiSimConfig | FermiTwinConfig
-    if env_name == "twin":
-        config = FermiTwinConfig(name=TWIN_MACHINE, twin=FermiTwinOptions(seed=seed))
-    elif env_name == "sim":
-        config = FermiSimConfig(name=DEFAULT_MACHINE, sim=FermiSimOptions(noise=noise, lag=lag, seed=seed))
-    else:
-        raise ValueError(f"unknown env '{env_name}'; choose one of {', '.join(ENVS)}")
-    env = make_env(config, max_episode_steps=10)
+    env = make_env(machine_config(noise, lag, seed, env_name), max_episode_steps=10)
     env.reset(seed=seed)  # seeds the random starts as well as the simulator's noise
     env.action_space.seed(seed)
     return env
@@ -166,6 +180,13 @@ class SeedResult:
     train_wall_s: float
     verify_wall_s: float
     learning_curve: list[list[float]]
+    # Machine time (safety-layer counters): training, every verification (their reset ramps
+    # included) and the final check's median per episode (from the start's reading on).
+    train_writes: int = 0
+    train_readings: int = 0
+    verify_writes: int = 0
+    verify_readings: int = 0
+    final_median_machine_time: float | None = None
     compute_s_per_real_step: float | None = None
     extra: dict[str, Any] = field(default_factory=dict)
 
@@ -228,6 +249,11 @@ def run_seed(
         train_wall_s=round(total - recorder.verify_s, 3),
         verify_wall_s=round(recorder.verify_s, 3),
         learning_curve=[list(point) for point in verify.curve],
+        train_writes=train_env.machine.writes,
+        train_readings=train_env.machine.readings,
+        verify_writes=eval_env.machine.writes,
+        verify_readings=eval_env.machine.readings,
+        final_median_machine_time=final.summary().get("median_machine_time"),
         compute_s_per_real_step=compute_s,
     )
 
@@ -240,6 +266,11 @@ def median_steps_to_solve(steps: Sequence[int | None]) -> float | None:
         return None
     median = statistics.median(values)
     return None if median == float("inf") else median
+
+
+def _median_or_none(values: Sequence[float | None]) -> float | None:
+    known = [v for v in values if v is not None]
+    return statistics.median(known) if known else None
 
 
 def oracle_mean_episode_length(noise: float, lag: float) -> float:
@@ -282,6 +313,9 @@ def run_benchmark(
         if on_seed is not None:
             on_seed(algo, result)
     solved = [r.steps_to_solve for r in per_seed]
+    solved_steps = [s for s in solved if s is not None]
+    finals = [r.final_success_rate for r in per_seed]
+    rule_env = make_sim_env(noise, lag, 0, env_name)
     return {
         "algo": algo,
         "env": env_name,
@@ -291,13 +325,25 @@ def run_benchmark(
         "eval_every": eval_every,
         "seeds": list(seeds),
         "params": params or {},
+        # the machine's own success rule and episode length (the built-in entry's), as the run used them
+        "success_rule": rule_env.machine.policy.success.model_dump(mode="json"),
+        "threshold": rule_env.threshold,
+        "max_episode_steps": rule_env.max_episode_steps,
         "median_steps_to_solve": median_steps_to_solve(solved),
+        # spread across seeds: unsolved seeds count as above any budget (None when none solved)
+        "min_steps_to_solve": min(solved_steps) if solved_steps else None,
+        "max_steps_to_solve": max(solved_steps) if len(solved_steps) == len(solved) else None,
         "solved_fraction": sum(s is not None for s in solved) / len(solved),
-        "median_final_success_rate": statistics.median(r.final_success_rate for r in per_seed),
-        "min_final_success_rate": min(r.final_success_rate for r in per_seed),
+        "median_final_success_rate": statistics.median(finals),
+        "min_final_success_rate": min(finals),
+        "max_final_success_rate": max(finals),
         "median_final_measured_success_rate": statistics.median(r.final_measured_success_rate for r in per_seed),
         "median_final_mean_episode_length": statistics.median(r.final_mean_episode_length for r in per_seed),
         "median_train_wall_s": statistics.median(r.train_wall_s for r in per_seed),
+        "median_train_machine_time": statistics.median(r.train_writes + r.train_readings for r in per_seed),
+        "median_verify_machine_time": statistics.median(r.verify_writes + r.verify_readings for r in per_seed),
+        "median_final_machine_time": _median_or_none([r.final_median_machine_time for r in per_seed]),
+        "median_compute_s_per_real_step": _median_or_none([r.compute_s_per_real_step for r in per_seed]),
         # the oracles read the simulator's optimum; the twin has no such closed form
         "oracle_mean_episode_length": oracle_mean_episode_length(noise, lag) if env_name == "sim" else None,
         "torch_version": torch.__version__,

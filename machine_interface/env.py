@@ -13,7 +13,9 @@ the intensity it measured. Truncated after `max_episode_steps` steps.
 The safety layer may pause a step while the beam is off (info["paused"], and
 info["learnable"] False: store or learn from such a transition only if you must) or end
 it with `RunAborted` (no transition at all); info["readback_stale"] says whether the
-read-back after this step's write disagreed with the command.
+read-back after this step's write disagreed with the command. A *frozen* reading (the sensor
+repeats its previous reading: no new shot, July 2020's 1.2 %) is marked info["frozen"] and is
+not learnable either: its intensity belongs to the setting before the write.
 """
 
 from __future__ import annotations
@@ -90,6 +92,7 @@ class MachineEnv(gym.Env[Obs, Obs]):
             self.machine.move_to(self.window.to_raw(self._clip_state(start)))
             self._command = self._clip_state(self.window.to_state(self.machine.current_command()))
         self._steps = 0
+        self.machine.restart_confirmations()  # an episode is one correction: its own error budget
         pauses, readings = self.machine.pauses, self.machine.readings
         reading = self.machine.read_objective()
         obs, info = self._observe(reading, self._judge(reading))
@@ -102,13 +105,15 @@ class MachineEnv(gym.Env[Obs, Obs]):
         self._command = self._clip_state(self.window.to_state(self.machine.current_command()))
         self._steps += 1
         pauses, stale, readings = self.machine.pauses, self.machine.readback.stale, self.machine.readings
+        previous = self.machine.last_reading  # whatever was read last, a confirmation's readings included
         reading = self.machine.read_objective()  # pauses while the beam is off; RunAborted ends the step
         obs, info = self._observe(reading, self._judge(reading))
         info["readings"] = self.machine.readings - readings
         # A step interrupted by a beam pause is measured again after the settle time, but its
         # transition is not trusted for learning; the service and agents honour `learnable`.
         info["paused"] = self.machine.pauses != pauses
-        info["learnable"] = not info["paused"]
+        info["frozen"] = self.machine.success_rule.repeats(previous, reading)
+        info["learnable"] = not (info["paused"] or info["frozen"])
         info["readback_stale"] = self.machine.readback.stale != stale
         reward = -(1.0 - info["intensity"])
         terminated = bool(info["success"])

@@ -248,6 +248,8 @@ class SafeMachine:
         self.listeners: list[WriteListener] = []
         self.last_command: FloatArray | None = None
         self.writes = 0
+        self.last_reading: ObjectiveReading | None = None  # a frozen sensor repeats it (MachineEnv)
+        self.attempts = 0  # confirmation attempts of the present correction (`restart_confirmations`)
         self.clipped_writes = 0  # requests that asked for more than the limits allow
         self.state_listeners: list[StateListener] = []
         self.run_record: RunRecord | None = None
@@ -440,6 +442,7 @@ class SafeMachine:
                     deadline = time.monotonic() + self.policy.beam_wait_timeout_s
                 self._wait_for_beam(run, str(exc) or "beam unavailable", deadline)
         self.readings += 1
+        self.last_reading = reading
         if run is not None and run.state == "running":
             self._track(run, reading)
         return reading
@@ -454,7 +457,7 @@ class SafeMachine:
         best setting judged on such verdicts (dial-in goes back to it)."""
         run = self.run_record
         running = run is not None and run.state == "running"
-        attempt = run.confirmations + 1 if run is not None and running else 1
+        attempt = self.attempts + 1 if running else 1
         previous = self._last_confirmation
         same_setting = previous is not None and previous[0] == self.writes and running
         pool = previous[1].pool if previous is not None and same_setting else None
@@ -462,8 +465,15 @@ class SafeMachine:
         self._last_confirmation = (self.writes, verdict)  # nothing written since: the next attempt goes on
         if run is not None and running:
             run.confirmations += 1
+            self.attempts += 1
             self._remember_confirmed(run, verdict.estimate)
         return verdict
+
+    def restart_confirmations(self) -> None:
+        """A new correction (an env episode) spends the success rule's error afresh: the guarantee
+        against a false success is per correction. A training run's later episodes would otherwise
+        inherit hundreds of attempts, and with them a bound no reading can clear."""
+        self.attempts = 0
 
     # -- runs: start setting, best setting, pauses and aborts -----------------------------
     def begin_run(self) -> RunRecord:
@@ -477,6 +487,7 @@ class SafeMachine:
                 f"{self.upper.tolist()}; refusing to start (outside_limits = 'refuse')"
             )
         self.run_record = RunRecord(start_setting=start, start_outside_limits=outside)
+        self.attempts = 0
         return self.run_record
 
     def end_run(self) -> None:

@@ -144,6 +144,15 @@ class SuccessRule:
         """One reading decides: the rule is off, or the machine declares its readings exact."""
         return self.off or (not reading.shots and self.config.noise == 0)
 
+    def repeats(self, previous: ObjectiveReading | None, reading: ObjectiveReading) -> bool:
+        """`reading` holds nothing new after `previous`: no new shot, or the same noisy scalar value.
+        A frozen sensor after a write reports the old setting's intensity, which must not be learned."""
+        if previous is None or self.exact(reading):
+            return False
+        if reading.shots or previous.shots:
+            return not new_shots(previous.shots, reading.shots)
+        return reading.value == previous.value
+
     def alpha(self, attempt: int = 1) -> float:
         """The error allowed to the `attempt`-th verdict of a run. A controller that hovers just
         below the threshold asks again and again; spending (1 - confidence) * 6 / (pi k)^2 on the

@@ -149,3 +149,94 @@ def test_model_based_agents_learn_online_from_stored_data_without_a_second_rando
     assert isinstance(agent, AEDyna)
     assert fits_at_first_step[0] == 1 and agent.history[0]["data"] == 30
     assert agent.fits == 2 and agent.history[-1]["data"] == 40 and agent.steps == 10
+
+
+# -- under the real machine's conditions (issue 13) ----------------------------------------------
+# Online on the simulator with FERMI's noise 0.03 and lag 0.3, judged by the confirmed success (the
+# env's termination), not one reading. Small settings that still learn in ~10-40 s on one thread.
+NOISY_ONLINE: dict[str, tuple[dict[str, Any], int]] = {  # params, real steps
+    "naf": ({"track_commands": True, "reward_power": 1.0, "hidden_sizes": [64, 64], "gradient_steps": 5}, 400),
+    "naf2": ({"track_commands": True, "reward_power": 1.0, "hidden_sizes": [64, 64], "gradient_steps": 5}, 400),
+    "ae-dyna-sac": ({"track_commands": True, "initial_steps": 60, "batch_steps": 40, "epoch_steps": 1000,
+                     "max_epochs": 2, "net_arch": [32, 32], "ensemble": {"max_epochs": 100}}, 140),
+    "me-trpo": ({"track_commands": True, "initial_steps": 60, "batch_steps": 40, "epoch_steps": 4000,
+                 "max_epochs": 2, "n_envs": 8, "net_arch": [32, 32], "ensemble": {"max_epochs": 100}}, 140),
+}
+
+
+@pytest.mark.parametrize("name", BUILT_IN)
+def test_short_training_on_the_noisy_lagging_simulator_improves_the_confirmed_success(name: str) -> None:
+    params, budget = NOISY_ONLINE[name]
+    env = make_fermi_sim_env(max_episode_steps=10, noise=0.03, lag=0.3, seed=7)
+    env.reset(seed=7)
+    verify = make_fermi_sim_env(max_episode_steps=10, noise=0.03, lag=0.3, seed=8)
+    agent = make_agent(name, params, seed=0)
+    agent.setup(env.observation_space, env.action_space)
+    before = evaluate(agent, verify, n_episodes=20, seed=321)
+    agent.learn(env, budget)
+    after = evaluate(agent, verify, n_episodes=20, seed=321)
+    assert before.measured_success_rate <= 0.1, before.summary()
+    assert after.measured_success_rate >= before.measured_success_rate + 0.4, after.summary()
+    assert after.success_rate >= after.measured_success_rate - 0.1  # confirmed successes are true ones
+
+
+def _frozen_twin(frozen: float, seed: int) -> Any:
+    from machine_interface.config import FermiTwinConfig, make_env
+    from machine_interface.fermi_twin import DEFAULT_PARAMS, FermiTwin, FermiTwinOptions, TwinParams
+
+    config = FermiTwinConfig(name="frozen-twin", twin=FermiTwinOptions(seed=seed, reset_stale=False))
+    env = make_env(config, max_episode_steps=10)
+    twin = env.machine.inner
+    assert isinstance(twin, FermiTwin)
+    twin.params = TwinParams.load(DEFAULT_PARAMS).model_copy(update={"frozen": frozen})
+    return env
+
+
+@pytest.mark.parametrize("name", ["naf2", "ae-dyna-sac"])
+def test_frozen_readings_are_recognised_and_not_learned_from(name: str) -> None:
+    """The twin's sensor repeats its previous reading (July 2020: 1.2 %; here 30 %) after a write: the
+    env marks the step frozen and not learnable, and the agent keeps no transition of it."""
+    env = _frozen_twin(0.3, seed=1)
+    env.reset(seed=1)
+    marks: list[bool] = []
+    agent = make_agent(name, {"track_commands": True, "initial_steps": 40, "batch_steps": 40, "epoch_steps": 64,
+                              "max_epochs": 1, "ensemble": {"max_epochs": 5}} if name != "naf2"
+                       else {"track_commands": True, "warmup_steps": 60}, seed=0)
+    agent.learn(env, 60, lambda _a, p: marks.append(bool(p.last_info.get("frozen"))) or True)
+    frozen = sum(marks)
+    assert 8 <= frozen <= 30, frozen  # ~30 % of the steps, recognised by their repeated shots
+    kept = len(agent.buffer) if isinstance(agent, NAF) and agent.buffer is not None else len(agent._all_data())  # type: ignore[attr-defined]
+    assert kept == 60 - frozen
+    # without frozen readings every step is learnable
+    clean = _frozen_twin(0.0, seed=1)
+    obs, _ = clean.reset(seed=1)
+    infos = [clean.step(np.zeros(4, np.float32))[4] for _ in range(10)]
+    assert not any(i["frozen"] for i in infos) and all(i["learnable"] for i in infos)
+
+
+@pytest.mark.parametrize("name", ["naf2", "ae-dyna-sac"])  # ME-TRPO acts through the same AEDyna.predict
+def test_the_tracked_command_survives_a_burst_of_stale_read_backs(name: str) -> None:
+    """Under a burst of stale read-backs (lag 0.9 here), the policy acts on the command the env really
+    sent, from the reset on (its read-back may be stale too), never on the read-back."""
+    env = make_fermi_sim_env(max_episode_steps=20, lag=0.9, seed=3)
+    agent = make_agent(name, {"track_commands": True}, seed=0)
+    agent.setup(env.observation_space, env.action_space)
+    if isinstance(agent, AEDyna):  # a controller to act with (any, untrained: only the input matters)
+        agent.add_transitions(random_walk(30, seed=1, lag=0.9))
+        agent._fit_model()
+    obs, info = env.reset(seed=3)
+    from agents.base import follow_command
+
+    state = follow_command(agent, None, info)
+    stale = 0
+    for _ in range(20):
+        action, state = agent.predict(obs, state, np.array([False]))
+        command = env.commanded_state.astype(np.float32)
+        np.testing.assert_allclose(action, agent.predict(command)[0], atol=1e-6)  # acted on the command
+        obs, _, _, _, info = env.step(action)
+        state = follow_command(agent, state, info)
+        stale += int(np.abs(obs - env.commanded_state).max() > 1e-3)
+    assert stale >= 10  # the burst really happened
+    untracked = make_agent(name, {}, seed=0)
+    untracked.setup(env.observation_space, env.action_space)
+    assert untracked.predict(obs, state)[1] is None  # without tracking, a feed-forward policy

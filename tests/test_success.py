@@ -241,3 +241,23 @@ def test_bench_corrections_on_the_twin_reports_true_success() -> None:
 def test_twin_entry_confirms_by_default() -> None:
     env = make_env(FermiTwinConfig(name="t", twin=FermiTwinOptions(seed=0)))
     assert env.machine.policy.success.mode == "confirm" and env.machine.policy.success.noise is None
+
+
+def test_every_episode_spends_the_error_afresh_so_late_episodes_still_confirm_at_the_peak() -> None:
+    """The bound's error is spent per correction (an env episode), not over a machine's life: a
+    long-lived env (a training, a verification of 50 episodes) confirms at the peak as often in its
+    60th episode as in its first. Spent over all episodes, the 60th attempt's bound cleared nothing."""
+    env = make_env(FermiTwinConfig(name="twin", twin=FermiTwinOptions(seed=4, lag=False, reset_stale=False)))
+    twin = env.machine.inner
+    assert isinstance(twin, FermiTwin)
+    peak = np.asarray(twin.params.center)
+    confirmed = []
+    for k in range(60):
+        env.reset(options={"state": (peak + (0.004 if k % 2 else -0.004)).tolist()})  # a write: a new setting
+        for _ in range(4):  # stay near the peak, as a policy there does: each step is an attempt
+            _, _, terminated, _, info = env.step(np.zeros(4, np.float32))
+            if terminated:
+                break
+        confirmed.append(bool(info["success"]))
+    assert env.machine.run_record is not None and env.machine.run_record.confirmations > 60
+    assert np.mean(confirmed[:30]) >= 0.8 and np.mean(confirmed[30:]) >= 0.8, confirmed

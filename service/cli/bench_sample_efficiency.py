@@ -104,7 +104,8 @@ def sample_efficiency(
         bar.advance(task)
         console.print(
             f"  {name} seed {result.seed}: steps_to_solve={result.steps_to_solve} "
-            f"final success {result.final_success_rate:.2f} length {result.final_mean_episode_length:.2f} "
+            f"final success {result.final_success_rate:.2f} (measured {result.final_measured_success_rate:.2f}) "
+            f"length {result.final_mean_episode_length:.2f} "
             f"train {result.train_wall_s:.1f} s"
         )
 
@@ -125,19 +126,25 @@ def sample_efficiency(
     bar.stop()
     title = "FERMI twin (" if env == "twin" else f"simulated FERMI (noise {noise}, lag {lag}, "
     table = Table(title=f"Sample efficiency, {title}budget {budget})")
-    for column in ("algo", "solved", "steps", "success (min)", "measured", "length", "train s"):
+    for column in ("algo", "solved", "steps (min-max)", "success (min)", "measured", "length", "machine time",
+                   "train s"):
         table.add_column(column, justify="right")
     for run in runs:
         table.add_row(
             run["algo"],
             f"{run['solved_fraction']:.0%}",
-            _fmt(run["median_steps_to_solve"], 0),
+            f"{_fmt(run['median_steps_to_solve'], 0)} ({_fmt(run['min_steps_to_solve'], 0)}-"
+            f"{_fmt(run['max_steps_to_solve'], 0)})",
             f"{run['median_final_success_rate']:.2f} ({run['min_final_success_rate']:.2f})",
             f"{run['median_final_measured_success_rate']:.2f}",
             f"{run['median_final_mean_episode_length']:.2f}",
+            _fmt(run["median_final_machine_time"], 1),
             f"{run['median_train_wall_s']:.1f}",
         )
     console.print(table)
+    rule = runs[0]["success_rule"]
+    console.print("machine time: writes + readings of one final-check correction (median); "
+                  f"success rule: {rule['mode']}, confidence {rule['confidence']}")
     console.print(
         f"time-optimal oracle: {_fmt(runs[0]['oracle_mean_episode_length'])} steps; torch {runs[0]['torch_version']}, "
         f"{runs[0]['torch_threads']} threads; load average {runs[-1]['load_average_after'][0]:.2f}"

@@ -61,8 +61,11 @@ class AEDynaConfig(BaseModel):
     uncertainty: UncertaintyMode = "episode"
     validation_starts: int = Field(25, ge=1, le=10_000, description="synthetic validation episodes per member")
     terminate_above: float | None = Field(-0.05, description="reward ending an episode (I > 0.95); None: never")
+    # On by default (issue 13): on the FERMI twin (30 % stale read-backs, July 2020's stale reset read-backs)
+    # the read-back is the previous command in a third of the transitions, which a dynamics model learns as
+    # "the action did nothing". Noise-free and without lag the command and the read-back agree.
     track_commands: bool = Field(
-        False,
+        True,
         description="learn from and act on the commanded states clip(command + a) instead of the read-backs: "
         "right for envs whose action is a change of the last command (FERMI), whose read-backs can be stale "
         "(predict carries the command as the SB3 recurrent state)",

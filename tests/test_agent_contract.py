@@ -237,6 +237,6 @@ def test_the_tracked_command_survives_a_burst_of_stale_read_backs(name: str) -> 
         state = follow_command(agent, state, info)
         stale += int(np.abs(obs - env.commanded_state).max() > 1e-3)
     assert stale >= 10  # the burst really happened
-    untracked = make_agent(name, {}, seed=0)
+    untracked = make_agent(name, {"track_commands": False}, seed=0)
     untracked.setup(env.observation_space, env.action_space)
     assert untracked.predict(obs, state)[1] is None  # without tracking, a feed-forward policy

@@ -26,6 +26,7 @@ from machine_interface.protocol import Machine
 from machine_interface.safety import SafeMachine, run_window
 from machine_interface.shared import SharedMachine, Snapshottable, StateStore
 from machine_interface.success import SuccessConfig
+from machine_interface.suggest import unknown_name
 from machine_interface.tango_backend import TangoActuator, TangoBeam, TangoConfig, TangoMachine, TangoObjective
 
 __all__ = [
@@ -120,7 +121,7 @@ def load_machines(path: str | Path | None = None) -> dict[str, AnyMachineConfig]
 def get_machine_config(name: str, path: str | Path | None = None) -> AnyMachineConfig:
     machines = load_machines(path)
     if name not in machines:
-        raise ConfigError(f"unknown machine '{name}'; known: {', '.join(sorted(machines))}")
+        raise ConfigError(unknown_name("machine", name, machines))
     return machines[name]
 
 

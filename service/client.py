@@ -2,23 +2,32 @@
 
 `correct_via_api` is the non-local form of `beamtune correct`: it returns the same keys as
 `beamtune correct NAME --local --json` (success, steps, initial_intensity, final_intensity).
+httpx is imported when a client is made, not with this module: `beamtune --help` stays quick.
 """
 
 from __future__ import annotations
 
 import os
 import time
-from typing import Any
+from collections.abc import Callable
+from typing import TYPE_CHECKING, Any
 
-import httpx
+if TYPE_CHECKING:
+    import httpx
 
 API = "/api/v1"
 DEFAULT_URL = "http://127.0.0.1:8000"
+KEY_ENV_VAR = "BEAMTUNE_API_KEY"
 FINISHED = ("succeeded", "not_reached", "failed", "cancelled")  # service.db.models.FINISHED_STATUSES
+ACTIVE = ("queued", "running", "paused")  # the statuses of a run that holds or waits for its machine
 
 
 class ApiError(RuntimeError):
-    """The server answered with an error (its `detail` is the message), or could not be reached."""
+    """The server answered with an error (its `detail` is the message), or could not be reached (`status` None)."""
+
+    def __init__(self, message: str, status: int | None = None, detail: str | None = None) -> None:
+        super().__init__(message)
+        self.status, self.detail = status, detail if detail is not None else message
 
 
 def _detail(response: httpx.Response) -> str:
@@ -36,18 +45,30 @@ def _detail(response: httpx.Response) -> str:
 class Client:
     def __init__(self, url: str = DEFAULT_URL, timeout: float = 30.0, key: str | None = None) -> None:
         """`key`: the API key (default env BEAMTUNE_API_KEY), sent as X-API-Key."""
+        import httpx
+
         self.url = url.rstrip("/")
-        key = key or os.environ.get("BEAMTUNE_API_KEY")
-        headers = {"X-API-Key": key} if key else {}
+        self.key = key or os.environ.get(KEY_ENV_VAR) or None
+        headers = {"X-API-Key": self.key} if self.key else {}
         self.http = httpx.Client(base_url=self.url, timeout=timeout, headers=headers)
 
     def request(self, method: str, path: str, **kwargs: Any) -> httpx.Response:
+        import httpx
+
         try:
             response = self.http.request(method, f"{API}{path}", **kwargs)
         except httpx.HTTPError as exc:
             raise ApiError(f"cannot reach the Beamtune API at {self.url}: {exc}") from None
+        if response.status_code == 401:
+            # Said in the user's terms (the option and the variable), not in HTTP headers.
+            if self.key is None:
+                raise ApiError(f"the API at {self.url} needs a key: set {KEY_ENV_VAR} or pass --api-key "
+                               "(an admin makes one with `beamtune keys create NAME --role operator`)", 401)
+            raise ApiError(f"the API at {self.url} refused the key ({_detail(response)}): check {KEY_ENV_VAR} "
+                           "or --api-key", 401)
         if response.status_code >= 400:
-            raise ApiError(f"{response.status_code}: {_detail(response)}")
+            detail = _detail(response)
+            raise ApiError(f"{response.status_code}: {detail}", response.status_code, detail)
         return response
 
     def json(self, method: str, path: str, **kwargs: Any) -> Any:
@@ -62,6 +83,34 @@ class Client:
             if run["status"] in FINISHED or (deadline is not None and time.monotonic() > deadline):
                 return run
             time.sleep(0.25)
+
+    def blocker(self, run: dict[str, Any]) -> dict[str, Any] | None:
+        """The run that a waiting `run` waits behind: the machine's holder (or the head of its queue), if not `run`."""
+        machines = self.json("GET", "/machines")
+        holder = next((m.get("running_run") for m in machines if m["name"] == run["machine"]), None)
+        if holder is None or holder == run["id"]:
+            return None
+        found: dict[str, Any] = self.json("GET", f"/runs/{holder}")
+        return found
+
+
+def waiting(run: dict[str, Any]) -> bool:
+    """Queued, or claimed by a worker that waits for the machine's lock (the run ahead of it still holds it)."""
+    return run["status"] == "queued" or (run["status"] == "running"
+                                         and (run.get("progress") or {}).get("phase") == "waiting for the machine")
+
+
+def run_progress(run: dict[str, Any]) -> str:
+    """'120/500 steps' (training, correction) or '14 steps of 20 episodes' (verification), from its progress."""
+    p = run.get("progress") or {}
+    if run["kind"] == "verify":
+        return f"{int(p.get('machine_steps', 0))} steps of {run['budget']} episodes"
+    return f"{int(p.get('steps', p.get('machine_steps', 0)))}/{run['budget']} steps"
+
+
+def run_line(run: dict[str, Any]) -> str:
+    """One line naming a run the way an operator asks about it: 'run 5 (train naf2, running, 120/500 steps)'."""
+    return f"run {run['id']} ({run['kind']} {run['algorithm']}, {run['status']}, {run_progress(run)})"
 
 
 def correction_result(run: dict[str, Any]) -> dict[str, Any]:
@@ -86,28 +135,67 @@ def correct_via_api(
     *,
     seed: int | None = None,
     progress: bool = False,
+    key: str | None = None,
+    queue: bool = False,
+    preempt: bool = False,
+    on_queued: Callable[[str], None] | None = None,
 ) -> dict[str, Any]:
-    """Ask the service to correct `machine` now; with `wait`, block (optionally with a rich progress bar)."""
-    client = Client(url)
+    """Ask the service to correct `machine` now; with `wait`, block (optionally with a rich progress bar).
+
+    A busy machine is refused (409 naming the run in the way) unless `queue` (wait behind it) or
+    `preempt` (an operator pauses a training for the correction). While the correction waits,
+    `on_queued` (and the progress bar) get one line naming the run it waits behind."""
+    client = Client(url, key=key)
     body = {"optimizer": optimizer, "policy": policy, "max_steps": max_steps, "seed": seed}
-    answer = client.json("POST", f"/machines/{machine}/correct", json=body)
+    params = {"queue": "true" if queue else "false"} | ({"preempt": "true"} if preempt else {})
+    answer = client.json("POST", f"/machines/{machine}/correct", json=body, params=params)
     run = answer["run"]
     if not wait:
         return correction_result(run)
+    behind = _QueuedNotice(client, on_queued)
     if not progress:
-        return correction_result(client.wait_run(run["id"]))
+        return correction_result(client.wait_run(run["id"], on_update=behind))
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
 
     columns = (TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total} steps"),
                TextColumn("I={task.fields[intensity]}"), TimeElapsedColumn())
     with Progress(*columns, transient=False) as bar:
         task = bar.add_task(f"run {run['id']} {machine}", total=max_steps, intensity="-")
+        behind.say = bar.console.print
 
         def update(current: dict[str, Any]) -> None:
+            ahead = behind(current)
             p = current.get("progress") or {}
             intensity = f"{p['intensity']:.3f}" if "intensity" in p else "-"
+            status = f"queued behind run {ahead['id']}" if ahead else current["status"]
             bar.update(task, completed=min(int(p.get("machine_steps", 0)), max_steps), intensity=intensity,
-                       description=f"run {current['id']} {current['status']}")
+                       description=f"run {current['id']} {status}")
 
         final = client.wait_run(run["id"], on_update=update)
     return correction_result(final)
+
+
+class _QueuedNotice:
+    """While a run waits, look up the run it waits behind (every `every` s) and say it when the line changes.
+
+    The first look is `every` s after the request: a run that starts at once says nothing."""
+
+    def __init__(self, client: Client, say: Callable[[str], None] | None, every: float = 1.0) -> None:
+        self.client, self.say, self.every = client, say, every
+        self.blocker: dict[str, Any] | None = None
+        self.checked = time.monotonic()
+        self.last_line = ""
+
+    def __call__(self, run: dict[str, Any]) -> dict[str, Any] | None:
+        if not waiting(run):
+            self.blocker = None
+            return None
+        if time.monotonic() - self.checked >= self.every:
+            self.checked = time.monotonic()
+            self.blocker = self.client.blocker(run)
+            behind = run_line(self.blocker) if self.blocker else "nothing: waiting for a worker"
+            line = f"run {run['id']} is queued behind {behind}"
+            if self.say is not None and line != self.last_line:
+                self.say(line)
+            self.last_line = line
+        return self.blocker

@@ -13,6 +13,7 @@ from agents.optimizers import DEFAULT_METHOD, OPTIMIZERS
 from agents.registry import ALGORITHMS, config_class
 from machine_interface.config import load_machines
 from machine_interface.errors import ConfigError
+from machine_interface.suggest import config_error, unknown_name
 from service.db.models import ACTIVE_STATUSES, Dataset, Run, RunStatus, utcnow
 from service.db.models import Policy as PolicyRow
 from service.jobs import Dispatcher, uses_machine
@@ -42,11 +43,12 @@ def validate_params(algorithm: str, params: dict[str, Any]) -> dict[str, Any]:
     if algorithm not in ALGORITHMS:
         known = ", ".join(sorted(ALGORITHMS)) or "none installed"
         raise RunSpecError(("body", "algorithm"), f"unknown algorithm '{algorithm}'; known: {known}")
+    model = config_class(algorithm)
     try:
-        config = config_class(algorithm).model_validate(params)
+        config = model.model_validate(params)
     except ValidationError as exc:
-        first = exc.errors()[0]
-        raise RunSpecError(("body", "params", *first["loc"]), first["msg"]) from None
+        loc, msg = config_error(model, exc.errors())
+        raise RunSpecError(("body", "params", *loc), msg) from None
     # Stored as JSON: PostgreSQL's JSON type refuses NaN and Infinity (a 500 after validation), whichever
     # config let them through (the built-in agents' configs refuse them themselves).
     where = _non_finite(config.model_dump(exclude_unset=True))
@@ -104,7 +106,7 @@ def create_run(
     except ConfigError as exc:
         raise RunSpecError(("body", "machine"), str(exc)) from None
     if machine not in machines:
-        raise RunSpecError(("body", "machine"), f"unknown machine '{machine}'; known: {', '.join(sorted(machines))}")
+        raise RunSpecError(("body", "machine"), unknown_name("machine", machine, machines))
     params = params or {}
     options: dict[str, Any] = dict(extra_options or {})
     if seed is not None:

@@ -17,6 +17,7 @@ import os
 import socket
 import threading
 import time
+from collections.abc import Callable
 from typing import Any
 
 import redis
@@ -128,7 +129,9 @@ class BeamtuneWorker(SimpleWorker):
             self._wait_for_redis(f"bookkeeping of job {job.id}", exc)
 
 
-def run_worker(settings: Settings, queues: list[str], burst: bool = False, name: str | None = None) -> None:
+def run_worker(settings: Settings, queues: list[str], burst: bool = False, name: str | None = None,
+               on_ready: Callable[[str, list[str]], None] | None = None) -> None:
+    """Work the queues; `on_ready(worker name, queue names)` is called once Redis and the database answered."""
     from rq import Queue
 
     if settings.redis_url is None:
@@ -145,4 +148,7 @@ def run_worker(settings: Settings, queues: list[str], burst: bool = False, name:
     connection = redis_client(settings.redis_url)
     rq_queues = [Queue(names[q], connection=connection) for q in queues]
     worker = BeamtuneWorker(rq_queues, connection=connection, name=name or f"{socket.gethostname()}:{os.getpid()}")
+    if on_ready is not None:
+        connection.ping()  # a ready line only once Redis answers
+        on_ready(worker.name, [q.name for q in rq_queues])
     worker.work(burst=burst, logging_level="WARNING")

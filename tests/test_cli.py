@@ -125,3 +125,11 @@ def test_bench_corrections_writes_json(tmp_path):
     report = json.loads(path.read_text())
     assert [r["method"] for r in report["results"]] == ["time-optimal", "cobyla"]
     assert report["results"][0]["success_rate"] == 1.0
+
+
+def test_correct_spells_the_optimisers_as_the_agents_do():
+    """`beamtune correct` names the optimisers without importing SciPy; the names must be the agents' own."""
+    from agents.optimizers import DEFAULT_METHOD, OPTIMIZERS
+    from service.cli.correct import DEFAULT_OPTIMIZER, OPTIMIZER_NAMES
+
+    assert OPTIMIZER_NAMES == OPTIMIZERS and DEFAULT_OPTIMIZER == DEFAULT_METHOD

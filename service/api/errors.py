@@ -8,10 +8,22 @@ from sqlalchemy.exc import IntegrityError
 
 from agents.data import BufferTooLarge, InvalidBufferError, UnsafePickleError
 from machine_interface.errors import ConfigError
-from service.runs import QueueUnavailable, RunSpecError
+from machine_interface.suggest import unknown_name
+from service.runs import QueueUnavailable, RunSpecError, known_machines
+
+
+class UnknownMachine(HTTPException):
+    """A 404 for a machine name that the machines file lacks; its handler (which has the settings) lists
+    the known machines and the closest one, so every route's 404 helps the caller who mistyped."""
+
+    def __init__(self, name: str) -> None:
+        super().__init__(404, detail=f"no machine '{name}'")
+        self.name = name
 
 
 def not_found(what: str, key: object) -> HTTPException:
+    if what == "machine":
+        return UnknownMachine(str(key))
     return HTTPException(404, detail=f"no {what} '{key}'")
 
 
@@ -19,6 +31,14 @@ def install(app: FastAPI) -> None:
     @app.exception_handler(RunSpecError)
     async def _spec(_: Request, exc: RunSpecError) -> JSONResponse:
         return JSONResponse(status_code=422, content={"detail": exc.detail()})
+
+    @app.exception_handler(UnknownMachine)
+    async def _unknown_machine(request: Request, exc: UnknownMachine) -> JSONResponse:
+        try:
+            detail = unknown_name("machine", exc.name, known_machines(request.app.state.beamtune.settings))
+        except ConfigError:
+            detail = str(exc.detail)
+        return JSONResponse(status_code=404, content={"detail": detail})
 
     @app.exception_handler(UnsafePickleError)
     @app.exception_handler(InvalidBufferError)

@@ -37,7 +37,7 @@ def _pairs(items: list[str], option: str) -> dict[str, Any]:
 @bench_app.command("corrections")
 def bench_corrections(
     starts: int = typer.Option(100, "--starts", min=1, help="Number of seeded random starts."),
-    seed: int = typer.Option(0, "--seed"),
+    seed: int = typer.Option(0, "--seed", help="Seed of the random starts and the optimisers."),
     max_evals: int = typer.Option(200, "--max-evals", min=1, help="Budget of machine evaluations per correction."),
     noise: float = typer.Option(0.0, "--noise", min=0.0, help="Relative intensity noise of the simulator."),
     lag: float = typer.Option(0.0, "--lag", min=0.0, max=0.99, help="Fraction of stale read-backs (simulator)."),

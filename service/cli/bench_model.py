@@ -19,7 +19,7 @@ console = Console()
 @bench_app.command("model")
 def bench_model(
     data: Path = typer.Option(..., "--data", help="FERMI-style pickled replay buffer (obs1, acts, rews, obs2, done)."),
-    seed: int = typer.Option(0, "--seed"),
+    seed: int = typer.Option(0, "--seed", help="Seed of the ensemble's initialisation and split."),
     members: int = typer.Option(3, "--members", min=1, max=32, help="Ensemble size M."),
     sigma_eps: float = typer.Option(model_fit.DEFAULT_REAL_DATA["sigma_eps"], "--sigma-eps", min=1e-6,
                                     help="Aleatoric noise, standardised target units."),

@@ -116,9 +116,13 @@ def sample_efficiency(
         try:
             runs.append(run_benchmark(name, seed_list, budget, noise, lag, eval_every, params, threads, on_seed, env))
         except ValidationError as exc:
-            first = exc.errors()[0]
-            where = ".".join(str(part) for part in first["loc"])
-            _fail(f"{name}: parameter '{where}': {first['msg']}")
+            from agents.registry import ALGORITHMS, config_class
+            from machine_interface.suggest import config_error
+
+            errors = exc.errors()
+            loc, msg = (config_error(config_class(name), errors) if name in ALGORITHMS
+                        else (tuple(errors[0]["loc"]), errors[0]["msg"]))
+            _fail(f"{name}: parameter '{'.'.join(map(str, loc))}': {msg}")
         except ValueError as exc:
             _fail(str(exc))
 

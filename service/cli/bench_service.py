@@ -22,7 +22,7 @@ def bench_service(
     bulk: Annotated[int, typer.Option(min=100, help="Transitions bulk-imported, then loaded.")] = 100_000,
     clients: Annotated[int, typer.Option(min=1, max=1000, help="Concurrent API pollers.")] = 50,
     seconds: Annotated[float, typer.Option(min=1, help="Polling duration.")] = 10.0,
-    seed: Annotated[int, typer.Option()] = 0,
+    seed: Annotated[int, typer.Option(help="Seed of the synthetic transitions.")] = 0,
     json_path: Annotated[Path | None, typer.Option("--json", help="Write the report here.")] = None,
 ) -> None:
     """Online inserts, bulk import, loading 100k transitions, and API polling with many clients."""

@@ -1,34 +1,47 @@
-"""Client commands that talk to a running Beamtune API (`--url`, env BEAMTUNE_URL).
+"""Client commands that talk to a running Beamtune API (`--url`, env BEAMTUNE_URL; `--api-key`, env
+BEAMTUNE_API_KEY).
 
-`beamtune train`, `verify`, `runs`, `policies`, `promote`, `import`, `export`. Errors from
-the server (4xx detail) or an unreachable server end with one line and exit code 2.
+`beamtune train`, `verify`, `runs`, `policies`, `promote`, `import`, `export`, `fault`. Errors from
+the server (4xx detail) or an unreachable server end with one line and exit code 2. Nothing heavy is
+imported here (no numpy, torch, SQLAlchemy): a client command starts in a fraction of a second.
 """
 
 from __future__ import annotations
 
+import datetime as dt
 import json
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
-from rich.console import Console
-from rich.table import Table
 
 from service.cli.app import app
-from service.client import DEFAULT_URL, ApiError, Client
+from service.client import DEFAULT_URL, KEY_ENV_VAR, ApiError, Client, run_progress
 
-console = Console()
+if TYPE_CHECKING:
+    from rich.console import Console
+
 Url = Annotated[str, typer.Option("--url", envvar="BEAMTUNE_URL", help="Beamtune API base URL.")]
-AsJson = Annotated[bool, typer.Option("--json", help="Print JSON.")]
+ApiKey = Annotated[str | None, typer.Option(
+    "--api-key", envvar=KEY_ENV_VAR, show_envvar=True, show_default=False,
+    help="API key (viewer, operator or admin; `beamtune keys create`).")]
+AsJson = Annotated[bool, typer.Option("--json", help="Print the server's JSON instead of a summary.")]
 Wait = Annotated[bool, typer.Option("--wait", help="Block until the run ends, with a live progress bar.")]
 
 
+def console() -> Console:
+    """rich's console, made when a command prints (importing rich costs ~0.1 s that --help does not need)."""
+    from rich.console import Console
+
+    return Console()
+
+
 @contextmanager
-def _api(url: str) -> Iterator[Client]:
+def _api(url: str, key: str | None = None) -> Iterator[Client]:
     try:
-        yield Client(url)
+        yield Client(url, key=key)
     except ApiError as exc:
         typer.echo(f"beamtune: error: {exc}", err=True)
         raise typer.Exit(2) from None
@@ -64,19 +77,76 @@ def _follow(client: Client, run: dict[str, Any]) -> dict[str, Any]:
         return client.wait_run(run["id"], on_update=update)
 
 
+def _pct(value: Any) -> str:
+    return "-" if value is None else f"{float(value):.0%}"
+
+
+def outcome_text(run: dict[str, Any]) -> str | None:
+    """What the run achieved, in words: the server's own outcome text when it gives one, else from the metrics."""
+    if isinstance(run.get("outcome"), str):
+        return str(run["outcome"])
+    m = run.get("metrics") or {}
+    if not m:
+        return None
+    if run["kind"] == "correct":
+        text = m.get("summary") or ("reached the target (confirmed)" if m.get("success") else "did not reach it")
+        init, final = m.get("initial_intensity"), m.get("final_intensity")
+        where = f", intensity {init:.3f} -> {final:.3f}" if init is not None and final is not None else ""
+        return f"{text} after {m.get('steps')} steps ({m.get('writes')} writes, {m.get('readings')} readings){where}"
+    if run["kind"] == "verify":
+        return (f"verification success {_pct(m.get('success_rate'))} of target {_pct(m.get('target'))}, "
+                f"mean episode length {m.get('mean_episode_length', float('nan')):.2f} steps")
+    verification = m.get("verification")
+    trained = f"{m.get('steps', 0)} of {run['budget']} steps trained"
+    if verification:
+        return (f"{trained}; closing verification {_pct(verification.get('success_rate'))} of target "
+                f"{_pct(verification.get('target'))}")
+    return f"{trained}; no closing verification"
+
+
+def _when(value: str | None) -> dt.datetime | None:
+    return dt.datetime.fromisoformat(value) if value else None
+
+
+def run_summary(run: dict[str, Any]) -> list[str]:
+    """A run for a person: what, where, outcome, progress, times, policies and the error, one fact a line."""
+    by = f" (by {run['created_by']})" if run.get("created_by") else ""
+    lines = [f"run {run['id']}: {run['kind']} {run['algorithm']} on {run['machine']} — {run['status']}{by}"]
+    outcome = outcome_text(run)
+    if outcome:
+        lines.append(f"  outcome:  {outcome}")
+    lines.append(f"  progress: {run_progress(run)}")
+    created, started, finished = (_when(run.get(k)) for k in ("created_at", "started_at", "finished_at"))
+    times = [f"created {created:%Y-%m-%d %H:%M:%S}"] if created else []
+    if started:
+        times.append(f"started {started:%H:%M:%S}")
+    if finished:
+        times.append(f"finished {finished:%H:%M:%S}")
+        if started:
+            times.append(f"took {(finished - started).total_seconds():.1f} s")
+    if times:
+        lines.append("  times:    " + ", ".join(times))
+    for label, key in (("policy", "policy_id"), ("made policy", "result_policy_id"), ("dataset", "dataset_id"),
+                       ("schedule", "schedule_id")):
+        if run.get(key) is not None:
+            lines.append(f"  {label + ':':<9} {run[key]}")
+    if run.get("params"):
+        lines.append("  params:   " + ", ".join(f"{k}={json.dumps(v)}" for k, v in sorted(run["params"].items())))
+    if run.get("error"):
+        lines.append(f"  error:    {run['error']}")
+    return lines
+
+
 def _show_run(run: dict[str, Any], as_json: bool) -> None:
     if as_json:
         typer.echo(json.dumps(run))
         return
-    console.print(f"run {run['id']}: {run['kind']} {run['algorithm']} on {run['machine']} — {run['status']}")
-    if run.get("error"):
-        console.print(f"  error: {run['error']}")
-    if run.get("metrics"):
-        console.print(f"  metrics: {json.dumps({k: v for k, v in run['metrics'].items() if k != 'trace'})}")
+    for line in run_summary(run):
+        typer.echo(line)
 
 
-def _submit(url: str, body: dict[str, Any], wait: bool, as_json: bool) -> None:
-    with _api(url) as client:
+def _submit(url: str, key: str | None, body: dict[str, Any], wait: bool, as_json: bool) -> None:
+    with _api(url, key) as client:
         run = client.json("POST", "/runs", json={k: v for k, v in body.items() if v is not None})
         if wait:
             run = _follow(client, run) if not as_json else client.wait_run(run["id"])
@@ -100,12 +170,13 @@ def train(
     wait: Wait = False,
     as_json: AsJson = False,
     url: Url = DEFAULT_URL,
+    api_key: ApiKey = None,
 ) -> None:
     """Start a training run (online on the machine, or offline on a dataset). It ends 'succeeded' when its
     closing verification reaches the target, 'not_reached' when it does not."""
-    _submit(url, {"kind": "train", "machine": machine, "algorithm": algorithm, "budget": budget,
-                  "params": _params(param or []), "dataset": dataset, "seed": seed,
-                  "verify_episodes": verify_episodes, "target_success_rate": target}, wait, as_json)
+    _submit(url, api_key, {"kind": "train", "machine": machine, "algorithm": algorithm, "budget": budget,
+                           "params": _params(param or []), "dataset": dataset, "seed": seed,
+                           "verify_episodes": verify_episodes, "target_success_rate": target}, wait, as_json)
 
 
 @app.command()
@@ -118,26 +189,29 @@ def verify(
     wait: Wait = False,
     as_json: AsJson = False,
     url: Url = DEFAULT_URL,
+    api_key: ApiKey = None,
 ) -> None:
     """Verify a policy on the machine (success rate and mean episode length)."""
-    _submit(url, {"kind": "verify", "machine": machine, "policy": policy, "budget": episodes,
-                  "target_success_rate": target}, wait, as_json)
+    _submit(url, api_key, {"kind": "verify", "machine": machine, "policy": policy, "budget": episodes,
+                           "target_success_rate": target}, wait, as_json)
 
 
 @app.command()
 def runs(
     run_id: Annotated[int | None, typer.Argument(help="Show one run.")] = None,
-    kind: Annotated[str | None, typer.Option()] = None,
-    machine: Annotated[str | None, typer.Option()] = None,
-    status: Annotated[str | None, typer.Option()] = None,
-    limit: Annotated[int, typer.Option(min=1, max=1000)] = 20,
+    kind: Annotated[str | None, typer.Option(help="Only runs of this kind: train, verify or correct.")] = None,
+    machine: Annotated[str | None, typer.Option(help="Only runs on this machine.")] = None,
+    status: Annotated[str | None, typer.Option(
+        help="Only runs in this status: queued, running, paused, succeeded, not_reached, failed, cancelled.")] = None,
+    limit: Annotated[int, typer.Option(min=1, max=1000, help="At most this many runs, newest first.")] = 20,
     cancel: Annotated[bool, typer.Option("--cancel", help="Cancel RUN_ID.")] = False,
     resume: Annotated[bool, typer.Option("--resume", help="Resume RUN_ID (failed or cancelled training).")] = False,
     as_json: AsJson = False,
     url: Url = DEFAULT_URL,
+    api_key: ApiKey = None,
 ) -> None:
     """List runs, show one, or cancel / resume one."""
-    with _api(url) as client:
+    with _api(url, api_key) as client:
         if run_id is not None:
             action = "cancel" if cancel else "resume" if resume else None
             run = client.json("POST", f"/runs/{run_id}/{action}") if action else client.json("GET", f"/runs/{run_id}")
@@ -150,46 +224,50 @@ def runs(
     if as_json:
         typer.echo(json.dumps(page))
         return
+    from rich.table import Table
+
     table = Table("id", "kind", "machine", "algorithm", "status", "progress", "created", title=f"{page['total']} runs")
     for r in page["items"]:
-        p = r.get("progress") or {}
-        done = p.get("steps", p.get("machine_steps", ""))
-        table.add_row(str(r["id"]), r["kind"], r["machine"], r["algorithm"], r["status"], f"{done}/{r['budget']}",
+        table.add_row(str(r["id"]), r["kind"], r["machine"], r["algorithm"], r["status"], run_progress(r),
                       r["created_at"][:19])
-    console.print(table)
+    console().print(table)
 
 
 @app.command()
 def policies(
-    machine: Annotated[str | None, typer.Option()] = None,
-    limit: Annotated[int, typer.Option(min=1, max=1000)] = 20,
+    machine: Annotated[str | None, typer.Option(help="Only this machine's policies.")] = None,
+    limit: Annotated[int, typer.Option(min=1, max=1000, help="At most this many policies, newest first.")] = 20,
     as_json: AsJson = False,
     url: Url = DEFAULT_URL,
+    api_key: ApiKey = None,
 ) -> None:
     """List stored policies and their verification metrics."""
-    with _api(url) as client:
+    with _api(url, api_key) as client:
         query = {k: v for k, v in {"machine": machine, "limit": limit}.items() if v}
         page = client.json("GET", "/policies", params=query)
     if as_json:
         typer.echo(json.dumps(page))
         return
+    from rich.table import Table
+
     table = Table("id", "machine", "algorithm", "kind", "steps", "active", "verified success", "mean length")
     for p in page["items"]:
         v = p["metrics"].get("verification") or {}
         active = "yes" if p["active"] else ""
         table.add_row(str(p["id"]), p["machine"], p["algorithm"], p["kind"], str(p["steps"]), active,
                       str(v.get("success_rate", "")), str(v.get("mean_episode_length", "")))
-    console.print(table)
+    console().print(table)
 
 
 @app.command()
 def promote(
-    machine: Annotated[str, typer.Argument()],
+    machine: Annotated[str, typer.Argument(help="Machine name.")],
     policy: Annotated[int, typer.Argument(help="Policy id to make active.")],
     url: Url = DEFAULT_URL,
+    api_key: ApiKey = None,
 ) -> None:
-    """Make a policy the machine's active policy."""
-    with _api(url) as client:
+    """Make a policy the machine's active policy (admin key)."""
+    with _api(url, api_key) as client:
         result = client.json("POST", f"/machines/{machine}/active-policy", json={"policy": policy})
     typer.echo(f"policy {result['id']} is now active on {result['machine']}")
 
@@ -198,12 +276,13 @@ def promote(
 def import_(
     path: Annotated[Path, typer.Argument(exists=True, dir_okay=False, help=".pkl (FERMI), .npz or .csv")],
     name: Annotated[str | None, typer.Option(help="Dataset name (default: the file name).")] = None,
-    machine: Annotated[str | None, typer.Option()] = None,
+    machine: Annotated[str | None, typer.Option(help="Machine the data was taken on (checks its width).")] = None,
     as_json: AsJson = False,
     url: Url = DEFAULT_URL,
+    api_key: ApiKey = None,
 ) -> None:
     """Upload a replay buffer as a dataset."""
-    with _api(url) as client, path.open("rb") as f:
+    with _api(url, api_key) as client, path.open("rb") as f:
         form = {k: v for k, v in {"name": name, "machine": machine}.items() if v}
         dataset = client.json("POST", "/datasets", files={"file": (path.name, f)}, data=form)
     if as_json:
@@ -218,6 +297,7 @@ def export(
     dataset: Annotated[int | None, typer.Option(help="Dataset id.")] = None,
     run: Annotated[int | None, typer.Option(help="Run id (CSV only).")] = None,
     url: Url = DEFAULT_URL,
+    api_key: ApiKey = None,
 ) -> None:
     """Export a dataset (CSV or .npz) or a run's transitions (CSV)."""
     fmt = out.suffix.lstrip(".").lower()
@@ -225,7 +305,7 @@ def export(
         raise typer.BadParameter("the output file must end in .csv or .npz", param_hint="OUT")
     if (dataset is None) == (run is None):
         raise typer.BadParameter("give exactly one of --dataset and --run")
-    with _api(url) as client:
+    with _api(url, api_key) as client:
         if dataset is not None:
             response = client.request("GET", f"/datasets/{dataset}/export", params={"format": fmt})
         else:
@@ -246,6 +326,7 @@ def fault(
     events: Annotated[int, typer.Option(min=1, help="beam-loss: writes or beam polls without beam.")] = 5,
     as_json: AsJson = False,
     url: Url = DEFAULT_URL,
+    api_key: ApiKey = None,
 ) -> None:
     """Inject a fault into a simulated machine, audited under your key: the demo's and benchmarks' way to
     detune a machine (a correction itself never moves it before its first step)."""
@@ -258,7 +339,7 @@ def fault(
             body["state"] = [float(v) for v in state.split(",")]
         except ValueError:
             raise typer.BadParameter("comma-separated numbers in [0, 1]", param_hint="--state") from None
-    with _api(url) as client:
+    with _api(url, api_key) as client:
         result = client.json("POST", f"/machines/{machine}/faults", json=body)
     if as_json:
         typer.echo(json.dumps(result))

@@ -1,28 +1,33 @@
-"""`beamtune correct NAME --local`: one correction in-process, the control-room button in one line."""
+"""`beamtune correct NAME`: one correction through the service, or in-process with --local; the
+control-room button in one line.
+
+Only typer is imported at module level: numpy, the agents and SQLAlchemy come with --local, so
+`beamtune correct --help` and a correction through the API start quickly.
+"""
 
 from __future__ import annotations
 
 import getpass
 import json
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import numpy as np
 import typer
-from rich.console import Console
-from rich.table import Table
-from sqlalchemy import make_url
 
-from agents.optimizers import DEFAULT_METHOD, OPTIMIZERS, CorrectionResult, CorrectionStep, correct_with_optimizer
-from machine_interface.config import get_machine_config, make_env
-from machine_interface.env import MachineEnv
 from service.cli.app import app, machines_path
+from service.cli.client_commands import ApiKey, console
 from service.client import DEFAULT_URL, ApiError, correct_via_api
-from service.db.engine import make_sessionmaker
-from service.db.models import Run, RunStatus
-from service.settings import Settings, get_settings
 
-console = Console()
+if TYPE_CHECKING:
+    from agents.optimizers import CorrectionResult
+    from machine_interface.env import MachineEnv
+    from service.settings import Settings
+
+# agents.optimizers.OPTIMIZERS and DEFAULT_METHOD, spelt out so that help and validation need no numpy or
+# SciPy import (tests/test_cli.py checks they agree).
+OPTIMIZER_NAMES: tuple[str, ...] = ("cobyla", "nelder-mead", "powell", "peak-model")
+DEFAULT_OPTIMIZER = "peak-model"
+BUSY_EXIT_CODE = 3
 
 
 def result_json(result: CorrectionResult) -> dict[str, Any]:
@@ -39,7 +44,7 @@ def result_json(result: CorrectionResult) -> dict[str, Any]:
 def print_result(result: CorrectionResult) -> None:
     text = result.summary
     colour = "green" if result.success else "red"
-    console.print(
+    console().print(
         f"{result.method}: [{colour}]{text}[/] after {result.steps} steps ({result.writes} writes, "
         f"{result.readings} readings), intensity {result.initial_intensity:.3f} -> {result.final_intensity:.3f}"
         f" (best {result.best_intensity:.3f})"
@@ -52,8 +57,8 @@ def correct(
     machine: str = typer.Argument(..., help="Machine name from the machines file, e.g. fermi-sim."),
     local: bool = typer.Option(False, "--local", help="Run in this process, without a server."),
     optimizer: str | None = typer.Option(
-        None, "--optimizer", help=f"One of: {', '.join(OPTIMIZERS)} (default {DEFAULT_METHOD}). Through the API "
-        "the default is the active policy."
+        None, "--optimizer", help=f"One of: {', '.join(OPTIMIZER_NAMES)} (default {DEFAULT_OPTIMIZER}). Through the "
+        "API the default is the active policy."
     ),
     policy: int | None = typer.Option(None, "--policy", help="Policy id to correct with (API only)."),
     max_steps: int = typer.Option(100, "--max-steps", min=1, help="Maximal machine evaluations."),
@@ -61,18 +66,36 @@ def correct(
     detune: int | None = typer.Option(
         None, "--detune", help="--local on a simulator without a service: first put it at the setting this seed "
         "draws (a fault injection; with a service use `beamtune fault NAME setting --seed N`)."),
-    wait: bool = typer.Option(False, "--wait", help="Through the API: block with a live progress bar until done."),
+    queue: bool = typer.Option(
+        False, "--queue", help="Through the API, on a busy machine: wait behind the run that holds it (without "
+        f"--queue or --preempt a busy machine is refused with exit code {BUSY_EXIT_CODE})."),
+    preempt: bool = typer.Option(
+        False, "--preempt", help="Through the API, on a machine that is training: pause the training at its next "
+        "step, correct, then let it resume (operator key; the correction's steps are not learned from)."),
+    wait: bool = typer.Option(False, "--wait", help="Through the API: block with a live progress bar until done "
+                              "(while queued it says behind which run)."),
     url: str = typer.Option(DEFAULT_URL, "--url", envvar="BEAMTUNE_URL", help="Beamtune API base URL."),
+    api_key: ApiKey = None,
     as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
 ) -> None:
     """Correct a machine from its present setting: through the service, or in-process with --local."""
-    if optimizer is not None and optimizer not in OPTIMIZERS:
-        raise typer.BadParameter(f"unknown optimiser '{optimizer}'; choose one of {', '.join(OPTIMIZERS)}")
+    if optimizer is not None and optimizer not in OPTIMIZER_NAMES:
+        raise typer.BadParameter(f"unknown optimiser '{optimizer}'; choose one of {', '.join(OPTIMIZER_NAMES)}")
+    if queue and preempt:
+        raise typer.BadParameter("give --queue (wait behind the run) or --preempt (pause it), not both")
     if not local:
-        _correct_via_service(url, machine, optimizer, policy, max_steps, seed, wait, as_json)
+        _correct_via_service(url, api_key, machine, optimizer, policy, max_steps, seed, wait, as_json,
+                             queue=queue, preempt=preempt)
         return
     if policy is not None:
         raise typer.BadParameter("--policy needs the service (policies live in its database)", param_hint="--policy")
+    import numpy as np
+    from rich.table import Table
+
+    from agents.optimizers import CorrectionStep, correct_with_optimizer
+    from machine_interface.config import get_machine_config, make_env
+    from service.settings import get_settings
+
     config = get_machine_config(machine, machines_path(ctx))
     settings = get_settings()
     if service_database_exists(settings.database_url):
@@ -81,7 +104,7 @@ def correct(
                                      f"`beamtune fault {machine} setting --seed {detune}`", param_hint="--detune")
         # A service may drive this machine: take its lock and fencing token like any run, or wait for them.
         _correct_as_a_run(settings.model_copy(update={"machines": machines_path(ctx) or settings.machines}),
-                          machine, optimizer or DEFAULT_METHOD, max_steps, seed, as_json)
+                          machine, optimizer or DEFAULT_OPTIMIZER, max_steps, seed, as_json)
         return
     env = make_env(config)
     try:
@@ -95,14 +118,14 @@ def correct(
                 state = np.array2string(np.asarray(step.state), precision=3)
                 table.add_row(str(step.step), state, f"{step.intensity:.4f}")
 
-        result = correct_with_optimizer(env, optimizer or DEFAULT_METHOD, max_evals=max_steps, seed=seed,
+        result = correct_with_optimizer(env, optimizer or DEFAULT_OPTIMIZER, max_evals=max_steps, seed=seed,
                                         on_step=show)
     finally:
         env.machine.close()
     if as_json:
         typer.echo(json.dumps(result_json(result)))
     else:
-        console.print(table)
+        console().print(table)
         print_result(result)
     if not result.success:
         raise typer.Exit(1)
@@ -110,6 +133,8 @@ def correct(
 
 def detune_simulator(env: MachineEnv, seed: int) -> None:
     """Put a private simulator at a seeded uniform setting in its window, as if it had drifted there."""
+    import numpy as np
+
     inner = env.machine.inner
     if not hasattr(inner, "inject_setting"):
         raise typer.BadParameter("--detune needs a simulated machine", param_hint="--detune")
@@ -119,6 +144,8 @@ def detune_simulator(env: MachineEnv, seed: int) -> None:
 
 def service_database_exists(url: str) -> bool:
     """Does a Beamtune service keep its state in `url`? (An SQLite file that is not there: no.)"""
+    from sqlalchemy import make_url
+
     if url.startswith("sqlite"):
         path = make_url(url).database
         return path is not None and path not in ("", ":memory:") and Path(path).exists()
@@ -129,7 +156,13 @@ def _correct_as_a_run(settings: Settings, machine: str, optimizer: str, max_step
                       as_json: bool) -> None:
     """`--local` beside a service: the correction is a run of the service's database, executed here by
     the service's own job code, so it takes the machine's lock and fencing token like any other run."""
+    import numpy as np
+    from rich.table import Table
+
+    from agents.optimizers import CorrectionResult
+    from service.db.engine import make_sessionmaker
     from service.db.migrate import DatabaseBehind, check_current
+    from service.db.models import Run, RunStatus
     from service.jobs import engine_for, execute_run, reap_stale_runs
     from service.runs import RunSpecError, create_run, machine_busy
 
@@ -152,7 +185,7 @@ def _correct_as_a_run(settings: Settings, machine: str, optimizer: str, max_step
         session.commit()
         run_id = run.id
     if busy is not None and busy.id != run_id and not as_json:
-        console.print(f"waiting for the machine: run {busy.id} ({busy.kind}, {busy.status}) holds it")
+        console().print(f"waiting for the machine: run {busy.id} ({busy.kind}, {busy.status}) holds it")
     status = execute_run(run_id, settings=settings)
     with sessions() as session:
         row = session.get_one(Run, run_id)
@@ -167,32 +200,43 @@ def _correct_as_a_run(settings: Settings, machine: str, optimizer: str, max_step
         for step in metrics.get("trace", []):
             table.add_row(str(step["step"]), np.array2string(np.asarray(step["state"]), precision=3),
                           f"{step['intensity']:.4f}")
-        console.print(table)
+        console().print(table)
         print_result(CorrectionResult(**{k: v for k, v in metrics.items() if k not in ("safety", "trace")}))
-        console.print(f"(run {run_id} of the service database: lock, fencing token and audit as any run)")
+        console().print(f"(run {run_id} of the service database: lock, fencing token and audit as any run)")
     if status != RunStatus.SUCCEEDED:
         raise typer.Exit(1)
 
 
 def _correct_via_service(
-    url: str, machine: str, optimizer: str | None, policy: int | None, max_steps: int, seed: int, wait: bool,
-    as_json: bool,
+    url: str, key: str | None, machine: str, optimizer: str | None, policy: int | None, max_steps: int, seed: int,
+    wait: bool, as_json: bool, *, queue: bool, preempt: bool,
 ) -> None:
-    """The control-room button in one line: ask the API to correct now, optionally wait for it."""
+    """The control-room button in one line: ask the API to correct now, optionally wait for it.
+
+    A busy machine (409: its detail names the run in the way) is one line and exit code 3, so that a
+    script can tell "busy" from a bad request."""
+    def say(line: str) -> None:
+        typer.echo(line, err=True)
+
     try:
         result = correct_via_api(url, machine, optimizer=optimizer, policy=policy, max_steps=max_steps, wait=wait,
-                                 seed=seed, progress=wait and not as_json)
+                                 seed=seed, progress=wait and not as_json, key=key, queue=queue, preempt=preempt,
+                                 on_queued=say)
     except ApiError as exc:
+        if exc.status == 409:
+            typer.echo(f"beamtune: error: {exc.detail}; --queue waits behind it, --preempt pauses a training",
+                       err=True)
+            raise typer.Exit(BUSY_EXIT_CODE) from None
         typer.echo(f"beamtune: error: {exc}", err=True)
         raise typer.Exit(2) from None
     if as_json:
         typer.echo(json.dumps(result))
     elif not wait:
-        console.print(f"correction queued as run {result.get('run_id')} ({result.get('status')})")
+        console().print(f"correction queued as run {result.get('run_id')} ({result.get('status')})")
     else:
         text = result.get("summary") or ("reached the target" if result.get("success") else "did not reach it")
         verdict = f"[green]{text}[/]" if result.get("success") else f"[red]{text} ({result.get('status')})[/]"
-        console.print(
+        console().print(
             f"run {result.get('run_id')} {result.get('method')}: {verdict} after {result.get('steps')} steps "
             f"({result.get('writes')} writes, {result.get('readings')} readings), intensity "
             f"{_num(result.get('initial_intensity'))} -> {_num(result.get('final_intensity'))}"

@@ -55,7 +55,7 @@ def _train(seed: int) -> tuple[Any, dict[str, Any]]:
 @app.command()
 def demo(
     starts: int = typer.Option(20, "--starts", min=1, help="Corrections per method in the comparison."),
-    seed: int = typer.Option(0, "--seed"),
+    seed: int = typer.Option(0, "--seed", help="Seed of the training, the starts and the optimisers."),
     out: Path = typer.Option(Path("demo-output"), "--out", help="Folder for the PNG."),
 ) -> None:
     """Train (if available) and compare controllers on the simulated FERMI; write a plot."""

@@ -6,24 +6,25 @@ Direct database access (not HTTP) so the first admin key can be made before any 
 from __future__ import annotations
 
 import json
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
-from rich.console import Console
-from rich.table import Table
 
-from service import auth
 from service.cli.app import app
 from service.cli.service_commands import _checked_engine
-from service.db.engine import make_sessionmaker
+
+if TYPE_CHECKING:
+    from sqlalchemy.orm import Session, sessionmaker
 
 keys_app = typer.Typer(help="API keys and their roles (viewer, operator, admin).", no_args_is_help=True)
 app.add_typer(keys_app, name="keys")
 AsJson = Annotated[bool, typer.Option("--json", help="Print JSON.")]
 
 
-def _sessions():  # type: ignore[no-untyped-def]
-    return make_sessionmaker(_checked_engine())  # type: ignore[arg-type]
+def _sessions() -> sessionmaker[Session]:
+    from service.db.engine import make_sessionmaker
+
+    return make_sessionmaker(_checked_engine())
 
 
 def _fail(message: str) -> None:
@@ -38,6 +39,8 @@ def create(
     as_json: AsJson = False,
 ) -> None:
     """Create a key and print it once (only its sha256 is stored: it cannot be shown again)."""
+    from service import auth
+
     with _sessions()() as session:
         try:
             row, token = auth.create_key(session, name, role)
@@ -54,6 +57,11 @@ def create(
 @keys_app.command("list")
 def list_(as_json: AsJson = False) -> None:
     """List keys (names, roles, dates; never the keys)."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from service import auth
+
     with _sessions()() as session:
         rows = auth.list_keys(session)
     items = [{"name": r.name, "role": r.role, "created_at": r.created_at.isoformat(),
@@ -71,6 +79,8 @@ def list_(as_json: AsJson = False) -> None:
 @keys_app.command("revoke")
 def revoke(name: Annotated[str, typer.Argument(help="The key's name.")]) -> None:
     """Revoke a key: it is refused (401) from the next request on; the row stays for the audit trail."""
+    from service import auth
+
     with _sessions()() as session:
         try:
             row = auth.revoke_key(session, name)

@@ -1,4 +1,7 @@
-"""`beamtune plot RUN_ID --out FILE`: save a run's figure (the API's /runs/{id}/plot.png, same bytes)."""
+"""`beamtune plot RUN_ID --out FILE`: save a run's figure (the API's /runs/{id}/plot.png, same bytes).
+
+The server draws it: the CLI imports no matplotlib, so it takes as long as one HTTP request.
+"""
 
 from __future__ import annotations
 
@@ -8,7 +11,7 @@ from typing import Annotated
 import typer
 
 from service.cli.app import app
-from service.cli.client_commands import Url, _api
+from service.cli.client_commands import ApiKey, Url, _api
 from service.client import DEFAULT_URL
 
 
@@ -17,9 +20,10 @@ def plot(
     run_id: Annotated[int, typer.Argument(help="The run.")],
     out: Annotated[Path, typer.Option("--out", "-o", help="PNG file to write.")] = Path("run.png"),
     url: Url = DEFAULT_URL,
+    api_key: ApiKey = None,
 ) -> None:
     """Save a run's learning curve (training) or intensity trace (correction, verification) as PNG."""
-    with _api(url) as client:
+    with _api(url, api_key) as client:
         png = client.request("GET", f"/runs/{run_id}/plot.png").content
     out.write_bytes(png)
     typer.echo(f"wrote {out} ({len(png)} bytes)")

@@ -50,7 +50,10 @@ class Client:
         self.url = url.rstrip("/")
         self.key = key or os.environ.get(KEY_ENV_VAR) or None
         headers = {"X-API-Key": self.key} if self.key else {}
-        self.http = httpx.Client(base_url=self.url, timeout=timeout, headers=headers)
+        # A plain-http URL never negotiates TLS (paths are relative, redirects are not followed): not loading
+        # the CA bundle for it saves ~60 ms of every command's start. An https URL is verified as usual.
+        tls = self.url.startswith("https:")
+        self.http = httpx.Client(base_url=self.url, timeout=timeout, headers=headers, verify=tls)
 
     def request(self, method: str, path: str, **kwargs: Any) -> httpx.Response:
         import httpx

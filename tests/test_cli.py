@@ -133,3 +133,14 @@ def test_correct_spells_the_optimisers_as_the_agents_do():
     from service.cli.correct import DEFAULT_OPTIMIZER, OPTIMIZER_NAMES
 
     assert OPTIMIZER_NAMES == OPTIMIZERS and DEFAULT_OPTIMIZER == DEFAULT_METHOD
+
+
+def test_the_cli_loads_no_heavy_library():
+    """`beamtune --help` and the client commands must start quickly: torch, numpy, SciPy, SQLAlchemy and
+    matplotlib are imported by the commands that use them, not by the command line itself."""
+    code = ("import sys, service.cli, service.client; "
+            "print(sorted(m for m in ('torch', 'numpy', 'scipy', 'sqlalchemy', 'matplotlib', 'httpx', "
+            "'gymnasium') if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "[]"

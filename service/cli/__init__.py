@@ -1,10 +1,13 @@
-"""The `beamtune` command line. Each module registers its commands on `app`."""
+"""The `beamtune` command line. Each module registers its commands on `app`.
+
+The modules import only typer at their top; what a command needs (numpy, torch, SQLAlchemy, the
+machines) it imports when it runs, so `--help` and the client commands start in a fraction of a
+second (benchmarks/cli_startup.py measures it)."""
 
 from __future__ import annotations
 
 import sys
 
-from machine_interface.errors import ConfigError, MachineError
 from service.cli import (  # noqa: F401  (registers commands)
     bench,
     bench_model,
@@ -26,6 +29,15 @@ def main() -> None:
     """Console entry point: expected failures end with one line and exit code 2, never a traceback."""
     try:
         app()
-    except (ConfigError, MachineError, ValueError) as exc:
+    except Exception as exc:
+        if not isinstance(exc, _expected_errors()):
+            raise
         print(f"beamtune: error: {exc}", file=sys.stderr)
         sys.exit(2)
+
+
+def _expected_errors() -> tuple[type[Exception], ...]:
+    """ValueError, and the machine errors if a command imported them (a machine error cannot come from a
+    command that did not: importing them up front would load the machine stack into every command)."""
+    errors = sys.modules.get("machine_interface.errors")
+    return (ValueError,) if errors is None else (ValueError, errors.ConfigError, errors.MachineError)

@@ -7,13 +7,8 @@ from pathlib import Path
 from typing import Any
 
 import typer
-from rich.console import Console
-from rich.table import Table
 
-from benchmarks import corrections
 from service.cli.app import bench_app
-
-console = Console()
 
 
 def _fmt(value: float | None, spec: str = ".2f") -> str:
@@ -46,13 +41,20 @@ def bench_corrections(
     success_option: list[str] = typer.Option([], "--success-option",
                                              help="KEY=VALUE of [machines.success], e.g. confidence=0.95; repeatable."),
     param: list[str] = typer.Option([], "--param", help="KEY=VALUE option of the methods, e.g. first_probe=random."),
-    methods: str = typer.Option(
-        ",".join(corrections.METHODS), "--methods",
-        help=f"Comma-separated methods, from {', '.join((*corrections.METHODS, *corrections.EXTRA))}.",
+    methods: str | None = typer.Option(
+        None, "--methods",
+        help="Comma-separated methods (default: every oracle and optimiser; xopt-bo on request). An unknown name "
+        "lists the known ones.",
     ),
     json_path: Path | None = typer.Option(None, "--json", help="Write the report here."),
 ) -> None:
     """Corrections judged on the truth: true and reported success, false successes, writes and readings."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from benchmarks import corrections
+
+    console = Console()
     if env not in corrections.ENVS:
         raise typer.BadParameter(f"unknown env '{env}'; choose one of {', '.join(corrections.ENVS)}",
                                  param_hint="--env")
@@ -60,7 +62,7 @@ def bench_corrections(
         raise typer.BadParameter("use 'confirm' or 'off'", param_hint="--success")
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
-    names = [m.strip() for m in methods.split(",") if m.strip()]
+    names = [m.strip() for m in (methods or ",".join(corrections.METHODS)).split(",") if m.strip()]
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=console, transient=True) as bar:
         task = bar.add_task("corrections", total=len(names) * starts)

@@ -6,14 +6,8 @@ import json
 from pathlib import Path
 
 import typer
-from rich.console import Console
-from rich.table import Table
 
-from agents.data import InvalidBufferError, UnsafePickleError
-from benchmarks import model_fit
 from service.cli.app import bench_app
-
-console = Console()
 
 
 @bench_app.command("model")
@@ -21,12 +15,21 @@ def bench_model(
     data: Path = typer.Option(..., "--data", help="FERMI-style pickled replay buffer (obs1, acts, rews, obs2, done)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the ensemble's initialisation and split."),
     members: int = typer.Option(3, "--members", min=1, max=32, help="Ensemble size M."),
-    sigma_eps: float = typer.Option(model_fit.DEFAULT_REAL_DATA["sigma_eps"], "--sigma-eps", min=1e-6,
-                                    help="Aleatoric noise, standardised target units."),
+    sigma_eps: float | None = typer.Option(None, "--sigma-eps", min=1e-6, help="Aleatoric noise, standardised "
+                                           "target units (default: benchmarks/model_fit.py's real-data value)."),
     state_target: str = typer.Option("commanded", "--state-target", help="commanded (clip(obs+a)) or readback (obs2)."),
     json_path: Path | None = typer.Option(None, "--json", help="Write the report here."),
 ) -> None:
     """Fit on the first 80 % in time order; reward/state RMSE and 95 % coverage on the last 20 %."""
+    from rich.console import Console
+    from rich.table import Table
+
+    from agents.data import InvalidBufferError, UnsafePickleError
+    from benchmarks import model_fit
+
+    console = Console()
+    if sigma_eps is None:
+        sigma_eps = float(model_fit.DEFAULT_REAL_DATA["sigma_eps"])
     if state_target not in ("commanded", "readback"):
         raise ValueError(f"--state-target must be 'commanded' or 'readback', not '{state_target}'")
     if not data.is_file():

@@ -7,7 +7,6 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from pydantic import ValidationError
 
 from service.cli.app import bench_app
 from service.cli.bench_sample_efficiency import _fail, _parse_params, _parse_seeds
@@ -25,6 +24,8 @@ def pendulum(
     json_path: Annotated[Path | None, typer.Option("--json", help="Write the results as JSON here.")] = None,
 ) -> None:
     """Steps until the mean return of 10 test episodes exceeds -200 (paper: ~10 000 for NAF2, noise 0.05)."""
+    from pydantic import ValidationError
+
     from benchmarks.pendulum import run_pendulum_benchmark
 
     try:

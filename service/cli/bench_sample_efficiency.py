@@ -5,22 +5,14 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
-from pydantic import ValidationError
-from rich.console import Console
-from rich.table import Table
 
-from benchmarks.sample_efficiency import (
-    ENVS,
-    SeedResult,
-    known_algorithms,
-    plot_learning_curves,
-    run_benchmark,
-    write_json,
-)
 from service.cli.app import bench_app
+
+if TYPE_CHECKING:
+    from benchmarks.sample_efficiency import SeedResult
 
 
 def _fail(message: str) -> None:
@@ -81,6 +73,12 @@ def sample_efficiency(
     plot_path: Annotated[Path | None, typer.Option("--plot", help="Write the learning curves as PNG here.")] = None,
 ) -> None:
     """Train each algorithm on the simulated FERMI under the verification protocol; report steps to solve."""
+    from pydantic import ValidationError
+    from rich.console import Console
+    from rich.table import Table
+
+    from benchmarks.sample_efficiency import ENVS, known_algorithms, plot_learning_curves, run_benchmark, write_json
+
     algos = [name.strip() for name in algo.split(",") if name.strip()]
     known = known_algorithms()
     for name in algos:

@@ -7,8 +7,6 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
-from rich.console import Console
-from rich.table import Table
 
 from service.cli.app import bench_app
 
@@ -26,6 +24,9 @@ def bench_service(
     json_path: Annotated[Path | None, typer.Option("--json", help="Write the report here.")] = None,
 ) -> None:
     """Online inserts, bulk import, loading 100k transitions, and API polling with many clients."""
+    from rich.console import Console
+    from rich.table import Table
+
     from benchmarks.service_bench import TARGETS, run
 
     report = run(pg, online=online, bulk=bulk, clients=clients, seconds=seconds, seed=seed)

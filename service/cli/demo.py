@@ -9,26 +9,25 @@ from __future__ import annotations
 
 import time
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import numpy as np
 import typer
-from rich.console import Console
-from rich.table import Table
 
-from agents.evaluation import FINAL_SEED, VerificationCallback, random_starts
-from agents.optimizers import DEFAULT_METHOD, CorrectionResult, correct_with_optimizer, correct_with_policy
-from agents.oracles import StraightLineOracle, TimeOptimalOracle
-from agents.registry import ALGORITHMS, make_agent
-from machine_interface.config import FermiSimConfig, make_env
 from service.cli.app import app
+from service.cli.client_commands import console
 
-console = Console()
+if TYPE_CHECKING:
+    from rich.table import Table
+
+    from agents.optimizers import CorrectionResult
+
 DEMO_ALGORITHM = "naf2"
 DEMO_BUDGET = 800  # real steps; NAF2 usually verifies at 100 % well before this
 
 
 def _row(table: Table, name: str, results: list[CorrectionResult], wall_s: float) -> None:
+    import numpy as np
+
     steps = np.array([r.steps for r in results], dtype=float)
     table.add_row(
         name,
@@ -41,11 +40,15 @@ def _row(table: Table, name: str, results: list[CorrectionResult], wall_s: float
 
 
 def _train(seed: int) -> tuple[Any, dict[str, Any]]:
+    from agents.evaluation import VerificationCallback
+    from agents.registry import make_agent
+    from machine_interface.config import FermiSimConfig, make_env
+
     env = make_env(FermiSimConfig(name="fermi-sim"))
     env.reset(seed=seed)
     verifier = VerificationCallback(make_env(FermiSimConfig(name="fermi-sim")))
     agent = make_agent(DEMO_ALGORITHM, seed=seed + 1)  # seed 1 is the benchmark seed that solves at 350 steps
-    with console.status(f"training {DEMO_ALGORITHM} on fermi-sim (budget {DEMO_BUDGET} real steps)"):
+    with console().status(f"training {DEMO_ALGORITHM} on fermi-sim (budget {DEMO_BUDGET} real steps)"):
         t0 = time.perf_counter()
         agent.learn(env, DEMO_BUDGET, verifier)
     report = verifier.report() | {"train_wall_s": time.perf_counter() - t0}
@@ -60,6 +63,14 @@ def demo(
 ) -> None:
     """Train (if available) and compare controllers on the simulated FERMI; write a plot."""
     import torch  # heavy: imported only when the demo runs, to keep the CLI quick to start
+    from rich.table import Table
+
+    from agents.evaluation import FINAL_SEED, random_starts
+    from agents.optimizers import DEFAULT_METHOD, correct_with_optimizer, correct_with_policy
+    from agents.oracles import StraightLineOracle, TimeOptimalOracle
+    from agents.registry import ALGORITHMS
+    from machine_interface.config import FermiSimConfig, make_env
+
 
     torch.manual_seed(seed)
     torch.set_num_threads(1)  # the networks are tiny: one thread is fastest, and leaves a core to the machine
@@ -67,7 +78,7 @@ def demo(
     if DEMO_ALGORITHM in ALGORITHMS:
         agent, report = _train(seed)
         solved = report["steps_to_solve"]
-        console.print(
+        console().print(
             f"{DEMO_ALGORITHM}: verification reached 100 % after {solved} real steps"
             if solved is not None
             else f"{DEMO_ALGORITHM}: not solved within {DEMO_BUDGET} real steps",
@@ -75,7 +86,7 @@ def demo(
         )
         controllers[DEMO_ALGORITHM] = agent
     else:
-        console.print(f"[yellow]{DEMO_ALGORITHM} is not available in this build: showing oracles and optimisers[/]")
+        console().print(f"[yellow]{DEMO_ALGORITHM} is not available in this build: showing oracles and optimisers[/]")
     env = make_env(FermiSimConfig(name="fermi-sim"))
     controllers["time-optimal oracle"] = TimeOptimalOracle(env)
     controllers["straight-line oracle"] = StraightLineOracle(env)
@@ -102,15 +113,16 @@ def demo(
                 results.append(correct_with_policy(env, controller, max_steps=10, method=name))
         _row(table, name, results, time.perf_counter() - t0)
         traces[name] = results
-    console.print(table)
+    console().print(table)
     out.mkdir(parents=True, exist_ok=True)
     path = out / "corrections.png"
     _plot(traces, path)
-    console.print(f"wrote {path}")
+    console().print(f"wrote {path}")
 
 
 def _plot(traces: dict[str, list[CorrectionResult]], path: Path, n: int = 4) -> None:
     import matplotlib
+    import numpy as np
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt

@@ -11,7 +11,6 @@ import json
 import threading
 import time
 import urllib.parse
-import urllib.request
 from typing import TYPE_CHECKING, Annotated
 
 import typer
@@ -107,6 +106,8 @@ def db_current() -> None:
 
 def _say_when_healthy(base: str, line: str, timeout: float = 120.0) -> None:
     """Print `line` once GET {base}/health answers 200 (from a daemon thread: uvicorn owns the main one)."""
+    import urllib.request
+
     def probe() -> None:
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:

@@ -11,14 +11,14 @@ import json
 import os
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import numpy as np
 import typer
 
-from agents.data import load_fermi_pickle
-from machine_interface.fermi_twin import fit_twin
-from machine_interface.protocol import FloatArray
 from service.cli.app import app
+
+if TYPE_CHECKING:
+    from machine_interface.protocol import FloatArray
 
 twin_app = typer.Typer(help="The FERMI twin fitted to real data.", no_args_is_help=True)
 app.add_typer(twin_app, name="twin")
@@ -32,6 +32,10 @@ def load_transitions(
     Buffers may overlap (the 2020 verification buffer holds the training buffer): a
     transition seen before is skipped. Files are read with the restricted unpickler.
     """
+    import numpy as np
+
+    from agents.data import load_fermi_pickle
+
     seen: set[bytes] = set()
     rows: list[tuple[FloatArray, FloatArray, FloatArray, float, float]] = []
     for path in map(Path, paths):
@@ -61,6 +65,10 @@ def fit(
     as_json: bool = typer.Option(False, "--json", help="Print the report as JSON."),
 ) -> None:
     """Fit the super-Gaussian landscape and the measured imperfections; report held-out R^2."""
+    import numpy as np
+
+    from machine_interface.fermi_twin import fit_twin
+
     obs, actions, next_obs, intensity, done = load_transitions(data)
     params, fit_report = fit_twin(
         obs, actions, next_obs, intensity, seed=seed, shots=shots, sources=[p.name for p in data], done=done

@@ -9,7 +9,7 @@ the families read from that component are left out until it is back.
 from __future__ import annotations
 
 import time
-from collections.abc import Awaitable, Callable, Iterator
+from collections.abc import Iterator
 from typing import Any
 
 from prometheus_client import CollectorRegistry, Histogram
@@ -18,7 +18,6 @@ from prometheus_client.exposition import CONTENT_TYPE_LATEST, generate_latest
 from redis.exceptions import RedisError
 from sqlalchemy import func, select
 from sqlalchemy.exc import SQLAlchemyError
-from starlette.requests import Request
 from starlette.responses import Response
 
 from service.db.models import FINISHED_STATUSES, Run, RunStatus, TransitionRow
@@ -99,6 +98,40 @@ class ServiceCollector:
         return int(queued)
 
 
+class LatencyMiddleware:
+    """Each API request's latency into `latency`, labelled by route template, method and status.
+
+    A plain ASGI middleware rather than `@app.middleware("http")` (Starlette's BaseHTTPMiddleware): that
+    one runs every request through an extra task and memory streams, which cost ~10 % of a simple GET's
+    CPU in the bench service profile (benchmarks/README.md)."""
+
+    def __init__(self, app: Any, latency: Histogram) -> None:
+        self.app, self.latency = app, latency
+
+    async def __call__(self, scope: dict[str, Any], receive: Any, send: Any) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        start = time.perf_counter()
+        status = 500  # what the client gets if the app raises before it answers
+
+        async def send_status(message: dict[str, Any]) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = int(message["status"])
+            await send(message)
+
+        try:
+            await self.app(scope, receive, send_status)
+        finally:
+            route = scope.get("route")
+            template = getattr(route, "path_format", None) or "unmatched"  # templates, not raw paths: bounded labels
+            if scope["path"].startswith("/api/v1/") and not template.startswith("/api/v1"):
+                template = "/api/v1" + template  # an included router's route knows only its own part
+            if not template.endswith("/events"):  # a stream's duration is the run's, not a latency
+                self.latency.labels(scope["method"], template, str(status)).observe(time.perf_counter() - start)
+
+
 def install(app: Any, state: Any) -> CollectorRegistry:
     """A registry per app (tests make many apps), the latency middleware and the /metrics route."""
     from fastapi import Depends
@@ -110,18 +143,7 @@ def install(app: Any, state: Any) -> CollectorRegistry:
     latency = Histogram("beamtune_http_request_duration_seconds", "API request latency", ["method", "route", "status"],
                         registry=registry, buckets=(0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10))
 
-    @app.middleware("http")
-    async def _time(request: Request, call_next: Callable[[Request], Awaitable[Response]]) -> Response:
-        start = time.perf_counter()
-        response = await call_next(request)
-        route = request.scope.get("route")
-        template = getattr(route, "path_format", None) or "unmatched"  # templates, not raw paths: bounded labels
-        if request.url.path.startswith("/api/v1/") and not template.startswith("/api/v1"):
-            template = "/api/v1" + template  # an included router's route knows only its own part
-        if template.endswith("/events"):
-            return response  # a stream's duration is the run's, not a latency
-        latency.labels(request.method, template, str(response.status_code)).observe(time.perf_counter() - start)
-        return response
+    app.add_middleware(LatencyMiddleware, latency=latency)
 
     @app.get("/metrics", tags=["health"], response_class=Response, dependencies=[Depends(current_principal)],
              responses={200: {"content": {CONTENT_TYPE_LATEST: {}}}})

@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request
+from fastapi.concurrency import run_in_threadpool
 from sqlalchemy import Engine
 from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
@@ -85,10 +86,12 @@ def presented_key(request: Request) -> str | None:
 UNAUTHORIZED = {"WWW-Authenticate": 'Bearer realm="beamtune", X-API-Key'}
 
 
-def current_principal(request: Request) -> Principal:
+async def current_principal(request: Request) -> Principal:
     """The caller's key, checked against the role the route needs: 401 without a valid key, 403 if too weak.
 
-    A plain `def` (FastAPI runs it in its thread pool) because it reads the keys table."""
+    `async` with a thread only on a cache miss: a key checked within KEY_CACHE_S is answered on the
+    event loop (a thread-pool hop per request cost ~0.2 ms of CPU in the bench service profile); the
+    keys-table read runs in FastAPI's thread pool."""
     state: AppState = request.app.state.beamtune
     if state.settings.auth.disabled:
         return Principal(name="anonymous", role="admin")
@@ -101,27 +104,32 @@ def current_principal(request: Request) -> Principal:
     if cached is not None and cached[1] > time.monotonic():
         principal = cached[0]
     else:
-        try:
-            with state.sessions() as session:
-                row = auth.authenticate(session, token)
-        except OperationalError:
-            # The database is unreachable: a key this server checked within OUTAGE_KEY_S still works (no key
-            # can be revoked meanwhile), so /metrics and the reads keep answering; others get the 503.
-            if cached is None or cached[1] - KEY_CACHE_S + OUTAGE_KEY_S < time.monotonic():
-                raise
-            principal = cached[0]
-        else:
-            if row is None:
-                state.key_cache.pop(digest, None)
-                raise HTTPException(401, detail="unknown or revoked API key", headers=UNAUTHORIZED)
-            principal = Principal(name=row.name, role=row.role)
-            state.key_cache[digest] = (principal, time.monotonic() + KEY_CACHE_S)
+        principal = await run_in_threadpool(_look_up_key, state, token, digest, cached)
     path = request.url.path  # the concrete path: a route's own template lacks its router prefixes
     needed = required_role(request.method, path)
     if not auth.allows(principal.role, needed):
         raise HTTPException(403, detail=f"key '{principal.name}' has role {principal.role}; "
                                         f"{request.method} {path} needs {needed}")
     request.state.principal = principal
+    return principal
+
+
+def _look_up_key(state: AppState, token: str, digest: str, cached: tuple[Principal, float] | None) -> Principal:
+    """The keys-table read behind current_principal (blocking: run in the thread pool)."""
+    try:
+        with state.sessions() as session:
+            row = auth.authenticate(session, token)
+    except OperationalError:
+        # The database is unreachable: a key this server checked within OUTAGE_KEY_S still works (no key
+        # can be revoked meanwhile), so /metrics and the reads keep answering; others get the 503.
+        if cached is None or cached[1] - KEY_CACHE_S + OUTAGE_KEY_S < time.monotonic():
+            raise
+        return cached[0]
+    if row is None:
+        state.key_cache.pop(digest, None)
+        raise HTTPException(401, detail="unknown or revoked API key", headers=UNAUTHORIZED)
+    principal = Principal(name=row.name, role=row.role)
+    state.key_cache[digest] = (principal, time.monotonic() + KEY_CACHE_S)
     return principal
 
 

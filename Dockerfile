@@ -9,6 +9,8 @@ COPY service ./service
 COPY benchmarks ./benchmarks
 COPY migrations ./migrations
 COPY data ./data
+# A non-editable install: the code, the web page and the Alembic migrations (the `migrations` package) all
+# come from site-packages, not from /app; tests/test_packaging.py builds and runs the same install.
 RUN pip install --extra-index-url https://download.pytorch.org/whl/cpu -c constraints.txt . \
  && useradd --create-home --uid 1000 beamtune
 USER beamtune

@@ -10,6 +10,8 @@ from alembic.runtime.migration import MigrationContext
 from alembic.script import ScriptDirectory
 from sqlalchemy import Engine
 
+# Beside the `service` package both in a checkout and in site-packages (the wheel ships `migrations` as a
+# package: tests/test_packaging.py installs it and migrates from there).
 MIGRATIONS_DIR = Path(__file__).resolve().parents[2] / "migrations"
 
 

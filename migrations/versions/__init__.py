@@ -1,0 +1,1 @@
+"""Alembic revisions (a package only so that the wheel carries them; Alembic skips this file)."""

@@ -5,22 +5,14 @@ from __future__ import annotations
 import json
 import sys
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
-from pydantic import ValidationError
-from rich.console import Console
-from rich.table import Table
 
-from benchmarks.sample_efficiency import (
-    ENVS,
-    SeedResult,
-    known_algorithms,
-    plot_learning_curves,
-    run_benchmark,
-    write_json,
-)
 from service.cli.app import bench_app
+
+if TYPE_CHECKING:
+    from benchmarks.sample_efficiency import SeedResult
 
 
 def _fail(message: str) -> None:
@@ -81,6 +73,12 @@ def sample_efficiency(
     plot_path: Annotated[Path | None, typer.Option("--plot", help="Write the learning curves as PNG here.")] = None,
 ) -> None:
     """Train each algorithm on the simulated FERMI under the verification protocol; report steps to solve."""
+    from pydantic import ValidationError
+    from rich.console import Console
+    from rich.table import Table
+
+    from benchmarks.sample_efficiency import ENVS, known_algorithms, plot_learning_curves, run_benchmark, write_json
+
     algos = [name.strip() for name in algo.split(",") if name.strip()]
     known = known_algorithms()
     for name in algos:
@@ -117,9 +115,13 @@ def sample_efficiency(
         try:
             runs.append(run_benchmark(name, seed_list, budget, noise, lag, eval_every, params, threads, on_seed, env))
         except ValidationError as exc:
-            first = exc.errors()[0]
-            where = ".".join(str(part) for part in first["loc"])
-            _fail(f"{name}: parameter '{where}': {first['msg']}")
+            from agents.registry import ALGORITHMS, config_class
+            from machine_interface.suggest import config_error
+
+            errors = exc.errors()
+            loc, msg = (config_error(config_class(name), errors) if name in ALGORITHMS
+                        else (tuple(errors[0]["loc"]), errors[0]["msg"]))
+            _fail(f"{name}: parameter '{'.'.join(map(str, loc))}': {msg}")
         except ValueError as exc:
             _fail(str(exc))
 

@@ -209,7 +209,7 @@ def test_frozen_readings_are_recognised_and_not_learned_from(name: str) -> None:
     assert kept == 60 - frozen
     # without frozen readings every step is learnable
     clean = _frozen_twin(0.0, seed=1)
-    obs, _ = clean.reset(seed=1)
+    clean.reset(seed=1)
     infos = [clean.step(np.zeros(4, np.float32))[4] for _ in range(10)]
     assert not any(i["frozen"] for i in infos) and all(i["learnable"] for i in infos)
 

@@ -67,6 +67,17 @@ class CorrectRequest(BaseModel):
     seed: Seed | None = None
 
 
+class QueuedBehind(BaseModel):
+    """The run a queued machine run waits for (it holds the machine, or is queued before it)."""
+
+    id: int
+    kind: str
+    algorithm: str
+    status: RunStatus
+    progress: str = Field(description="how far it is, in words")
+    text: str = Field(description="'queued behind run 12 (train naf2, running, 40/500 steps)'")
+
+
 class RunOut(BaseModel):
     model_config = ConfigDict(from_attributes=True)
 
@@ -93,6 +104,7 @@ class RunOut(BaseModel):
     started_at: dt.datetime | None
     finished_at: dt.datetime | None
     heartbeat_at: dt.datetime | None
+    queued_behind: QueuedBehind | None = Field(None, description="queued machine runs: the run they wait for")
 
 
 class CorrectionOut(BaseModel):
@@ -214,7 +226,8 @@ class MachineOut(BaseModel):
     name: str
     backend: str
     busy: bool
-    running_run: int | None
+    running_run: int | None = Field(description="the run that holds the machine or is queued first for it")
+    busy_with: str | None = Field(None, description="that run in words: 'run 12 (train naf2, running, 40/500 steps)'")
     active_policy: int | None
 
 

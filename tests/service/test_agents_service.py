@@ -171,7 +171,8 @@ def test_a_correction_starts_and_ends_where_the_state_says_across_apis_and_worke
     train = stack.post("/runs", json={"kind": "train", "machine": "fermi-sim", "algorithm": "naf2", "budget": 40,
                                       "params": SMALL["naf2"], "seed": 0, "verify_episodes": 0}).json()["id"]
     stack.wait(train, until=("running",))
-    correction = other.post("/machines/fermi-sim/correct", json={"optimizer": "cobyla", "max_steps": 80, "seed": 1})
+    correction = other.post("/machines/fermi-sim/correct", params={"queue": "true"},
+                            json={"optimizer": "cobyla", "max_steps": 80, "seed": 1})
     assert correction.status_code == 202, correction.text  # queued behind the training, on the other worker
     trained, corrected = stack.wait(train, timeout=90), stack.wait(correction.json()["run"]["id"], timeout=90)
     assert trained["status"] == "succeeded" and corrected["status"] in ("succeeded", "not_reached"), corrected

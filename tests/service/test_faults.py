@@ -64,7 +64,8 @@ def test_a_paused_worker_is_fenced_out_and_never_writes_beside_the_next_run(stac
     deadline = time.monotonic() + 30
     while stack.transitions(train) < 5 and time.monotonic() < deadline:
         time.sleep(0.1)
-    correction = stack.post("/machines/fermi-sim/correct", json={"optimizer": "cobyla", "max_steps": 40, "seed": 1})
+    correction = stack.post("/machines/fermi-sim/correct", params={"queue": "true"},
+                            json={"optimizer": "cobyla", "max_steps": 40, "seed": 1})
     correction_id = correction.json()["run"]["id"]
     paused = _pid(stack.run(train))
     os.kill(paused, signal.SIGSTOP)

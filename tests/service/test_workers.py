@@ -200,8 +200,8 @@ def test_end_to_end_train_verify_promote_correct(stack: Stack) -> None:
 def test_machine_jobs_never_interleave_and_busy_correct_is_409(stack: Stack) -> None:
     first, second = stack.train(40, step_delay_s=0.02), stack.train(40, step_delay_s=0.02)
     stack.wait(first, until=("running",))
-    r = stack.post("/machines/fermi-sim/correct", params={"queue": "false"}, json={"max_steps": 5})
-    assert r.status_code == 409 and "busy" in r.json()["detail"]
+    r = stack.post("/machines/fermi-sim/correct", json={"max_steps": 5})  # busy: 409 unless queue=true
+    assert r.status_code == 409 and f"busy: run {first} (train quadfit, " in r.json()["detail"], r.text
     assert stack.wait(first)["status"] == "succeeded"
     assert stack.wait(second)["status"] == "succeeded"
     sessions = make_sessionmaker(make_engine(stack.settings.database_url))

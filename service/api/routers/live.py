@@ -20,6 +20,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from service import series
 from service.api.deps import AppState, PrincipalDep, SessionDep, StateDep
 from service.api.errors import not_found
+from service.api.run_view import run_out
 from service.api.schemas import DbId, RunOut
 from service.api.streams import SlotStream
 from service.db.models import FINISHED_STATUSES, Episode, Run
@@ -72,7 +73,7 @@ class _Updates:
             run = session.get(Run, run_id)
             if run is None:
                 return [_sse("end", {"status": "deleted"})], True
-            out = RunOut.model_validate(run).model_dump(mode="json")
+            out = run_out(session, run).model_dump(mode="json")
             new = series.points(session, run_id, self.last_id, self.steps)
             stamp = session.execute(select(func.count(), func.max(Episode.length), func.max(Episode.id))
                                     .where(Episode.run_id == run_id)).one()

@@ -10,6 +10,7 @@ from fastapi import APIRouter, HTTPException, Query, Response
 from machine_interface.errors import BeamUnavailable
 from service.api.deps import PrincipalDep, SessionDep, StateDep
 from service.api.errors import not_found
+from service.api.run_view import run_out
 from service.api.schemas import (
     CorrectionOut,
     CorrectRequest,
@@ -18,11 +19,11 @@ from service.api.schemas import (
     MachineState,
     PolicyOut,
     PromoteRequest,
-    RunOut,
 )
 from service.db.models import FINISHED_STATUSES, Policy, Run, RunStatus
 from service.jobs import correction_summary
 from service.machine_state import FaultRequest, NotSimulated, inject_fault, open_shared_machine
+from service.run_summary import busy_detail, describe
 from service.runs import create_run, known_machines, machine_busy, submit
 from service.store import activate_policy, active_policy
 
@@ -37,7 +38,9 @@ def list_machines(state: StateDep, session: SessionDep) -> list[MachineOut]:
         busy = machine_busy(session, name)
         policy = active_policy(session, name)
         out.append(MachineOut(name=name, backend=config.backend, busy=busy is not None,
-                              running_run=busy.id if busy else None, active_policy=policy.id if policy else None))
+                              running_run=busy.id if busy else None,
+                              busy_with=describe(session, busy) if busy else None,
+                              active_policy=policy.id if policy else None))
     return out
 
 
@@ -66,7 +69,9 @@ def machine_state(name: str, state: StateDep) -> MachineState:
     )
 
 
-@router.post("/{name}/correct", status_code=202, responses={200: {"model": CorrectionOut}, 409: {}})
+@router.post("/{name}/correct", status_code=202, responses={
+    200: {"model": CorrectionOut, "description": "finished within `wait`"},
+    409: {"description": "the machine is busy: `detail` names the run in the way (id, kind, algorithm, progress)"}})
 def correct_now(
     name: str,
     body: CorrectRequest,
@@ -75,14 +80,19 @@ def correct_now(
     principal: PrincipalDep,
     response: Response,
     wait: Annotated[float, Query(ge=0, le=600, description="seconds to block for the result")] = 0,
-    queue: Annotated[bool, Query(description="false: answer 409 instead of waiting for a busy machine")] = True,
+    queue: Annotated[bool, Query(description="true: on a busy machine, queue the correction behind the run in the "
+                                             "way (202) instead of answering 409")] = False,
 ) -> CorrectionOut:
+    """Correct the machine now. "Now" is the point: on a machine that a run holds or waits for, the
+    correction would silently wait behind it (a training: minutes), so it is refused with 409 naming
+    that run, unless the caller asks to queue."""
     if name not in known_machines(state.settings):
         raise not_found("machine", name)
     if not queue:
         busy = machine_busy(session, name)
         if busy is not None:
-            raise HTTPException(409, detail=f"machine '{name}' is busy with run {busy.id} ({busy.kind}, {busy.status})")
+            raise HTTPException(409, detail=busy_detail(session, name, busy, "ask again with queue=true to run the "
+                                                                         "correction after it"))
     algorithm = body.optimizer if body.optimizer else ("policy" if body.policy is not None else None)
     if body.policy is None and body.optimizer is None and active_policy(session, name) is not None:
         algorithm = "policy"
@@ -103,7 +113,7 @@ def correct_now(
     if done:
         response.status_code = 200
     summary = correction_summary(run.metrics) if run.status in (RunStatus.SUCCEEDED, RunStatus.NOT_REACHED) else {}
-    return CorrectionOut(run=RunOut.model_validate(run), done=done, **summary)
+    return CorrectionOut(run=run_out(session, run), done=done, **summary)
 
 
 @router.post("/{name}/faults")
@@ -117,7 +127,8 @@ def inject(name: str, body: FaultRequest, state: StateDep, session: SessionDep, 
     if body.kind == "setting":
         busy = machine_busy(session, name)
         if busy is not None:
-            raise HTTPException(409, detail=f"machine '{name}' is busy with run {busy.id} ({busy.kind}, {busy.status})")
+            raise HTTPException(409, detail=busy_detail(session, name, busy,
+                                                        "a setting now would move it under that run"))
     try:
         result = inject_fault(state.engine, machines[name], body, principal.name)
     except NotSimulated as exc:

@@ -10,6 +10,7 @@ from sqlalchemy import func, select, update
 
 from service.api.deps import PrincipalDep, SessionDep, StateDep
 from service.api.errors import not_found
+from service.api.run_view import run_out
 from service.api.schemas import (
     DbId,
     EpisodeOut,
@@ -45,7 +46,7 @@ def create(body: RunCreate, state: StateDep, session: SessionDep, principal: Pri
         target_success_rate=body.target_success_rate, created_by=principal.name,
     )
     submit(session, state.dispatcher, run)
-    return RunOut.model_validate(run)
+    return run_out(session, run)
 
 
 @router.get("")
@@ -66,14 +67,14 @@ def list_runs(
         query = query.where(Run.status == status)
     total = session.scalar(select(func.count()).select_from(query.subquery())) or 0
     rows = session.scalars(query.order_by(Run.id.desc()).limit(limit).offset(offset)).all()
-    return Page[RunOut](items=[RunOut.model_validate(r) for r in rows], total=total, limit=limit, offset=offset)
+    return Page[RunOut](items=[run_out(session, r) for r in rows], total=total, limit=limit, offset=offset)
 
 
 @router.get("/{run_id}")
 def get_run(run_id: DbId, state: StateDep) -> RunOut:
     """The status poll: one primary-key read on a short-lived session (no per-request session dependency)."""
     with state.sessions() as session:
-        return RunOut.model_validate(_get(session, run_id))
+        return run_out(session, _get(session, run_id))
 
 
 @router.get("/{run_id}/episodes")
@@ -140,4 +141,4 @@ def resume(run_id: DbId, state: StateDep, session: SessionDep, _: PrincipalDep) 
                                         f"{run.status} {run.kind} run")
     run.status, run.cancel_requested, run.error, run.finished_at = RunStatus.QUEUED, False, None, None
     submit(session, state.dispatcher, run)
-    return RunOut.model_validate(run)
+    return run_out(session, run)

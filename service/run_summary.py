@@ -1,0 +1,76 @@
+"""Runs in words, for the API, the page and the CLI: what a run is doing, and whom a queued run waits for.
+
+No HTTP here: the routers turn these into schemas and status codes.
+"""
+
+from __future__ import annotations
+
+import datetime as dt
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session
+
+from service.db.models import ACTIVE_STATUSES, MachineLease, Run, RunStatus
+from service.jobs import uses_machine
+
+
+def progress_text(run: Run) -> str:
+    """How far a run is, in the unit of its kind (training steps, verification episodes, correction steps)."""
+    p = run.progress or {}
+    if run.kind == "train":
+        if p.get("phase") == "verifying":
+            return f"verifying ({p.get('verify_episodes', '?')} episodes)"
+        return f"{int(p.get('steps', 0))}/{run.budget} steps" if "steps" in p else "not started"
+    if run.kind == "verify":
+        if "success_rate" in p:
+            return f"success {float(p['success_rate']):.2f}"
+        return f"{run.budget} episodes" + ("" if p.get("phase") == "running" else ", not started")
+    if "machine_steps" in p:
+        return f"{int(p['machine_steps'])}/{run.budget} steps"
+    return "not started"
+
+
+def _utc(value: dt.datetime | None) -> dt.datetime | None:
+    return value.replace(tzinfo=dt.UTC) if value is not None and value.tzinfo is None else value
+
+
+def waiting(session: Session, run: Run) -> bool:
+    """Queued, or claimed by a worker that does not hold the machine yet (it waits for the machine lock).
+
+    The machine lease says who holds it, at once; the run's progress phase reaches the row only with
+    the next heartbeat. A lease this run claimed in an earlier attempt (before a resume) does not count."""
+    if not uses_machine(run) or run.status not in ACTIVE_STATUSES:
+        return False
+    if run.status == RunStatus.QUEUED:
+        return True
+    lease = session.get(MachineLease, run.machine)
+    claimed, started = (_utc(lease.claimed_at), _utc(run.started_at)) if lease is not None else (None, None)
+    return lease is None or lease.holder_run_id != run.id or (
+        claimed is not None and started is not None and claimed < started)
+
+
+def describe(session: Session, run: Run) -> str:
+    """`run 12 (train naf2, running, 40/500 steps)`: what an operator needs to decide whether to wait."""
+    status = RunStatus.QUEUED if waiting(session, run) else run.status
+    return f"run {run.id} ({run.kind} {run.algorithm}, {status}, {progress_text(run)})"
+
+
+def queued_behind(session: Session, run: Run) -> Run | None:
+    """The run a waiting machine run is behind: the one holding the machine, else the earliest waiting before it.
+
+    Machine runs go in creation order (service.jobs.lifecycle: `_my_turn`); offline training waits for
+    no machine, and a run that is not waiting waits for nothing."""
+    if not waiting(session, run):
+        return None
+    earlier = [r for r in session.scalars(
+        select(Run).where(Run.machine == run.machine, Run.id < run.id, Run.status.in_(ACTIVE_STATUSES))
+        .order_by(Run.id)).all() if uses_machine(r)]
+    holding = [r for r in earlier if not waiting(session, r)]
+    ahead = holding or earlier
+    return ahead[0] if ahead else None
+
+
+def busy_detail(session: Session, machine: str, busy: Run, hint: str | None = None) -> str:
+    """A 409 on a busy machine: the run in the way, and (`hint`) what the caller can do instead."""
+    how = "is queued for it" if waiting(session, busy) else "holds it"
+    return f"machine '{machine}' is busy: {describe(session, busy)} {how}" + (f"; {hint}" if hint else "")

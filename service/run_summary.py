@@ -6,6 +6,7 @@ No HTTP here: the routers turn these into schemas and status codes.
 from __future__ import annotations
 
 import datetime as dt
+from typing import Any, Literal
 
 from sqlalchemy import select
 from sqlalchemy.orm import Session
@@ -74,3 +75,45 @@ def busy_detail(session: Session, machine: str, busy: Run, hint: str | None = No
     """A 409 on a busy machine: the run in the way, and (`hint`) what the caller can do instead."""
     how = "is queued for it" if waiting(session, busy) else "holds it"
     return f"machine '{machine}' is busy: {describe(session, busy)} {how}" + (f"; {hint}" if hint else "")
+
+
+Tone = Literal["good", "warn", "bad", "neutral"]
+
+
+def _rate(value: Any) -> str:
+    return f"{float(value):.2f}"
+
+
+def outcome(run: Run) -> tuple[str, Tone] | None:
+    """A finished run's result in words that mean what they say, and its tone (the page's colour).
+
+    `succeeded` alone said the same for a training that only used its budget, a verification at 90 %
+    and a confirmed correction; these words say which. None while the run is not finished."""
+    m = run.metrics or {}
+    if run.status == RunStatus.FAILED:
+        return f"failed: {(run.error or 'no reason recorded').splitlines()[0]}", "bad"
+    if run.status == RunStatus.CANCELLED:
+        return "cancelled", "neutral"
+    if run.status not in (RunStatus.SUCCEEDED, RunStatus.NOT_REACHED):
+        return None
+    reached = run.status == RunStatus.SUCCEEDED
+    if run.kind == "correct":
+        from agents.optimizers import correction_verdict
+
+        words = m.get("summary") or correction_verdict(m)
+        after = f" after {int(m['steps'])} steps" if m.get("steps") is not None else ""
+        return f"{words}{after}", ("good" if reached else "warn")
+    if run.kind == "verify":
+        rate, target = m.get("success_rate"), m.get("target")
+        if rate is None:
+            return ("verification met its target" if reached else "verification missed its target"), "neutral"
+        target_words = f" of target {_rate(target)}" if target is not None else ""
+        return f"verification success {_rate(rate)}{target_words}", ("good" if reached else "warn")
+    steps = int(m.get("steps", run.budget))
+    verification = m.get("verification")
+    if verification is None:
+        return f"budget used ({steps} steps), not verified", "neutral"
+    rate, target = verification.get("success_rate"), verification.get("target")
+    if reached:
+        return f"solved at {steps} steps (verification {_rate(rate)} of target {_rate(target)})", "good"
+    return f"budget used ({steps} steps), best verification {_rate(rate)} of target {_rate(target)}", "warn"

@@ -105,6 +105,11 @@ class RunOut(BaseModel):
     finished_at: dt.datetime | None
     heartbeat_at: dt.datetime | None
     queued_behind: QueuedBehind | None = Field(None, description="queued machine runs: the run they wait for")
+    outcome: str | None = Field(None, description="a finished run's result in words: 'solved at N steps', "
+                                                  "'budget used, best verification x', 'verification success x "
+                                                  "of target y', 'reached the target (confirmed ...)', ...")
+    outcome_tone: Literal["good", "warn", "bad", "neutral"] | None = Field(
+        None, description="good: did what was asked; warn: missed its target; bad: failed; neutral: neither")
 
 
 class CorrectionOut(BaseModel):

@@ -21,6 +21,7 @@ from tests.ux.conftest import serve_api
 
 CHROMIUM = shutil.which("chromium") or ("/usr/bin/chromium" if Path("/usr/bin/chromium").exists() else None)
 pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="no Chromium found (apt-get install chromium)")
+GREEN, AMBER = "rgb(21, 127, 59)", "rgb(181, 71, 8)"  # style.css .tone-good, .tone-warn
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
         "--disable-component-update", "--disable-sync", "--no-first-run"]
 
@@ -70,15 +71,31 @@ def test_correct_now_in_the_browser(server: tuple[str, dict[str, str]], tmp_path
         expect(page.locator("#run-title")).to_have_attribute("data-status", "succeeded", timeout=60_000)
         page.wait_for_timeout(300)
         page.screenshot(path=str(shots / "02-correction-succeeded.png"), full_page=True)
+        # the outcome in words, coloured by what it means: a confirmed correction is green
+        expect(page.locator("#run-outcome")).to_contain_text("reached the target (confirmed by")
+        assert page.locator("#run-outcome").evaluate("e => getComputedStyle(e).color") == GREEN
         n_points = page.evaluate("chart.data.datasets[0].data.length")
         last = page.evaluate("chart.data.datasets[0].data.at(-1).y")
         run_row = page.locator("#runs tbody tr").first
         expect(run_row).to_contain_text("succeeded")
         expect(run_row).to_contain_text("operator-key")
+        expect(run_row.locator(".outcome")).to_contain_text("reached the target")
         assert page.evaluate("sessionStorage.getItem('beamtune-key')") == tokens["operator"]
+        # a correction that missed: its words say so, in amber, not green
+        op = {"X-API-Key": tokens["operator"]}
+        assert httpx.post(f"{base}/api/v1/machines/fermi-sim/faults", json={"kind": "setting", "seed": 3},
+                          headers=op).status_code == 200
+        missed = httpx.post(f"{base}/api/v1/machines/fermi-sim/correct", params={"wait": 30}, headers=op, timeout=40,
+                            json={"optimizer": "cobyla", "max_steps": 1}).json()["run"]
+        assert missed["status"] == "not_reached", missed
+        page.evaluate("loadRuns()")
+        page.locator(f"#runs tr[data-run='{missed['id']}'] button", has_text="view").click()
+        expect(page.locator("#run-outcome")).to_have_text("did not reach it after 1 steps")
+        assert page.locator("#run-outcome").evaluate("e => getComputedStyle(e).color") == AMBER
+        assert page.locator("#run-title .status").evaluate("e => getComputedStyle(e).color") == AMBER
         browser.close()
     headers = {"X-API-Key": tokens["viewer"]}
-    run = httpx.get(f"{base}/api/v1/runs", headers=headers).json()["items"][0]
+    run = httpx.get(f"{base}/api/v1/runs", params={"status": "succeeded"}, headers=headers).json()["items"][0]
     assert run["status"] == "succeeded" and run["metrics"]["success"]
     assert n_points == run["metrics"]["steps"] and last == pytest.approx(run["metrics"]["final_intensity"])
     assert not errors, errors

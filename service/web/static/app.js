@@ -75,13 +75,19 @@ function progressText(r) {
   return p.success_rate !== undefined ? `success ${fmt(p.success_rate, 2)}` : "";
 }
 
+// the outcome in words (API `outcome`), coloured by what it means (`outcome_tone`), not by the status alone;
+// a waiting run says behind which run it waits
+function outcomeText(r) { return r.outcome ?? (r.queued_behind ? r.queued_behind.text : ""); }
+function statusClass(r) { return r.outcome_tone ? `status tone-${r.outcome_tone}` : `status ${r.status}`; }
+function outcomeCell(r) { return el("td", outcomeText(r), `outcome tone-${r.outcome_tone ?? (r.queued_behind ? "waiting" : "none")}`); }
+
 async function loadRuns() {
   const page = await api("GET", "/runs?limit=20");
   const body = $("#runs tbody"); body.replaceChildren();
   for (const r of page.items) {
     const tr = el("tr"); tr.dataset.run = r.id;
     tr.append(el("td", r.id), el("td", r.kind), el("td", r.algorithm), el("td", r.machine),
-      el("td", r.status, `status ${r.status}`), el("td", progressText(r)), el("td", r.created_by ?? ""),
+      el("td", r.status, statusClass(r)), el("td", progressText(r)), outcomeCell(r), el("td", r.created_by ?? ""),
       el("td", new Date(r.created_at).toLocaleTimeString()));
     const td = el("td"); const view = el("button", "view"); view.onclick = () => openRun(r.id); td.append(view);
     if (!FINISHED.includes(r.status)) { const c = el("button", "cancel", "danger"); c.onclick = () => cancel(r.id); td.append(" ", c); }
@@ -142,14 +148,15 @@ function onEpisodes(episodes) {
 
 function onRun(r) {
   currentRun = r;
-  $("#run-title").replaceChildren(el("span", `Run ${r.id}: ${r.kind} ${r.algorithm} on ${r.machine} — `), el("span", r.status, `status ${r.status}`));
+  $("#run-title").replaceChildren(el("span", `Run ${r.id}: ${r.kind} ${r.algorithm} on ${r.machine} — `), el("span", r.status, statusClass(r)));
   $("#run-title").dataset.status = r.status;
   const m = r.metrics || {};
-  // a correction's verdict is the success rule's: "reached the target (confirmed by N readings)" or "did not reach it"
-  const verdict = m.summary || (m.success ? "reached the target" : "did not reach it");
   const cost = m.writes !== undefined ? ` (${m.writes} writes, ${m.readings} readings)` : "";
-  const extra = r.kind === "correct" && m.final_intensity !== undefined ? ` · ${verdict}: final intensity ${fmt(m.final_intensity)} after ${m.steps} steps${cost}` : "";
-  $("#run-meta").textContent = `${progressText(r)}${extra}${r.error ? " · error: " + r.error : ""}`;
+  const extra = r.kind === "correct" && m.final_intensity !== undefined ? ` · final intensity ${fmt(m.final_intensity)}${cost}` : "";
+  const said = outcomeText(r);
+  $("#run-outcome").textContent = said;
+  $("#run-outcome").className = `outcome tone-${r.outcome_tone ?? (r.queued_behind ? "waiting" : "none")}`;
+  $("#run-meta").textContent = `${progressText(r)}${extra}${r.error && !r.outcome ? " · error: " + r.error : ""}`;
   $("#run-cancel").disabled = FINISHED.includes(r.status);
 }
 

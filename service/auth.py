@@ -16,6 +16,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from service.db.models import ApiKey, utcnow
+from service.store.audit import audit_event
 
 ROLES = ("viewer", "operator", "admin")
 RANK = {role: i for i, role in enumerate(ROLES)}
@@ -35,8 +36,9 @@ def allows(role: str, needed: str) -> bool:
     return RANK.get(role, -1) >= RANK[needed]
 
 
-def create_key(session: Session, name: str, role: str) -> tuple[ApiKey, str]:
-    """Store a new key; returns the row and the token (the only time the token exists in clear)."""
+def create_key(session: Session, name: str, role: str, by: str | None = None) -> tuple[ApiKey, str]:
+    """Store a new key, audited ('key:create' by key `by`; None: from the command line, which reaches
+    the database directly); returns the row and the token (the only time the token exists in clear)."""
     if role not in ROLES:
         raise KeyError_(f"unknown role '{role}'; choose one of {', '.join(ROLES)}")
     if not NAME_PATTERN.match(name):
@@ -46,6 +48,7 @@ def create_key(session: Session, name: str, role: str) -> tuple[ApiKey, str]:
     token = PREFIX + secrets.token_urlsafe(32)
     row = ApiKey(name=name, role=role, key_hash=hash_key(token))
     session.add(row)
+    audit_event(session, "key:create", who=by, details={"key": name, "role": role})
     session.commit()
     return row, token
 
@@ -57,12 +60,14 @@ def list_keys(session: Session, include_revoked: bool = True) -> list[ApiKey]:
     return list(session.scalars(query).all())
 
 
-def revoke_key(session: Session, name: str) -> ApiKey:
+def revoke_key(session: Session, name: str, by: str | None = None) -> ApiKey:
+    """Revoke a key, audited ('key:revoke' by key `by`) the first time; revoking it again changes nothing."""
     row = session.scalar(select(ApiKey).where(ApiKey.name == name))
     if row is None:
         raise KeyError_(f"no key named '{name}'")
     if row.revoked_at is None:
         row.revoked_at = utcnow()
+        audit_event(session, "key:revoke", who=by, details={"key": name, "role": row.role})
         session.commit()
     return row
 

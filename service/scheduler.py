@@ -4,8 +4,9 @@
 argument so tests can move time. A due schedule enqueues a training run on the machine
 that starts from the machine's stored real transitions and adds fresh ones. When it
 succeeds, the new policy and the active one are verified on the same seeded starts;
-the new one is promoted only if it verifies at least as well (success rate first, then
-mean episode length).
+the new one is promoted only if it is verified by the rule of a promotion by hand
+(service.store.verification: VERIFIED_EPISODES confirmed episodes since its training) and
+verifies at least as well (success rate first, then mean episode length). Promotions are audited.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from service.db.models import FINISHED_STATUSES, Policy, Run, RunStatus, Schedul
 from service.jobs import Dispatcher, reap_stale_runs, reconcile_queued
 from service.runs import create_run
 from service.settings import Settings
-from service.store import activate_policy, active_policy
+from service.store import activate_policy, active_policy, audit_event, verification
 
 FINISHED = FINISHED_STATUSES
 MEASURED = (RunStatus.SUCCEEDED, RunStatus.NOT_REACHED)  # a verification that ran to its end, whatever its rate
@@ -152,14 +153,23 @@ class Scheduler:
         current = active_policy(session, train.machine)
         if old is not None and current is not None and current.id != incumbent.policy_id:  # type: ignore[union-attr]
             return {"promoted": False, "reason": "the active policy changed during the pipeline", "at": now.isoformat()}
-        promote = old is None or better_or_equal(new, old)
+        policy = session.get_one(Policy, train.result_policy_id)
+        checked = verification(session, policy)  # the rule of a promotion by hand: never promoted unverified
+        promote = checked.verified and (old is None or better_or_equal(new, old))
         if promote:
-            activate_policy(session, session.get_one(Policy, train.result_policy_id))
-        return {
+            activate_policy(session, policy)
+            audit_event(session, "promote", who=train.created_by, machine=train.machine, run_id=train.id, details={
+                "policy": policy.id, "previous": current.id if current else None, "verified": True,
+                "confirmed": checked.confirmed, "episodes": checked.episodes,
+                "verification_runs": list(checked.runs), "schedule": train.schedule_id})
+        decision: dict[str, Any] = {
             "promoted": promote, "new": {k: new[k] for k in ("success_rate", "mean_episode_length")},
             "old": {k: old[k] for k in ("success_rate", "mean_episode_length")} if old else None,
             "policy_id": train.result_policy_id, "at": now.isoformat(),
         }
+        if not checked.verified:
+            decision["reason"] = f"the new policy is {checked.words()}"
+        return decision
 
 
 def run_forever(scheduler: Scheduler, interval_s: float, stop: threading.Event,

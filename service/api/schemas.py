@@ -164,6 +164,18 @@ class TransitionOut(BaseModel):
     time: dt.datetime
 
 
+class VerificationOut(BaseModel):
+    """A policy's standing for promotion: confirmed verification episodes on its machine since its training."""
+
+    verified: bool = Field(description="at least `needed` confirmed episodes: promotion needs no force")
+    confirmed: int = Field(description="verification episodes whose success the success rule confirmed")
+    episodes: int = Field(description="verification episodes counted (finished verification runs since the training)")
+    needed: int
+    success_rate: float | None
+    runs: list[int] = Field(description="the verification runs counted")
+    text: str
+
+
 class PolicyOut(BaseModel):
     model_config = ConfigDict(from_attributes=True)
 
@@ -177,12 +189,15 @@ class PolicyOut(BaseModel):
     metrics: dict[str, Any]
     active: bool
     created_at: dt.datetime
+    verification: VerificationOut | None = Field(None, description="what promotion checks (see POST "
+                                                                   "/machines/{name}/active-policy)")
 
 
 class PromoteRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     policy: DbId
+    force: bool = Field(False, description="promote a policy that is not verified (admin; audited as forced)")
 
 
 class DatasetOut(BaseModel):
@@ -206,7 +221,8 @@ class ScheduleCreate(BaseModel):
     algorithm: str
     budget: Count
     params: dict[str, Any] = Field(default_factory=dict)
-    verify_episodes: int = Field(20, ge=1, le=1000)
+    verify_episodes: int = Field(20, ge=1, le=1000, description="episodes of the pipeline's verification; fewer "
+                                                                 "than 20 confirmed ones never promote")
     enabled: bool = True
 
 
@@ -255,3 +271,4 @@ class MachineState(BaseModel):
     raw_actuators: list[float]
     intensity: float | None = Field(description="intensity / reference intensity; null while the beam is off")
     beam_available: bool
+

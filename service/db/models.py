@@ -214,19 +214,22 @@ class Schedule(Base):
 
 
 class AuditEvent(Base):
-    """Every actuator write: when, by which run and key, from which raw setting to which."""
+    """Every actuator write (when, by which run and key, from which raw setting to which), and every
+    promotion, schedule change and key change (0006: those carry `details`, and no setting)."""
 
     __tablename__ = "audit_events"
 
     id: Mapped[int] = mapped_column(BigId, primary_key=True)
     time: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=utcnow, index=True)
-    machine: Mapped[str] = mapped_column(String(128))
+    machine: Mapped[str | None] = mapped_column(String(128))  # None: a key change
     run_id: Mapped[int | None] = mapped_column(ForeignKey("runs.id", ondelete="SET NULL"), index=True)
     api_key_name: Mapped[str | None] = mapped_column(String(128))
-    old_raw: Mapped[list[Any]] = mapped_column()
-    new_raw: Mapped[list[Any]] = mapped_column()
-    # 'write' (a run's actuator write) or 'fault:<kind>' (an injected fault on a simulated machine) (0005)
+    old_raw: Mapped[list[Any] | None] = mapped_column(JSON)  # None: not an actuator event
+    new_raw: Mapped[list[Any] | None] = mapped_column(JSON)
+    # 'write' (a run's actuator write), 'fault:<kind>' (an injected fault on a simulated machine) (0005);
+    # 'promote', 'promote:forced', 'schedule:create', 'schedule:delete', 'key:create', 'key:revoke' (0006)
     event: Mapped[str] = mapped_column(String(32), default="write", server_default="write")
+    details: Mapped[dict[str, Any] | None] = mapped_column(JSON)
 
 
 class MachineStateRow(Base):

@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
+import datetime as dt
 import hashlib
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 from sqlalchemy import func, select, update
 from sqlalchemy.orm import Session
 
-from service.db.models import Policy
+from service.db.models import Episode, Policy, Run, RunStatus
 
 
 def save_policy(
@@ -61,3 +63,76 @@ def activate_policy(session: Session, policy: Policy) -> None:
 
 def active_policy(session: Session, machine: str) -> Policy | None:
     return session.scalar(select(Policy).where(Policy.machine == machine, Policy.active.is_(True)))
+
+
+VERIFIED_EPISODES = 20  # confirmed verification episodes on the machine that make a policy "verified"
+
+
+@dataclass(frozen=True)
+class Verification:
+    """A policy's confirmed verification episodes on its machine since its training ended.
+
+    Only verification runs count (not the training's own closing verification: that ran inside the
+    training), on the policy's machine, that ran to their end after the training ended; an episode
+    counts when the success rule confirmed its success (repeated readings, machine_interface.success).
+    A policy whose training is still running has none."""
+
+    confirmed: int
+    episodes: int
+    runs: tuple[int, ...]
+    since: dt.datetime | None
+    needed: int = VERIFIED_EPISODES
+
+    @property
+    def verified(self) -> bool:
+        return self.confirmed >= self.needed
+
+    @property
+    def success_rate(self) -> float | None:
+        return self.confirmed / self.episodes if self.episodes else None
+
+    def words(self) -> str:
+        if self.since is None:
+            return "not verified: its training has not ended"
+        if not self.episodes:
+            return f"not verified: no verification on the machine since its training ended ({self.needed} " \
+                   "confirmed episodes needed)"
+        head = "verified" if self.verified else "not verified"
+        return (f"{head}: {self.confirmed} confirmed of {self.episodes} verification episodes since its training "
+                f"ended ({self.needed} needed)")
+
+
+def verifications(session: Session, policies: Sequence[Policy]) -> dict[int, Verification]:
+    """`Verification` of each policy, in two queries whatever their number (the policy list asks for 50)."""
+    if not policies:
+        return {}
+    train_ids = {p.run_id for p in policies if p.run_id is not None}
+    ended: dict[int | None, dt.datetime | None] = dict(
+        session.execute(select(Run.id, Run.finished_at).where(Run.id.in_(train_ids))).all()
+    ) if train_ids else {}
+    rows = session.execute(
+        select(Run.policy_id, Run.id, Run.machine, Run.started_at, Episode.success)
+        .join(Episode, Episode.run_id == Run.id)
+        .where(Run.kind == "verify", Run.policy_id.in_([p.id for p in policies]),
+               Run.status.in_((RunStatus.SUCCEEDED, RunStatus.NOT_REACHED)))
+    ).all()
+    out: dict[int, Verification] = {}
+    for policy in policies:
+        # from the end of its training (None: still running); imported weights, or a training run deleted
+        # since: from when the weights were stored
+        since = _utc(ended.get(policy.run_id, policy.created_at))
+        mine = [(run_id, success) for policy_id, run_id, machine, started, success in rows
+                if policy_id == policy.id and machine == policy.machine and since is not None
+                and started is not None and _utc(started) >= since]  # type: ignore[operator]
+        out[policy.id] = Verification(confirmed=sum(1 for _, success in mine if success), episodes=len(mine),
+                                      runs=tuple(sorted({run_id for run_id, _ in mine})), since=since)
+    return out
+
+
+def verification(session: Session, policy: Policy) -> Verification:
+    return verifications(session, [policy])[policy.id]
+
+
+def _utc(value: dt.datetime | None) -> dt.datetime | None:
+    """SQLite hands back naive datetimes; every time here is UTC."""
+    return value.replace(tzinfo=dt.UTC) if value is not None and value.tzinfo is None else value

@@ -62,7 +62,7 @@ def test_train_verify_promote_correct_embedded(client: TestClient) -> None:
     csv_text = client.get(f"{API}/runs/{train['id']}/transitions", params={"format": "csv"}).text
     assert len(csv_text.strip().splitlines()) == 101
     assert client.get(f"{API}/runs/{train['id']}/episodes").json()["total"] >= 1
-    r = client.post(f"{API}/runs", json={"kind": "verify", "machine": "fermi-sim", "policy": policy, "budget": 10})
+    r = client.post(f"{API}/runs", json={"kind": "verify", "machine": "fermi-sim", "policy": policy, "budget": 20})
     verify = wait_run(client, r.json()["id"])
     assert verify["metrics"]["success_rate"] == 1.0 and verify["status"] == "succeeded"
     assert client.get(f"{API}/policies/{policy}").json()["metrics"]["verification"]["success_rate"] == 1.0

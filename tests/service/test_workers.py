@@ -172,8 +172,8 @@ def test_end_to_end_train_verify_promote_correct(stack: Stack) -> None:
     assert train["status"] == "succeeded", train
     assert stack.transitions(train["id"]) == 100
     policy = train["result_policy_id"]
-    r = stack.post("/runs", json={"kind": "verify", "machine": "fermi-sim", "policy": policy, "budget": 10})
-    verify = stack.wait(r.json()["id"])
+    r = stack.post("/runs", json={"kind": "verify", "machine": "fermi-sim", "policy": policy, "budget": 20})
+    verify = stack.wait(r.json()["id"])  # 20 confirmed episodes: verified, promotion needs no force
     assert verify["status"] == "succeeded" and verify["metrics"]["success_rate"] == 1.0, verify
     episodes = stack.http.get(f"/runs/{verify['id']}/episodes").json()["items"]
     assert stack.transitions(verify["id"]) == sum(e["length"] for e in episodes)
@@ -273,7 +273,7 @@ def test_cancel_kill_and_resume(stack: Stack) -> None:
 def test_schedule_fires_and_promotes_only_a_better_policy(stack: Stack) -> None:
     sessions = make_sessionmaker(make_engine(stack.settings.database_url))
     scheduler = Scheduler(sessions, RQDispatcher(stack.settings), stack.settings)
-    base = {"machine": "fermi-sim", "cron": "0 2 * * *", "algorithm": "quadfit", "budget": 40, "verify_episodes": 10}
+    base = {"machine": "fermi-sim", "cron": "0 2 * * *", "algorithm": "quadfit", "budget": 40, "verify_episodes": 20}
     good = stack.post("/schedules", json={**base, "name": "nightly-good"}).json()
     bad = stack.post("/schedules", json={**base, "name": "nightly-bad", "enabled": False,
                                          "params": {"target_offset": 0.3}}).json()
@@ -328,7 +328,8 @@ def test_naf2_end_to_end_online_and_offline(stack: Stack) -> None:
                                                   "budget": 3}).json()["id"])
     assert verify["status"] in ("succeeded", "not_reached") and 0 <= verify["metrics"]["success_rate"] <= 1
     assert (verify["status"] == "succeeded") == (verify["metrics"]["success_rate"] >= 1.0)
-    assert stack.post("/machines/fermi-sim/active-policy", json={"policy": policy}).json()["active"]
+    assert stack.post("/machines/fermi-sim/active-policy", json={"policy": policy}).status_code == 409  # 3 episodes
+    assert stack.post("/machines/fermi-sim/active-policy", json={"policy": policy, "force": True}).json()["active"]
     r = stack.post("/machines/fermi-sim/correct", params={"wait": 60},
                    json={"optimizer": "cobyla", "max_steps": 150, "seed": 1})
     assert r.status_code == 200 and r.json()["success"], r.text
@@ -365,6 +366,9 @@ def test_cli_client_commands(stack: Stack, tmp_path: Path) -> None:
     assert result.exit_code == 0, result.output
     run = json.loads(result.output)
     assert run["status"] == "succeeded" and stack.transitions(run["id"]) == 100
+    verify = stack.post("/runs", json={"kind": "verify", "machine": "fermi-sim", "policy": run["result_policy_id"],
+                                       "budget": 20}).json()  # promotion needs a verified policy (or force)
+    assert stack.wait(verify["id"])["status"] == "succeeded"
     result = runner.invoke(app, ["promote", "fermi-sim", str(run["result_policy_id"])], env=env)
     assert result.exit_code == 0 and "now active" in result.output
     result = runner.invoke(app, ["policies", "--json"], env=env)

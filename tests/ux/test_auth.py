@@ -71,8 +71,12 @@ def test_audit_names_the_key(api: TestClient, keys: dict[str, str], sqlite_url: 
     assert r.status_code == 200, r.text
     assert r.json()["run"]["created_by"] == "operator"
     with make_sessionmaker(make_engine(sqlite_url))() as session:
-        names = set(session.scalars(select(AuditEvent.api_key_name)).all())
-        events = set(session.scalars(select(AuditEvent.event)).all())
+        machine = AuditEvent.machine.is_not(None)
+        names = set(session.scalars(select(AuditEvent.api_key_name).where(machine)).all())
+        events = set(session.scalars(select(AuditEvent.event).where(machine)).all())
+        # the fixture's keys were made directly in the database (as `beamtune keys create` does): audited, by no key
+        made = session.execute(select(AuditEvent.event, AuditEvent.api_key_name).where(AuditEvent.machine.is_(None)))
+        assert sorted(made.all()) == [("key:create", None)] * 3
     assert names == {"operator"} and events == {"fault:setting", "write"}
 
 

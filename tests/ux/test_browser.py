@@ -9,10 +9,14 @@ tmp dir (and to $BEAMTUNE_SCREENSHOTS if set, for a person to look at).
 
 from __future__ import annotations
 
+import contextlib
 import os
+import re
 import shutil
+import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import httpx
 import pytest
@@ -28,9 +32,123 @@ ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-net
 
 @pytest.fixture
 def server(tmp_path: Path) -> Iterator[tuple[str, dict[str, str]]]:
-    roles = ("viewer", "operator")
+    roles = ("viewer", "operator", "admin")
     with serve_api(tmp_path, {f"{role}-key": role for role in roles}) as (base, tokens):
         yield base, {role: tokens[f"{role}-key"] for role in roles}
+
+
+SMALL_NAF2 = {"hidden_sizes": [16, 16], "gradient_steps": 1, "batch_size": 16, "warmup_steps": 10}
+
+
+def _train(base: str, key: str, budget: int, **extra: Any) -> dict[str, Any]:
+    """A real NAF2 training through the API (the server process has no test agents)."""
+    r = httpx.post(f"{base}/api/v1/runs", headers={"X-API-Key": key}, json={
+        "kind": "train", "machine": "fermi-sim", "algorithm": "naf2", "budget": budget, "params": SMALL_NAF2,
+        "seed": 0, "verify_episodes": 0, **extra})
+    assert r.status_code == 202, r.text
+    run: dict[str, Any] = r.json()
+    return run
+
+
+def _wait(base: str, key: str, run_id: int, until: tuple[str, ...], timeout: float = 60) -> dict[str, Any]:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        run: dict[str, Any] = httpx.get(f"{base}/api/v1/runs/{run_id}", headers={"X-API-Key": key}).json()
+        if run["status"] in until and (run["status"] != "running" or run["progress"].get("machine_steps")):
+            return run
+        time.sleep(0.1)
+    raise AssertionError(f"run {run_id} not {until}: {run}")
+
+
+@contextlib.contextmanager
+def _page(base: str, key: str) -> Iterator[tuple[Any, list[str]]]:
+    from playwright.sync_api import expect, sync_playwright
+
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, args=ARGS)
+        page = browser.new_page(viewport={"width": 1280, "height": 1100})
+        errors: list[str] = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(base + "/")
+        page.fill("#key", key)
+        page.click("#key-save")
+        expect(page.locator("#key-status")).to_contain_text("kept for this browser session")
+        yield page, errors
+        browser.close()
+
+
+def test_busy_machine_409_is_shown_next_to_the_button_and_can_queue(server: tuple[str, dict[str, str]]) -> None:
+    from playwright.sync_api import expect
+
+    base, tokens = server
+    train = _train(base, tokens["operator"], 5000)
+    _wait(base, tokens["operator"], train["id"], ("running",))
+    with _page(base, tokens["operator"]) as (page, errors):
+        row = page.locator("#machines tr[data-machine='fermi-sim']")
+        expect(row.locator(".machine-state")).to_contain_text(f"busy: run {train['id']} (train naf2")
+        row.locator("button[data-action=correct]").click()
+        beside = row.locator(".machine-actions .note.error")  # in the button's own cell, not at the page's top
+        expect(beside).to_contain_text(f"machine 'fermi-sim' is busy: run {train['id']} (train naf2, running, ")
+        expect(beside).to_contain_text("holds it")
+        assert page.locator("#message").inner_text() == ""
+        beside.locator("button[data-action=queue]").click()
+        expect(row.locator(".machine-actions .note.info")).to_contain_text(f"queued behind run {train['id']}")
+        expect(page.locator("#run-outcome")).to_contain_text(f"queued behind run {train['id']}")
+        queued = httpx.get(f"{base}/api/v1/runs", params={"kind": "correct"},
+                           headers={"X-API-Key": tokens["viewer"]}).json()["items"]
+        assert len(queued) == 1 and queued[0]["queued_behind"]["id"] == train["id"], queued
+        assert httpx.post(f"{base}/api/v1/runs/{train['id']}/cancel",
+                          headers={"X-API-Key": tokens["operator"]}).status_code == 202
+        # the correction runs once the training has stopped; the page's run view follows it to its end
+        expect(page.locator("#run-title")).to_have_attribute("data-status", re.compile("succeeded|not_reached"),
+                                                             timeout=60_000)
+        assert not errors, errors
+
+
+def test_promotion_asks_and_refuses_an_unverified_policy_without_force(server: tuple[str, dict[str, str]]) -> None:
+    from playwright.sync_api import expect
+
+    base, tokens = server
+    admin = {"X-API-Key": tokens["admin"]}
+    train = _wait(base, tokens["admin"], _train(base, tokens["admin"], 30, checkpoint_every=10)["id"],
+                  ("succeeded", "not_reached", "failed"))
+    assert train["status"] == "succeeded", train
+    final = train["result_policy_id"]
+    with _page(base, tokens["admin"]) as (page, errors):
+        rows = page.locator("#policies tbody tr")
+        expect(rows).to_have_count(1)  # the final policy; its two checkpoints are folded away
+        toggle = page.locator("#checkpoints-toggle")
+        expect(toggle).to_have_text("show checkpoints (2)")
+        toggle.click()
+        expect(rows).to_have_count(3)
+        toggle.click()
+        expect(rows).to_have_count(1)
+        row = page.locator(f"#policies tr[data-policy='{final}']")
+        expect(row.locator(".verification")).to_have_text("not verified (0/20 confirmed)")
+        # promote asks first; cancelling changes nothing
+        row.locator("button[data-action=promote]").click()
+        dialog = page.locator("#promote-dialog")
+        expect(dialog).to_be_visible()
+        expect(dialog.locator("#promote-new")).to_contain_text(f"policy {final}: not verified")
+        expect(dialog.locator("#promote-old")).to_contain_text("fermi-sim has no active policy now")
+        page.click("#promote-cancel")
+        expect(dialog).to_be_hidden()
+        # confirmed without force: the server refuses it, and the dialog says why beside its button
+        row.locator("button[data-action=promote]").click()
+        page.click("#promote-confirm")
+        expect(dialog.locator(".note.error")).to_contain_text(f"refused: policy {final} is not verified")
+        assert not httpx.get(f"{base}/api/v1/policies/{final}", headers=admin).json()["active"]
+        # with force (the admin's explicit choice): promoted, and audited as forced under the admin's key
+        dialog.locator("#promote-force").check()
+        page.click("#promote-confirm")
+        expect(dialog).to_be_hidden()
+        expect(row).to_contain_text("active")
+        expect(row.locator(".note.ok")).to_have_text(f"policy {final} is active on fermi-sim")
+        assert not errors, errors
+    assert httpx.get(f"{base}/api/v1/policies/{final}", headers=admin).json()["active"]
+    events = httpx.get(f"{base}/api/v1/audit", params={"event": "promote"}, headers=admin).json()["items"]
+    assert [(e["event"], e["api_key_name"], e["details"]["policy"]) for e in events] == [
+        ("promote:forced", "admin-key", final)]
 
 
 def test_correct_now_in_the_browser(server: tuple[str, dict[str, str]], tmp_path: Path) -> None:
@@ -59,7 +177,7 @@ def test_correct_now_in_the_browser(server: tuple[str, dict[str, str]], tmp_path
         shown = row.locator(".intensity").inner_text()
         assert float(shown) == pytest.approx(state["intensity"], abs=1e-3) and state["intensity"] < 0.95, shown
         row.locator("button[data-action=correct]").click()
-        expect(page.locator("#message")).to_contain_text("not allowed for this key")
+        expect(row.locator(".machine-actions .note.error")).to_contain_text("not allowed for this key")  # beside it
         page.screenshot(path=str(shots / "01-viewer-refused.png"))
         # the operator key, entered once for the browser session
         page.click("#key-forget")

@@ -1,5 +1,6 @@
 """The audit log: every actuator write, by which run and API key, from which raw setting to which,
-and every fault injected into a simulated machine (`event` 'fault:<kind>', no run).
+every fault injected into a simulated machine (`event` 'fault:<kind>', no run), and every promotion,
+schedule change and key change (with `details`, no setting).
 
 Viewer role (deps.required_role: a GET): the control room must be able to see who moved the
 machine; rows hold key *names*, never keys. Rows are written by `service.store.AuditListener`,
@@ -9,11 +10,11 @@ a write listener of the job's `SafeMachine`, so ramps and restores on abort are 
 from __future__ import annotations
 
 import datetime as dt
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import APIRouter, HTTPException, Query
 from pydantic import BaseModel, ConfigDict
-from sqlalchemy import func, select
+from sqlalchemy import func, or_, select
 
 from service.api.deps import SessionDep
 from service.api.schemas import DbId, Limit, Offset, Page
@@ -27,12 +28,15 @@ class AuditOut(BaseModel):
 
     id: int
     time: dt.datetime
-    machine: str
+    machine: str | None  # None: a key change
     run_id: int | None
     api_key_name: str | None
-    old_raw: list[float]
-    new_raw: list[float]
-    event: str = "write"  # a run's write, or 'fault:<kind>' for an injected fault (simulators)
+    old_raw: list[float] | None  # None: not an actuator event
+    new_raw: list[float] | None
+    # a run's 'write', 'fault:<kind>' for an injected fault (simulators), 'promote', 'promote:forced',
+    # 'schedule:create', 'schedule:delete', 'key:create', 'key:revoke'
+    event: str = "write"
+    details: dict[str, Any] | None = None  # what a promotion, schedule or key change changed
 
 
 def _utc(value: dt.datetime | None) -> dt.datetime | None:
@@ -48,6 +52,8 @@ def list_audit(
     machine: str | None = None,
     run: Annotated[DbId | None, Query(description="run id")] = None,
     key: Annotated[str | None, Query(description="API key name")] = None,
+    event: Annotated[str | None, Query(description="'promote' matches promote and promote:forced, 'key' every key "
+                                                   "change; 'key:revoke' only that")] = None,
     since: Annotated[dt.datetime | None, Query(description="ISO time, inclusive")] = None,
     until: Annotated[dt.datetime | None, Query(description="ISO time, exclusive")] = None,
     limit: Limit = 100,
@@ -64,6 +70,8 @@ def list_audit(
         query = query.where(AuditEvent.run_id == run)
     if key is not None:
         query = query.where(AuditEvent.api_key_name == key)
+    if event is not None:
+        query = query.where(or_(AuditEvent.event == event, AuditEvent.event.startswith(f"{event}:", autoescape=True)))
     if since is not None:
         query = query.where(AuditEvent.time >= since)
     if until is not None:

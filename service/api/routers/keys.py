@@ -1,4 +1,4 @@
-"""API keys over HTTP (admin only): list, create (the token is in the answer, once), revoke."""
+"""API keys over HTTP (admin only): list, create (the token is in the answer, once), revoke; changes audited."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ from fastapi import APIRouter, HTTPException
 from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from service import auth
-from service.api.deps import SessionDep, StateDep
+from service.api.deps import PrincipalDep, SessionDep, StateDep
 
 router = APIRouter(prefix="/keys", tags=["keys"])
 
@@ -47,18 +47,18 @@ def list_keys(session: SessionDep) -> list[KeyOut]:
 
 
 @router.post("", status_code=201)
-def create_key(body: KeyCreate, session: SessionDep) -> KeyCreated:
+def create_key(body: KeyCreate, session: SessionDep, principal: PrincipalDep) -> KeyCreated:
     try:
-        row, token = auth.create_key(session, body.name, body.role)
+        row, token = auth.create_key(session, body.name, body.role, by=principal.name)
     except auth.KeyError_ as exc:
         raise HTTPException(409, detail=str(exc)) from None
     return KeyCreated(**KeyOut.model_validate(row).model_dump(), key=token)
 
 
 @router.delete("/{name}")
-def revoke_key(name: str, session: SessionDep, state: StateDep) -> KeyOut:
+def revoke_key(name: str, session: SessionDep, state: StateDep, principal: PrincipalDep) -> KeyOut:
     try:
-        revoked = KeyOut.model_validate(auth.revoke_key(session, name))
+        revoked = KeyOut.model_validate(auth.revoke_key(session, name, by=principal.name))
     except auth.KeyError_ as exc:
         raise HTTPException(404, detail=str(exc)) from None
     state.key_cache.clear()  # revoked through this server: effective at once (elsewhere within KEY_CACHE_S)

@@ -10,7 +10,7 @@ from fastapi import APIRouter, HTTPException, Query, Response
 from machine_interface.errors import BeamUnavailable
 from service.api.deps import PrincipalDep, SessionDep, StateDep
 from service.api.errors import not_found
-from service.api.run_view import run_out
+from service.api.run_view import policies_out, run_out
 from service.api.schemas import (
     CorrectionOut,
     CorrectRequest,
@@ -25,7 +25,7 @@ from service.jobs import correction_summary
 from service.machine_state import FaultRequest, NotSimulated, inject_fault, open_shared_machine
 from service.run_summary import busy_detail, describe
 from service.runs import create_run, known_machines, machine_busy, submit
-from service.store import activate_policy, active_policy
+from service.store import activate_policy, active_policy, audit_event, verification
 
 router = APIRouter(prefix="/machines", tags=["machines"])
 FINISHED = FINISHED_STATUSES
@@ -138,8 +138,13 @@ def inject(name: str, body: FaultRequest, state: StateDep, session: SessionDep, 
     return FaultOut(**result)
 
 
-@router.post("/{name}/active-policy")
-def promote(name: str, body: PromoteRequest, state: StateDep, session: SessionDep, _: PrincipalDep) -> PolicyOut:
+@router.post("/{name}/active-policy", responses={
+    409: {"description": "the policy is not verified (and `force` was not given): `detail` says what it lacks"}})
+def promote(name: str, body: PromoteRequest, state: StateDep, session: SessionDep,
+            principal: PrincipalDep) -> PolicyOut:
+    """Make a policy the machine's active one (admin). Only a verified policy (VERIFIED_EPISODES
+    confirmed verification episodes on this machine since its training ended) is promoted unless
+    the body says `"force": true`; every promotion, forced or not, is audited."""
     if name not in known_machines(state.settings):
         raise not_found("machine", name)
     policy = session.get(Policy, body.policy)
@@ -149,7 +154,17 @@ def promote(name: str, body: PromoteRequest, state: StateDep, session: SessionDe
     if policy.machine != name:
         raise HTTPException(422, detail=[{"loc": ["body", "policy"], "type": "value_error",
                                           "msg": f"policy {policy.id} belongs to machine '{policy.machine}'"}])
+    checked = verification(session, policy)
+    if not checked.verified and not body.force:
+        raise HTTPException(409, detail=(
+            f"policy {policy.id} is {checked.words()} on machine '{name}'; verify it first (a verification run "
+            f"of at least {checked.needed} episodes) or, as an admin, promote it with \"force\": true"))
+    previous = active_policy(session, name)
     activate_policy(session, policy)
+    audit_event(session, "promote:forced" if body.force and not checked.verified else "promote", who=principal.name,
+                machine=name, details={"policy": policy.id, "previous": previous.id if previous else None,
+                                       "verified": checked.verified, "confirmed": checked.confirmed,
+                                       "episodes": checked.episodes, "verification_runs": list(checked.runs)})
     session.commit()
-    return PolicyOut.model_validate(policy)
+    return policies_out(session, [policy])[0]
 

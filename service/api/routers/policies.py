@@ -9,6 +9,7 @@ from fastapi.responses import Response
 
 from service.api.deps import SessionDep
 from service.api.errors import not_found
+from service.api.run_view import policies_out
 from service.api.schemas import DbId, Limit, Offset, Page, PolicyOut
 from service.store import get_policy, list_policies
 
@@ -25,7 +26,7 @@ def list_all(
     offset: Offset = 0,
 ) -> Page[PolicyOut]:
     rows, total = list_policies(session, machine=machine, kind=kind, active=active, limit=limit, offset=offset)
-    return Page[PolicyOut](items=[PolicyOut.model_validate(r) for r in rows], total=total, limit=limit, offset=offset)
+    return Page[PolicyOut](items=policies_out(session, rows), total=total, limit=limit, offset=offset)
 
 
 @router.get("/{policy_id}")
@@ -33,7 +34,7 @@ def get_one(policy_id: DbId, session: SessionDep) -> PolicyOut:
     policy = get_policy(session, policy_id)
     if policy is None:
         raise not_found("policy", policy_id)
-    return PolicyOut.model_validate(policy)
+    return policies_out(session, [policy])[0]
 
 
 @router.get("/{policy_id}/weights", response_class=Response)

@@ -1,4 +1,5 @@
-"""Schedules: cron-driven re-training pipelines (train -> verify -> promote if at least as good)."""
+"""Schedules: cron-driven re-training pipelines (train -> verify -> promote if verified and at least as good);
+creating and deleting one is audited."""
 
 from __future__ import annotations
 
@@ -11,12 +12,13 @@ from service.api.schemas import DbId, ScheduleCreate, ScheduleOut
 from service.db.models import Run, Schedule
 from service.runs import RunSpecError, known_machines, validate_params
 from service.scheduler import cron_problem, initial_due
+from service.store import audit_event
 
 router = APIRouter(prefix="/schedules", tags=["schedules"])
 
 
 @router.post("", status_code=201)
-def create(body: ScheduleCreate, state: StateDep, session: SessionDep, _: PrincipalDep) -> ScheduleOut:
+def create(body: ScheduleCreate, state: StateDep, session: SessionDep, principal: PrincipalDep) -> ScheduleOut:
     problem = cron_problem(body.cron)
     if problem is not None:
         raise RunSpecError(("body", "cron"), problem)
@@ -31,6 +33,10 @@ def create(body: ScheduleCreate, state: StateDep, session: SessionDep, _: Princi
         next_due_at=initial_due(body.cron),
     )
     session.add(schedule)
+    session.flush()
+    audit_event(session, "schedule:create", who=principal.name, machine=body.machine, details={
+        "schedule": schedule.id, "name": body.name, "cron": body.cron, "algorithm": body.algorithm,
+        "budget": body.budget, "params": params, "verify_episodes": body.verify_episodes, "enabled": body.enabled})
     session.commit()
     return ScheduleOut.model_validate(schedule)
 
@@ -41,10 +47,12 @@ def list_schedules(session: SessionDep) -> list[ScheduleOut]:
 
 
 @router.delete("/{schedule_id}", status_code=204)
-def delete_schedule(schedule_id: DbId, session: SessionDep, _: PrincipalDep) -> Response:
+def delete_schedule(schedule_id: DbId, session: SessionDep, principal: PrincipalDep) -> Response:
     schedule = session.get(Schedule, schedule_id)
     if schedule is None:
         raise not_found("schedule", schedule_id)
+    audit_event(session, "schedule:delete", who=principal.name, machine=schedule.machine,
+                details={"schedule": schedule.id, "name": schedule.name, "cron": schedule.cron})
     # its runs stay (history); they just no longer belong to a schedule, so no pipeline continues them
     session.execute(update(Run).where(Run.schedule_id == schedule_id).values(schedule_id=None))
     session.delete(schedule)

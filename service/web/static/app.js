@@ -9,7 +9,7 @@ const $ = (sel) => document.querySelector(sel);
 let chart = null, stream = null, currentRun = null;
 
 function key() { return sessionStorage.getItem(KEY) || ""; }
-function say(text) { $("#message").textContent = text || ""; }
+function say(text, kind = "error") { $("#message").textContent = text || ""; $("#message").className = kind; }
 function fmt(x, d = 3) { return x === null || x === undefined ? "–" : Number(x).toFixed(d); }
 function el(tag, text, cls) { const e = document.createElement(tag); if (text !== undefined) e.textContent = text; if (cls) e.className = cls; return e; }
 
@@ -21,10 +21,28 @@ async function api(method, path, body) {
   const data = r.headers.get("content-type")?.includes("json") ? await r.json() : null;
   if (!r.ok) {
     const detail = data && (typeof data.detail === "string" ? data.detail : JSON.stringify(data.detail));
-    const why = r.status === 401 ? "key refused" : r.status === 403 ? "not allowed for this key" : `error ${r.status}`;
-    throw new Error(`${why}: ${detail || r.statusText}`);
+    const why = r.status === 401 ? "key refused" : r.status === 403 ? "not allowed for this key" : r.status === 409 ? "refused" : `error ${r.status}`;
+    throw Object.assign(new Error(`${why}: ${detail || r.statusText}`), { status: r.status });
   }
   return data;
+}
+
+// A message next to the control that caused it (not at the top of the page, scrolled out of view):
+// kind "error" (red), "ok" (green) or "info"; replaces the control's previous note.
+function note(control, text, kind = "error", extra) {
+  const holder = control.closest("td, .actions, form, dialog") || control.parentElement;
+  holder.querySelectorAll(":scope > .note").forEach((n) => n.remove());
+  if (!text) return null;
+  const n = el("div", text, `note ${kind}`); n.setAttribute("role", kind === "error" ? "alert" : "status");
+  if (extra) n.append(" ", extra);
+  holder.append(n);
+  return n;
+}
+
+// A control that shows it is working (disabled, "busy" class) until the promise settles.
+async function busy(control, promise) {
+  control.disabled = true; control.classList.add("busy");
+  try { return await promise; } finally { control.disabled = false; control.classList.remove("busy"); }
 }
 
 function askKey() { $("#key").focus(); $("#key-status").textContent = "enter a key (asked once per browser session)"; }
@@ -37,12 +55,12 @@ async function loadMachines() {
   for (const m of machines) {
     const tr = el("tr"); tr.dataset.machine = m.name;
     tr.append(el("td", m.name), el("td", m.backend), el("td", "…", "num intensity"), el("td", "…", "num setting"),
-      el("td", m.active_policy ?? "none"), el("td", m.busy ? `busy (run ${m.running_run})` : "idle"));
-    const td = el("td");
+      el("td", m.active_policy ?? "none"), el("td", m.busy ? `busy: ${m.busy_with}` : "idle", "machine-state"));
+    const td = el("td", undefined, "machine-actions");
     const correct = el("button", "Correct now", "primary"); correct.dataset.action = "correct";
-    correct.onclick = () => correctNow(m.name).catch((e) => say(e.message));
+    correct.onclick = () => correctNow(m.name, correct);
     const adv = el("button", "What would the agent do?"); adv.dataset.action = "advice";
-    adv.onclick = () => showAdvice(m.name).catch((e) => say(e.message));
+    adv.onclick = () => busy(adv, showAdvice(m.name)).then(() => note(adv, "")).catch((e) => note(adv, e.message));
     td.append(correct, " ", adv); tr.append(td); body.append(tr);
     api("GET", `/machines/${encodeURIComponent(m.name)}/state`).then((s) => {
       tr.querySelector(".intensity").textContent = fmt(s.intensity) + (s.beam_available ? "" : " (no beam)");
@@ -51,11 +69,25 @@ async function loadMachines() {
   }
 }
 
-async function correctNow(machine) {
-  say("");
-  const answer = await api("POST", `/machines/${encodeURIComponent(machine)}/correct`, { max_steps: 60 });
-  await loadRuns();
-  openRun(answer.run.id);
+// "Correct now": a busy machine answers 409 naming the run in the way; the note beside the button says so
+// and offers to queue the correction behind it (queue=true).
+async function correctNow(machine, button, queue = false) {
+  note(button, "");
+  try {
+    const path = `/machines/${encodeURIComponent(machine)}/correct${queue ? "?queue=true" : ""}`;
+    const answer = await busy(button, api("POST", path, { max_steps: 60 }));
+    const behind = answer.run.queued_behind;
+    note(button, behind ? `run ${answer.run.id} ${behind.text}` : `run ${answer.run.id} started`, behind ? "info" : "ok");
+    await loadRuns();
+    openRun(answer.run.id);
+  } catch (e) {
+    let extra;
+    if (e.status === 409) {
+      extra = el("button", "Queue behind it"); extra.dataset.action = "queue";
+      extra.onclick = () => correctNow(machine, button, true);
+    }
+    note(button, e.message, "error", extra);
+  }
 }
 
 async function showAdvice(machine) {
@@ -90,13 +122,16 @@ async function loadRuns() {
       el("td", r.status, statusClass(r)), el("td", progressText(r)), outcomeCell(r), el("td", r.created_by ?? ""),
       el("td", new Date(r.created_at).toLocaleTimeString()));
     const td = el("td"); const view = el("button", "view"); view.onclick = () => openRun(r.id); td.append(view);
-    if (!FINISHED.includes(r.status)) { const c = el("button", "cancel", "danger"); c.onclick = () => cancel(r.id); td.append(" ", c); }
+    if (!FINISHED.includes(r.status)) { const c = el("button", "cancel", "danger"); c.onclick = () => cancel(r.id, c); td.append(" ", c); }
     tr.append(td); body.append(tr);
   }
 }
 
-async function cancel(id) {
-  try { await api("POST", `/runs/${id}/cancel`); say(`run ${id}: cancel requested`); } catch (e) { say(e.message); }
+async function cancel(id, button) {
+  try {
+    await (button ? busy(button, api("POST", `/runs/${id}/cancel`)) : api("POST", `/runs/${id}/cancel`));
+    if (button) note(button, `run ${id}: cancel requested`, "ok"); else say(`run ${id}: cancel requested`, "ok");
+  } catch (e) { if (button) note(button, e.message); else say(e.message); }
   loadRuns().catch(() => {});
 }
 
@@ -168,7 +203,7 @@ async function openRun(id) {
   $("#run-section").classList.remove("hidden");
   onRun(run); makeChart(run.kind); $("#episodes tbody").replaceChildren();
   $("#run-plot").onclick = (ev) => { ev.preventDefault(); openPlot(id); };
-  $("#run-cancel").onclick = () => cancel(id);
+  $("#run-cancel").onclick = () => cancel(id, $("#run-cancel"));
   try {
     const r = await fetch(`${API}/runs/${id}/events`, { headers: { "X-API-Key": key() }, signal });
     if (!r.ok) throw new Error(`live view: error ${r.status}`);
@@ -203,26 +238,70 @@ async function openPlot(id) {
 }
 
 // ---- policies -------------------------------------------------------------------------------
+// Finals (and the active one) by default; a training's checkpoints are folded away behind a toggle.
+let showCheckpoints = false, policies = [];
+
+function verificationText(v) {
+  if (!v) return "–";
+  return v.verified ? `verified (${v.confirmed}/${v.episodes} confirmed)` : `not verified (${v.confirmed}/${v.needed} confirmed)`;
+}
+
 async function loadPolicies() {
-  const page = await api("GET", "/policies?limit=50");
+  const page = await api("GET", "/policies?limit=100");
+  policies = page.items;
   const body = $("#policies tbody"); body.replaceChildren();
-  for (const p of page.items) {
+  const folded = policies.filter((p) => p.kind === "checkpoint" && !p.active);
+  const toggle = $("#checkpoints-toggle");
+  toggle.textContent = showCheckpoints ? `hide checkpoints (${folded.length})` : `show checkpoints (${folded.length})`;
+  toggle.classList.toggle("hidden", folded.length === 0);
+  for (const p of policies) {
+    if (p.kind === "checkpoint" && !p.active && !showCheckpoints) continue;
     const v = (p.metrics || {}).verification || {};
-    const tr = el("tr"); tr.dataset.policy = p.id;
+    const tr = el("tr"); tr.dataset.policy = p.id; tr.className = p.active ? "active-policy" : "";
     tr.append(el("td", p.id), el("td", p.machine), el("td", p.algorithm), el("td", p.kind), el("td", p.steps),
-      el("td", fmt(v.success_rate, 2), "num"), el("td", fmt(v.mean_episode_length, 1), "num"), el("td", p.active ? "active" : ""));
+      el("td", fmt(v.success_rate, 2), "num"), el("td", fmt(v.mean_episode_length, 1), "num"),
+      el("td", verificationText(p.verification), `verification ${p.verification?.verified ? "tone-good" : "tone-warn"}`),
+      el("td", p.active ? "active" : ""));
     const td = el("td");
     if (!p.active) {
-      const b = el("button", "promote (admin)");
-      b.onclick = async () => {
-        try { await api("POST", `/machines/${encodeURIComponent(p.machine)}/active-policy`, { policy: p.id }); say(`policy ${p.id} is active on ${p.machine}`); }
-        catch (e) { say(e.message); }
-        loadPolicies().catch(() => {}); loadMachines().catch(() => {});
-      };
+      const b = el("button", "promote (admin)"); b.dataset.action = "promote";
+      b.onclick = () => askPromote(p, b);
       td.append(b);
     }
     tr.append(td); body.append(tr);
   }
+}
+
+// Promotion asks first (a modal dialog): the policy's verification beside the active one's; an unverified
+// policy needs the admin's explicit force, and the server refuses it without (409, shown in the dialog).
+function askPromote(p, button) {
+  const dialog = $("#promote-dialog");
+  const active = policies.find((q) => q.active && q.machine === p.machine);
+  $("#promote-title").textContent = `Make policy ${p.id} (${p.algorithm}, ${p.kind}, ${p.steps} steps) the active policy of ${p.machine}?`;
+  $("#promote-new").textContent = `policy ${p.id}: ${p.verification ? p.verification.text : "verification unknown"}`;
+  $("#promote-new").className = p.verification?.verified ? "tone-good" : "tone-warn";
+  $("#promote-old").textContent = active ? `active now, policy ${active.id}: ${active.verification ? active.verification.text : "verification unknown"}` : `${p.machine} has no active policy now`;
+  $("#promote-force-row").classList.toggle("hidden", !!p.verification?.verified);
+  $("#promote-force").checked = false;
+  note($("#promote-confirm"), "");
+  $("#promote-confirm").onclick = async (ev) => {
+    ev.preventDefault();
+    const confirm = $("#promote-confirm");
+    const body = { policy: p.id };
+    if ($("#promote-force").checked) body.force = true;
+    try {
+      await busy(confirm, api("POST", `/machines/${encodeURIComponent(p.machine)}/active-policy`, body));
+      dialog.close();
+      note(button, "");
+      loadPolicies().then(() => {
+        const cell = $(`#policies tr[data-policy='${p.id}'] td:last-child`);
+        if (cell) note(cell, `policy ${p.id} is active on ${p.machine}`, "ok");
+      }).catch(() => {});
+      loadMachines().catch(() => {});
+    } catch (e) { note(confirm, e.message); }
+  };
+  $("#promote-cancel").onclick = (ev) => { ev.preventDefault(); dialog.close(); };
+  dialog.showModal();
 }
 
 async function refresh() {
@@ -236,6 +315,7 @@ $("#key-form").onsubmit = (ev) => {
   if (value) sessionStorage.setItem(KEY, value);
   showKeyState(); refresh();
 };
+$("#checkpoints-toggle").onclick = () => { showCheckpoints = !showCheckpoints; loadPolicies().catch((e) => say(e.message)); };
 $("#key-forget").onclick = () => { sessionStorage.removeItem(KEY); showKeyState(); askKey(); };
 showKeyState();
 refresh();

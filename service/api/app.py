@@ -21,6 +21,8 @@ from service.api.routers import audit, datasets, health, keys, live, machines, p
 from service.db.engine import make_sessionmaker
 from service.db.migrate import check_current
 from service.jobs import engine_for, make_dispatcher, reap_stale_runs, reconcile_queued
+from service.live_machines import MachineSampler, Samplers
+from service.runs import known_machines
 from service.settings import Settings, get_settings
 
 API_PREFIX = "/api/v1"
@@ -33,6 +35,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     check_current(engine)  # raises DatabaseBehind before anything listens
     state = AppState(settings=settings, engine=engine, sessions=make_sessionmaker(engine),
                      dispatcher=make_dispatcher(settings))
+    state.samplers = Samplers(lambda name: MachineSampler(known_machines(settings)[name], engine, state.sessions,
+                                                          period_s=settings.live_period_s))
     stop = threading.Event()
 
     def reaper() -> None:
@@ -51,6 +55,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         yield
         stop.set()
         thread.join(timeout=5)
+        if state.samplers is not None:
+            state.samplers.stop()
 
     app = FastAPI(
         title="Beamtune", version="1.0", lifespan=lifespan,

@@ -15,6 +15,7 @@ from sqlalchemy.orm import Session, sessionmaker
 from service import auth
 from service.api.streams import StreamSlots
 from service.jobs import Dispatcher
+from service.live_machines import Samplers
 from service.settings import Settings
 
 
@@ -29,6 +30,7 @@ class AppState:
     # poll; a revoked key stops working within KEY_CACHE_S.
     key_cache: dict[str, tuple[Principal, float]] = field(default_factory=dict)
     streams: StreamSlots = field(default_factory=StreamSlots)  # open live event streams, per key
+    samplers: Samplers | None = None  # the live machines view's one sampler per machine (service.live_machines)
 
 
 KEY_CACHE_S = 2.0

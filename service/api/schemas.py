@@ -272,3 +272,39 @@ class MachineState(BaseModel):
     intensity: float | None = Field(description="intensity / reference intensity; null while the beam is off")
     beam_available: bool
 
+
+class LiveSample(BaseModel):
+    time: float = Field(description="epoch seconds of the reading")
+    raw: list[float] = Field(description="actuator read-back")
+    state: list[float] = Field(description="normalised to the window [0, 1]")
+    intensity: float | None = Field(description="intensity / reference intensity; null while the beam is off")
+    bound: float | None = Field(description="the success rule's lower confidence bound of this one reading (/ "
+                                            "reference); above the threshold it would be confirmed")
+    source: Literal["run", "sampler"] = Field(description="run: the holding run's own transition; sampler: read "
+                                                          "while no run held the machine")
+    run_id: int | None = None
+
+
+class LiveHolder(BaseModel):
+    id: int
+    kind: str
+    algorithm: str
+    status: RunStatus
+    text: str = Field(description="'run 12 (train naf2, running, 40/500 steps)'")
+
+
+class MachineLive(BaseModel):
+    """A machine's live view: its recent readings (last minutes), who holds it, and whether the view is fresh."""
+
+    name: str
+    threshold: float = Field(description="success threshold, intensity / reference")
+    holder: LiveHolder | None = Field(description="the run that holds the machine now, if any")
+    latest: LiveSample | None
+    age_s: float | None = Field(description="seconds since the newest reading")
+    stale: bool = Field(description="no reading within stale_after_s: what the view shows may be out of date")
+    stale_after_s: float
+    period_s: float
+    sampled_at: float | None = Field(description="epoch seconds of the sampler's last tick")
+    error: str | None = Field(description="why the last tick failed, if it did")
+    samples: list[LiveSample] = Field(description="readings after `since` (all kept ones without it)")
+    machine_reads: int = Field(description="reads the sampler made itself in this process (none beside a run)")

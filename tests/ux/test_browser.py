@@ -77,6 +77,37 @@ def _page(base: str, key: str) -> Iterator[tuple[Any, list[str]]]:
         browser.close()
 
 
+def _setting_text(raw: list[float]) -> str:
+    return ", ".join(f"{v:.0f}" for v in raw)
+
+
+def test_machine_row_follows_the_machine_within_3_s(server: tuple[str, dict[str, str]]) -> None:
+    """The live view: a move from outside and a correction's writes reach the open page within 3 s."""
+    from playwright.sync_api import expect
+
+    base, tokens = server
+    op = {"X-API-Key": tokens["operator"]}
+    with _page(base, tokens["viewer"]) as (page, errors):
+        row = page.locator("#machines tr[data-machine='fermi-sim']")
+        expect(row.locator(".setting")).to_have_text(_setting_text([131072.0] * 4))
+        moved = httpx.post(f"{base}/api/v1/machines/fermi-sim/faults", json={"kind": "setting", "seed": 3},
+                           headers=op).json()
+        expect(row.locator(".setting")).to_have_text(_setting_text(moved["new_raw"]), timeout=3000)
+        expect(row.locator(".machine-state")).to_have_text("idle")
+        r = httpx.post(f"{base}/api/v1/machines/fermi-sim/correct", params={"wait": 30}, timeout=40, headers=op,
+                       json={"optimizer": "cobyla", "max_steps": 60, "seed": 1})
+        assert r.status_code == 200 and r.json()["success"], r.text  # its last write is behind us now
+        after = httpx.get(f"{base}/api/v1/machines/fermi-sim/state", headers=op).json()["raw_actuators"]
+        assert after != moved["new_raw"]
+        expect(row.locator(".setting")).to_have_text(_setting_text(after), timeout=3000)
+        expect(row.locator(".intensity")).not_to_contain_text("stale")
+        assert row.get_attribute("data-stale") == "no"
+        # the strip chart holds the readings, with the threshold across it
+        assert page.evaluate("live['fermi-sim'].chart.data.datasets[0].data.length") >= 2
+        assert page.evaluate("live['fermi-sim'].chart.data.datasets[2].data[0].y") == 0.95
+        assert not errors, errors
+
+
 def test_busy_machine_409_is_shown_next_to_the_button_and_can_queue(server: tuple[str, dict[str, str]]) -> None:
     from playwright.sync_api import expect
 

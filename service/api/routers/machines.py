@@ -15,6 +15,7 @@ from service.api.schemas import (
     CorrectionOut,
     CorrectRequest,
     FaultOut,
+    MachineLive,
     MachineOut,
     MachineState,
     PolicyOut,
@@ -42,6 +43,19 @@ def list_machines(state: StateDep, session: SessionDep) -> list[MachineOut]:
                               busy_with=describe(session, busy) if busy else None,
                               active_policy=policy.id if policy else None))
     return out
+
+
+@router.get("/live")
+def live_machines(
+    state: StateDep,
+    since: Annotated[float | None, Query(description="epoch seconds: only readings after it (the page's last)")] = None,
+) -> list[MachineLive]:
+    """Every machine's live view, for the page's refresh every ~2 s: memory reads only, whatever the
+    number of viewers (one sampler per machine, service.live_machines); a machine nobody watches is
+    not read."""
+    assert state.samplers is not None
+    return [MachineLive.model_validate(state.samplers.get(name).view(since))
+            for name in sorted(known_machines(state.settings))]
 
 
 @router.get("/{name}/state")

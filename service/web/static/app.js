@@ -62,10 +62,70 @@ async function loadMachines() {
     const adv = el("button", "What would the agent do?"); adv.dataset.action = "advice";
     adv.onclick = () => busy(adv, showAdvice(m.name)).then(() => note(adv, "")).catch((e) => note(adv, e.message));
     td.append(correct, " ", adv); tr.append(td); body.append(tr);
-    api("GET", `/machines/${encodeURIComponent(m.name)}/state`).then((s) => {
-      tr.querySelector(".intensity").textContent = fmt(s.intensity) + (s.beam_available ? "" : " (no beam)");
-      tr.querySelector(".setting").textContent = s.raw_actuators.map((v) => v.toFixed(0)).join(", ");
-    }).catch((e) => { tr.querySelector(".intensity").textContent = "unreadable"; say(e.message); });
+    const chartRow = el("tr", undefined, "live-row"); chartRow.dataset.liveFor = m.name;
+    const cell = el("td"); cell.colSpan = 7;
+    const box = el("div", undefined, "strip-box"); const canvas = el("canvas"); box.append(canvas); cell.append(box);
+    chartRow.append(cell); body.append(chartRow);
+    if (live[m.name]) live[m.name].chart.destroy();  // the rows are rebuilt: a new canvas, the same samples
+    live[m.name] = { chart: stripChart(canvas), samples: live[m.name]?.samples || [], view: live[m.name]?.view || null };
+  }
+  showLive();
+}
+
+// ---- live machines view ----------------------------------------------------------------------
+// Every second the page asks GET /machines/live (the server's one sampler per machine: a run's own readings
+// while it holds the machine, else a read of the idle machine). Each machine row shows the newest reading,
+// who holds it and what it does, "stale" when no reading is fresh; its strip chart the last five minutes
+// with the threshold and the success rule's confirmation bound.
+const live = {};  // machine -> { chart, samples, view }
+const LIVE_S = 300;
+
+function stripChart(canvas) {
+  return new Chart(canvas, { type: "line", data: { datasets: [
+    { label: "intensity / reference", data: [], borderColor: "#d8622a", pointRadius: 1.5, borderWidth: 1.5 },
+    { label: "confirmation bound", data: [], borderColor: "#2764d8", borderDash: [2, 3], pointRadius: 0, borderWidth: 1 },
+    { label: "threshold", data: [], borderColor: "#999", borderDash: [5, 4], pointRadius: 0, borderWidth: 1 },
+  ] }, options: { animation: false, responsive: true, maintainAspectRatio: false, parsing: false,
+    plugins: { legend: { labels: { boxWidth: 12, font: { size: 10 } } } },
+    scales: { x: { type: "linear", min: -LIVE_S, max: 0, title: { display: true, text: "seconds ago" } },
+              y: { suggestedMin: 0, suggestedMax: 1.05 } } } });
+}
+
+async function pollLive() {
+  const names = Object.keys(live);
+  if (!key() || !names.length) return;
+  // the oldest of the machines' newest readings: nothing is missed, a few repeats are dropped below
+  const lasts = names.map((n) => live[n].samples.length ? live[n].samples.at(-1).time : null);
+  const since = lasts.includes(null) ? null : Math.min(...lasts);
+  const views = await api("GET", `/machines/live${since === null ? "" : `?since=${since}`}`);
+  for (const v of views) {
+    const m = live[v.name]; if (!m) continue;
+    const last = m.samples.length ? m.samples.at(-1).time : -Infinity;
+    m.samples.push(...v.samples.filter((x) => x.time > last));
+    const cutoff = Date.now() / 1000 - LIVE_S;
+    m.samples = m.samples.filter((x) => x.time >= cutoff);
+    m.view = v;
+  }
+  showLive();
+}
+
+function showLive() {
+  const now = Date.now() / 1000;
+  for (const [name, m] of Object.entries(live)) {
+    const tr = document.querySelector(`#machines tr[data-machine='${name}']`);
+    const v = m.view; if (!tr || !v) continue;
+    const s = v.latest;
+    tr.classList.toggle("stale", v.stale);
+    tr.dataset.stale = v.stale ? "yes" : "no";
+    const age = v.age_s === null ? "" : ` · ${v.age_s.toFixed(0)} s old`;
+    tr.querySelector(".intensity").textContent = s ? (s.intensity === null ? "no beam" : fmt(s.intensity)) + (v.stale ? ` (stale${age})` : "") : v.error ? "unreadable" : "…";
+    tr.querySelector(".setting").textContent = s ? s.raw.map((x) => x.toFixed(0)).join(", ") : "…";
+    tr.querySelector(".machine-state").textContent = v.holder ? `busy: ${v.holder.text}` : (v.error ? `idle · ${v.error}` : "idle");
+    const data = m.samples.filter((x) => x.intensity !== null).map((x) => ({ x: x.time - now, y: x.intensity }));
+    m.chart.data.datasets[0].data = data;
+    m.chart.data.datasets[1].data = m.samples.filter((x) => x.bound !== null).map((x) => ({ x: x.time - now, y: x.bound }));
+    m.chart.data.datasets[2].data = [{ x: -LIVE_S, y: v.threshold }, { x: 0, y: v.threshold }];
+    m.chart.update();
   }
 }
 
@@ -306,7 +366,7 @@ function askPromote(p, button) {
 
 async function refresh() {
   if (!key()) { askKey(); return; }
-  try { await Promise.all([loadMachines(), loadRuns(), loadPolicies()]); say(""); } catch (e) { say(e.message); }
+  try { await Promise.all([loadMachines(), loadRuns(), loadPolicies()]); say(""); await pollLive(); } catch (e) { say(e.message); }
 }
 
 $("#key-form").onsubmit = (ev) => {
@@ -320,3 +380,4 @@ $("#key-forget").onclick = () => { sessionStorage.removeItem(KEY); showKeyState(
 showKeyState();
 refresh();
 setInterval(() => { if (key()) loadRuns().catch(() => {}); }, 5000);  // the list; a run's view is live (SSE)
+setInterval(() => { pollLive().catch((e) => say(`live view: ${e.message}`)); }, 1000);  // the machines, live (memory reads)

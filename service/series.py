@@ -32,12 +32,15 @@ def episodes(session: Session, run_id: int) -> list[dict[str, Any]]:
     out: list[dict[str, Any]] = []
     steps, recent = 0, list[bool]()
     for e in rows:
+        start = steps
         steps += int(e.length)
         if e.length:
             recent = [*recent, bool(e.success)][-WINDOW:]
         out.append({
-            "index": e.index, "length": int(e.length), "success": e.success, "initial_intensity": e.initial_intensity,
-            "final_intensity": e.final_intensity, "real_steps": steps,
+            "id": int(e.id), "index": e.index, "length": int(e.length), "success": e.success,
+            "initial_intensity": e.initial_intensity, "final_intensity": e.final_intensity, "real_steps": steps,
+            "start_step": start,  # real steps before it: where its starting point (initial intensity) goes
+            "ended": e.ended_at is not None,  # terminated or truncated; an unfinished one is no episode to plot
             "success_rate": sum(recent) / len(recent) if recent else None,
         })
     return out

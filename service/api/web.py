@@ -20,3 +20,8 @@ def install(app: FastAPI) -> None:
     @app.get("/", include_in_schema=False)
     def index() -> FileResponse:
         return FileResponse(WEB / "index.html", media_type="text/html", headers={"Cache-Control": "no-cache"})
+
+    @app.get("/favicon.ico", include_in_schema=False)
+    def favicon() -> FileResponse:
+        """What a browser (or a bookmark) asks for without reading the page's <link rel=icon>: not a 404."""
+        return FileResponse(WEB / "static" / "favicon.svg", media_type="image/svg+xml")

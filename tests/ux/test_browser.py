@@ -141,17 +141,18 @@ def test_promotion_asks_and_refuses_an_unverified_policy_without_force(server: t
 
     base, tokens = server
     admin = {"X-API-Key": tokens["admin"]}
-    train = _wait(base, tokens["admin"], _train(base, tokens["admin"], 30, checkpoint_every=10)["id"],
+    # 35 steps of 10-step episodes: checkpoints at 10, 20, 30, and a last episode that the budget cuts short
+    train = _wait(base, tokens["admin"], _train(base, tokens["admin"], 35, checkpoint_every=10)["id"],
                   ("succeeded", "not_reached", "failed"))
     assert train["status"] == "succeeded", train
     final = train["result_policy_id"]
     with _page(base, tokens["admin"]) as (page, errors):
         rows = page.locator("#policies tbody tr")
-        expect(rows).to_have_count(1)  # the final policy; its two checkpoints are folded away
+        expect(rows).to_have_count(1)  # the final policy; its three checkpoints are folded away
         toggle = page.locator("#checkpoints-toggle")
-        expect(toggle).to_have_text("show checkpoints (2)")
+        expect(toggle).to_have_text("show checkpoints (3)")
         toggle.click()
-        expect(rows).to_have_count(3)
+        expect(rows).to_have_count(4)
         toggle.click()
         expect(rows).to_have_count(1)
         row = page.locator(f"#policies tr[data-policy='{final}']")
@@ -175,6 +176,14 @@ def test_promotion_asks_and_refuses_an_unverified_policy_without_force(server: t
         expect(dialog).to_be_hidden()
         expect(row).to_contain_text("active")
         expect(row.locator(".note.ok")).to_have_text(f"policy {final} is active on fermi-sim")
+        # the training's chart: finished episodes only (the one its budget cut short is not an episode of length n)
+        page.evaluate(f"openRun({train['id']})")
+        expect(page.locator("#run-title")).to_have_attribute("data-status", "succeeded")
+        episodes = httpx.get(f"{base}/api/v1/runs/{train['id']}/episodes", headers=admin).json()["items"]
+        ended = [e for e in episodes if e["length"] > 0 and e["ended_at"] is not None]
+        assert len(ended) < len([e for e in episodes if e["length"] > 0]), episodes  # one was cut short
+        page.wait_for_function(f"chart.data.datasets[1].data.length === {len(ended)}")
+        assert page.evaluate("chart.data.datasets[1].data.map((p) => p.y)") == [e["length"] for e in ended]
         assert not errors, errors
     assert httpx.get(f"{base}/api/v1/policies/{final}", headers=admin).json()["active"]
     events = httpx.get(f"{base}/api/v1/audit", params={"event": "promote"}, headers=admin).json()["items"]
@@ -198,6 +207,8 @@ def test_correct_now_in_the_browser(server: tuple[str, dict[str, str]], tmp_path
         page = browser.new_page(viewport={"width": 1280, "height": 1100})
         errors: list[str] = []
         page.on("pageerror", lambda e: errors.append(str(e)))
+        missing: list[str] = []  # the favicon was one
+        page.on("response", lambda r: missing.append(r.url) if r.status == 404 else None)
         page.goto(base + "/")
         expect(page.locator("#key-status")).to_contain_text("enter a key")
         # a viewer key sees the machines but may not correct: 403 shown, nothing started
@@ -224,7 +235,10 @@ def test_correct_now_in_the_browser(server: tuple[str, dict[str, str]], tmp_path
         expect(page.locator("#run-outcome")).to_contain_text("reached the target (confirmed by")
         assert page.locator("#run-outcome").evaluate("e => getComputedStyle(e).color") == GREEN
         n_points = page.evaluate("chart.data.datasets[0].data.length")
+        first = page.evaluate("chart.data.datasets[0].data[0]")
         last = page.evaluate("chart.data.datasets[0].data.at(-1).y")
+        ticks = page.evaluate("chart.scales.x.ticks.map((t) => t.value)")
+        assert ticks and all(float(t).is_integer() for t in ticks), ticks  # steps are whole numbers
         run_row = page.locator("#runs tbody tr").first
         expect(run_row).to_contain_text("succeeded")
         expect(run_row).to_contain_text("operator-key")
@@ -246,5 +260,9 @@ def test_correct_now_in_the_browser(server: tuple[str, dict[str, str]], tmp_path
     headers = {"X-API-Key": tokens["viewer"]}
     run = httpx.get(f"{base}/api/v1/runs", params={"status": "succeeded"}, headers=headers).json()["items"][0]
     assert run["status"] == "succeeded" and run["metrics"]["success"]
-    assert n_points == run["metrics"]["steps"] and last == pytest.approx(run["metrics"]["final_intensity"])
+    # one point per step, plus the starting point (where the machine was before the first step)
+    assert n_points == run["metrics"]["steps"] + 1 and last == pytest.approx(run["metrics"]["final_intensity"])
+    assert first["x"] == 0 and first["start"] and first["y"] == pytest.approx(run["metrics"]["initial_intensity"])
     assert not errors, errors
+    assert not missing, missing
+    assert httpx.get(f"{base}/favicon.ico").headers["content-type"].startswith("image/svg+xml")

@@ -198,7 +198,7 @@ async function cancel(id, button) {
 function makeChart(kind) {
   if (chart) chart.destroy();
   const ctx = $("#chart");
-  const scales = { x: { type: "linear", title: { display: true, text: "real machine steps" } } };
+  const scales = { x: { type: "linear", title: { display: true, text: "real machine steps" }, ticks: { precision: 0 } } };
   let datasets;
   if (kind === "train") {
     datasets = [
@@ -206,10 +206,13 @@ function makeChart(kind) {
       { label: "episode length", data: [], borderColor: "#2764d8", yAxisID: "y1" },
     ];
     scales.y = { min: 0, max: 1, title: { display: true, text: "success rate" } };
-    scales.y1 = { position: "right", min: 0, title: { display: true, text: "episode length" }, grid: { drawOnChartArea: false } };
+    scales.y1 = { position: "right", min: 0, title: { display: true, text: "episode length" }, grid: { drawOnChartArea: false }, ticks: { precision: 0 } };
   } else {
+    // one line per episode, from its starting point (the intensity before its first step, a triangle)
     datasets = [
-      { label: "intensity / reference", data: [], borderColor: "#d8622a", pointRadius: 2 },
+      { label: "intensity / reference", data: [], borderColor: "#d8622a",
+        pointRadius: (c) => (c.raw?.start ? 5 : 2), pointStyle: (c) => (c.raw?.start ? "triangle" : "circle"),
+        segment: { borderColor: (c) => (c.p0.raw.e !== c.p1.raw.e ? "transparent" : undefined) } },
       { label: "threshold 0.95", data: [], borderColor: "#999", borderDash: [5, 4], pointRadius: 0 },
     ];
     scales.y = { suggestedMin: 0, suggestedMax: 1.05, title: { display: true, text: "intensity / reference" } };
@@ -217,10 +220,26 @@ function makeChart(kind) {
   chart = new Chart(ctx, { type: "line", data: { datasets }, options: { animation: false, responsive: true, maintainAspectRatio: false, scales, parsing: false } });
 }
 
-function onPoints(points) {
-  if (!chart || currentRun.kind === "train") return;
-  const data = chart.data.datasets[0].data;
-  for (const p of points) if (p.intensity !== null) data.push({ x: p.step, y: p.intensity });
+let runPoints = [], runEpisodes = [];
+
+function onPoints(points) { runPoints.push(...points); drawIntensity(); }
+
+// The intensity chart of a correction or verification: each episode from its starting point on, its
+// line not joined to the next episode's.
+function drawIntensity() {
+  if (!chart || !currentRun || currentRun.kind === "train") return;
+  const byId = new Map(runEpisodes.map((e) => [e.id, e]));
+  const data = [];
+  let episode;
+  for (const p of runPoints) {
+    if (p.episode !== episode) {
+      episode = p.episode;
+      const e = byId.get(episode);
+      if (e && e.initial_intensity !== null) data.push({ x: e.start_step, y: e.initial_intensity, e: episode, start: true });
+    }
+    if (p.intensity !== null) data.push({ x: p.step, y: p.intensity, e: p.episode });
+  }
+  chart.data.datasets[0].data = data;
   const last = data.length ? data[data.length - 1].x : 1;
   chart.data.datasets[1].data = [{ x: data.length ? data[0].x : 0, y: 0.95 }, { x: last, y: 0.95 }];
   chart.update();
@@ -233,8 +252,9 @@ function onEpisodes(episodes) {
     body.lastChild.append(el("td", e.index), el("td", e.length), el("td", e.success === null ? "–" : e.success ? "yes" : "no"),
       el("td", fmt(e.initial_intensity)), el("td", fmt(e.final_intensity)), el("td", e.real_steps));
   }
+  runEpisodes = episodes; drawIntensity();
   if (chart && currentRun.kind === "train") {
-    const done = episodes.filter((e) => e.length > 0);
+    const done = episodes.filter((e) => e.length > 0 && e.ended);  // the episode still running is not plotted
     chart.data.datasets[0].data = done.map((e) => ({ x: e.real_steps, y: e.success_rate }));
     chart.data.datasets[1].data = done.map((e) => ({ x: e.real_steps, y: e.length }));
     chart.update();
@@ -261,6 +281,7 @@ async function openRun(id) {
   const signal = stream.signal;
   const run = await api("GET", `/runs/${id}`);
   $("#run-section").classList.remove("hidden");
+  runPoints = []; runEpisodes = [];
   onRun(run); makeChart(run.kind); $("#episodes tbody").replaceChildren();
   $("#run-plot").onclick = (ev) => { ev.preventDefault(); openPlot(id); };
   $("#run-cancel").onclick = () => cancel(id, $("#run-cancel"));

@@ -268,6 +268,13 @@ class SafeMachine:
             for spec, lo, hi, step in zip(self.inner.actuators, self.lower, self.upper, self.max_step, strict=True)
         )
 
+    def adopt_current(self) -> FloatArray:
+        """Take the machine's present read-back as the last command: another writer moved it with this
+        run's consent (a run that pre-empted it, under its own lease and fencing token), so the next step
+        is measured from there and the move is not mistaken for one from outside."""
+        self.last_command = None
+        return self.current_command()
+
     def reseed(self, seed: int | None) -> None:
         """Forward a seed to simulated backends; real machines ignore it. A private simulator goes back
         to its reference (the last command is void); a shared one only restarts its random streams

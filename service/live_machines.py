@@ -34,7 +34,7 @@ from machine_interface.success import SuccessRule
 from service.db.models import ACTIVE_STATUSES, Run, TransitionRow
 from service.jobs import uses_machine
 from service.machine_state import open_shared_machine
-from service.run_summary import describe, waiting
+from service.run_summary import describe, preempted_by, waiting
 from service.store import unpack
 
 log = logging.getLogger("beamtune.live")
@@ -139,7 +139,7 @@ class MachineSampler:
         """The run that holds the machine now (claimed and past the lock), if any."""
         for run in session.scalars(select(Run).where(Run.machine == self.config.name,
                                                      Run.status.in_(ACTIVE_STATUSES)).order_by(Run.id)).all():
-            if uses_machine(run) and not waiting(session, run):
+            if uses_machine(run) and not waiting(session, run) and preempted_by(run) is None:
                 return run
         return None
 

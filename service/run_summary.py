@@ -35,12 +35,21 @@ def _utc(value: dt.datetime | None) -> dt.datetime | None:
     return value.replace(tzinfo=dt.UTC) if value is not None and value.tzinfo is None else value
 
 
+def preempted_by(run: Run) -> int | None:
+    """The correction a paused training gave the machine to (POST /machines/{name}/correct?preempt=true)."""
+    if run.status != RunStatus.PAUSED:
+        return None
+    value = (run.progress or {}).get("preempted_by")
+    return int(value) if value is not None else None
+
+
 def waiting(session: Session, run: Run) -> bool:
-    """Queued, or claimed by a worker that does not hold the machine yet (it waits for the machine lock).
+    """Queued, or claimed by a worker that does not hold the machine yet (it waits for the machine lock);
+    a training paused for a pre-empting correction is not waiting in line (it keeps its place).
 
     The machine lease says who holds it, at once; the run's progress phase reaches the row only with
     the next heartbeat. A lease this run claimed in an earlier attempt (before a resume) does not count."""
-    if not uses_machine(run) or run.status not in ACTIVE_STATUSES:
+    if not uses_machine(run) or run.status not in ACTIVE_STATUSES or preempted_by(run) is not None:
         return False
     if run.status == RunStatus.QUEUED:
         return True
@@ -73,7 +82,9 @@ def queued_behind(session: Session, run: Run) -> Run | None:
 
 def busy_detail(session: Session, machine: str, busy: Run, hint: str | None = None) -> str:
     """A 409 on a busy machine: the run in the way, and (`hint`) what the caller can do instead."""
-    how = "is queued for it" if waiting(session, busy) else "holds it"
+    paused_for = preempted_by(busy)
+    how = (f"is paused for run {paused_for}, which pre-empts it" if paused_for is not None
+           else "is queued for it" if waiting(session, busy) else "holds it")
     return f"machine '{machine}' is busy: {describe(session, busy)} {how}" + (f"; {hint}" if hint else "")
 
 

@@ -21,9 +21,10 @@ def run_out(session: Session, run: Run) -> RunOut:
         out.outcome, out.outcome_tone = said
     ahead = queued_behind(session, run)
     if ahead is not None:
+        verb = "pre-empting" if run.options.get("preempts") == ahead.id else "queued behind"
         out.queued_behind = QueuedBehind(id=ahead.id, kind=ahead.kind, algorithm=ahead.algorithm,
                                          status=ahead.status, progress=progress_text(ahead),
-                                         text=f"queued behind {describe(session, ahead)}")
+                                         text=f"{verb} {describe(session, ahead)}")
     return out
 
 

@@ -19,6 +19,7 @@ import logging
 import os
 import socket
 import threading
+import time
 import traceback
 from typing import Any
 
@@ -29,7 +30,15 @@ from agents.base import Agent
 from machine_interface.config import AnyMachineConfig, get_machine_config
 from machine_interface.errors import FencedOut
 from service.db.engine import make_engine, make_sessionmaker
-from service.db.models import ACTIVE_STATUSES, LIVE_STATUSES, Run, RunStatus, TransitionRow, utcnow
+from service.db.models import (
+    ACTIVE_STATUSES,
+    FINISHED_STATUSES,
+    LIVE_STATUSES,
+    Run,
+    RunStatus,
+    TransitionRow,
+    utcnow,
+)
 from service.fencing import LeaseLost, SqlWriteGuard, claim_machine
 from service.locks import LocalMachineLock, MachineLock, RedisMachineLock, redis_client
 from service.logs import job_context
@@ -303,7 +312,12 @@ class RunJob:
         return LocalMachineLock(run.machine, run.id)
 
     def _my_turn(self, run: Run) -> bool:
-        """No earlier machine run of this machine is still queued or running (creation order, across workers)."""
+        """No earlier machine run of this machine is still queued or running (creation order, across workers).
+
+        A pre-empting correction goes first: the lock alone decides, which the training holds until it
+        pauses (runs queued between them wait for the training, which waits for the correction)."""
+        if run.options.get("preempts") is not None:
+            return True
         with self.sessions() as session:
             earlier = session.scalars(
                 select(Run).where(Run.machine == run.machine, Run.id < run.id, Run.status.in_(ACTIVE_STATUSES))
@@ -328,23 +342,73 @@ class RunJob:
         env.machine.state_listeners.append(self._on_safety_state)
         recorder = Recorder(env, self.sessions, run.id, run.machine, on_step=self._on_machine_step,
                             durable=self.settings.durable_commits)
+        if run.kind == "train":  # only a training lets a correction pre-empt it (a verification would be skewed)
+            recorder.after_step = lambda: self._yield_if_preempted(run)
         self.recorders.append(recorder)
         return recorder
+
+    # pre-emption: a correction asked for the machine now (POST /machines/{name}/correct?preempt=true)
+    def _preemptor(self, run: Run) -> int | None:
+        """A correction that pre-empts this training and is claimed by a worker, waiting for the machine.
+
+        One still queued (no worker free: with one worker, the training's own) is not waited for: the
+        training would wait for ever for a correction that cannot start."""
+        with self.sessions() as session:
+            waiting = session.scalars(select(Run).where(
+                Run.machine == run.machine, Run.kind == "correct", Run.id > run.id, Run.status.in_(LIVE))).all()
+            return next((r.id for r in waiting if r.options.get("preempts") == run.id), None)
+
+    def _yield_if_preempted(self, run: Run) -> bool:
+        """After a recorded step: hand the machine to a pre-empting correction, wait for its end, take the
+        machine back (the lock, a new fencing token, the setting it left) and say that the episode ends here."""
+        if self.heartbeat.progress.get("phase") == "verifying" or self.heartbeat.lost:
+            return False
+        preemptor = self._preemptor(run)
+        if preemptor is None:
+            return False
+        lock = self.heartbeat.lock
+        log.info("pausing for run %s, which pre-empts this training", preemptor)
+        self.set_progress(phase="paused", paused_reason=f"pre-empted by run {preemptor} (correction)",
+                          preempted_by=preemptor)
+        self._set_status(RunStatus.PAUSED, RunStatus.RUNNING)
+        self.heartbeat.lock = None  # not renewed while the correction holds the machine
+        if lock is not None:
+            lock.release()
+        while True:
+            with self.sessions() as session:
+                status = session.scalar(select(Run.status).where(Run.id == preemptor))
+            if status is None or status in FINISHED_STATUSES:
+                break
+            time.sleep(0.1)
+        if lock is not None:
+            lock.acquire(lambda: False, lambda: self._my_turn(run))  # taken back even if cancelled: it may restore
+            self.heartbeat.lock = lock
+        self.token = self._claim_token(run)
+        for guard in self.guards:
+            guard.token = self.token
+        for recorder in self.recorders:
+            recorder.machine.adopt_current()  # where the correction left the machine
+        preemptions = int(self.heartbeat.progress.get("preemptions", 0)) + 1
+        self.set_progress(phase="running", paused_reason=None, preempted_by=None, preemptions=preemptions)
+        self._set_status(RunStatus.RUNNING, RunStatus.PAUSED)
+        log.info("resumed after run %s", preemptor)
+        return True
+
+    def _set_status(self, status: RunStatus, where: RunStatus) -> None:
+        with self.sessions() as session:
+            session.execute(update(Run).where(Run.id == self.run_id, Run.status == where).values(
+                progress=dict(self.heartbeat.progress), heartbeat_at=utcnow(), status=status))
+            session.commit()
 
     def _on_safety_state(self, state: str, reason: str | None) -> None:
         """The safety layer paused the run (beam off) or resumed it: the run row says so at once."""
         if state == "paused":
             self.set_progress(phase="paused", paused_reason=reason)
-            values, where = {"status": RunStatus.PAUSED}, RunStatus.RUNNING
+            self._set_status(RunStatus.PAUSED, RunStatus.RUNNING)
         elif state == "running":
             self.set_progress(phase="running", paused_reason=None)
-            values, where = {"status": RunStatus.RUNNING}, RunStatus.PAUSED
-        else:
-            return  # aborted / finished: the exception or the job's end says it
-        with self.sessions() as session:
-            session.execute(update(Run).where(Run.id == self.run_id, Run.status == where).values(
-                progress=dict(self.heartbeat.progress), heartbeat_at=utcnow(), **values))
-            session.commit()
+            self._set_status(RunStatus.RUNNING, RunStatus.PAUSED)
+        # aborted / finished: the exception or the job's end says it
 
     def safety_report(self, env: Recorder) -> dict[str, Any]:
         """The safety layer's counters (writes, clipped requests, pauses, stale read-backs) for the metrics."""

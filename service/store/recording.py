@@ -49,6 +49,9 @@ class Recorder(gym.Wrapper[Obs, Obs, Obs, Obs]):
         super().__init__(env)
         self.sessions, self.run_id, self.machine_name = sessions, run_id, machine
         self.on_step = on_step
+        # After a recorded step: True when the run paused there for a pre-empting run (service.jobs.lifecycle).
+        # The step returns truncated: its episode ends, and the next starts from wherever the machine is.
+        self.after_step: Callable[[], bool] | None = None
         engine: Engine = sessions.kw["bind"]
         # One connection for the recorder's life: a step costs its statements and one commit, no pool round trips.
         self.connection = engine.connect()
@@ -136,6 +139,13 @@ class Recorder(gym.Wrapper[Obs, Obs, Obs, Obs]):
         self.last_command = next_command
         if self.on_step is not None:
             self.on_step(info)
+        if not (terminated or truncated) and self.after_step is not None and self.after_step():
+            truncated, info = True, {**info, "preempted": True}
+            self.connection.execute(update(TransitionRow).where(
+                TransitionRow.episode_id == self.episode_id, TransitionRow.step == self.episode_steps - 1,
+            ).values(truncated=True))
+            self.connection.execute(update(Episode).where(Episode.id == self.episode_id).values(ended_at=utcnow()))
+            self.connection.commit()
         return obs, reward, terminated, truncated, info
 
     def release(self) -> None:

@@ -214,6 +214,29 @@ def test_machine_jobs_never_interleave_and_busy_correct_is_409(stack: Stack) -> 
     assert stack.run(first)["worker"] != stack.run(second)["worker"]  # both workers were busy, one waited
 
 
+def test_a_correction_preempts_a_training_across_workers(stack: Stack) -> None:
+    """The deployed path of pre-emption: the training (one worker) gives up the Redis lock and the fencing
+    token at its next step, the correction (the other worker) runs, the training takes both back."""
+    train = stack.train(200, step_delay_s=0.01)
+    deadline = time.monotonic() + 30
+    while stack.transitions(train) < 20:
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+    r = stack.post("/machines/fermi-sim/correct", params={"preempt": "true"},
+                   json={"optimizer": "cobyla", "max_steps": 30, "seed": 1})
+    assert r.status_code == 202, r.text
+    correction = stack.wait(r.json()["run"]["id"])
+    assert correction["status"] in ("succeeded", "not_reached"), correction
+    done = stack.wait(train)
+    assert done["status"] == "succeeded" and done["progress"]["preemptions"] == 1, done
+    assert stack.transitions(train) == 200 and done["worker"] != correction["worker"]
+    sessions = make_sessionmaker(make_engine(stack.settings.database_url))
+    with sessions() as s:
+        order = s.scalars(select(AuditEvent.run_id).where(AuditEvent.run_id.in_([train, correction["id"]]))
+                          .order_by(AuditEvent.id)).all()
+    assert [run for run, _ in itertools.groupby(order)] == [train, correction["id"], train]
+
+
 def test_offline_jobs_run_in_parallel_on_two_workers(stack: Stack) -> None:
     with FERMI.open("rb") as f:
         dataset = stack.post("/datasets", files={"file": (FERMI.name, f)}, data={"name": "fermi-offline"}).json()

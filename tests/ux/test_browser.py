@@ -136,6 +136,32 @@ def test_busy_machine_409_is_shown_next_to_the_button_and_can_queue(server: tupl
         assert not errors, errors
 
 
+def test_preempting_a_training_from_the_page(server: tuple[str, dict[str, str]]) -> None:
+    from playwright.sync_api import expect
+
+    base, tokens = server
+    train = _train(base, tokens["operator"], 5000)
+    _wait(base, tokens["operator"], train["id"], ("running",))
+    with _page(base, tokens["operator"]) as (page, errors):
+        row = page.locator("#machines tr[data-machine='fermi-sim']")
+        row.locator("button[data-action=correct]").click()
+        row.locator(".machine-actions .note.error button[data-action=preempt]").click()
+        expect(page.locator("#run-title")).to_have_attribute("data-status", re.compile("succeeded|not_reached"),
+                                                             timeout=60_000)
+        # the training paused for it and goes on
+        deadline = time.monotonic() + 30
+        while True:
+            run = httpx.get(f"{base}/api/v1/runs/{train['id']}", headers={"X-API-Key": tokens["viewer"]}).json()
+            if run["progress"].get("preemptions") == 1 and run["status"] == "running":
+                break
+            assert time.monotonic() < deadline, run
+            time.sleep(0.1)
+        expect(row.locator(".machine-state")).to_contain_text(f"busy: run {train['id']} (train naf2, running")
+        assert httpx.post(f"{base}/api/v1/runs/{train['id']}/cancel",
+                          headers={"X-API-Key": tokens["operator"]}).status_code == 202
+        assert not errors, errors
+
+
 def test_promotion_asks_and_refuses_an_unverified_policy_without_force(server: tuple[str, dict[str, str]]) -> None:
     from playwright.sync_api import expect
 

@@ -6,6 +6,8 @@ import time
 from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Query, Response
+from sqlalchemy import select
+from sqlalchemy.orm import Session
 
 from machine_interface.errors import BeamUnavailable
 from service.api.deps import PrincipalDep, SessionDep, StateDep
@@ -21,10 +23,10 @@ from service.api.schemas import (
     PolicyOut,
     PromoteRequest,
 )
-from service.db.models import FINISHED_STATUSES, Policy, Run, RunStatus
-from service.jobs import correction_summary
+from service.db.models import ACTIVE_STATUSES, FINISHED_STATUSES, Policy, Run, RunStatus
+from service.jobs import correction_summary, uses_machine
 from service.machine_state import FaultRequest, NotSimulated, inject_fault, open_shared_machine
-from service.run_summary import busy_detail, describe
+from service.run_summary import busy_detail, describe, waiting
 from service.runs import create_run, known_machines, machine_busy, submit
 from service.store import activate_policy, active_policy, audit_event, verification
 
@@ -96,23 +98,29 @@ def correct_now(
     wait: Annotated[float, Query(ge=0, le=600, description="seconds to block for the result")] = 0,
     queue: Annotated[bool, Query(description="true: on a busy machine, queue the correction behind the run in the "
                                              "way (202) instead of answering 409")] = False,
+    preempt: Annotated[bool, Query(description="true: a training that holds the machine pauses at its next step, "
+                                               "the correction runs, the training resumes (its episode ends there; "
+                                               "it never learns from the correction's steps)")] = False,
 ) -> CorrectionOut:
     """Correct the machine now. "Now" is the point: on a machine that a run holds or waits for, the
     correction would silently wait behind it (a training: minutes), so it is refused with 409 naming
-    that run, unless the caller asks to queue."""
+    that run, unless the caller asks to queue, or to pre-empt a training (operator)."""
     if name not in known_machines(state.settings):
         raise not_found("machine", name)
-    if not queue:
-        busy = machine_busy(session, name)
-        if busy is not None:
-            raise HTTPException(409, detail=busy_detail(session, name, busy, "ask again with queue=true to run the "
-                                                                         "correction after it"))
+    options: dict[str, int] = {}
+    busy = machine_busy(session, name) if preempt or not queue else None
+    if busy is not None and preempt:
+        options["preempts"] = preemptable(session, name, busy).id
+    elif busy is not None and not queue:
+        hint = "ask again with queue=true to run the correction after it" + (
+            ", or with preempt=true to pause the training for it" if busy.kind == "train" else "")
+        raise HTTPException(409, detail=busy_detail(session, name, busy, hint))
     algorithm = body.optimizer if body.optimizer else ("policy" if body.policy is not None else None)
     if body.policy is None and body.optimizer is None and active_policy(session, name) is not None:
         algorithm = "policy"
     run = create_run(
         session, state.settings, kind="correct", machine=name, algorithm=algorithm, budget=body.max_steps,
-        policy=body.policy, seed=body.seed, created_by=principal.name,
+        policy=body.policy, seed=body.seed, created_by=principal.name, extra_options=options,
     )
     submit(session, state.dispatcher, run)
     deadline = time.monotonic() + wait
@@ -128,6 +136,21 @@ def correct_now(
         response.status_code = 200
     summary = correction_summary(run.metrics) if run.status in (RunStatus.SUCCEEDED, RunStatus.NOT_REACHED) else {}
     return CorrectionOut(run=run_out(session, run), done=done, **summary)
+
+
+def preemptable(session: Session, name: str, busy: Run) -> Run:
+    """The training a correction may pre-empt: the one holding the machine, with no other correction
+    pre-empting it; anything else answers 409 (a verification or correction is short and must not be skewed)."""
+    active = session.scalars(select(Run).where(Run.machine == name, Run.kind == "correct",
+                                               Run.status.in_(ACTIVE_STATUSES))).all()
+    other = next((r for r in active if r.options.get("preempts") == busy.id), None)
+    if other is not None:
+        raise HTTPException(409, detail=f"run {other.id} pre-empts run {busy.id} already; ask with queue=true to "
+                                        "run after it")
+    if busy.kind != "train" or not uses_machine(busy) or waiting(session, busy):
+        raise HTTPException(409, detail=busy_detail(session, name, busy, "only a training that holds the machine "
+                                                                         "can be pre-empted; ask with queue=true"))
+    return busy
 
 
 @router.post("/{name}/faults")

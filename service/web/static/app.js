@@ -130,21 +130,27 @@ function showLive() {
 }
 
 // "Correct now": a busy machine answers 409 naming the run in the way; the note beside the button says so
-// and offers to queue the correction behind it (queue=true).
-async function correctNow(machine, button, queue = false) {
+// and offers to queue the correction behind it (queue=true) or, for a training, to pre-empt it (preempt=true).
+async function correctNow(machine, button, how = "") {
   note(button, "");
   try {
-    const path = `/machines/${encodeURIComponent(machine)}/correct${queue ? "?queue=true" : ""}`;
+    const path = `/machines/${encodeURIComponent(machine)}/correct${how ? `?${how}=true` : ""}`;
     const answer = await busy(button, api("POST", path, { max_steps: 60 }));
     const behind = answer.run.queued_behind;
     note(button, behind ? `run ${answer.run.id} ${behind.text}` : `run ${answer.run.id} started`, behind ? "info" : "ok");
     await loadRuns();
     openRun(answer.run.id);
   } catch (e) {
-    let extra;
-    if (e.status === 409) {
-      extra = el("button", "Queue behind it"); extra.dataset.action = "queue";
-      extra.onclick = () => correctNow(machine, button, true);
+    const extra = el("span");
+    if (e.status === 409 && e.message.includes("queue=true")) {
+      const q = el("button", "Queue behind it"); q.dataset.action = "queue";
+      q.onclick = () => correctNow(machine, button, "queue");
+      extra.append(q);
+    }
+    if (e.status === 409 && e.message.includes("preempt=true")) {
+      const p = el("button", "Pre-empt the training"); p.dataset.action = "preempt";
+      p.onclick = () => correctNow(machine, button, "preempt");
+      extra.append(" ", p);
     }
     note(button, e.message, "error", extra);
   }

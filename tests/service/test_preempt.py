@@ -1,0 +1,117 @@
+"""Pre-emption: `correct?preempt=true` on a machine that a training holds pauses the training at its next
+step, runs the correction, and the training resumes from where the correction left the machine, its
+episode cut there; it never learns from the correction's steps. Embedded mode on SQLite."""
+
+from __future__ import annotations
+
+import io
+import itertools
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+from fastapi.testclient import TestClient
+
+from service.api.app import create_app
+from service.db import migrate
+from service.db.engine import make_engine, make_sessionmaker
+from service.db.models import Run
+from service.settings import Settings
+from tests.service import toy_agent
+from tests.service.test_api import wait_run
+
+toy_agent.register()
+API = "/api/v1"
+
+
+@pytest.fixture
+def url(tmp_path: Path) -> str:
+    url = f"sqlite:///{tmp_path / 'beamtune.db'}"
+    migrate.upgrade(url)
+    return url
+
+
+@pytest.fixture
+def client(url: str) -> Iterator[TestClient]:
+    with TestClient(create_app(Settings(database_url=url, redis_url=None))) as c:
+        yield c
+
+
+def _all(client: TestClient, path: str) -> list[dict[str, Any]]:
+    items: list[dict[str, Any]] = []
+    while True:
+        page = client.get(f"{API}{path}", params={"limit": 1000, "offset": len(items)}).json()
+        items += page["items"]
+        if len(items) >= page["total"]:
+            return items
+
+
+def test_a_correction_preempts_a_training_which_resumes_without_learning_from_it(client: TestClient) -> None:
+    r = client.post(f"{API}/runs", json={"kind": "train", "machine": "fermi-sim", "algorithm": "quadfit",
+                                          "budget": 300, "seed": 0, "verify_episodes": 0,
+                                          "params": {"step_delay_s": 0.01}})
+    train = r.json()["id"]
+    deadline = time.monotonic() + 30
+    while client.get(f"{API}/runs/{train}").json()["progress"].get("machine_steps", 0) < 25:
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+    r = client.post(f"{API}/machines/fermi-sim/correct", params={"preempt": "true"},
+                    json={"optimizer": "cobyla", "max_steps": 40, "seed": 1})
+    assert r.status_code == 202, r.text
+    correction = r.json()["run"]
+    assert correction["options"]["preempts"] == train
+    again = client.post(f"{API}/machines/fermi-sim/correct", params={"preempt": "true"}, json={"max_steps": 5})
+    assert again.status_code == 409 and f"run {correction['id']} pre-empts run {train}" in again.json()["detail"]
+    seen = set()
+    while (status := client.get(f"{API}/runs/{correction['id']}").json()["status"]) not in (
+            "succeeded", "not_reached", "failed"):
+        seen.add(client.get(f"{API}/runs/{train}").json()["status"])
+        time.sleep(0.02)
+    assert status in ("succeeded", "not_reached") and "paused" in seen, (status, seen)
+    done = wait_run(client, train)
+    assert done["status"] == "succeeded" and done["progress"]["preemptions"] == 1, done
+
+    # the machine's writes: the training's, then the correction's (all of them, together), then the training's
+    writes = [e for e in _all(client, "/audit") if e["event"] == "write"]
+    order = [run for run, _ in itertools.groupby(e["run_id"] for e in writes)]
+    assert order == [train, correction["id"], train], order
+    # the training's episode ended at the pause (truncated), and the next one started where the correction left it
+    steps = _all(client, f"/runs/{train}/transitions")
+    assert len(steps) == 300
+    cut = [i for i, t in enumerate(steps) if t["truncated"] and t["step"] < 9]  # horizon 10: a cut before its end
+    assert len(cut) == 1, [(t["step"], t["truncated"]) for t in steps]
+    corrected = _all(client, f"/runs/{correction['id']}/transitions")
+    last_write = [e for e in writes if e["run_id"] == correction["id"]][-1]["new_raw"]
+    last_index = max(i for i, e in enumerate(writes) if e["run_id"] == correction["id"])
+    np.testing.assert_allclose(writes[last_index + 1]["old_raw"], last_write, atol=0.5)  # resumed from there
+    # the policy learned only from the training's own steps (quadfit keeps every state it learned from)
+    weights = client.get(f"{API}/policies/{done['result_policy_id']}/weights").content
+    with np.load(io.BytesIO(weights), allow_pickle=False) as z:
+        learned = z["states"]
+    own = np.array([t["next_obs"] for t in steps])
+    assert len(learned) == len(own) and np.allclose(learned, own, atol=1e-6)
+    handed_over = own[cut[0]]  # where the training paused: a correction may evaluate that setting as well
+    foreign = [t["next_obs"] for t in corrected if not np.allclose(t["next_obs"], handed_over, atol=1e-6)]
+    assert len(foreign) >= len(corrected) - 2 and foreign
+    for state in foreign:
+        assert not np.any(np.all(np.isclose(learned, state, atol=1e-9), axis=1))
+
+
+def test_only_a_training_that_holds_the_machine_is_preempted(client: TestClient, url: str) -> None:
+    with make_sessionmaker(make_engine(url))() as session:
+        waiting = Run(kind="verify", machine="fermi-sim", algorithm="quadfit", budget=5)
+        session.add(waiting)
+        session.commit()
+        waiting_id = waiting.id
+    r = client.post(f"{API}/machines/fermi-sim/correct", params={"preempt": "true"}, json={"max_steps": 5})
+    assert r.status_code == 409, r.text
+    assert f"run {waiting_id} (verify quadfit, queued" in r.json()["detail"]
+    assert "only a training that holds the machine can be pre-empted" in r.json()["detail"]
+    assert client.post(f"{API}/runs/{waiting_id}/cancel").status_code == 202
+    # an idle machine: preempt has nothing to pause, the correction just runs
+    idle = client.post(f"{API}/machines/fermi-sim/correct", params={"preempt": "true", "wait": 30},
+                       json={"optimizer": "cobyla", "max_steps": 5, "seed": 2})
+    assert idle.status_code == 200 and "preempts" not in idle.json()["run"]["options"], idle.text

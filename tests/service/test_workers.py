@@ -247,7 +247,7 @@ def test_offline_jobs_run_in_parallel_on_two_workers(stack: Stack) -> None:
                                       "dataset": dataset["id"], "seed": 0})
         runs.append(r.json()["id"])
     done = [stack.wait(run_id) for run_id in runs]
-    assert all(d["status"] == "succeeded" for d in done), done
+    assert all(d["status"] == "succeeded" for d in done), [(d["status"], d["error"]) for d in done]
     (a, b) = [(dt.datetime.fromisoformat(d["started_at"]), dt.datetime.fromisoformat(d["finished_at"])) for d in done]
     assert a[0] < b[1] and b[0] < a[1], f"offline runs did not overlap: {a} {b}"
     assert done[0]["worker"] != done[1]["worker"]

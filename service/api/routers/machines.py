@@ -52,7 +52,7 @@ def live_machines(
     state: StateDep,
     since: Annotated[float | None, Query(description="epoch seconds: only readings after it (the page's last)")] = None,
 ) -> list[MachineLive]:
-    """Every machine's live view, for the page's refresh every ~2 s: memory reads only, whatever the
+    """Every machine's live view, for the page's refresh every second: memory reads only, whatever the
     number of viewers (one sampler per machine, service.live_machines); a machine nobody watches is
     not read."""
     assert state.samplers is not None

@@ -13,7 +13,7 @@ import datetime as dt
 from typing import Annotated, Any
 
 from fastapi import APIRouter, HTTPException, Query
-from pydantic import BaseModel, ConfigDict
+from pydantic import BaseModel, ConfigDict, field_validator
 from sqlalchemy import func, or_, select
 
 from service.api.deps import SessionDep
@@ -37,6 +37,12 @@ class AuditOut(BaseModel):
     # 'schedule:create', 'schedule:delete', 'key:create', 'key:revoke'
     event: str = "write"
     details: dict[str, Any] | None = None  # what a promotion, schedule or key change changed
+
+    @field_validator("time")
+    @classmethod
+    def _utc_time(cls, value: dt.datetime) -> dt.datetime:
+        """SQLite returns naive datetimes; they were stored in UTC, and RFC 3339 needs the offset."""
+        return value.replace(tzinfo=dt.UTC) if value.tzinfo is None else value
 
 
 def _utc(value: dt.datetime | None) -> dt.datetime | None:

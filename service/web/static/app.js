@@ -102,7 +102,7 @@ async function pollLive() {
     const m = live[v.name]; if (!m) continue;
     const last = m.samples.length ? m.samples.at(-1).time : -Infinity;
     m.samples.push(...v.samples.filter((x) => x.time > last));
-    const cutoff = Date.now() / 1000 - LIVE_S;
+    const cutoff = (v.sampled_at ?? Date.now() / 1000) - LIVE_S;  // the server's clock: the browser's may be off
     m.samples = m.samples.filter((x) => x.time >= cutoff);
     m.view = v;
   }
@@ -110,10 +110,10 @@ async function pollLive() {
 }
 
 function showLive() {
-  const now = Date.now() / 1000;
   for (const [name, m] of Object.entries(live)) {
     const tr = document.querySelector(`#machines tr[data-machine='${name}']`);
     const v = m.view; if (!tr || !v) continue;
+    const now = v.sampled_at ?? Date.now() / 1000;  // "seconds ago" on the server's clock
     const s = v.latest;
     tr.classList.toggle("stale", v.stale);
     tr.dataset.stale = v.stale ? "yes" : "no";

@@ -67,6 +67,17 @@ class CorrectRequest(BaseModel):
     seed: Seed | None = None
 
 
+class QueuedBehind(BaseModel):
+    """The run a queued machine run waits for (it holds the machine, or is queued before it)."""
+
+    id: int
+    kind: str
+    algorithm: str
+    status: RunStatus
+    progress: str = Field(description="how far it is, in words")
+    text: str = Field(description="'queued behind run 12 (train naf2, running, 40/500 steps)'")
+
+
 class RunOut(BaseModel):
     model_config = ConfigDict(from_attributes=True)
 
@@ -93,6 +104,12 @@ class RunOut(BaseModel):
     started_at: dt.datetime | None
     finished_at: dt.datetime | None
     heartbeat_at: dt.datetime | None
+    queued_behind: QueuedBehind | None = Field(None, description="queued machine runs: the run they wait for")
+    outcome: str | None = Field(None, description="a finished run's result in words: 'solved at N steps', "
+                                                  "'budget used, best verification x', 'verification success x "
+                                                  "of target y', 'reached the target (confirmed ...)', ...")
+    outcome_tone: Literal["good", "warn", "bad", "neutral"] | None = Field(
+        None, description="good: did what was asked; warn: missed its target; bad: failed; neutral: neither")
 
 
 class CorrectionOut(BaseModel):
@@ -147,6 +164,18 @@ class TransitionOut(BaseModel):
     time: dt.datetime
 
 
+class VerificationOut(BaseModel):
+    """A policy's standing for promotion: confirmed verification episodes on its machine since its training."""
+
+    verified: bool = Field(description="at least `needed` confirmed episodes: promotion needs no force")
+    confirmed: int = Field(description="verification episodes whose success the success rule confirmed")
+    episodes: int = Field(description="verification episodes counted (finished verification runs since the training)")
+    needed: int
+    success_rate: float | None
+    runs: list[int] = Field(description="the verification runs counted")
+    text: str
+
+
 class PolicyOut(BaseModel):
     model_config = ConfigDict(from_attributes=True)
 
@@ -160,12 +189,15 @@ class PolicyOut(BaseModel):
     metrics: dict[str, Any]
     active: bool
     created_at: dt.datetime
+    verification: VerificationOut | None = Field(None, description="what promotion checks (see POST "
+                                                                   "/machines/{name}/active-policy)")
 
 
 class PromoteRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     policy: DbId
+    force: bool = Field(False, description="promote a policy that is not verified (admin; audited as forced)")
 
 
 class DatasetOut(BaseModel):
@@ -189,7 +221,8 @@ class ScheduleCreate(BaseModel):
     algorithm: str
     budget: Count
     params: dict[str, Any] = Field(default_factory=dict)
-    verify_episodes: int = Field(20, ge=1, le=1000)
+    verify_episodes: int = Field(20, ge=1, le=1000, description="episodes of the pipeline's verification; fewer "
+                                                                 "than 20 confirmed ones never promote")
     enabled: bool = True
 
 
@@ -214,7 +247,8 @@ class MachineOut(BaseModel):
     name: str
     backend: str
     busy: bool
-    running_run: int | None
+    running_run: int | None = Field(description="the run that holds the machine or is queued first for it")
+    busy_with: str | None = Field(None, description="that run in words: 'run 12 (train naf2, running, 40/500 steps)'")
     active_policy: int | None
 
 
@@ -237,3 +271,40 @@ class MachineState(BaseModel):
     raw_actuators: list[float]
     intensity: float | None = Field(description="intensity / reference intensity; null while the beam is off")
     beam_available: bool
+
+
+class LiveSample(BaseModel):
+    time: float = Field(description="epoch seconds of the reading")
+    raw: list[float] = Field(description="actuator read-back")
+    state: list[float] = Field(description="normalised to the window [0, 1]")
+    intensity: float | None = Field(description="intensity / reference intensity; null while the beam is off")
+    bound: float | None = Field(description="the success rule's lower confidence bound of this one reading (/ "
+                                            "reference); above the threshold it would be confirmed")
+    source: Literal["run", "sampler"] = Field(description="run: the holding run's own transition; sampler: read "
+                                                          "while no run held the machine")
+    run_id: int | None = None
+
+
+class LiveHolder(BaseModel):
+    id: int
+    kind: str
+    algorithm: str
+    status: RunStatus
+    text: str = Field(description="'run 12 (train naf2, running, 40/500 steps)'")
+
+
+class MachineLive(BaseModel):
+    """A machine's live view: its recent readings (last minutes), who holds it, and whether the view is fresh."""
+
+    name: str
+    threshold: float = Field(description="success threshold, intensity / reference")
+    holder: LiveHolder | None = Field(description="the run that holds the machine now, if any")
+    latest: LiveSample | None
+    age_s: float | None = Field(description="seconds since the newest reading")
+    stale: bool = Field(description="no reading within stale_after_s: what the view shows may be out of date")
+    stale_after_s: float
+    period_s: float
+    sampled_at: float | None = Field(description="epoch seconds of the sampler's last tick")
+    error: str | None = Field(description="why the last tick failed, if it did")
+    samples: list[LiveSample] = Field(description="readings after `since` (all kept ones without it)")
+    machine_reads: int = Field(description="reads the sampler made itself in this process (none beside a run)")

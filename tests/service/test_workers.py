@@ -172,8 +172,8 @@ def test_end_to_end_train_verify_promote_correct(stack: Stack) -> None:
     assert train["status"] == "succeeded", train
     assert stack.transitions(train["id"]) == 100
     policy = train["result_policy_id"]
-    r = stack.post("/runs", json={"kind": "verify", "machine": "fermi-sim", "policy": policy, "budget": 10})
-    verify = stack.wait(r.json()["id"])
+    r = stack.post("/runs", json={"kind": "verify", "machine": "fermi-sim", "policy": policy, "budget": 20})
+    verify = stack.wait(r.json()["id"])  # 20 confirmed episodes: verified, promotion needs no force
     assert verify["status"] == "succeeded" and verify["metrics"]["success_rate"] == 1.0, verify
     episodes = stack.http.get(f"/runs/{verify['id']}/episodes").json()["items"]
     assert stack.transitions(verify["id"]) == sum(e["length"] for e in episodes)
@@ -200,8 +200,8 @@ def test_end_to_end_train_verify_promote_correct(stack: Stack) -> None:
 def test_machine_jobs_never_interleave_and_busy_correct_is_409(stack: Stack) -> None:
     first, second = stack.train(40, step_delay_s=0.02), stack.train(40, step_delay_s=0.02)
     stack.wait(first, until=("running",))
-    r = stack.post("/machines/fermi-sim/correct", params={"queue": "false"}, json={"max_steps": 5})
-    assert r.status_code == 409 and "busy" in r.json()["detail"]
+    r = stack.post("/machines/fermi-sim/correct", json={"max_steps": 5})  # busy: 409 unless queue=true
+    assert r.status_code == 409 and f"busy: run {first} (train quadfit, " in r.json()["detail"], r.text
     assert stack.wait(first)["status"] == "succeeded"
     assert stack.wait(second)["status"] == "succeeded"
     sessions = make_sessionmaker(make_engine(stack.settings.database_url))
@@ -214,6 +214,29 @@ def test_machine_jobs_never_interleave_and_busy_correct_is_409(stack: Stack) -> 
     assert stack.run(first)["worker"] != stack.run(second)["worker"]  # both workers were busy, one waited
 
 
+def test_a_correction_preempts_a_training_across_workers(stack: Stack) -> None:
+    """The deployed path of pre-emption: the training (one worker) gives up the Redis lock and the fencing
+    token at its next step, the correction (the other worker) runs, the training takes both back."""
+    train = stack.train(200, step_delay_s=0.01)
+    deadline = time.monotonic() + 30
+    while stack.transitions(train) < 20:
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+    r = stack.post("/machines/fermi-sim/correct", params={"preempt": "true"},
+                   json={"optimizer": "cobyla", "max_steps": 30, "seed": 1})
+    assert r.status_code == 202, r.text
+    correction = stack.wait(r.json()["run"]["id"])
+    assert correction["status"] in ("succeeded", "not_reached"), correction
+    done = stack.wait(train)
+    assert done["status"] == "succeeded" and done["progress"]["preemptions"] == 1, done
+    assert stack.transitions(train) == 200 and done["worker"] != correction["worker"]
+    sessions = make_sessionmaker(make_engine(stack.settings.database_url))
+    with sessions() as s:
+        order = s.scalars(select(AuditEvent.run_id).where(AuditEvent.run_id.in_([train, correction["id"]]))
+                          .order_by(AuditEvent.id)).all()
+    assert [run for run, _ in itertools.groupby(order)] == [train, correction["id"], train]
+
+
 def test_offline_jobs_run_in_parallel_on_two_workers(stack: Stack) -> None:
     with FERMI.open("rb") as f:
         dataset = stack.post("/datasets", files={"file": (FERMI.name, f)}, data={"name": "fermi-offline"}).json()
@@ -224,7 +247,7 @@ def test_offline_jobs_run_in_parallel_on_two_workers(stack: Stack) -> None:
                                       "dataset": dataset["id"], "seed": 0})
         runs.append(r.json()["id"])
     done = [stack.wait(run_id) for run_id in runs]
-    assert all(d["status"] == "succeeded" for d in done), done
+    assert all(d["status"] == "succeeded" for d in done), [(d["status"], d["error"]) for d in done]
     (a, b) = [(dt.datetime.fromisoformat(d["started_at"]), dt.datetime.fromisoformat(d["finished_at"])) for d in done]
     assert a[0] < b[1] and b[0] < a[1], f"offline runs did not overlap: {a} {b}"
     assert done[0]["worker"] != done[1]["worker"]
@@ -273,7 +296,7 @@ def test_cancel_kill_and_resume(stack: Stack) -> None:
 def test_schedule_fires_and_promotes_only_a_better_policy(stack: Stack) -> None:
     sessions = make_sessionmaker(make_engine(stack.settings.database_url))
     scheduler = Scheduler(sessions, RQDispatcher(stack.settings), stack.settings)
-    base = {"machine": "fermi-sim", "cron": "0 2 * * *", "algorithm": "quadfit", "budget": 40, "verify_episodes": 10}
+    base = {"machine": "fermi-sim", "cron": "0 2 * * *", "algorithm": "quadfit", "budget": 40, "verify_episodes": 20}
     good = stack.post("/schedules", json={**base, "name": "nightly-good"}).json()
     bad = stack.post("/schedules", json={**base, "name": "nightly-bad", "enabled": False,
                                          "params": {"target_offset": 0.3}}).json()
@@ -328,7 +351,8 @@ def test_naf2_end_to_end_online_and_offline(stack: Stack) -> None:
                                                   "budget": 3}).json()["id"])
     assert verify["status"] in ("succeeded", "not_reached") and 0 <= verify["metrics"]["success_rate"] <= 1
     assert (verify["status"] == "succeeded") == (verify["metrics"]["success_rate"] >= 1.0)
-    assert stack.post("/machines/fermi-sim/active-policy", json={"policy": policy}).json()["active"]
+    assert stack.post("/machines/fermi-sim/active-policy", json={"policy": policy}).status_code == 409  # 3 episodes
+    assert stack.post("/machines/fermi-sim/active-policy", json={"policy": policy, "force": True}).json()["active"]
     r = stack.post("/machines/fermi-sim/correct", params={"wait": 60},
                    json={"optimizer": "cobyla", "max_steps": 150, "seed": 1})
     assert r.status_code == 200 and r.json()["success"], r.text
@@ -365,6 +389,9 @@ def test_cli_client_commands(stack: Stack, tmp_path: Path) -> None:
     assert result.exit_code == 0, result.output
     run = json.loads(result.output)
     assert run["status"] == "succeeded" and stack.transitions(run["id"]) == 100
+    verify = stack.post("/runs", json={"kind": "verify", "machine": "fermi-sim", "policy": run["result_policy_id"],
+                                       "budget": 20}).json()  # promotion needs a verified policy (or force)
+    assert stack.wait(verify["id"])["status"] == "succeeded"
     result = runner.invoke(app, ["promote", "fermi-sim", str(run["result_policy_id"])], env=env)
     assert result.exit_code == 0 and "now active" in result.output
     result = runner.invoke(app, ["policies", "--json"], env=env)

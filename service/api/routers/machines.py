@@ -6,25 +6,29 @@ import time
 from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Query, Response
+from sqlalchemy import select
+from sqlalchemy.orm import Session
 
 from machine_interface.errors import BeamUnavailable
 from service.api.deps import PrincipalDep, SessionDep, StateDep
 from service.api.errors import not_found
+from service.api.run_view import policies_out, run_out
 from service.api.schemas import (
     CorrectionOut,
     CorrectRequest,
     FaultOut,
+    MachineLive,
     MachineOut,
     MachineState,
     PolicyOut,
     PromoteRequest,
-    RunOut,
 )
-from service.db.models import FINISHED_STATUSES, Policy, Run, RunStatus
-from service.jobs import correction_summary
+from service.db.models import ACTIVE_STATUSES, FINISHED_STATUSES, Policy, Run, RunStatus
+from service.jobs import correction_summary, uses_machine
 from service.machine_state import FaultRequest, NotSimulated, inject_fault, open_shared_machine
+from service.run_summary import busy_detail, describe, waiting
 from service.runs import create_run, known_machines, machine_busy, submit
-from service.store import activate_policy, active_policy
+from service.store import activate_policy, active_policy, audit_event, verification
 
 router = APIRouter(prefix="/machines", tags=["machines"])
 FINISHED = FINISHED_STATUSES
@@ -37,8 +41,23 @@ def list_machines(state: StateDep, session: SessionDep) -> list[MachineOut]:
         busy = machine_busy(session, name)
         policy = active_policy(session, name)
         out.append(MachineOut(name=name, backend=config.backend, busy=busy is not None,
-                              running_run=busy.id if busy else None, active_policy=policy.id if policy else None))
+                              running_run=busy.id if busy else None,
+                              busy_with=describe(session, busy) if busy else None,
+                              active_policy=policy.id if policy else None))
     return out
+
+
+@router.get("/live")
+def live_machines(
+    state: StateDep,
+    since: Annotated[float | None, Query(description="epoch seconds: only readings after it (the page's last)")] = None,
+) -> list[MachineLive]:
+    """Every machine's live view, for the page's refresh every second: memory reads only, whatever the
+    number of viewers (one sampler per machine, service.live_machines); a machine nobody watches is
+    not read."""
+    assert state.samplers is not None
+    return [MachineLive.model_validate(state.samplers.get(name).view(since))
+            for name in sorted(known_machines(state.settings))]
 
 
 @router.get("/{name}/state")
@@ -66,7 +85,9 @@ def machine_state(name: str, state: StateDep) -> MachineState:
     )
 
 
-@router.post("/{name}/correct", status_code=202, responses={200: {"model": CorrectionOut}, 409: {}})
+@router.post("/{name}/correct", status_code=202, responses={
+    200: {"model": CorrectionOut, "description": "finished within `wait`"},
+    409: {"description": "the machine is busy: `detail` names the run in the way (id, kind, algorithm, progress)"}})
 def correct_now(
     name: str,
     body: CorrectRequest,
@@ -75,20 +96,31 @@ def correct_now(
     principal: PrincipalDep,
     response: Response,
     wait: Annotated[float, Query(ge=0, le=600, description="seconds to block for the result")] = 0,
-    queue: Annotated[bool, Query(description="false: answer 409 instead of waiting for a busy machine")] = True,
+    queue: Annotated[bool, Query(description="true: on a busy machine, queue the correction behind the run in the "
+                                             "way (202) instead of answering 409")] = False,
+    preempt: Annotated[bool, Query(description="true: a training that holds the machine pauses at its next step, "
+                                               "the correction runs, the training resumes (its episode ends there; "
+                                               "it never learns from the correction's steps)")] = False,
 ) -> CorrectionOut:
+    """Correct the machine now. "Now" is the point: on a machine that a run holds or waits for, the
+    correction would silently wait behind it (a training: minutes), so it is refused with 409 naming
+    that run, unless the caller asks to queue, or to pre-empt a training (operator)."""
     if name not in known_machines(state.settings):
         raise not_found("machine", name)
-    if not queue:
-        busy = machine_busy(session, name)
-        if busy is not None:
-            raise HTTPException(409, detail=f"machine '{name}' is busy with run {busy.id} ({busy.kind}, {busy.status})")
+    options: dict[str, int] = {}
+    busy = machine_busy(session, name) if preempt or not queue else None
+    if busy is not None and preempt:
+        options["preempts"] = preemptable(session, name, busy).id
+    elif busy is not None and not queue:
+        hint = "ask again with queue=true to run the correction after it" + (
+            ", or with preempt=true to pause the training for it" if busy.kind == "train" else "")
+        raise HTTPException(409, detail=busy_detail(session, name, busy, hint))
     algorithm = body.optimizer if body.optimizer else ("policy" if body.policy is not None else None)
     if body.policy is None and body.optimizer is None and active_policy(session, name) is not None:
         algorithm = "policy"
     run = create_run(
         session, state.settings, kind="correct", machine=name, algorithm=algorithm, budget=body.max_steps,
-        policy=body.policy, seed=body.seed, created_by=principal.name,
+        policy=body.policy, seed=body.seed, created_by=principal.name, extra_options=options,
     )
     submit(session, state.dispatcher, run)
     deadline = time.monotonic() + wait
@@ -103,7 +135,22 @@ def correct_now(
     if done:
         response.status_code = 200
     summary = correction_summary(run.metrics) if run.status in (RunStatus.SUCCEEDED, RunStatus.NOT_REACHED) else {}
-    return CorrectionOut(run=RunOut.model_validate(run), done=done, **summary)
+    return CorrectionOut(run=run_out(session, run), done=done, **summary)
+
+
+def preemptable(session: Session, name: str, busy: Run) -> Run:
+    """The training a correction may pre-empt: the one holding the machine, with no other correction
+    pre-empting it; anything else answers 409 (a verification or correction is short and must not be skewed)."""
+    active = session.scalars(select(Run).where(Run.machine == name, Run.kind == "correct",
+                                               Run.status.in_(ACTIVE_STATUSES))).all()
+    other = next((r for r in active if r.options.get("preempts") == busy.id), None)
+    if other is not None:
+        raise HTTPException(409, detail=f"run {other.id} pre-empts run {busy.id} already; ask with queue=true to "
+                                        "run after it")
+    if busy.kind != "train" or not uses_machine(busy) or waiting(session, busy):
+        raise HTTPException(409, detail=busy_detail(session, name, busy, "only a training that holds the machine "
+                                                                         "can be pre-empted; ask with queue=true"))
+    return busy
 
 
 @router.post("/{name}/faults")
@@ -117,7 +164,8 @@ def inject(name: str, body: FaultRequest, state: StateDep, session: SessionDep, 
     if body.kind == "setting":
         busy = machine_busy(session, name)
         if busy is not None:
-            raise HTTPException(409, detail=f"machine '{name}' is busy with run {busy.id} ({busy.kind}, {busy.status})")
+            raise HTTPException(409, detail=busy_detail(session, name, busy,
+                                                        "a setting now would move it under that run"))
     try:
         result = inject_fault(state.engine, machines[name], body, principal.name)
     except NotSimulated as exc:
@@ -127,8 +175,13 @@ def inject(name: str, body: FaultRequest, state: StateDep, session: SessionDep, 
     return FaultOut(**result)
 
 
-@router.post("/{name}/active-policy")
-def promote(name: str, body: PromoteRequest, state: StateDep, session: SessionDep, _: PrincipalDep) -> PolicyOut:
+@router.post("/{name}/active-policy", responses={
+    409: {"description": "the policy is not verified (and `force` was not given): `detail` says what it lacks"}})
+def promote(name: str, body: PromoteRequest, state: StateDep, session: SessionDep,
+            principal: PrincipalDep) -> PolicyOut:
+    """Make a policy the machine's active one (admin). Only a verified policy (VERIFIED_EPISODES
+    confirmed verification episodes on this machine since its training ended) is promoted unless
+    the body says `"force": true`; every promotion, forced or not, is audited."""
     if name not in known_machines(state.settings):
         raise not_found("machine", name)
     policy = session.get(Policy, body.policy)
@@ -138,7 +191,17 @@ def promote(name: str, body: PromoteRequest, state: StateDep, session: SessionDe
     if policy.machine != name:
         raise HTTPException(422, detail=[{"loc": ["body", "policy"], "type": "value_error",
                                           "msg": f"policy {policy.id} belongs to machine '{policy.machine}'"}])
+    checked = verification(session, policy)
+    if not checked.verified and not body.force:
+        raise HTTPException(409, detail=(
+            f"policy {policy.id} is {checked.words()} on machine '{name}'; verify it first (a verification run "
+            f"of at least {checked.needed} episodes) or, as an admin, promote it with \"force\": true"))
+    previous = active_policy(session, name)
     activate_policy(session, policy)
+    audit_event(session, "promote:forced" if body.force and not checked.verified else "promote", who=principal.name,
+                machine=name, details={"policy": policy.id, "previous": previous.id if previous else None,
+                                       "verified": checked.verified, "confirmed": checked.confirmed,
+                                       "episodes": checked.episodes, "verification_runs": list(checked.runs)})
     session.commit()
-    return PolicyOut.model_validate(policy)
+    return policies_out(session, [policy])[0]
 

@@ -5,6 +5,8 @@
   (DESIGN: 3.49 +- 1.17). Per decision it solves a small bounded least-squares problem:
   the smallest k for which the box reachable in k steps touches the region's ellipsoid.
 Both read the optimum from the simulator behind the env, so they follow a drifting optimum.
+- `TwinPeakOracle`: full steps towards the FERMI twin's fitted peak (its centre c), acting on the
+  command the env sent: the twin's yardstick of what the confirmed success costs with perfect aim.
 """
 
 from __future__ import annotations
@@ -76,3 +78,21 @@ class TimeOptimalOracle(_SimOracle):
             if np.sum((a @ (x - c)) ** 2) < REGION_MARGIN * r2:
                 return np.clip((x - s) / k, -self.max_action, self.max_action)
         return straight_step(s, c, self.max_action)  # region unreachable: head for the centre
+
+
+class TwinPeakOracle:
+    """Straight, clipped steps to the twin's peak from the command in force (never the read-back)."""
+
+    def __init__(self, env: Any) -> None:
+        from machine_interface.fermi_twin import FermiTwin
+
+        base = getattr(env, "unwrapped", env)
+        if not isinstance(base, MachineEnv) or not isinstance(base.machine.inner, FermiTwin):
+            raise TypeError("TwinPeakOracle needs a MachineEnv over the FERMI twin (it reads the fitted peak)")
+        self.env = base
+        self.peak = np.asarray(base.machine.inner.params.center, dtype=np.float64)
+
+    def predict(
+        self, observation: NDArray[np.float32], state: Any = None, episode_start: Any = None, deterministic: bool = True
+    ) -> tuple[NDArray[np.float32], Any]:
+        return straight_step(self.env.commanded_state, self.peak, self.env.max_action).astype(np.float32), None

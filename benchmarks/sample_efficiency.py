@@ -10,7 +10,8 @@ Every algorithm runs under exactly the same protocol (agents/evaluation.py):
 
 Algorithms: every name of `agents.registry.ALGORITHMS` (built by `make_agent`), `sb3-td3` and
 `sb3-sac` (Stable-Baselines3, driven through a callback adaptor so they see the same protocol) and
-`oracle` (the time-optimal oracle, no training: the yardstick of episode length).
+`oracle` (no training: on the simulator the time-optimal oracle, the yardstick of episode length;
+on the twin straight steps to the fitted peak, the yardstick of what confirming costs with perfect aim).
 
 `train_wall_s` is the wall time of `learn` minus the time spent in verifications (those are the
 protocol's cost, not the algorithm's). Everything is seeded: the same command line gives the same
@@ -35,7 +36,7 @@ import torch
 
 from agents.base import Policy, Progress
 from agents.evaluation import FINAL_SEED, VERIFY_SEED, VerificationCallback, evaluate
-from agents.oracles import TimeOptimalOracle
+from agents.oracles import TimeOptimalOracle, TwinPeakOracle
 from agents.registry import ALGORITHMS, make_agent
 from machine_interface.config import (
     DEFAULT_MACHINE,
@@ -220,9 +221,10 @@ def run_seed(
     compute_s: float | None = None
     start = time.perf_counter()
     if algo == "oracle":
-        policy = TimeOptimalOracle(eval_env)
+        oracle = TwinPeakOracle if env_name == "twin" else TimeOptimalOracle
+        policy = oracle(eval_env)
         recorder(policy, Progress(steps=0, budget=budget, episodes=0, last_reward=0.0))
-        policy = TimeOptimalOracle(final_env)
+        policy = oracle(final_env)
     elif algo in SB3_ALGOS:
         model = _sb3_model(algo, train_env, seed, budget)
         model.learn(total_timesteps=budget, callback=_sb3_adaptor(recorder, budget))
@@ -298,8 +300,6 @@ def run_benchmark(
         raise ValueError("give at least one seed")
     if env_name not in ENVS:
         raise ValueError(f"unknown env '{env_name}'; choose one of {', '.join(ENVS)}")
-    if env_name != "sim" and algo == "oracle":
-        raise ValueError("the oracle needs the simulator's optimum: it runs on --env sim only")
     if algo not in ALGORITHMS and algo not in EXTRA_ALGOS:
         raise ValueError(f"unknown algorithm '{algo}'; known: {', '.join(known_algorithms())}")
     if params and algo not in ALGORITHMS:

@@ -19,7 +19,6 @@ API = "/api/v1"
 DEFAULT_URL = "http://127.0.0.1:8000"
 KEY_ENV_VAR = "BEAMTUNE_API_KEY"
 FINISHED = ("succeeded", "not_reached", "failed", "cancelled")  # service.db.models.FINISHED_STATUSES
-ACTIVE = ("queued", "running", "paused")  # the statuses of a run that holds or waits for its machine
 
 
 class ApiError(RuntimeError):
@@ -87,21 +86,6 @@ class Client:
                 return run
             time.sleep(0.25)
 
-    def blocker(self, run: dict[str, Any]) -> dict[str, Any] | None:
-        """The run that a waiting `run` waits behind: the machine's holder (or the head of its queue), if not `run`."""
-        machines = self.json("GET", "/machines")
-        holder = next((m.get("running_run") for m in machines if m["name"] == run["machine"]), None)
-        if holder is None or holder == run["id"]:
-            return None
-        found: dict[str, Any] = self.json("GET", f"/runs/{holder}")
-        return found
-
-
-def waiting(run: dict[str, Any]) -> bool:
-    """Queued, or claimed by a worker that waits for the machine's lock (the run ahead of it still holds it)."""
-    return run["status"] == "queued" or (run["status"] == "running"
-                                         and (run.get("progress") or {}).get("phase") == "waiting for the machine")
-
 
 def run_progress(run: dict[str, Any]) -> str:
     """'120/500 steps' (training, correction) or '14 steps of 20 episodes' (verification), from its progress."""
@@ -109,11 +93,6 @@ def run_progress(run: dict[str, Any]) -> str:
     if run["kind"] == "verify":
         return f"{int(p.get('machine_steps', 0))} steps of {run['budget']} episodes"
     return f"{int(p.get('steps', p.get('machine_steps', 0)))}/{run['budget']} steps"
-
-
-def run_line(run: dict[str, Any]) -> str:
-    """One line naming a run the way an operator asks about it: 'run 5 (train naf2, running, 120/500 steps)'."""
-    return f"run {run['id']} ({run['kind']} {run['algorithm']}, {run['status']}, {run_progress(run)})"
 
 
 def correction_result(run: dict[str, Any]) -> dict[str, Any]:
@@ -155,7 +134,7 @@ def correct_via_api(
     run = answer["run"]
     if not wait:
         return correction_result(run)
-    behind = _QueuedNotice(client, on_queued)
+    behind = _QueuedNotice(on_queued)
     if not progress:
         return correction_result(client.wait_run(run["id"], on_update=behind))
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
@@ -167,10 +146,11 @@ def correct_via_api(
         behind.say = bar.console.print
 
         def update(current: dict[str, Any]) -> None:
-            ahead = behind(current)
+            behind(current)
             p = current.get("progress") or {}
             intensity = f"{p['intensity']:.3f}" if "intensity" in p else "-"
-            status = f"queued behind run {ahead['id']}" if ahead else current["status"]
+            ahead = current.get("queued_behind")
+            status = ahead["text"] if ahead else current["status"]
             bar.update(task, completed=min(int(p.get("machine_steps", 0)), max_steps), intensity=intensity,
                        description=f"run {current['id']} {status}")
 
@@ -179,26 +159,25 @@ def correct_via_api(
 
 
 class _QueuedNotice:
-    """While a run waits, look up the run it waits behind (every `every` s) and say it when the line changes.
+    """While a run waits, say behind which run, in the server's words (`queued_behind.text` of the run
+    summary), each time that line changes.
 
-    The first look is `every` s after the request: a run that starts at once says nothing."""
+    A queued run with nobody ahead waits for a worker: said only after `patience` s, so that a run a
+    worker takes at once says nothing."""
 
-    def __init__(self, client: Client, say: Callable[[str], None] | None, every: float = 1.0) -> None:
-        self.client, self.say, self.every = client, say, every
-        self.blocker: dict[str, Any] | None = None
-        self.checked = time.monotonic()
+    def __init__(self, say: Callable[[str], None] | None, patience: float = 1.0) -> None:
+        self.say, self.patience = say, patience
+        self.since = time.monotonic()
         self.last_line = ""
 
-    def __call__(self, run: dict[str, Any]) -> dict[str, Any] | None:
-        if not waiting(run):
-            self.blocker = None
-            return None
-        if time.monotonic() - self.checked >= self.every:
-            self.checked = time.monotonic()
-            self.blocker = self.client.blocker(run)
-            behind = run_line(self.blocker) if self.blocker else "nothing: waiting for a worker"
-            line = f"run {run['id']} is queued behind {behind}"
-            if self.say is not None and line != self.last_line:
-                self.say(line)
-            self.last_line = line
-        return self.blocker
+    def __call__(self, run: dict[str, Any]) -> None:
+        ahead = run.get("queued_behind")
+        if ahead:
+            line = f"run {run['id']} is {ahead['text']}"
+        elif run["status"] == "queued" and time.monotonic() - self.since >= self.patience:
+            line = f"run {run['id']} is queued: waiting for a worker"
+        else:
+            return
+        if self.say is not None and line != self.last_line:
+            self.say(line)
+        self.last_line = line

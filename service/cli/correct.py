@@ -164,7 +164,8 @@ def _correct_as_a_run(settings: Settings, machine: str, optimizer: str, max_step
     from service.db.migrate import DatabaseBehind, check_current
     from service.db.models import Run, RunStatus
     from service.jobs import engine_for, execute_run, reap_stale_runs
-    from service.runs import RunSpecError, create_run, machine_busy
+    from service.run_summary import describe, queued_behind
+    from service.runs import RunSpecError, create_run
 
     engine = engine_for(settings.database_url)
     try:
@@ -181,11 +182,12 @@ def _correct_as_a_run(settings: Settings, machine: str, optimizer: str, max_step
         except RunSpecError as exc:
             typer.echo(f"beamtune: error: {exc}", err=True)
             raise typer.Exit(2) from None
-        busy = machine_busy(session, machine)
         session.commit()
         run_id = run.id
-    if busy is not None and busy.id != run_id and not as_json:
-        console().print(f"waiting for the machine: run {busy.id} ({busy.kind}, {busy.status}) holds it")
+        ahead = queued_behind(session, run)
+        behind = f"queued behind {describe(session, ahead)}" if ahead is not None else None
+    if behind is not None and not as_json:
+        console().print(f"waiting for the machine: {behind}")  # the API's words (queued_behind.text)
     status = execute_run(run_id, settings=settings)
     with sessions() as session:
         row = session.get_one(Run, run_id)

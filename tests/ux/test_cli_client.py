@@ -20,7 +20,7 @@ import typer
 from service.cli import app
 from service.db import migrate
 from service.db.engine import make_engine, make_sessionmaker
-from service.db.models import Run
+from service.db.models import MachineLease, Run
 from tests.ux.conftest import ROOT, serve_api
 
 API = "/api/v1"
@@ -108,12 +108,17 @@ def test_did_you_mean_for_params_and_machines(server: Any) -> None:
 
 
 def _hold_machine(database_url: str) -> int:
-    """A training that holds fermi-sim (a row as a live worker leaves it), so that the machine is busy."""
+    """A training that holds fermi-sim (its run row and the machine lease, as a live worker leaves them),
+    so that the machine is busy; without the lease the server says, rightly, that it waits for the machine."""
     now = dt.datetime.now(dt.UTC)
     with make_sessionmaker(make_engine(database_url))() as session:
         run = Run(kind="train", machine="fermi-sim", algorithm="naf2", budget=500, status="running",
                   progress={"steps": 120, "budget": 500}, started_at=now, heartbeat_at=now, created_by="test")
         session.add(run)
+        session.flush()
+        lease = session.get(MachineLease, "fermi-sim") or MachineLease(machine="fermi-sim", token=0)
+        lease.token, lease.holder_run_id, lease.holder, lease.claimed_at = lease.token + 1, run.id, "test", now
+        session.add(lease)
         session.commit()
         return run.id
 

@@ -29,6 +29,7 @@ ApiKey = Annotated[str | None, typer.Option(
     help="API key (viewer, operator or admin; `beamtune keys create`).")]
 AsJson = Annotated[bool, typer.Option("--json", help="Print the server's JSON instead of a summary.")]
 Wait = Annotated[bool, typer.Option("--wait", help="Block until the run ends, with a live progress bar.")]
+TONE_STYLE = {"good": "green", "warn": "yellow", "bad": "red"}  # the page's colours of an outcome's tone
 
 
 def console() -> Console:
@@ -77,31 +78,13 @@ def _follow(client: Client, run: dict[str, Any]) -> dict[str, Any]:
         return client.wait_run(run["id"], on_update=update)
 
 
-def _pct(value: Any) -> str:
-    return "-" if value is None else f"{float(value):.0%}"
-
-
-def outcome_text(run: dict[str, Any]) -> str | None:
-    """What the run achieved, in words: the server's own outcome text when it gives one, else from the metrics."""
-    if isinstance(run.get("outcome"), str):
-        return str(run["outcome"])
+def _intensity_line(run: dict[str, Any]) -> str | None:
+    """A correction's numbers beside its outcome: the intensity before and after, and what it cost."""
     m = run.get("metrics") or {}
-    if not m:
+    init, final = m.get("initial_intensity"), m.get("final_intensity")
+    if run["kind"] != "correct" or init is None or final is None:
         return None
-    if run["kind"] == "correct":
-        text = m.get("summary") or ("reached the target (confirmed)" if m.get("success") else "did not reach it")
-        init, final = m.get("initial_intensity"), m.get("final_intensity")
-        where = f", intensity {init:.3f} -> {final:.3f}" if init is not None and final is not None else ""
-        return f"{text} after {m.get('steps')} steps ({m.get('writes')} writes, {m.get('readings')} readings){where}"
-    if run["kind"] == "verify":
-        return (f"verification success {_pct(m.get('success_rate'))} of target {_pct(m.get('target'))}, "
-                f"mean episode length {m.get('mean_episode_length', float('nan')):.2f} steps")
-    verification = m.get("verification")
-    trained = f"{m.get('steps', 0)} of {run['budget']} steps trained"
-    if verification:
-        return (f"{trained}; closing verification {_pct(verification.get('success_rate'))} of target "
-                f"{_pct(verification.get('target'))}")
-    return f"{trained}; no closing verification"
+    return f"{init:.3f} -> {final:.3f} ({m.get('writes')} writes, {m.get('readings')} readings)"
 
 
 def _when(value: str | None) -> dt.datetime | None:
@@ -112,9 +95,13 @@ def run_summary(run: dict[str, Any]) -> list[str]:
     """A run for a person: what, where, outcome, progress, times, policies and the error, one fact a line."""
     by = f" (by {run['created_by']})" if run.get("created_by") else ""
     lines = [f"run {run['id']}: {run['kind']} {run['algorithm']} on {run['machine']} — {run['status']}{by}"]
-    outcome = outcome_text(run)
-    if outcome:
-        lines.append(f"  outcome:  {outcome}")
+    if run.get("outcome"):  # the server's words (service.run_summary.outcome): one way to say it
+        lines.append(f"  outcome:  {run['outcome']}")
+    if run.get("queued_behind"):
+        lines.append(f"  waiting:  {run['queued_behind']['text']}")
+    intensity = _intensity_line(run)
+    if intensity:
+        lines.append(f"  intensity: {intensity}")
     lines.append(f"  progress: {run_progress(run)}")
     created, started, finished = (_when(run.get(k)) for k in ("created_at", "started_at", "finished_at"))
     times = [f"created {created:%Y-%m-%d %H:%M:%S}"] if created else []
@@ -224,12 +211,16 @@ def runs(
     if as_json:
         typer.echo(json.dumps(page))
         return
+    from rich.markup import escape
     from rich.table import Table
 
-    table = Table("id", "kind", "machine", "algorithm", "status", "progress", "created", title=f"{page['total']} runs")
+    table = Table("id", "kind", "machine", "algorithm", "status", "progress", "outcome", "created",
+                  title=f"{page['total']} runs")
     for r in page["items"]:
+        outcome = r.get("outcome") or (r["queued_behind"]["text"] if r.get("queued_behind") else "")
+        style = TONE_STYLE.get(r.get("outcome_tone") or "", "")
         table.add_row(str(r["id"]), r["kind"], r["machine"], r["algorithm"], r["status"], run_progress(r),
-                      r["created_at"][:19])
+                      f"[{style}]{escape(outcome)}[/]" if style else escape(outcome), r["created_at"][:19])
     console().print(table)
 
 
@@ -263,13 +254,23 @@ def policies(
 def promote(
     machine: Annotated[str, typer.Argument(help="Machine name.")],
     policy: Annotated[int, typer.Argument(help="Policy id to make active.")],
+    force: Annotated[bool, typer.Option(
+        "--force", help="Promote it even if it is not verified (admin; audited as a forced promotion).")] = False,
     url: Url = DEFAULT_URL,
     api_key: ApiKey = None,
 ) -> None:
-    """Make a policy the machine's active policy (admin key)."""
-    with _api(url, api_key) as client:
-        result = client.json("POST", f"/machines/{machine}/active-policy", json={"policy": policy})
-    typer.echo(f"policy {result['id']} is now active on {result['machine']}")
+    """Make a policy the machine's active policy (admin key). Only a verified policy is promoted unless
+    --force: the refusal (exit 2) says how many confirmed verification episodes it has and needs."""
+    body: dict[str, Any] = {"policy": policy} | ({"force": True} if force else {})
+    try:
+        result = Client(url, key=api_key).json("POST", f"/machines/{machine}/active-policy", json=body)
+    except ApiError as exc:
+        hint = "; --force promotes it anyway" if exc.status == 409 else ""
+        typer.echo(f"beamtune: error: {exc.detail if exc.status == 409 else exc}{hint}", err=True)
+        raise typer.Exit(2) from None
+    verification = result.get("verification") or {}
+    typer.echo(f"policy {result['id']} is now active on {result['machine']}"
+               + (f" ({verification['text']})" if verification.get("text") else ""))
 
 
 @app.command("import")

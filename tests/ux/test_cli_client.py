@@ -6,6 +6,7 @@ from __future__ import annotations
 import datetime as dt
 import json
 import os
+import re
 import socket
 import subprocess
 import sys
@@ -20,7 +21,7 @@ import typer
 from service.cli import app
 from service.db import migrate
 from service.db.engine import make_engine, make_sessionmaker
-from service.db.models import MachineLease, Run
+from service.db.models import AuditEvent, Episode, MachineLease, Policy, Run
 from tests.ux.conftest import ROOT, serve_api
 
 API = "/api/v1"
@@ -37,7 +38,7 @@ def beamtune(*args: str, env: dict[str, str] | None = None, timeout: float = 120
 def server(tmp_path_factory: pytest.TempPathFactory) -> Any:
     """One server for the module (auth on, embedded jobs); a stale training is never reaped here."""
     workdir = tmp_path_factory.mktemp("cli-client")
-    with serve_api(workdir, {"viewer": "viewer", "operator": "operator"},
+    with serve_api(workdir, {"viewer": "viewer", "operator": "operator", "admin": "admin"},
                    env={"BEAMTUNE_STALE_AFTER_S": "3600"}) as (base, tokens):
         yield base, tokens, f"sqlite:///{workdir / 'beamtune.db'}"
 
@@ -82,11 +83,81 @@ def test_run_summary_in_words_and_json_on_request(server: Any) -> None:
     assert text.returncode == 0, text.stderr
     lines = text.stdout.splitlines()
     assert lines[0].startswith(f"run {run_id}: correct ") and "fermi-sim" in lines[0]
-    assert any(line.strip().startswith("outcome:") and "intensity" in line for line in lines)
+    raw = json.loads(beamtune("runs", str(run_id), "--json", *key).stdout)
+    assert raw["outcome"] and f"  outcome:  {raw['outcome']}" in lines  # the server's words, not the CLI's own
+    m = raw["metrics"]
+    assert f"  intensity: {m['initial_intensity']:.3f} -> {m['final_intensity']:.3f} ({m['writes']} writes, " \
+           f"{m['readings']} readings)" in lines
     assert any(line.strip().startswith("times:") and "took" in line for line in lines)
     assert "{" not in text.stdout  # words, not a JSON dump
-    raw = json.loads(beamtune("runs", str(run_id), "--json", *key).stdout)
     assert raw["id"] == run_id and "metrics" in raw
+
+
+def test_runs_list_shows_the_servers_outcome_and_tone(server: Any) -> None:
+    """The list's outcome column is the server's `outcome` (green/yellow by its tone), not the bare status."""
+    base, tokens, _ = server
+    key = ["--url", base, "--api-key", tokens["operator"]]
+    done = beamtune("correct", "fermi-sim", "--max-steps", "5", "--seed", "3", "--wait", "--json", "--queue", *key)
+    run = json.loads(beamtune("runs", str(json.loads(done.stdout)["run_id"]), "--json", *key).stdout)
+    listed = beamtune("runs", "--kind", "correct", *key, env={"COLUMNS": "400"})  # no wrapping: one run a line
+    assert listed.returncode == 0, listed.stderr
+    rows = [[cell.strip() for cell in re.split("[│┃]", line)[1:-1]] for line in listed.stdout.splitlines()
+            if re.match("[│┃]", line)]  # rich's header and body rows
+    header, row = rows[0], next(r for r in rows if r[0] == str(run["id"]))
+    assert run["outcome"] and row[header.index("outcome")] == run["outcome"], (run["outcome"], row)
+
+
+def _policy(database_url: str, machine: str, confirmed: int) -> int:
+    """A trained policy (its training ended a minute ago) with `confirmed` confirmed verification episodes
+    since (rows as the jobs leave them: the server's rule counts them, not the CLI)."""
+    now = dt.datetime.now(dt.UTC)
+    with make_sessionmaker(make_engine(database_url))() as session:
+        train = Run(kind="train", machine=machine, algorithm="naf2", budget=10, status="succeeded",
+                    started_at=now - dt.timedelta(minutes=2), finished_at=now - dt.timedelta(minutes=1))
+        session.add(train)
+        session.flush()
+        policy = Policy(machine=machine, algorithm="naf2", run_id=train.id, weights=b"-", sha256="0" * 64)
+        session.add(policy)
+        session.flush()
+        if confirmed:
+            check = Run(kind="verify", machine=machine, algorithm="naf2", budget=confirmed, status="succeeded",
+                        policy_id=policy.id, started_at=now, finished_at=now)
+            session.add(check)
+            session.flush()
+            session.add_all(Episode(run_id=check.id, index=i, length=3, success=True, ended_at=now)
+                            for i in range(confirmed))
+        session.commit()
+        return policy.id
+
+
+def _promotions(database_url: str, policy: int) -> list[str]:
+    with make_sessionmaker(make_engine(database_url))() as session:
+        rows = session.query(AuditEvent).filter(AuditEvent.event.startswith("promote")).all()
+        return [row.event for row in rows if (row.details or {}).get("policy") == policy]
+
+
+def test_promote_refuses_an_unverified_policy_in_one_line_unless_forced(server: Any) -> None:
+    base, tokens, database_url = server
+    key = ["--url", base, "--api-key", tokens["admin"]]
+    machine = "fermi-2020-twin"  # not the machine the corrections above use: a fake policy must not run there
+    unverified = _policy(database_url, machine, confirmed=5)
+    refused = beamtune("promote", machine, str(unverified), *key)
+    assert refused.returncode == 2 and "Traceback" not in refused.stderr and refused.stderr.count("\n") == 1
+    assert f"policy {unverified} is not verified: 5 confirmed of 5 verification episodes" in refused.stderr
+    assert "(20 needed)" in refused.stderr and "--force" in refused.stderr, refused.stderr
+    assert _promotions(database_url, unverified) == []
+
+    forced = beamtune("promote", machine, str(unverified), "--force", *key)
+    assert forced.returncode == 0, forced.stderr
+    assert forced.stdout.startswith(f"policy {unverified} is now active on {machine} (not verified: 5 confirmed")
+    assert _promotions(database_url, unverified) == ["promote:forced"]
+
+    verified = _policy(database_url, machine, confirmed=20)
+    promoted = beamtune("promote", machine, str(verified), *key)  # no --force: no force sent
+    assert promoted.returncode == 0 and "(verified: 20 confirmed of 20" in promoted.stdout, promoted.stderr
+    assert _promotions(database_url, verified) == ["promote"]
+    operator = beamtune("promote", machine, str(verified), "--force", "--url", base, "--api-key", tokens["operator"])
+    assert operator.returncode == 2 and operator.stderr.count("\n") == 1 and "403" in operator.stderr
 
 
 def test_did_you_mean_for_params_and_machines(server: Any) -> None:

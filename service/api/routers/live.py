@@ -21,7 +21,7 @@ from service import series
 from service.api.deps import AppState, PrincipalDep, SessionDep, StateDep
 from service.api.errors import not_found
 from service.api.run_view import run_out
-from service.api.schemas import DbId, RunOut
+from service.api.schemas import DbId
 from service.api.streams import SlotStream
 from service.db.models import FINISHED_STATUSES, Episode, Run
 from service.machine_state import make_shared_env
@@ -48,9 +48,10 @@ def run_series(run_id: DbId, session: SessionDep) -> dict[str, Any]:
 
 @router.get("/runs/{run_id}/plot.png", response_class=Response, responses={200: {"content": {"image/png": {}}}})
 def run_plot(run_id: DbId, session: SessionDep) -> Response:
-    """Learning curve (training) or intensity trace (correction, verification), as `beamtune runs plot` saves."""
+    """Learning curve (training) or intensity trace (correction, verification), as `beamtune plot` saves;
+    the run as GET /runs/{id} shows it (its outcome in words goes in the title)."""
     run = _run(session, run_id)
-    png = run_figure_png(RunOut.model_validate(run).model_dump(mode="json"), series.run_series(session, run))
+    png = run_figure_png(run_out(session, run).model_dump(mode="json"), series.run_series(session, run))
     return Response(png, media_type="image/png")
 
 

@@ -241,13 +241,23 @@ def policies(
         return
     from rich.table import Table
 
-    table = Table("id", "machine", "algorithm", "kind", "steps", "active", "verified success", "mean length")
+    table = Table("id", "machine", "algorithm", "kind", "steps", "active", "verified (promotable)",
+                  "last verification", "mean length")
     for p in page["items"]:
         v = p["metrics"].get("verification") or {}
         active = "yes" if p["active"] else ""
         table.add_row(str(p["id"]), p["machine"], p["algorithm"], p["kind"], str(p["steps"]), active,
-                      str(v.get("success_rate", "")), str(v.get("mean_episode_length", "")))
+                      _verified(p.get("verification")), str(v.get("success_rate", "")),
+                      str(v.get("mean_episode_length", "")))
     console().print(table)
+
+
+def _verified(verification: dict[str, Any] | None) -> str:
+    """The rule that `promote` applies, from the server: 'yes (23/20 confirmed)', 'no (5/20 confirmed)'."""
+    if not verification:
+        return ""
+    head = "[green]yes[/]" if verification["verified"] else "[yellow]no[/]"
+    return f"{head} ({verification['confirmed']}/{verification['needed']} confirmed)"
 
 
 @app.command()

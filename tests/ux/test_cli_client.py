@@ -146,6 +146,8 @@ def test_promote_refuses_an_unverified_policy_in_one_line_unless_forced(server: 
     assert f"policy {unverified} is not verified: 5 confirmed of 5 verification episodes" in refused.stderr
     assert "(20 needed)" in refused.stderr and "--force" in refused.stderr, refused.stderr
     assert _promotions(database_url, unverified) == []
+    listed = beamtune("policies", "--machine", machine, *key, env={"COLUMNS": "400"})
+    assert "no (5/20 confirmed)" in listed.stdout, listed.stdout  # the rule promote applies, not a closing rate
 
     forced = beamtune("promote", machine, str(unverified), "--force", *key)
     assert forced.returncode == 0, forced.stderr

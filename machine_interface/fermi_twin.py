@@ -85,11 +85,15 @@ def twin_intensity(
 
 
 # -- fitting ---------------------------------------------------------------------------------
+# theta = (amp, log beta, c (n), tril(L) with log diagonal (n(n+1)/2)[, pedestal]): A = L L^T is
+# positive definite by construction, so q = (s-c)^T A (s-c) = |L^T (s-c)|^2. With the pedestal
+# (17 parameters for n = 4) the model is I = p + amp * exp(-(q/2)^beta), the physics peer of
+# `bench model` and the prior of the physics-residual dynamics model; without it, the twin's.
 def _unpack(theta: FloatArray, n: int) -> tuple[float, float, FloatArray, NDArray[np.float64]]:
     amp, beta = float(theta[0]), float(np.exp(theta[1]))
     center = theta[2 : 2 + n]
     lower = np.zeros((n, n))
-    lower[np.tril_indices(n)] = theta[2 + n :]
+    lower[np.tril_indices(n)] = theta[2 + n : 2 + n + n * (n + 1) // 2]
     lower[np.diag_indices(n)] = np.exp(lower[np.diag_indices(n)])  # positive diagonal: A positive definite
     return amp, beta, center, lower @ lower.T
 
@@ -101,18 +105,46 @@ def _pack(amp: float, beta: float, center: FloatArray, matrix: NDArray[np.float6
     return np.concatenate([[amp, np.log(beta)], center, lower[np.tril_indices(n)]])
 
 
-def fit_landscape(states: FloatArray, intensity: FloatArray, seed: int = 0) -> tuple[FloatArray, float]:
-    """Least-squares fit of (amp, beta, c, A) from a few starts; returns (theta, cost)."""
+def ridge_size(n: int, pedestal: bool) -> int:
+    """Parameters of the ridge in n dimensions: 2 + n + n(n+1)/2, plus one for the pedestal."""
+    return 2 + n + n * (n + 1) // 2 + int(pedestal)
+
+
+def ridge_intensity(states: FloatArray, theta: FloatArray) -> FloatArray:
+    """The ridge at `states` for a packed theta (with or without the pedestal, told by its length)."""
+    n = states.shape[-1]
+    amp, beta, center, matrix = _unpack(theta, n)
+    pedestal = float(theta[-1]) if len(theta) == ridge_size(n, True) else 0.0
+    return twin_intensity(states, amp, beta, center, matrix) + pedestal
+
+
+def fit_landscape(
+    states: FloatArray, intensity: FloatArray, seed: int = 0, *, pedestal: bool = False, restarts: int = 5,
+    weights: FloatArray | None = None,
+) -> tuple[FloatArray, float]:
+    """Least-squares fit of (amp, beta, c, A[, p]) from `restarts` starts; returns (theta, cost).
+
+    Four starts on a grid (widths 0.1 and 0.25, beta 1 and 2, at the centre of the top decile)
+    and `restarts - 4` seeded random ones around it; `weights` (one per row, e.g. 1/variance)
+    make it weighted least squares. The twin's fit is the default (no pedestal, 5 starts).
+    """
+    if restarts < 5:
+        raise ValueError("the fit needs at least 5 starts (4 on the grid, 1 random)")
     n = states.shape[1]
     rng = np.random.default_rng(seed)
     top = states[intensity >= np.quantile(intensity, 0.9)]
     centre0 = top.mean(axis=0) if len(top) else states.mean(axis=0)
-    starts = [_pack(1.0, beta, centre0, np.eye(n) / width**2) for width in (0.1, 0.25) for beta in (1.0, 2.0)]
-    starts += [_pack(1.0, 1.0, np.clip(centre0 + rng.normal(0, 0.1, n), 0, 1), np.eye(n) / 0.2**2)]
+    base = float(np.quantile(intensity, 0.1)) if pedestal else 0.0
+    amp0 = float(intensity.max()) - base if pedestal else 1.0
+    starts = [_pack(amp0, beta, centre0, np.eye(n) / width**2) for width in (0.1, 0.25) for beta in (1.0, 2.0)]
+    starts += [_pack(amp0, 1.0, np.clip(centre0 + rng.normal(0, 0.1, n), 0, 1), np.eye(n) / 0.2**2)
+               for _ in range(restarts - 4)]
+    if pedestal:
+        starts = [np.r_[theta0, base] for theta0 in starts]
+    root_w = np.ones(len(intensity)) if weights is None else np.sqrt(np.asarray(weights, dtype=np.float64))
 
     def residuals(theta: FloatArray) -> FloatArray:
-        amp, beta, center, matrix = _unpack(theta, n)
-        return twin_intensity(states, amp, beta, center, matrix) - intensity
+        return root_w * (ridge_intensity(states, theta) - intensity)
 
     best: Any = None
     for theta0 in starts:

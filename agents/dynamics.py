@@ -16,20 +16,32 @@ standardised; `sigma_eps` is given in standardised target units. Early stopping 
 Reward model (`reward_input`): "joint" is one network (s, a) -> (ds, r) per member;
 "next_state" adds a reward network on the (predicted) next state, r = g_j(s + ds_j),
 because at FERMI the reward depends only on where the machine lands.
+
+Reward model (`model`): "ensemble" is the above; "physics-residual" makes each member's reward
+net a super-Gaussian ridge with pedestal, r = p + amp exp(-(|L^T(s' - c)|^2 / 2)^beta), plus a
+small anchored network residual. At every fit the ridge is refitted to the data passed in
+(SciPy least squares, machine_interface.fermi_twin.fit_landscape) and each member's ridge
+parameters are anchored at that fit plus its own fixed draw of `ridge_prior_scale` standard
+errors: a 17-parameter ridge extrapolates to the peak where ~750 points leave a network
+guessing (benchmarks/README.md, "A model that beats the physics fit").
 """
 
 from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, Protocol
 
 import numpy as np
 import torch
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+from scipy.optimize import nnls
 from torch import nn
+
+from machine_interface.fermi_twin import fit_landscape, ridge_intensity, ridge_size
 
 FloatArray = NDArray[np.float64]
 
@@ -55,6 +67,25 @@ class EnsembleConfig(BaseModel):
     loss_threshold: float = Field(
         0.0, ge=0, le=1e6, description="a member also stops once its validation MSE is below this"
     )
+    model: Literal["ensemble", "physics-residual"] = Field(
+        "ensemble", description="reward net: the MLP ensemble, or a refitted ridge per member plus a small residual net"
+    )
+    residual_units: int = Field(8, ge=0, le=512, description="physics-residual: residual net width (0: ridge only)")
+    residual_prior_std: float = Field(0.1, gt=0, le=10, description="physics-residual: the residual net's prior std")
+    ridge_prior_scale: float = Field(
+        3.0, gt=0, le=100, description="physics-residual: anchor spread of the ridge parameters, in standard errors"
+    )
+    ridge_restarts: int = Field(5, ge=5, le=100, description="physics-residual: seeded starts of the ridge fit")
+    heteroscedastic: bool = Field(
+        True, description="physics-residual: noise variance a + b * (r - p), fitted to the ridge's residuals, "
+        "weights the fit and sets each prediction's interval"
+    )
+
+    @model_validator(mode="after")
+    def _ridge_on_next_state(self) -> EnsembleConfig:
+        if self.model == "physics-residual" and self.reward_input != "next_state":
+            raise ValueError("model 'physics-residual' is a reward model of the next state: reward_input 'next_state'")
+        return self
 
 
 class BatchedMLP(nn.Module):
@@ -113,6 +144,133 @@ class BatchedMLP(nn.Module):
         return total
 
 
+class Anchored(Protocol):
+    """What `_fit_batched` trains: M members at once, each pulled toward its own anchor."""
+
+    n_members: int
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor: ...
+    def parameters(self) -> Iterator[nn.Parameter]: ...
+    def anchor_penalty(self) -> torch.Tensor: ...
+    def reset_to_anchors(self) -> None: ...
+
+
+def torch_ridge(s: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
+    """fermi_twin.ridge_intensity with a pedestal, batched over members: s (M, B, n), theta (M, P) -> (M, B)."""
+    n = s.shape[-1]
+    amp, beta = theta[:, 0:1], torch.exp(theta[:, 1:2])
+    center = theta[:, 2 : 2 + n]
+    rows, cols = torch.tril_indices(n, n)
+    lower = torch.zeros(theta.shape[0], n, n, dtype=theta.dtype)
+    lower[:, rows, cols] = theta[:, 2 + n : 2 + n + len(rows)]
+    diag = torch.arange(n)
+    lower[:, diag, diag] = torch.exp(lower[:, diag, diag])
+    z = torch.bmm(s - center[:, None, :], lower)  # rows (L^T (s - c))^T
+    q = (z**2).sum(dim=-1).clamp_min(1e-12)
+    return theta[:, -1:] + amp * torch.exp(-((q / 2.0) ** beta))
+
+
+class RidgeResidual(nn.Module):
+    """Per member: the ridge (its own anchored parameters) plus a small anchored MLP, on the
+    scaled next state x in [-1, 1]; outputs the standardised reward (M, B, 1) like BatchedMLP.
+
+    `set_prior` (at each fit) moves the anchors to the new ridge fit plus each member's fixed
+    draw `z` of standard errors, and the scalers; the penalty is sum ((theta - anchor) / prior std)^2.
+    """
+
+    z: torch.Tensor
+    anchor_theta: torch.Tensor
+    start_theta: torch.Tensor
+    theta_std: torch.Tensor
+    low: torch.Tensor
+    span: torch.Tensor
+    y_stats: torch.Tensor
+    noise: torch.Tensor
+
+    def __init__(self, n_members: int, n_in: int, config: EnsembleConfig, generator: torch.Generator) -> None:
+        super().__init__()
+        size = ridge_size(n_in, True)
+        self.n_members = n_members
+        self.theta = nn.Parameter(torch.zeros(n_members, size, dtype=torch.float64))
+        self.register_buffer("z", torch.randn(n_members, size, generator=generator, dtype=torch.float64))
+        self.register_buffer("anchor_theta", torch.zeros(n_members, size, dtype=torch.float64))
+        self.register_buffer("start_theta", torch.zeros(size, dtype=torch.float64))
+        self.register_buffer("theta_std", torch.ones(size, dtype=torch.float64))
+        self.register_buffer("low", torch.zeros(n_in, dtype=torch.float64))
+        self.register_buffer("span", torch.ones(n_in, dtype=torch.float64))
+        self.register_buffer("y_stats", torch.tensor([0.0, 1.0], dtype=torch.float64))  # reward mean, std
+        self.register_buffer("noise", torch.zeros(2, dtype=torch.float64))  # variance a + b * (r - p)
+        self.residual = (BatchedMLP(n_members, n_in, 1, config.residual_units, config.hidden_layers,
+                                    config.residual_prior_std, generator) if config.residual_units else None)
+        self.prior_scale = config.ridge_prior_scale
+
+    def set_prior(self, theta: FloatArray, std: FloatArray, low: FloatArray, span: FloatArray, y_mean: float,
+                  y_std: float, noise: FloatArray) -> None:
+        with torch.no_grad():
+            prior_std = torch.as_tensor(self.prior_scale * std)
+            self.theta_std.copy_(prior_std)
+            self.anchor_theta.copy_(torch.as_tensor(theta)[None] + self.z * prior_std)
+            self.start_theta.copy_(torch.as_tensor(theta))
+            self.low.copy_(torch.as_tensor(low))
+            self.span.copy_(torch.as_tensor(span))
+            self.y_stats.copy_(torch.tensor([y_mean, y_std]))
+            self.noise.copy_(torch.as_tensor(noise))
+
+    def reset_to_anchors(self) -> None:
+        """Ridges start at the prior fit, not at their anchors: started one draw away, gradient
+        descent on the non-convex ridge sometimes ends in another basin (a member at RMSE 0.5)."""
+        with torch.no_grad():
+            self.theta.copy_(self.start_theta.expand_as(self.theta))
+        if self.residual is not None:
+            self.residual.reset_to_anchors()
+
+    def ridge(self, x: torch.Tensor) -> torch.Tensor:
+        """The members' ridges in reward units, (M, B)."""
+        s = self.low + (x.double() + 1.0) / 2.0 * self.span
+        return torch_ridge(s, self.theta)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        out = ((self.ridge(x) - self.y_stats[0]) / self.y_stats[1])[..., None].float()
+        return out if self.residual is None else out + self.residual(x)
+
+    def anchor_penalty(self) -> torch.Tensor:
+        total = (((self.theta - self.anchor_theta) / self.theta_std) ** 2).sum(dim=1).float()
+        return total if self.residual is None else total + self.residual.anchor_penalty()
+
+    def noise_std(self, reward: FloatArray) -> FloatArray:
+        """The aleatoric std (reward units) where the ridge predicts `reward`: sqrt(a + b (r - p))."""
+        pedestal = float(self.anchor_theta[:, -1].mean())
+        a, b = (float(v) for v in self.noise)
+        return np.sqrt(np.maximum(a + b * np.maximum(np.asarray(reward) - pedestal, 0.0), 1e-12))
+
+
+def fit_ridge_prior(states: FloatArray, rewards: FloatArray, seed: int, restarts: int,
+                    heteroscedastic: bool) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The ridge with pedestal fitted to (s', r): theta, its standard errors and the noise model (a, b).
+
+    Heteroscedastic: the noise variance a + b * (ridge - p) (relative noise near the top, the
+    pedestal's far from it) is fitted to the squared residuals (NNLS) and the ridge refitted with
+    weights 1 / variance, twice; otherwise b = 0. Standard errors from the (weighted) Jacobian.
+    """
+    theta, _ = fit_landscape(states, rewards, seed, pedestal=True, restarts=restarts)
+    weights = np.ones(len(rewards))
+    coef = np.array([float(np.mean((ridge_intensity(states, theta) - rewards) ** 2)), 0.0])
+    for _ in range(2 if heteroscedastic else 0):
+        pred = ridge_intensity(states, theta)
+        features = np.stack([np.ones(len(pred)), np.maximum(pred - theta[-1], 0.0)], axis=1)
+        coef, _ = nnls(features, (pred - rewards) ** 2)
+        weights = 1.0 / np.maximum(features @ coef, 1e-8)
+        theta, _ = fit_landscape(states, rewards, seed, pedestal=True, restarts=restarts, weights=weights)
+    eps = 1e-6
+    jac = np.stack([(ridge_intensity(states, theta + eps * e) - ridge_intensity(states, theta - eps * e)) / (2 * eps)
+                    for e in np.eye(len(theta))], axis=1)
+    if not heteroscedastic:
+        weights = weights / coef[0]
+    cov = np.linalg.pinv(jac.T @ (weights[:, None] * jac))
+    std = np.clip(np.sqrt(np.maximum(np.diag(cov), 0.0)), 1e-4, 0.5)
+    return theta, std, coef
+
+
 @dataclass
 class FitReport:
     epochs: int  # epochs run (the longest member)
@@ -133,9 +291,11 @@ class _Scaler:
 
 
 def _fit_batched(
-    net: BatchedMLP, x: FloatArray, y: FloatArray, config: EnsembleConfig, rng: np.random.Generator
+    net: Anchored, x: FloatArray, y: FloatArray, config: EnsembleConfig, rng: np.random.Generator,
+    weights: FloatArray | None = None,
 ) -> FitReport:
-    """Minibatch Adam on all members at once, each with its own 80/20 split and early stopping."""
+    """Minibatch Adam on all members at once, each with its own 80/20 split and early stopping;
+    `weights` (per row, mean 1: inverse noise variances) weight the squared errors."""
     m = net.n_members
     n = len(x)
     n_val = max(1, round(config.validation_fraction * n)) if n >= 5 else 0
@@ -145,7 +305,8 @@ def _fit_batched(
     val_idx = torch.as_tensor(perms[:, n_tr:]) if n_val else tr_idx
     xt = torch.as_tensor(x, dtype=torch.float32)
     yt = torch.as_tensor(y, dtype=torch.float32)
-    x_val, y_val = xt[val_idx], yt[val_idx]  # (M, n_val, .)
+    wt = torch.as_tensor(np.ones(n) if weights is None else weights, dtype=torch.float32)[:, None]
+    x_val, y_val, w_val = xt[val_idx], yt[val_idx], wt[val_idx]  # (M, n_val, .)
     gamma_scale = config.sigma_eps**2 / max(n_tr, 1)  # (1/N) Gamma with Gamma = sigma_eps^2 / sigma_prior^2
     net.reset_to_anchors()
     opt = torch.optim.Adam(net.parameters(), lr=config.learning_rate)
@@ -161,13 +322,13 @@ def _fit_batched(
             cols = order[:, start : start + batch]
             idx = torch.gather(tr_idx, 1, cols)
             pred = net(xt[idx])
-            mse = ((pred - yt[idx]) ** 2).mean(dim=(1, 2))
+            mse = (wt[idx] * (pred - yt[idx]) ** 2).mean(dim=(1, 2))
             loss = (mse + gamma_scale * net.anchor_penalty()).sum()
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
         with torch.no_grad():
-            val = ((net(x_val) - y_val) ** 2).mean(dim=(1, 2))
+            val = (w_val * (net(x_val) - y_val) ** 2).mean(dim=(1, 2))
             improved = (val < best) & active
             best = torch.where(improved, val, best)
             for p, saved in zip(net.parameters(), best_state, strict=True):
@@ -179,7 +340,7 @@ def _fit_batched(
     with torch.no_grad():
         for p, saved in zip(net.parameters(), best_state, strict=True):
             p.copy_(saved)
-        train = ((net(xt[tr_idx]) - yt[tr_idx]) ** 2).mean(dim=(1, 2))
+        train = (wt[tr_idx] * (net(xt[tr_idx]) - yt[tr_idx]) ** 2).mean(dim=(1, 2))
     return FitReport(epoch, train.tolist(), best.tolist())
 
 
@@ -189,6 +350,7 @@ class Prediction:
 
     next_obs: FloatArray  # (M, B, obs_dim)
     rewards: FloatArray  # (M, B)
+    reward_noise: FloatArray | None = None  # (B,) aleatoric std where the model knows it per point
 
     @property
     def next_obs_mean(self) -> FloatArray:
@@ -229,8 +391,11 @@ class AnchoredEnsemble:
         joint = c.reward_input == "joint"
         self.dynamics = BatchedMLP(c.n_members, obs_dim + action_dim, obs_dim + (1 if joint else 0),
                                    c.hidden_units, c.hidden_layers, c.prior_std, gen)
-        self.reward_net = None if joint else BatchedMLP(c.n_members, obs_dim, 1, c.hidden_units, c.hidden_layers,
-                                                        c.prior_std, gen)
+        self.reward_net: BatchedMLP | RidgeResidual | None = None
+        if c.model == "physics-residual":
+            self.reward_net = RidgeResidual(c.n_members, obs_dim, c, gen)
+        elif not joint:
+            self.reward_net = BatchedMLP(c.n_members, obs_dim, 1, c.hidden_units, c.hidden_layers, c.prior_std, gen)
         self.obs_bounds = obs_bounds
         self.action_bounds = action_bounds
         # Standardisation of targets; set by fit().
@@ -274,11 +439,28 @@ class AnchoredEnsemble:
             reports["joint"] = _fit_batched(self.dynamics, x, y, self.config, self.rng)
         else:
             reports["dynamics"] = _fit_batched(self.dynamics, x, y[:, :-1], self.config, self.rng)
+            weights = None
+            if isinstance(self.reward_net, RidgeResidual):
+                weights = self._set_ridge_prior(self.reward_net, next_obs, rewards[:, 0])
             reports["reward"] = _fit_batched(self.reward_net, self._obs_inputs(next_obs), y[:, -1:], self.config,
-                                             self.rng)
+                                             self.rng, weights)
         self.fitted = True
         self.last_fit = reports
         return reports
+
+    def _set_ridge_prior(self, net: RidgeResidual, next_obs: FloatArray, rewards: FloatArray) -> FloatArray:
+        """Refit the ridge prior to this data (never a fixed one: the ridge turns over months);
+        returns the rows' weights (inverse noise variance, mean 1)."""
+        assert self.obs_bounds is not None
+        c = self.config
+        theta, std, noise = fit_ridge_prior(next_obs, rewards, int(self.rng.integers(2**31)), c.ridge_restarts,
+                                            c.heteroscedastic)
+        low = np.asarray(self.obs_bounds[0], dtype=np.float64)
+        net.set_prior(theta, std, low, _Scaler(*self.obs_bounds).span, float(self.y_mean[-1]), float(self.y_std[-1]),
+                      noise)
+        variance = noise[0] + noise[1] * np.maximum(ridge_intensity(next_obs, theta) - theta[-1], 0.0)
+        weights = 1.0 / np.maximum(variance, 1e-8)
+        return np.asarray(weights / weights.mean(), dtype=np.float64)
 
     # -- prediction --------------------------------------------------------------------------
     @torch.no_grad()
@@ -300,7 +482,8 @@ class AnchoredEnsemble:
             xr = torch.as_tensor(self._obs_inputs(next_obs), dtype=torch.float32)
             r_std = self.reward_net(xr).numpy()[..., 0].astype(np.float64)
         rewards = r_std * self.y_std[d] + self.y_mean[d]
-        return Prediction(next_obs, rewards)
+        noise = self.reward_net.noise_std(rewards.mean(axis=0)) if isinstance(self.reward_net, RidgeResidual) else None
+        return Prediction(next_obs, rewards, noise)
 
     def noise_std(self) -> FloatArray:
         """sigma_eps in data units per target (ds..., r): the aleatoric part of a predictive interval."""

@@ -27,6 +27,7 @@ import torch
 
 from agents.data import Transitions, commanded_setting, load_fermi_pickle
 from agents.dynamics import AnchoredEnsemble, EnsembleConfig
+from machine_interface.fermi_twin import fit_landscape, ridge_intensity, ridge_size
 
 StateTarget = Literal["commanded", "readback"]
 Z95 = 1.959963984540054
@@ -60,13 +61,37 @@ def evaluate_ensemble(train: Transitions, test: Transitions, config: EnsembleCon
     reports = model.fit(train.obs, train.actions, train.rewards, target(train))
     fit_s = time.perf_counter() - t0
     pred = model.predict(test.obs, test.actions)
-    noise_r = model.noise_std()[-1]
-    std_r = np.sqrt(pred.reward_std**2 + noise_r**2)  # epistemic spread plus sigma_eps (aleatoric)
+    # Epistemic spread plus the aleatoric noise: sigma_eps, or the model's own per point (physics-residual).
+    noise_r = model.noise_std()[-1] if pred.reward_noise is None else pred.reward_noise
+    std_r = np.sqrt(pred.reward_std**2 + noise_r**2)
     out: dict[str, Any] = dict(_metrics(pred.reward_mean, std_r, pred.next_obs_mean, test, target(test)))
-    out["epistemic_reward_std"] = float(pred.reward_std.mean())
+    out["epistemic_reward_std"] = float(pred.reward_std.mean())  # the members' spread on the test part
+    out["member_reward_rmse"] = np.sqrt(np.mean((pred.rewards - test.rewards) ** 2, axis=1)).tolist()
     out["fit_seconds"] = fit_s
     out["epochs"] = {k: r.epochs for k, r in reports.items()}
     return out
+
+
+def evaluate_physics(train: Transitions, test: Transitions, seed: int, restarts: int = 8) -> dict[str, Any]:
+    """The peer: the 17-parameter ridge with pedestal, I = p + amp exp(-(q/2)^beta), fitted by least
+    squares (the twin's fit, `restarts` seeded starts) to the commanded states of the training part;
+    its interval is +-1.96 the training residuals' std. It predicts the reward only."""
+    t0 = time.perf_counter()
+    states = commanded_next_obs(train)
+    theta, _ = fit_landscape(states, 1.0 + train.rewards, seed, pedestal=True, restarts=restarts)
+    fit_s = time.perf_counter() - t0
+    noise = float(np.std(ridge_intensity(states, theta) - 1.0 - train.rewards))
+    pred = ridge_intensity(commanded_next_obs(test), theta) - 1.0
+    inside = np.abs(test.rewards - pred) <= Z95 * noise
+    return {
+        "reward_rmse": float(np.sqrt(np.mean((pred - test.rewards) ** 2))),
+        "coverage_95": float(np.mean(inside)),
+        "mean_interval_halfwidth": Z95 * noise,
+        "n_params": ridge_size(train.obs.shape[1], True),
+        "restarts": restarts,
+        "theta": theta.tolist(),
+        "fit_seconds": fit_s,
+    }
 
 
 def evaluate_constant(train: Transitions, test: Transitions, state_target: StateTarget) -> dict[str, float]:
@@ -79,7 +104,8 @@ def evaluate_constant(train: Transitions, test: Transitions, state_target: State
 
 
 def run(data_path: str | Path, seed: int = 0, train_fraction: float = 0.8, members: int = 3,
-        state_target: StateTarget = "commanded", ensemble: dict[str, Any] | None = None) -> dict[str, Any]:
+        state_target: StateTarget = "commanded", ensemble: dict[str, Any] | None = None,
+        physics_restarts: int = 8, physics_residual: dict[str, Any] | None = None) -> dict[str, Any]:
     torch.set_num_threads(1)
     data = load_fermi_pickle(data_path)
     if len(data) < 10:
@@ -105,6 +131,13 @@ def run(data_path: str | Path, seed: int = 0, train_fraction: float = 0.8, membe
     result["ensemble_joint_reward"] = evaluate_ensemble(train, test, joint, seed, state_target)
     result["single_network"] = evaluate_ensemble(train, test, single, seed, state_target)
     result["constant"] = evaluate_constant(train, test, state_target)
+    result["physics"] = evaluate_physics(train, test, seed, physics_restarts)
+    residual = EnsembleConfig.model_validate({**config.model_dump(), "model": "physics-residual",
+                                              **DEFAULT_PHYSICS_RESIDUAL, **(physics_residual or {})})
+    result["physics_residual_config"] = residual.model_dump()
+    result["physics_residual"] = evaluate_ensemble(train, test, residual, seed, state_target)
+    for key in ("ensemble", "physics_residual"):
+        result[f"{key}_vs_physics"] = result[key]["reward_rmse"] / result["physics"]["reward_rmse"]
     for key in ("reward_rmse", "state_rmse", "coverage_95"):
         result[key] = result["ensemble"][key]
     result["load_avg_after"] = list(os.getloadavg())
@@ -119,6 +152,11 @@ def run(data_path: str | Path, seed: int = 0, train_fraction: float = 0.8, membe
 DEFAULT_REAL_DATA: dict[str, Any] = {
     "sigma_eps": 0.5, "learning_rate": 3e-3, "max_epochs": 500, "hidden_units": 10, "patience": 40,
 }
+
+
+# The physics-residual model's settings on the real buffers (benchmarks/README.md, "A model that
+# beats the physics fit").
+DEFAULT_PHYSICS_RESIDUAL: dict[str, Any] = {}
 
 
 def main(data: str, out: str | None, **kw: Any) -> dict[str, Any]:

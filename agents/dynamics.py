@@ -477,13 +477,23 @@ class AnchoredEnsemble:
         if self.obs_bounds is not None:
             next_obs = np.clip(next_obs, self.obs_bounds[0], self.obs_bounds[1])
         if self.reward_net is None:
-            r_std = out[..., d]
+            rewards = out[..., d] * self.y_std[d] + self.y_mean[d]
         else:
-            xr = torch.as_tensor(self._obs_inputs(next_obs), dtype=torch.float32)
-            r_std = self.reward_net(xr).numpy()[..., 0].astype(np.float64)
-        rewards = r_std * self.y_std[d] + self.y_mean[d]
+            rewards = self.predict_reward(next_obs)
         noise = self.reward_net.noise_std(rewards.mean(axis=0)) if isinstance(self.reward_net, RidgeResidual) else None
         return Prediction(next_obs, rewards, noise)
+
+    @torch.no_grad()
+    def predict_reward(self, next_obs: FloatArray) -> FloatArray:
+        """Every member's reward (M, B) at given next states, (B, obs_dim) or one per member (M, B, obs_dim):
+        the reward net alone, without the state model's error (`reward_input` "next_state" only)."""
+        if self.reward_net is None:
+            raise ValueError("a joint reward model predicts the reward from (s, a), not from the next state")
+        x = torch.as_tensor(self._obs_inputs(np.asarray(next_obs, dtype=np.float64)), dtype=torch.float32)
+        if x.dim() == 2:
+            x = x.expand(self.config.n_members, -1, -1)
+        d = self.obs_dim
+        return np.asarray(self.reward_net(x).numpy()[..., 0], dtype=np.float64) * self.y_std[d] + self.y_mean[d]
 
     def noise_std(self) -> FloatArray:
         """sigma_eps in data units per target (ds..., r): the aleatoric part of a predictive interval."""

@@ -67,15 +67,22 @@ def evaluate_ensemble(train: Transitions, test: Transitions, config: EnsembleCon
     out: dict[str, Any] = dict(_metrics(pred.reward_mean, std_r, pred.next_obs_mean, test, target(test)))
     out["epistemic_reward_std"] = float(pred.reward_std.mean())  # the members' spread on the test part
     out["member_reward_rmse"] = np.sqrt(np.mean((pred.rewards - test.rewards) ** 2, axis=1)).tolist()
+    if model.reward_net is not None:
+        # The reward net at the true target state: what the reward model does without the state model's error.
+        at_target = model.predict_reward(target(test)).mean(axis=0)
+        out["reward_rmse_at_target_state"] = float(np.sqrt(np.mean((at_target - test.rewards) ** 2)))
     out["fit_seconds"] = fit_s
+    out["_predicted_next_obs"] = pred.next_obs_mean  # for the physics peer at the same states; not reported
     out["epochs"] = {k: r.epochs for k, r in reports.items()}
     return out
 
 
-def evaluate_physics(train: Transitions, test: Transitions, seed: int, restarts: int = 8) -> dict[str, Any]:
+def evaluate_physics(train: Transitions, test: Transitions, seed: int, restarts: int = 8,
+                     predicted_states: np.ndarray | None = None) -> dict[str, Any]:
     """The peer: the 17-parameter ridge with pedestal, I = p + amp exp(-(q/2)^beta), fitted by least
     squares (the twin's fit, `restarts` seeded starts) to the commanded states of the training part;
-    its interval is +-1.96 the training residuals' std. It predicts the reward only."""
+    its interval is +-1.96 the training residuals' std. It predicts the reward only, at the commanded
+    test states and, for a comparison at equal states, at an ensemble's `predicted_states`."""
     t0 = time.perf_counter()
     states = commanded_next_obs(train)
     theta, _ = fit_landscape(states, 1.0 + train.rewards, seed, pedestal=True, restarts=restarts)
@@ -90,6 +97,8 @@ def evaluate_physics(train: Transitions, test: Transitions, seed: int, restarts:
         "n_params": ridge_size(train.obs.shape[1], True),
         "restarts": restarts,
         "theta": theta.tolist(),
+        "reward_rmse_at_predicted_state": None if predicted_states is None else float(
+            np.sqrt(np.mean((ridge_intensity(predicted_states, theta) - 1.0 - test.rewards) ** 2))),
         "fit_seconds": fit_s,
     }
 
@@ -131,13 +140,16 @@ def run(data_path: str | Path, seed: int = 0, train_fraction: float = 0.8, membe
     result["ensemble_joint_reward"] = evaluate_ensemble(train, test, joint, seed, state_target)
     result["single_network"] = evaluate_ensemble(train, test, single, seed, state_target)
     result["constant"] = evaluate_constant(train, test, state_target)
-    result["physics"] = evaluate_physics(train, test, seed, physics_restarts)
+    predicted = result["ensemble"]["_predicted_next_obs"]  # physics_residual has the same state model (seed, settings)
+    result["physics"] = evaluate_physics(train, test, seed, physics_restarts, predicted)
     residual = EnsembleConfig.model_validate({**config.model_dump(), "model": "physics-residual",
                                               **DEFAULT_PHYSICS_RESIDUAL, **(physics_residual or {})})
     result["physics_residual_config"] = residual.model_dump()
     result["physics_residual"] = evaluate_ensemble(train, test, residual, seed, state_target)
     for key in ("ensemble", "physics_residual"):
         result[f"{key}_vs_physics"] = result[key]["reward_rmse"] / result["physics"]["reward_rmse"]
+    for key in ("ensemble", "ensemble_joint_reward", "single_network", "physics_residual"):
+        result[key].pop("_predicted_next_obs")
     for key in ("reward_rmse", "state_rmse", "coverage_95"):
         result[key] = result["ensemble"][key]
     result["load_avg_after"] = list(os.getloadavg())

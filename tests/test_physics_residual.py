@@ -172,8 +172,11 @@ def test_bench_model_reports_the_physics_peer(tmp_path: Path) -> None:
     assert physics["reward_rmse"] < 0.04  # the peer is the true model class: near the 0.02 noise
     assert 0.8 <= physics["coverage_95"] <= 1.0
     assert report["ensemble_vs_physics"] == pytest.approx(report["ensemble"]["reward_rmse"] / physics["reward_rmse"])
+    assert physics["reward_rmse_at_predicted_state"] > 0  # the peer also at the ensembles' predicted states
     residual = report["physics_residual"]
     assert len(residual["member_reward_rmse"]) == 3 and residual["epistemic_reward_std"] > 0
+    assert residual["reward_rmse_at_target_state"] < 0.05  # the reward head alone at the commanded state
+    assert "_predicted_next_obs" not in residual
     out = CliRunner().invoke(app, ["bench", "model", "--data", str(path), "--max-epochs", "10",
                                    "--json", str(tmp_path / "r.json")])
     assert out.exit_code == 0, out.output

@@ -11,6 +11,10 @@ is the command (`--state-target commanded`, default): it predicts where the mach
 sent and the intensity there, not a sensor artefact. `state_rmse` is reported against
 that target and, as `state_rmse_readback`, against the recorded read-back.
 
+Peers on the same split: the physics fit (the 17-parameter ridge with pedestal, least squares;
+it predicts the reward only) and the physics-residual ensemble (`EnsembleConfig.model`), both
+scored also like for like (`reward_rmse_at_target_state`, `reward_rmse_at_predicted_state`).
+
 Reproduce: beamtune bench model --data shared/data/fermi2020/naf2_double_q_training_buffer.pkl
 """
 

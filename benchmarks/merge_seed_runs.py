@@ -10,37 +10,28 @@ run's aggregates from the per-seed results with the harness's own rules.
 from __future__ import annotations
 
 import json
-import statistics
 import sys
 from pathlib import Path
 from typing import Any
 
-from benchmarks.sample_efficiency import median_steps_to_solve
+from benchmarks.sample_efficiency import seed_aggregates
 
 
 def merge(documents: list[dict[str, Any]]) -> dict[str, Any]:
     if not documents:
         raise ValueError("nothing to merge")
     keys = ("algo", "noise", "lag", "budget", "eval_every", "params")
+    shared = ("env", "success_rule", "threshold", "max_episode_steps")
     first = documents[0]
     for doc in documents[1:]:
         for key in keys:
             if doc[key] != first[key]:
                 raise ValueError(f"runs differ in '{key}': {first[key]!r} vs {doc[key]!r}")
     per_seed = sorted((s for d in documents for s in d["per_seed"]), key=lambda s: s["seed"])
-    solved = [s["steps_to_solve"] for s in per_seed]
-    compute = [s["compute_s_per_real_step"] for s in per_seed if s.get("compute_s_per_real_step") is not None]
     merged = {key: first[key] for key in keys}
+    merged.update({key: first[key] for key in shared if key in first})
+    merged.update(seeds=[s["seed"] for s in per_seed], **seed_aggregates(per_seed))
     merged.update(
-        seeds=[s["seed"] for s in per_seed],
-        median_steps_to_solve=median_steps_to_solve(solved),
-        solved_fraction=sum(s is not None for s in solved) / len(solved),
-        median_final_success_rate=statistics.median(s["final_success_rate"] for s in per_seed),
-        min_final_success_rate=min(s["final_success_rate"] for s in per_seed),
-        median_final_measured_success_rate=statistics.median(s["final_measured_success_rate"] for s in per_seed),
-        median_final_mean_episode_length=statistics.median(s["final_mean_episode_length"] for s in per_seed),
-        median_train_wall_s=statistics.median(s["train_wall_s"] for s in per_seed),
-        median_compute_s_per_real_step=statistics.median(compute) if compute else None,
         oracle_mean_episode_length=first.get("oracle_mean_episode_length"),
         torch_version=first.get("torch_version"),
         torch_threads=first.get("torch_threads"),

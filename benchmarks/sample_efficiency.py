@@ -275,6 +275,36 @@ def _median_or_none(values: Sequence[float | None]) -> float | None:
     return statistics.median(known) if known else None
 
 
+def _total(row: dict[str, Any], part: str) -> float | None:
+    writes, readings = row.get(f"{part}_writes"), row.get(f"{part}_readings")
+    return None if writes is None or readings is None else float(writes + readings)
+
+
+def seed_aggregates(per_seed: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """A run's medians and spread across seeds, from its per-seed rows (also for merged runs)."""
+    solved = [r["steps_to_solve"] for r in per_seed]
+    solved_steps = [s for s in solved if s is not None]
+    finals = [r["final_success_rate"] for r in per_seed]
+    return {
+        "median_steps_to_solve": median_steps_to_solve(solved),
+        # spread across seeds: the max is None unless every seed solved (an unsolved one is above any budget)
+        "min_steps_to_solve": min(solved_steps) if solved_steps else None,
+        "max_steps_to_solve": max(solved_steps) if len(solved_steps) == len(solved) else None,
+        "solved_fraction": len(solved_steps) / len(solved),
+        "median_final_success_rate": statistics.median(finals),
+        "min_final_success_rate": min(finals),
+        "max_final_success_rate": max(finals),
+        "median_final_measured_success_rate": statistics.median(r["final_measured_success_rate"] for r in per_seed),
+        "median_final_mean_episode_length": statistics.median(r["final_mean_episode_length"] for r in per_seed),
+        "median_train_wall_s": statistics.median(r["train_wall_s"] for r in per_seed),
+        # machine time: rows recorded before issue 13 have none
+        "median_train_machine_time": _median_or_none([_total(r, "train") for r in per_seed]),
+        "median_verify_machine_time": _median_or_none([_total(r, "verify") for r in per_seed]),
+        "median_final_machine_time": _median_or_none([r.get("final_median_machine_time") for r in per_seed]),
+        "median_compute_s_per_real_step": _median_or_none([r.get("compute_s_per_real_step") for r in per_seed]),
+    }
+
+
 def oracle_mean_episode_length(noise: float, lag: float) -> float:
     """The time-optimal oracle on the final-check starts: the floor the agents are measured against."""
     env = make_sim_env(noise, lag, _FINAL_ENV_SEED)
@@ -312,9 +342,6 @@ def run_benchmark(
         per_seed.append(result)
         if on_seed is not None:
             on_seed(algo, result)
-    solved = [r.steps_to_solve for r in per_seed]
-    solved_steps = [s for s in solved if s is not None]
-    finals = [r.final_success_rate for r in per_seed]
     rule_env = make_sim_env(noise, lag, 0, env_name)
     return {
         "algo": algo,
@@ -329,21 +356,7 @@ def run_benchmark(
         "success_rule": rule_env.machine.policy.success.model_dump(mode="json"),
         "threshold": rule_env.threshold,
         "max_episode_steps": rule_env.max_episode_steps,
-        "median_steps_to_solve": median_steps_to_solve(solved),
-        # spread across seeds: unsolved seeds count as above any budget (None when none solved)
-        "min_steps_to_solve": min(solved_steps) if solved_steps else None,
-        "max_steps_to_solve": max(solved_steps) if len(solved_steps) == len(solved) else None,
-        "solved_fraction": sum(s is not None for s in solved) / len(solved),
-        "median_final_success_rate": statistics.median(finals),
-        "min_final_success_rate": min(finals),
-        "max_final_success_rate": max(finals),
-        "median_final_measured_success_rate": statistics.median(r.final_measured_success_rate for r in per_seed),
-        "median_final_mean_episode_length": statistics.median(r.final_mean_episode_length for r in per_seed),
-        "median_train_wall_s": statistics.median(r.train_wall_s for r in per_seed),
-        "median_train_machine_time": statistics.median(r.train_writes + r.train_readings for r in per_seed),
-        "median_verify_machine_time": statistics.median(r.verify_writes + r.verify_readings for r in per_seed),
-        "median_final_machine_time": _median_or_none([r.final_median_machine_time for r in per_seed]),
-        "median_compute_s_per_real_step": _median_or_none([r.compute_s_per_real_step for r in per_seed]),
+        **seed_aggregates([r.as_dict() for r in per_seed]),
         # the oracles read the simulator's optimum; the twin has no such closed form
         "oracle_mean_episode_length": oracle_mean_episode_length(noise, lag) if env_name == "sim" else None,
         "torch_version": torch.__version__,

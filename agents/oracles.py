@@ -19,6 +19,7 @@ from scipy.optimize import lsq_linear
 
 from machine_interface.env import MachineEnv
 from machine_interface.fermi_sim import RESPONSE_MATRIX, SPOT_SIGMA, FermiSim
+from machine_interface.fermi_twin import FermiTwin
 
 # Aim slightly inside the region so that integer rounding of the counts cannot miss it.
 REGION_MARGIN = 0.97
@@ -84,8 +85,6 @@ class TwinPeakOracle:
     """Straight, clipped steps to the twin's peak from the command in force (never the read-back)."""
 
     def __init__(self, env: Any) -> None:
-        from machine_interface.fermi_twin import FermiTwin
-
         base = getattr(env, "unwrapped", env)
         if not isinstance(base, MachineEnv) or not isinstance(base.machine.inner, FermiTwin):
             raise TypeError("TwinPeakOracle needs a MachineEnv over the FERMI twin (it reads the fitted peak)")

@@ -52,6 +52,7 @@ from machine_interface.fermi_sim import FermiSimOptions
 SB3_ALGOS = ("sb3-td3", "sb3-sac")
 EXTRA_ALGOS = (*SB3_ALGOS, "oracle")
 VERIFY_EPISODES = 50
+EPISODE_STEPS = 10  # the protocol's episode length (the built-in entries' too)
 FINAL_EPISODES = 100
 # Offsets of the simulator seeds, so that training, verification and final-check noise never share a stream.
 _VERIFY_ENV_SEED = 1_000
@@ -86,7 +87,7 @@ def make_sim_env(noise: float, lag: float, seed: int, env_name: str = "sim") -> 
     `env_name="twin"`: the FERMI twin fitted to the July 2020 data (`beamtune/FermiSeedLaserTwin-v0`),
     with its measured noise, bursty lag and frozen readings; `noise` and `lag` do not apply to it.
     """
-    env = make_env(machine_config(noise, lag, seed, env_name), max_episode_steps=10)
+    env = make_env(machine_config(noise, lag, seed, env_name), max_episode_steps=EPISODE_STEPS)
     env.reset(seed=seed)  # seeds the random starts as well as the simulator's noise
     env.action_space.seed(seed)
     return env
@@ -342,7 +343,7 @@ def run_benchmark(
         per_seed.append(result)
         if on_seed is not None:
             on_seed(algo, result)
-    rule_env = make_sim_env(noise, lag, 0, env_name)
+    config = machine_config(noise, lag, 0, env_name)  # the rule from the entry itself: no extra env to open
     return {
         "algo": algo,
         "env": env_name,
@@ -353,9 +354,9 @@ def run_benchmark(
         "seeds": list(seeds),
         "params": params or {},
         # the machine's own success rule and episode length (the built-in entry's), as the run used them
-        "success_rule": rule_env.machine.policy.success.model_dump(mode="json"),
-        "threshold": rule_env.threshold,
-        "max_episode_steps": rule_env.max_episode_steps,
+        "success_rule": config.success_config().model_dump(mode="json"),
+        "threshold": config.threshold,
+        "max_episode_steps": EPISODE_STEPS,
         **seed_aggregates([r.as_dict() for r in per_seed]),
         # the oracles read the simulator's optimum; the twin has no such closed form
         "oracle_mean_episode_length": oracle_mean_episode_length(noise, lag) if env_name == "sim" else None,

@@ -119,6 +119,7 @@ class FermiSim(SharedState):
     # soon after one's own write; another process, or a later run, reads a settled one.
     _STATE = ("_rng", "optimum_raw", "peak", "_setting", "_previous_command", "_last_reading",
               "_beam_lost_for", "_forced_timeouts", "_forced_rejections", "writes")
+    _RUN_FAULTS = ("_forced_timeouts", "_forced_rejections")  # aimed at a run's calls: a look skips them
 
     # -- fault injection (deterministic, for tests) -------------------------------------
     def inject_beam_loss(self, events: int) -> None:

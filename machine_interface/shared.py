@@ -12,10 +12,22 @@ of this; their state lives in the machine.
 machine that other processes see (`inject_setting` is the explicit, audited way to move it).
 What a simulator keeps per opener (a read-back taken too soon after one's own write is stale;
 another process, or a later run, reads a settled one) stays out of the snapshot.
+
+A look that is not a run's step (`GET /machines/{name}/state`, the live view's sampler) goes through
+`Observer` instead: one read of the stored state (`StateStore.peek`: no lock, no write), the calls on a
+private copy, and the copy thrown away. Such a look must not move the machine a run is driving, so it
+does not consume the shared random streams: it draws its noise from a stream of its own (fresh
+entropy), the same sensor read once more. Consuming the shared stream would make a seeded run's
+readings depend on how many pages watched it; peeking at it without consuming would show every viewer
+the very noise the run's next reading gets, and the same number on every look until the run moves.
+Nor does a look count as time passing (a beam loss counts down with a run's writes and polls), use up
+a fault injected for a run's next calls (`_RUN_FAULTS`), or change what a simulator remembers of its
+last reading (the frozen sensor, the twin's reset ramp).
 """
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Callable
 from dataclasses import astuple
 from typing import Any, ClassVar, Protocol, TypeVar, runtime_checkable
@@ -38,12 +50,17 @@ class Snapshottable(Protocol):
 
     def reseed_noise(self, seed: int | None) -> None: ...
 
+    def observe(self, state: State) -> None: ...
+
 
 class StateStore(Protocol):
     """Where shared machine states live; `transact` runs `body` on the stored state (None: never stored)
-    with every other process's `transact` of the same machine waiting, and stores what it returns."""
+    with every other process's `transact` of the same machine waiting, and stores what it returns;
+    `peek` returns the stored state as it is, waiting for no one and writing nothing."""
 
     def transact(self, machine: str, body: Callable[[State | None], tuple[State, T]]) -> T: ...
+
+    def peek(self, machine: str) -> State | None: ...
 
 
 def encode(value: Any) -> Any:
@@ -86,6 +103,7 @@ class SharedState:
     stay in the config); `_rng` holds its random processes."""
 
     _STATE: tuple[str, ...] = ()
+    _RUN_FAULTS: tuple[str, ...] = ()  # counted faults injected for a run's next calls (an observer skips them)
     _rng: np.random.Generator
 
     def snapshot(self) -> State:
@@ -98,6 +116,14 @@ class SharedState:
     def reseed_noise(self, seed: int | None) -> None:
         """Restart the random processes only; setting, drift and pending faults stay."""
         self._rng = np.random.default_rng(seed)
+
+    def observe(self, state: State) -> None:
+        """Become a private copy of `state` for a look that is never stored (see the module's docstring):
+        its own random stream, and none of the faults injected for a run's next calls."""
+        self.restore(state)
+        for name in self._RUN_FAULTS:
+            setattr(self, name, 0)
+        self._rng = np.random.default_rng()
 
 
 class SharedMachine:
@@ -177,3 +203,23 @@ class SharedMachine:
     def true_intensity(self, raw: FloatArray | None = None) -> float:
         value: float = self._do(lambda: self.inner.true_intensity(raw))
         return value
+
+
+class Observer:
+    """Looks at a shared machine that change nothing: each `look` peeks at the stored state (no lock, no
+    write: it neither waits for a run's step nor makes one wait), runs `call` on a private copy of the
+    simulator and forgets the copy (see the module's docstring for what a look does not consume).
+    Thread-safe; one per machine and process is enough."""
+
+    def __init__(self, name: str, inner: Any, store: StateStore) -> None:
+        if not isinstance(inner, Snapshottable):
+            raise TypeError(f"{type(inner).__name__} cannot share its state (no snapshot/restore)")
+        self.name, self.store, self.inner = name, store, inner
+        self._initial = inner.snapshot()  # what a machine never stored is: a fresh simulator
+        self._guard = threading.Lock()
+
+    def look(self, call: Callable[[Any], T]) -> T:
+        stored = self.store.peek(self.name)
+        with self._guard:
+            self.inner.observe(self._initial if stored is None else stored)
+            return call(self.inner)

@@ -28,12 +28,11 @@ from sqlalchemy import Engine, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from machine_interface.config import AnyMachineConfig
-from machine_interface.errors import BeamUnavailable
 from machine_interface.protocol import ObjectiveReading
 from machine_interface.success import SuccessRule
 from service.db.models import ACTIVE_STATUSES, Run, TransitionRow
 from service.jobs import uses_machine
-from service.machine_state import open_shared_machine
+from service.machine_state import read_machine
 from service.run_summary import describe, preempted_by, waiting
 from service.store import unpack
 
@@ -165,19 +164,17 @@ class MachineSampler:
         return out
 
     def _read(self) -> Sample:
-        machine = open_shared_machine(self.config, self.engine)
+        """One look at the machine (service.machine_state.read_machine: a simulator is observed, one SELECT
+        and no write; a real machine is read)."""
         try:
-            raw = machine.read_actuators()
-            intensity: float | None
-            try:
-                reading = machine.read_objective()
-                intensity = float(reading.value / self.config.reference_intensity)
-                bound = self._bound(intensity, tuple(reading.shots))
-            except BeamUnavailable:
-                intensity = bound = None
+            readout = read_machine(self.config, self.engine, beam=False)
         finally:
-            machine.close()
             self.machine_reads += 1
+        raw, reading = readout.raw, readout.reading
+        intensity = bound = None
+        if reading is not None:
+            intensity = float(reading.value / self.config.reference_intensity)
+            bound = self._bound(intensity, tuple(reading.shots))
         return Sample(time=time.time(), raw=[float(v) for v in raw],
                       state=[float(v) for v in self.window.to_state(raw)], intensity=intensity, bound=bound,
                       source="sampler")

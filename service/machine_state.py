@@ -14,12 +14,21 @@ Every access to a shared machine is one transaction: increment `version` (which 
 PostgreSQL and takes the write lock on SQLite, so accesses from all processes are serialised), read
 the snapshot, run the call, write the snapshot back, commit. A run's actuator write does this inside
 the fencing guard's transaction (service.db.ambient): the new setting and its audit row commit together.
+
+A look that is not a run's step (`read_machine`: `GET /machines/{name}/state`, the live view's sampler)
+is not such a transaction: one SELECT of the snapshot (no row lock, no write, no commit to flush; on
+PostgreSQL and on SQLite in WAL mode it does not wait for a writer's open transaction), the reads on a
+private copy of the simulator (machine_interface.shared.Observer, which says why a look draws its own
+noise). Before, a state GET was three locking, durable write transactions (one per machine call) that
+queued behind a training's steps and made them queue behind it.
 """
 
 from __future__ import annotations
 
 import json
+import threading
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any, Literal, TypeVar
 
 import numpy as np
@@ -29,8 +38,10 @@ from sqlalchemy.exc import IntegrityError
 
 from machine_interface.config import AnyMachineConfig, make_env, open_machine
 from machine_interface.env import MachineEnv
+from machine_interface.errors import BeamUnavailable
+from machine_interface.protocol import FloatArray, ObjectiveReading
 from machine_interface.safety import SafeMachine
-from machine_interface.shared import SharedMachine, State
+from machine_interface.shared import Observer, SharedMachine, State
 from service.db.ambient import current
 from service.db.models import AuditEvent, MachineStateRow, utcnow
 
@@ -83,6 +94,12 @@ class SqlStateStore:
                            .values(state=json.dumps(state), updated_at=utcnow()))
         return result, state
 
+    def peek(self, machine: str) -> State | None:
+        """The stored state as it is: one SELECT on a pooled connection, no lock, nothing written."""
+        with self.engine.connect() as connection:
+            stored = connection.scalar(select(MachineStateRow.state).where(MachineStateRow.machine == machine))
+        return json.loads(stored) if stored else None
+
     def _store(self, machine: str, state: State) -> None:
         """Write `state` as it is (after a guarded write rolled back: the backend's effect stays)."""
         self.transact(machine, lambda _old: (state, None))
@@ -120,6 +137,53 @@ def shared_store(config: AnyMachineConfig, engine: Engine, durable: bool = True)
 def open_shared_machine(config: AnyMachineConfig, engine: Engine) -> SafeMachine:
     """The machine behind its safety layer, on the one shared state when it is simulated."""
     return open_machine(config, state_store=shared_store(config, engine))
+
+
+@dataclass(frozen=True)
+class Readout:
+    """What a look at a machine shows: the actuators' read-back, one objective reading (None while the
+    beam is off) and, when asked for, whether the beam is available."""
+
+    raw: FloatArray
+    reading: ObjectiveReading | None
+    beam: bool | None
+
+
+def _look(machine: Any, beam: bool) -> Readout:
+    raw = np.asarray(machine.read_actuators(), dtype=np.float64)
+    try:
+        reading: ObjectiveReading | None = machine.read_objective()
+    except BeamUnavailable:
+        reading = None  # no beam, no reading: the caller says so instead of failing
+    return Readout(raw=raw, reading=reading, beam=bool(machine.beam_available()) if beam else None)
+
+
+_OBSERVERS: dict[tuple[str, str], tuple[AnyMachineConfig, Observer]] = {}
+_OBSERVERS_GUARD = threading.Lock()
+
+
+def _observer(config: AnyMachineConfig, engine: Engine) -> Observer:
+    """This process's observer of a simulated machine (one simulator built per machine and database, not
+    per look; keyed by the database's URL, so a new engine on the same database reuses it)."""
+    key = (engine.url.render_as_string(hide_password=False), config.name)
+    with _OBSERVERS_GUARD:
+        cached = _OBSERVERS.get(key)
+        if cached is None or cached[0] != config:
+            cached = (config, Observer(config.name, open_machine(config).inner, SqlStateStore(engine, config.backend)))
+            _OBSERVERS[key] = cached
+        return cached[1]
+
+
+def read_machine(config: AnyMachineConfig, engine: Engine, *, beam: bool = True) -> Readout:
+    """Look at a machine without driving it. A real adapter (TANGO, EPICS) is read: its state is the
+    machine's. A simulated one is observed (see the module's docstring): one SELECT, no write, no lock."""
+    if is_simulated(config):
+        return _observer(config, engine).look(lambda inner: _look(inner, beam))
+    machine = open_machine(config)
+    try:
+        return _look(machine, beam)
+    finally:
+        machine.close()
 
 
 def make_shared_env(config: AnyMachineConfig, engine: Engine, durable: bool = True) -> MachineEnv:

@@ -4,12 +4,15 @@ faults are injected explicitly, audited, through the API."""
 
 from __future__ import annotations
 
+import json
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from sqlalchemy import select
+from sqlalchemy import select, update
 
 from machine_interface.config import get_machine_config
 from machine_interface.errors import WriteRejected
@@ -125,3 +128,69 @@ def test_a_stale_read_back_is_the_writers_own_and_a_reseed_keeps_the_command(db_
     np.testing.assert_array_equal(writer.last_command, command)
     writer.move_to(setting + 400)  # anchored on the real command: no MovedFromOutside
     np.testing.assert_array_equal(open_shared_machine(config, engine).read_actuators(), setting + 400)
+
+
+def _row(engine: Any) -> tuple[int, str | None, Any]:
+    with make_sessionmaker(engine)() as s:
+        row = s.get_one(MachineStateRow, "fermi-sim")
+        return row.version, row.state, row.updated_at
+
+
+def test_a_state_get_writes_nothing_and_a_look_is_not_time_passing(db_url: str) -> None:
+    """A look is one SELECT: the row (version, snapshot, random stream, fault counters) is the same after any
+    number of GETs. Before, each GET was three locking write transactions, and its availability poll
+    counted a beam loss down as a run's poll does."""
+    engine = make_engine(db_url)
+    with TestClient(create_app(Settings(database_url=db_url, redis_url=None))) as client:
+        moved = client.post(f"{API}/machines/fermi-sim/faults", json={"kind": "setting", "state": [0.2, 0.7, 0.4, 0.6]})
+        assert moved.status_code == 200, moved.text
+        client.post(f"{API}/machines/fermi-sim/faults", json={"kind": "beam_loss", "events": 2})
+        before = _row(engine)
+        for _ in range(5):
+            off = client.get(f"{API}/machines/fermi-sim/state").json()
+            assert off["intensity"] is None and off["raw_actuators"] == moved.json()["new_raw"]
+        assert _row(engine) == before  # nothing written: no version bump, the same snapshot and noise stream
+        assert json.loads(before[1])["_beam_lost_for"] == 2
+
+
+def test_a_state_get_does_not_wait_for_a_held_writer_nor_use_a_runs_fault(db_url: str) -> None:
+    """A GET answers while another transaction holds the row's write lock (a run's step between its machine
+    write and its commit); and a read timeout injected for a run's next read is neither the viewer's
+    error nor used up by it."""
+    engine = make_engine(db_url)
+    with TestClient(create_app(Settings(database_url=db_url, redis_url=None))) as client:
+        moved = client.post(f"{API}/machines/fermi-sim/faults", json={"kind": "setting", "state": [0.3, 0.6, 0.5, 0.4]})
+        with engine.connect() as writer:  # another transaction holds the row, as a run's step does
+            writer.execute(update(MachineStateRow).where(MachineStateRow.machine == "fermi-sim")
+                           .values(version=MachineStateRow.version + 1))
+            with ThreadPoolExecutor(1) as pool:
+                answer = pool.submit(client.get, f"{API}/machines/fermi-sim/state")
+                try:
+                    got = answer.result(timeout=5)
+                finally:
+                    writer.rollback()  # let an old-style GET through, so the test ends either way
+        assert got.status_code == 200 and got.json()["raw_actuators"] == moved.json()["new_raw"]
+
+        shared = open_shared_machine(get_machine_config("fermi-sim"), engine).inner
+        shared._do(lambda: shared.inner.inject_read_timeouts(1))  # a fault aimed at a run's next read
+        for _ in range(3):
+            assert client.get(f"{API}/machines/fermi-sim/state").status_code == 200
+        assert json.loads(_row(engine)[1])["_forced_timeouts"] == 1
+
+
+def test_a_look_draws_its_own_noise_and_leaves_a_seeded_run_as_it_was(db_url: str, tmp_path: Path) -> None:
+    """An opener reseeded to the same seed reads the same noisy values whatever the viewers looked at between
+    its reads; and the looks are noisy themselves (independent draws), not a replay of the run's next reading."""
+    machines = toml_file(tmp_path / "machines.toml", [
+        {"name": "fermi-sim", "backend": "fermi_sim", "sim": {"noise": 0.05, "seed": 0}}])
+    config = get_machine_config("fermi-sim", machines)
+    engine = make_engine(db_url)
+    machine = open_shared_machine(config, engine)
+    machine.reseed(5)
+    quiet = [machine.read_objective().value for _ in range(3)]
+    machine.reseed(5)
+    with TestClient(create_app(Settings(database_url=db_url, redis_url=None, machines=str(machines)))) as client:
+        looks = [client.get(f"{API}/machines/fermi-sim/state").json()["intensity"] for _ in range(4)]
+    watched = [machine.read_objective().value for _ in range(3)]
+    assert watched == quiet  # the viewers' looks took nothing from the shared stream
+    assert len(set(looks)) == 4 and watched[0] / config.reference_intensity not in looks

@@ -9,7 +9,6 @@ from fastapi import APIRouter, HTTPException, Query, Response
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from machine_interface.errors import BeamUnavailable
 from service.api.deps import PrincipalDep, SessionDep, StateDep
 from service.api.errors import not_found
 from service.api.run_view import policies_out, run_out
@@ -25,7 +24,7 @@ from service.api.schemas import (
 )
 from service.db.models import ACTIVE_STATUSES, FINISHED_STATUSES, Policy, Run, RunStatus
 from service.jobs import correction_summary, uses_machine
-from service.machine_state import FaultRequest, NotSimulated, inject_fault, open_shared_machine
+from service.machine_state import FaultRequest, NotSimulated, inject_fault, read_machine
 from service.run_summary import busy_detail, describe, waiting
 from service.runs import create_run, known_machines, machine_busy, submit
 from service.store import activate_policy, active_policy, audit_event, verification
@@ -63,25 +62,20 @@ def live_machines(
 @router.get("/{name}/state")
 def machine_state(name: str, state: StateDep) -> MachineState:
     """Read-only: actuators (raw and normalised), intensity and beam; nothing is written. A simulated
-    machine is its one shared state (service.machine_state): what the last run or fault left."""
+    machine is its one shared state (service.machine_state): what the last run or fault left, looked at
+    with one SELECT that neither waits for a run's step nor moves the machine (no lock, no write, its
+    own noise: machine_interface.shared); a real one is read."""
     machines = known_machines(state.settings)
     if name not in machines:
         raise not_found("machine", name)
     config = machines[name]
-    machine = open_shared_machine(config, state.engine)
-    try:
-        raw = machine.read_actuators()
-        try:
-            intensity: float | None = float(machine.read_objective().value / config.reference_intensity)
-        except BeamUnavailable:
-            intensity = None  # no beam, no reading: the page says so instead of failing
-        beam = machine.beam_available()
-    finally:
-        machine.close()
+    readout = read_machine(config, state.engine)
+    raw = readout.raw
+    intensity = None if readout.reading is None else float(readout.reading.value / config.reference_intensity)
     window = config.window()
     return MachineState(
         name=name, state=[float(v) for v in window.to_state(raw)], raw_actuators=[float(v) for v in raw],
-        intensity=intensity, beam_available=bool(beam) and intensity is not None,
+        intensity=intensity, beam_available=bool(readout.beam) and intensity is not None,
     )
 
 

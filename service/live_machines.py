@@ -10,20 +10,36 @@ while someone has looked within `idle_stop_s`, then stops (no viewer, no machine
 Each sample carries the success rule's lower confidence bound from its shots (machine_interface.success):
 when that bound is above the threshold, the reading alone would be confirmed. A view whose newest sample
 is older than `stale_after_s` is stale (a run between slow steps, a paused run, a read that failed).
+
+With Redis (`serve --workers N`, several API hosts) there is one sampler per machine across processes,
+not one per process: the samplers of a machine share a lease (`RedisShare`, a key with a PX expiry that
+its holder renews each tick). The holder alone samples (the holder lookup, the run's transitions or the
+machine read) and appends to a Redis stream; every process, the holder included, takes its view from
+that stream, so all of them show the same readings (a page whose polls land on different workers would
+otherwise get two interleaved series at twice the rate) and a real machine is read once per period,
+whatever N is. A holder that stops (nobody looked at it for `idle_stop_s`) releases the lease; one that
+dies loses it after `lease_s`, and the next watched process takes over, continuing from the transitions
+the stream already has. If Redis does not answer, a process samples on its own (as without Redis) until
+it does.
 """
 
 from __future__ import annotations
 
+import contextlib
 import datetime as dt
+import json
 import logging
 import math
+import os
 import threading
 import time
+import uuid
 from collections import deque
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from typing import Any
 
+import redis
 from sqlalchemy import Engine, select
 from sqlalchemy.orm import Session, sessionmaker
 
@@ -59,8 +75,9 @@ class MachineSampler:
     """The one reader of a machine's live view in this process (see the module's docstring)."""
 
     def __init__(self, config: AnyMachineConfig, engine: Engine, sessions: sessionmaker[Session],
-                 period_s: float = PERIOD_S, keep_s: float = KEEP_S, idle_stop_s: float = IDLE_STOP_S) -> None:
-        self.config, self.engine, self.sessions = config, engine, sessions
+                 period_s: float = PERIOD_S, keep_s: float = KEEP_S, idle_stop_s: float = IDLE_STOP_S,
+                 share: RedisShare | None = None) -> None:
+        self.config, self.engine, self.sessions, self.share = config, engine, sessions, share
         self.period_s, self.keep_s, self.idle_stop_s = period_s, keep_s, idle_stop_s
         self.rule = SuccessRule(config.success)
         self.window = config.window()
@@ -70,6 +87,8 @@ class MachineSampler:
         self.error: str | None = None  # why the last tick failed, if it did
         self.last_tick: float | None = None
         self._last_transition: int | None = None  # newest transition id taken into the view
+        self._stream_id = "0-0"  # newest entry of the shared stream taken into the view (with a share)
+        self.leading = share is None  # whether this process samples the machine (see the module's docstring)
         self._guard = threading.Lock()
         self._looked = time.monotonic()
         self._thread: threading.Thread | None = None
@@ -107,13 +126,45 @@ class MachineSampler:
 
     # -- sampling --------------------------------------------------------------------------------
     def _loop(self) -> None:
-        while True:
-            self.tick()
-            if self._stop.wait(self.period_s) or time.monotonic() - self._looked > self.idle_stop_s:
-                return
+        try:
+            while True:
+                self.tick()
+                if self._stop.wait(self.period_s) or time.monotonic() - self._looked > self.idle_stop_s:
+                    return
+        finally:
+            if self.share is not None and self.leading:
+                with contextlib.suppress(redis.RedisError):  # else the lease runs out by itself
+                    self.share.release()
 
     def tick(self) -> None:
-        """One sample (or a run's new transitions); a failure is kept for the view, never raised."""
+        """One tick: sample (or take a run's new transitions), or, with a share that another process leads,
+        take what it sampled; a failure is kept for the view, never raised."""
+        if self.share is not None:
+            try:
+                self._shared_tick(self.share)
+                return
+            except redis.RedisError as exc:
+                log.warning("live view of %s: Redis: %s; sampling here", self.config.name, exc)
+                self.leading = True
+        new, holder, error = self._sample()
+        self._keep(new, holder, error, time.time())
+
+    def _shared_tick(self, share: RedisShare) -> None:
+        self.leading = share.lead()
+        if self.leading:
+            new, holder, error = self._sample()
+            share.publish(new, {"holder": holder, "error": error, "last_tick": time.time(),
+                                "last_transition": self._last_transition})
+        entries, meta = share.fetch(self._stream_id)
+        if entries:
+            self._stream_id = entries[-1][0]
+        meta = meta or {}
+        if not self.leading and meta.get("last_transition") is not None:
+            self._last_transition = meta["last_transition"]  # a later lead goes on from there, no repeats
+        self._keep([sample for _, sample in entries], meta.get("holder"), meta.get("error"), meta.get("last_tick"))
+
+    def _sample(self) -> tuple[list[Sample], dict[str, Any] | None, str | None]:
+        """The holder and the new samples: the run's transitions, or one read of the machine."""
         try:
             with self.sessions() as session:
                 run = self._holder(session)
@@ -122,17 +173,21 @@ class MachineSampler:
                 new = self._from_run(session, run) if run is not None else None
             if new is None:
                 new = [self._read()]
-            error = None
+            return new, holder, None
         except Exception as exc:  # a database or machine hiccup: the view says so and goes stale
             first = str(exc).splitlines()[0] if str(exc) else ""
-            new, holder, error = [], self.holder, f"{type(exc).__name__}: {first}"
+            error = f"{type(exc).__name__}: {first}"
             log.warning("live view of %s: %s", self.config.name, error)
+            return [], self.holder, error
+
+    def _keep(self, new: list[Sample], holder: dict[str, Any] | None, error: str | None,
+              ticked: float | None) -> None:
         cutoff = time.time() - self.keep_s
         with self._guard:
             self.samples.extend(new)
             while self.samples and self.samples[0].time < cutoff:
                 self.samples.popleft()
-            self.holder, self.error, self.last_tick = holder, error, time.time()
+            self.holder, self.error, self.last_tick = holder, error, ticked
 
     def _holder(self, session: Session) -> Run | None:
         """The run that holds the machine now (claimed and past the lock), if any."""
@@ -196,6 +251,61 @@ def _epoch(value: dt.datetime) -> float:
 
 def _utc_from(epoch: float) -> dt.datetime:
     return dt.datetime.fromtimestamp(epoch, dt.UTC)
+
+
+class RedisShare:
+    """One machine's sampler lease, sample stream and latest tick across processes (see the module's
+    docstring). Keys: `{prefix}:live:{machine}:lease|stream|meta`; the stream and the meta expire
+    `keep_s` after the last tick, so a machine nobody watches leaves nothing behind."""
+
+    _LEAD = """
+    local holder = redis.call('GET', KEYS[1])
+    if holder == ARGV[1] then redis.call('PEXPIRE', KEYS[1], ARGV[2]) return 1 end
+    if not holder then redis.call('SET', KEYS[1], ARGV[1], 'PX', ARGV[2]) return 1 end
+    return 0
+    """
+    _RELEASE = """
+    if redis.call('GET', KEYS[1]) == ARGV[1] then return redis.call('DEL', KEYS[1]) end
+    return 0
+    """
+
+    def __init__(self, client: redis.Redis, prefix: str, machine: str, lease_s: float,
+                 keep_s: float = KEEP_S) -> None:
+        self.client, self.lease_ms, self.keep_s = client, max(1, int(lease_s * 1000)), keep_s
+        base = f"{prefix}:live:{machine}"
+        self.lease_key, self.stream_key, self.meta_key = f"{base}:lease", f"{base}:stream", f"{base}:meta"
+        self.token = f"{os.getpid()}:{uuid.uuid4().hex[:12]}"
+        self._lead = client.register_script(self._LEAD)
+        self._release = client.register_script(self._RELEASE)
+
+    def lead(self) -> bool:
+        """Take the lease or renew it; True while this process holds it."""
+        return bool(self._lead(keys=[self.lease_key], args=[self.token, self.lease_ms]))
+
+    def release(self) -> None:
+        self._release(keys=[self.lease_key], args=[self.token])
+
+    def publish(self, samples: list[Sample], meta: dict[str, Any]) -> None:
+        keep_ms = int(self.keep_s * 1000)
+        cutoff = str(int(time.time() * 1000) - keep_ms)
+        pipe = self.client.pipeline()
+        for sample in samples:
+            pipe.xadd(self.stream_key, {"s": json.dumps(asdict(sample))}, minid=cutoff, approximate=True)
+        pipe.pexpire(self.stream_key, keep_ms)
+        pipe.set(self.meta_key, json.dumps(meta), px=keep_ms)
+        pipe.execute()
+
+    def fetch(self, after: str) -> tuple[list[tuple[str, Sample]], dict[str, Any] | None]:
+        """The stream's entries after id `after` (all kept ones from "0-0") and the latest tick's meta."""
+        pipe = self.client.pipeline()
+        pipe.xrange(self.stream_key, min=f"({after}", max="+")
+        pipe.get(self.meta_key)
+        entries, meta = pipe.execute()
+        out = []
+        for entry_id, fields in entries:
+            key = entry_id.decode() if isinstance(entry_id, bytes) else str(entry_id)
+            out.append((key, Sample(**json.loads(fields[b"s"] if b"s" in fields else fields["s"]))))
+        return out, json.loads(meta) if meta else None
 
 
 class Samplers:

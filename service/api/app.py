@@ -21,7 +21,8 @@ from service.api.routers import audit, datasets, health, keys, live, machines, p
 from service.db.engine import make_sessionmaker
 from service.db.migrate import check_current
 from service.jobs import engine_for, make_dispatcher, reap_stale_runs, reconcile_queued
-from service.live_machines import MachineSampler, Samplers
+from service.live_machines import MachineSampler, RedisShare, Samplers
+from service.locks import redis_client
 from service.runs import known_machines
 from service.settings import Settings, get_settings
 
@@ -35,8 +36,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     check_current(engine)  # raises DatabaseBehind before anything listens
     state = AppState(settings=settings, engine=engine, sessions=make_sessionmaker(engine),
                      dispatcher=make_dispatcher(settings))
-    state.samplers = Samplers(lambda name: MachineSampler(known_machines(settings)[name], engine, state.sessions,
-                                                          period_s=settings.live_period_s))
+    live_redis = redis_client(settings.redis_url, socket_timeout=2) if settings.redis_url else None
+
+    def sampler(name: str) -> MachineSampler:
+        # with Redis, one sampler per machine across the API processes (service.live_machines.RedisShare)
+        share = None if live_redis is None else RedisShare(live_redis, settings.queue_prefix, name,
+                                                           lease_s=3 * settings.live_period_s)
+        return MachineSampler(known_machines(settings)[name], engine, state.sessions,
+                              period_s=settings.live_period_s, share=share)
+
+    state.samplers = Samplers(sampler)
     stop = threading.Event()
 
     def reaper() -> None:

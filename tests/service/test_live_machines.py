@@ -1,21 +1,28 @@
 """The live machines view: one sampler per machine whatever the number of viewers; while a run holds the
 machine its own transitions are the readings (no extra machine read); a view without fresh readings is
-stale. Embedded mode on SQLite (the view is memory plus the tables every backend has)."""
+stale. Embedded mode on SQLite (the view is memory plus the tables every backend has); with Redis, one
+sampler per machine across API processes."""
 
 from __future__ import annotations
 
 import time
+import uuid
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import pytest
+import redis
 from fastapi.testclient import TestClient
 
+from machine_interface.config import get_machine_config
 from service.api.app import create_app
 from service.db import migrate
+from service.db.engine import make_engine, make_sessionmaker
+from service.live_machines import MachineSampler, RedisShare
 from service.settings import Settings
 from tests.service import toy_agent
+from tests.service.conftest import REDIS_URL
 from tests.service.test_api import wait_run
 
 toy_agent.register()
@@ -103,3 +110,63 @@ def test_a_run_between_slow_steps_makes_the_view_stale(client: TestClient) -> No
     assert stale["machine_reads"] == fresh["machine_reads"]  # stale, yet no read beside the run
     client.post(f"{API}/runs/{train}/cancel")
     wait_run(client, train)
+
+
+def test_one_sampler_per_machine_across_processes_with_redis(tmp_path: Path) -> None:
+    """Two API processes (two apps, two sets of samplers, one Redis): one of them reads the machine, both
+    show the same readings; when it stops, the other takes the lease and goes on."""
+    url = f"sqlite:///{tmp_path / 'beamtune.db'}"
+    migrate.upgrade(url)
+    client = redis.Redis.from_url(REDIS_URL)
+    prefix = f"live-test-{uuid.uuid4().hex[:8]}"
+    engine = make_engine(url)
+    sessions = make_sessionmaker(engine)
+    config = get_machine_config("fermi-sim")
+
+    def sampler() -> MachineSampler:
+        return MachineSampler(config, engine, sessions, period_s=PERIOD,
+                              share=RedisShare(client, prefix, "fermi-sim", lease_s=3 * PERIOD))
+
+    first, second = sampler(), sampler()
+    try:
+        for _ in range(6):
+            first.tick()
+            second.tick()
+        assert first.leading and not second.leading
+        assert (first.machine_reads, second.machine_reads) == (6, 0)
+        assert [s.time for s in first.samples] == [s.time for s in second.samples] and len(first.samples) == 6
+        first.share.release()  # what a stopping sampler does (nobody looks at it any more)
+        for _ in range(3):
+            second.tick()
+        assert second.leading and second.machine_reads == 3 and len(second.samples) == 9
+        first.tick()  # the lease is taken: the first one follows now, and catches up from the stream
+        assert not first.leading and first.machine_reads == 6
+        assert [s.time for s in first.samples] == [s.time for s in second.samples]
+    finally:
+        client.delete(*client.keys(f"{prefix}:*") or [f"{prefix}:none"])
+
+
+def test_two_api_processes_sample_a_watched_machine_once(tmp_path: Path) -> None:
+    url = f"sqlite:///{tmp_path / 'beamtune.db'}"
+    migrate.upgrade(url)
+    prefix = f"live-test-{uuid.uuid4().hex[:8]}"
+    settings = Settings(database_url=url, redis_url=REDIS_URL, queue_prefix=prefix, live_period_s=PERIOD)
+    try:
+        with TestClient(create_app(settings)) as a, TestClient(create_app(settings)) as b:
+            started = time.monotonic()
+            while time.monotonic() - started < 8 * PERIOD:
+                _view(a)
+                _view(b)
+                time.sleep(0.02)
+            elapsed = time.monotonic() - started
+            va, vb = _view(a), _view(b)
+            reads = va["machine_reads"] + vb["machine_reads"]
+            assert 0 in (va["machine_reads"], vb["machine_reads"]), (va["machine_reads"], vb["machine_reads"])
+            assert 1 <= reads <= elapsed / PERIOD + 2
+            # the same readings in both (the follower may be a tick behind the leader)
+            ta, tb = ([s["time"] for s in v["samples"]] for v in (va, vb))
+            shorter, longer = sorted((ta, tb), key=len)
+            assert len(shorter) >= 3 and longer[:len(shorter)] == shorter and len(longer) - len(shorter) <= 2
+    finally:
+        client = redis.Redis.from_url(REDIS_URL)
+        client.delete(*client.keys(f"{prefix}:*") or [f"{prefix}:none"])

@@ -34,7 +34,7 @@ from typing import Any, Literal, TypeVar
 import numpy as np
 from pydantic import BaseModel, Field
 from sqlalchemy import Connection, Engine, insert, select, update
-from sqlalchemy.exc import IntegrityError
+from sqlalchemy.exc import DBAPIError, IntegrityError
 
 from machine_interface.config import AnyMachineConfig, make_env, open_machine
 from machine_interface.env import MachineEnv
@@ -54,6 +54,8 @@ class SqlStateStore:
     def __init__(self, engine: Engine, backend: str = "", durable: bool = True) -> None:
         self.engine, self.backend, self.durable = engine, backend, durable
         self._connection: Connection | None = None
+        self._peek_connection: Connection | None = None
+        self._peek_guard = threading.Lock()
 
     def _connect(self) -> Connection:
         if self._connection is None or self._connection.closed:
@@ -95,9 +97,22 @@ class SqlStateStore:
         return result, state
 
     def peek(self, machine: str) -> State | None:
-        """The stored state as it is: one SELECT on a pooled connection, no lock, nothing written."""
-        with self.engine.connect() as connection:
-            stored = connection.scalar(select(MachineStateRow.state).where(MachineStateRow.machine == machine))
+        """The stored state as it is: one SELECT, no lock, nothing written. On a connection of its own in
+        autocommit (one round trip: no pool pre-ping, BEGIN or ROLLBACK around it), opened again once
+        if the database dropped it."""
+        query = select(MachineStateRow.state).where(MachineStateRow.machine == machine)
+        with self._peek_guard:
+            for attempt in (1, 2):
+                if self._peek_connection is None or self._peek_connection.closed:
+                    self._peek_connection = self.engine.connect().execution_options(isolation_level="AUTOCOMMIT")
+                try:
+                    stored = self._peek_connection.scalar(query)
+                    break
+                except DBAPIError as exc:
+                    self._peek_connection.close()
+                    self._peek_connection = None
+                    if attempt == 2 or not exc.connection_invalidated:
+                        raise
         return json.loads(stored) if stored else None
 
     def _store(self, machine: str, state: State) -> None:
@@ -119,6 +134,10 @@ class SqlStateStore:
         if self._connection is not None:
             self._connection.close()
             self._connection = None
+        with self._peek_guard:
+            if self._peek_connection is not None:
+                self._peek_connection.close()
+                self._peek_connection = None
 
 
 def is_simulated(config: AnyMachineConfig) -> bool:

@@ -153,8 +153,13 @@ class MachineSampler:
         self.leading = share.lead()
         if self.leading:
             new, holder, error = self._sample()
-            share.publish(new, {"holder": holder, "error": error, "last_tick": time.time(),
-                                "last_transition": self._last_transition})
+            try:
+                share.publish(new, {"holder": holder, "error": error, "last_tick": time.time(),
+                                    "last_transition": self._last_transition})
+            except redis.RedisError as exc:  # keep this tick's sample here rather than read the machine again
+                log.warning("live view of %s: Redis: %s; kept here", self.config.name, exc)
+                self._keep(new, holder, error, time.time())
+                return
         entries, meta = share.fetch(self._stream_id)
         if entries:
             self._stream_id = entries[-1][0]

@@ -178,6 +178,7 @@ def _look(machine: Any, beam: bool) -> Readout:
 
 
 _OBSERVERS: dict[tuple[str, str], tuple[AnyMachineConfig, Observer]] = {}
+MAX_OBSERVERS = 32
 _OBSERVERS_GUARD = threading.Lock()
 
 
@@ -188,9 +189,18 @@ def _observer(config: AnyMachineConfig, engine: Engine) -> Observer:
     with _OBSERVERS_GUARD:
         cached = _OBSERVERS.get(key)
         if cached is None or cached[0] != config:
+            if cached is not None:
+                _close_observer(_OBSERVERS.pop(key)[1])
+            while len(_OBSERVERS) >= MAX_OBSERVERS:  # many databases in one process (tests): drop the oldest
+                _close_observer(_OBSERVERS.pop(next(iter(_OBSERVERS)))[1])
             cached = (config, Observer(config.name, open_machine(config).inner, SqlStateStore(engine, config.backend)))
             _OBSERVERS[key] = cached
         return cached[1]
+
+
+def _close_observer(observer: Observer) -> None:
+    if isinstance(observer.store, SqlStateStore):
+        observer.store.close()
 
 
 def read_machine(config: AnyMachineConfig, engine: Engine, *, beam: bool = True) -> Readout:

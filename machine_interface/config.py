@@ -154,8 +154,11 @@ def open_machine(config: MachineConfigBase, state_store: StateStore | None = Non
 
 
 def make_env(config: MachineConfigBase, *, max_episode_steps: int | None = None,
-             state_store: StateStore | None = None) -> MachineEnv:
-    machine = open_machine(config, state_store)
+             state_store: StateStore | None = None, backend: Machine | None = None) -> MachineEnv:
+    """The env of a run on the configured machine; `backend` instead of the configured one (behind the same
+    safety layer), e.g. a read-only look at a shared simulator (machine_interface.shared.ObservedMachine)."""
+    machine = (open_machine(config, state_store) if backend is None else
+               SafeMachine(backend, limits=config.limits, max_step=config.max_step, policy=config.safety_policy()))
     return MachineEnv(
         machine,
         run_window(machine, config.window_mode, config.reference, config.half_range),

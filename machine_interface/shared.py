@@ -214,7 +214,8 @@ class Observer:
     def __init__(self, name: str, inner: Any, store: StateStore) -> None:
         if not isinstance(inner, Snapshottable):
             raise TypeError(f"{type(inner).__name__} cannot share its state (no snapshot/restore)")
-        self.name, self.store, self.inner = name, store, inner
+        self.name, self.store = name, store
+        self.inner: Any = inner  # a simulator: a private copy, restored from the store on every look
         self._initial = inner.snapshot()  # what a machine never stored is: a fresh simulator
         self._guard = threading.Lock()
 
@@ -223,3 +224,37 @@ class Observer:
         with self._guard:
             self.inner.observe(self._initial if stored is None else stored)
             return call(self.inner)
+
+
+class ObservedMachine:
+    """A read-only `Machine` on an `Observer`: every read is a look (nothing stored, no lock, its own
+    noise); a write is refused. For what only looks: advisory mode asks a policy what it would do."""
+
+    reseed_moves: ClassVar[bool] = False
+
+    def __init__(self, observer: Observer) -> None:
+        self.observer = observer
+
+    @property
+    def actuators(self) -> tuple[ActuatorSpec, ...]:
+        specs: tuple[ActuatorSpec, ...] = self.observer.inner.actuators
+        return specs
+
+    def read_actuators(self) -> FloatArray:
+        return self.observer.look(lambda inner: np.asarray(inner.read_actuators(), dtype=np.float64))
+
+    def read_objective(self) -> ObjectiveReading:
+        reading: ObjectiveReading = self.observer.look(lambda inner: inner.read_objective())
+        return reading
+
+    def beam_available(self) -> bool:
+        return bool(self.observer.look(lambda inner: inner.beam_available()))
+
+    def write_actuators(self, values: FloatArray) -> None:
+        raise PermissionError(f"machine '{self.observer.name}' is open for looking only: no write")
+
+    def reseed(self, seed: int | None) -> None:
+        """A look has its own noise already: nothing to seed, nothing shared to restart."""
+
+    def close(self) -> None:
+        """Nothing to release (the observer's connection is its process's)."""

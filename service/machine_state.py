@@ -41,7 +41,7 @@ from machine_interface.env import MachineEnv
 from machine_interface.errors import BeamUnavailable
 from machine_interface.protocol import FloatArray, ObjectiveReading
 from machine_interface.safety import SafeMachine
-from machine_interface.shared import Observer, SharedMachine, State
+from machine_interface.shared import ObservedMachine, Observer, SharedMachine, State
 from service.db.ambient import current
 from service.db.models import AuditEvent, MachineStateRow, utcnow
 
@@ -213,6 +213,15 @@ def read_machine(config: AnyMachineConfig, engine: Engine, *, beam: bool = True)
         return _look(machine, beam)
     finally:
         machine.close()
+
+
+def make_looking_env(config: AnyMachineConfig, engine: Engine) -> MachineEnv:
+    """An env that only looks (advisory mode): on a simulator every read is a look (no lock, no write, its
+    own noise) and a write is refused; a real machine is opened as for a run, which writes nothing unless
+    asked to."""
+    if not is_simulated(config):
+        return make_env(config)
+    return make_env(config, backend=ObservedMachine(_observer(config, engine)))
 
 
 def make_shared_env(config: AnyMachineConfig, engine: Engine, durable: bool = True) -> MachineEnv:

@@ -29,7 +29,7 @@ from service import auth
 from service.api.app import create_app
 from service.db import migrate
 from service.db.engine import make_engine, make_sessionmaker
-from service.db.models import AuditEvent, Policy, TransitionRow
+from service.db.models import AuditEvent, MachineStateRow, Policy, TransitionRow
 from service.settings import Settings
 from service.store import activate_policy, save_policy
 from tests.control_systems import EPICS_ENV, EpicsIOC, TangoServer, toml_file
@@ -191,6 +191,12 @@ def audit_total(stack: dict[str, Any]) -> int:
 
 
 # -- advisory mode -----------------------------------------------------------------------------
+def sim_row(stack: dict[str, Any]) -> tuple[Any, ...]:
+    with stack["sessions"]() as session:
+        row = session.get(MachineStateRow, "sim")
+        return (None,) if row is None else (row.version, row.state, row.updated_at)
+
+
 def test_advise_writes_nothing_on_the_simulator_and_on_tango(stack: dict[str, Any], tango: TangoServer) -> None:
     api = stack["api"]
     assert api.post(f"{API}/machines/sim/advise", headers=h(stack, "viewer")).json()["policy"] is None
@@ -200,9 +206,11 @@ def test_advise_writes_nothing_on_the_simulator_and_on_tango(stack: dict[str, An
         activate(stack, machine)
     tango.proxy("tt1").write_attribute("tip", REF + 900)  # off the centre, so the policy proposes a move
     before_audit, before_writes, before_setting = audit_total(stack), tango.axis_writes(), tango.setpoints()
+    before_sim = sim_row(stack)
     sim = api.post(f"{API}/machines/sim/advise", headers=h(stack, "viewer")).json()
     advice = api.post(f"{API}/machines/fermi-tango/advise", headers=h(stack, "viewer")).json()
     assert audit_total(stack) == before_audit  # nothing written: no audit row ...
+    assert sim_row(stack) == before_sim  # ... no write of the simulator's shared state (nor of its noise stream)
     assert tango.axis_writes() == before_writes and tango.setpoints() == before_setting  # ... and no write
     for a in (sim, advice):
         assert a["policy"] is not None and "nothing was sent" in a["message"]

@@ -24,7 +24,7 @@ from service.api.run_view import run_out
 from service.api.schemas import DbId
 from service.api.streams import SlotStream
 from service.db.models import FINISHED_STATUSES, Episode, Run
-from service.machine_state import make_shared_env
+from service.machine_state import make_looking_env
 from service.plots import run_figure_png
 from service.runs import known_machines
 from service.store import active_policy
@@ -168,7 +168,9 @@ def advise(name: str, state: StateDep, session: SessionDep) -> Advice:
         return Advice(machine=name, policy=None, message=f"machine '{name}' has no active policy")
     config = machines[name]
     agent = load_agent(policy.algorithm, policy.weights)
-    env = make_shared_env(config, state.engine)  # the env's own window and action mapping, as a run uses them
+    # the env's own window and action mapping, as a run uses them; on a simulator every read a look (no lock,
+    # no write, its own noise: a viewer's question does not move the shared machine or its random streams)
+    env = make_looking_env(config, state.engine)
     try:
         obs, info = env.reset(options={"from_current": True})  # writes nothing: reads where the machine is
         predicted, _ = agent.predict(obs, deterministic=True)

@@ -13,16 +13,16 @@ machine that other processes see (`inject_setting` is the explicit, audited way 
 What a simulator keeps per opener (a read-back taken too soon after one's own write is stale;
 another process, or a later run, reads a settled one) stays out of the snapshot.
 
-A look that is not a run's step (`GET /machines/{name}/state`, the live view's sampler) goes through
-`Observer` instead: one read of the stored state (`StateStore.peek`: no lock, no write), the calls on a
-private copy, and the copy thrown away. Such a look must not move the machine a run is driving, so it
-does not consume the shared random streams: it draws its noise from a stream of its own (fresh
-entropy), the same sensor read once more. Consuming the shared stream would make a seeded run's
-readings depend on how many pages watched it; peeking at it without consuming would show every viewer
-the very noise the run's next reading gets, and the same number on every look until the run moves.
-Nor does a look count as time passing (a beam loss counts down with a run's writes and polls), use up
-a fault injected for a run's next calls (`_RUN_FAULTS`), or change what a simulator remembers of its
-last reading (the frozen sensor, the twin's reset ramp).
+A look that is not a run's step (`GET /machines/{name}/state`, the live view's sampler, advisory mode
+through `ObservedMachine`) goes through `Observer` instead: one read of the stored state
+(`StateStore.peek`: no lock, no write), the calls on a private copy, and the copy thrown away. Such a
+look must not move the machine a run is driving, so it does not consume the shared random streams: it
+draws its noise from a stream of its own (fresh entropy), the same sensor read once more. Consuming
+the shared stream would make a seeded run's readings depend on how many pages watched it; peeking at
+it without consuming would show every viewer the very noise the run's next reading gets, and the same
+number on every look until the run moves. Nor does a look count as time passing (a beam loss counts
+down with a run's writes and polls), use up a fault injected for a run's next calls (`_RUN_FAULTS`),
+or change what a simulator remembers of its last reading (the frozen sensor, the twin's reset ramp).
 """
 
 from __future__ import annotations

@@ -50,8 +50,6 @@ class Snapshottable(Protocol):
 
     def reseed_noise(self, seed: int | None) -> None: ...
 
-    def observe(self, state: State) -> None: ...
-
 
 class StateStore(Protocol):
     """Where shared machine states live; `transact` runs `body` on the stored state (None: never stored)
@@ -221,8 +219,14 @@ class Observer:
 
     def look(self, call: Callable[[Any], T]) -> T:
         stored = self.store.peek(self.name)
+        state = self._initial if stored is None else stored
         with self._guard:
-            self.inner.observe(self._initial if stored is None else stored)
+            observe = getattr(self.inner, "observe", None)
+            if callable(observe):  # SharedState.observe
+                observe(state)
+            else:  # a Snapshottable of its own making: the state, with random streams of the look's own
+                self.inner.restore(state)
+                self.inner.reseed_noise(None)
             return call(self.inner)
 
 

@@ -4,7 +4,9 @@ Actuators are set-point PVs with optional read-back PVs; the objective is a scal
 or a waveform of shots (the median is used); an optional beam PV below a threshold
 means the beam is unavailable. caproto re-searches a PV whose server went away, so a
 restarted IOC is found again; a PV that does not answer within the timeout (after the
-configured retries) raises a typed error naming it.
+configured retries) raises a typed error naming it. A put that got no answer in time may
+have been done: its retry sends the same absolute value again, which the IOC logs as a
+second put of that value (harmless, and inside the same fenced, audited write).
 """
 
 from __future__ import annotations

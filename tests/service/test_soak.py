@@ -116,9 +116,13 @@ def test_soak_one_writer_per_machine_through_pauses_and_kills(
                 assert LIMITS[axis][0] <= value <= LIMITS[axis][1], (machine, axis, value)
                 assert abs(value - last[axis]) <= MAX_STEP + 1.0, (machine, axis, value, last[axis])
                 last[axis] = value
-            # writes: the adapter sends axes 0..3 in order; a kill can cut one short (fewer axes)
+            # writes: the adapter sends axes 0..3 in order; a kill can cut one short (fewer axes). The
+            # EPICS adapter re-sends a put that got no answer in time (a worker paused inside it): the
+            # same value to the same axis twice in a row is that one put, not a write of its own.
             groups: list[list[float]] = []
-            for axis, value in machine_log:
+            for previous, (axis, value) in zip([None, *machine_log], machine_log, strict=False):
+                if (axis, value) == previous:
+                    continue
                 if axis == 0:
                     groups.append([])
                 groups[-1].append(value)

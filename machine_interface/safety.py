@@ -273,9 +273,15 @@ class SafeMachine:
     def adopt_current(self) -> FloatArray:
         """Take the machine's present read-back as the last command: another writer moved it with this
         run's consent (a run that pre-empted it, under its own lease and fencing token), so the next step
-        is measured from there and the move is not mistaken for one from outside."""
+        is measured from there and the move is not mistaken for one from outside. That setting is also
+        what an abort of this run now returns to: it is the pre-empting correction's result, which a
+        training cancelled or failing later must not undo (its best setting predates it and is dropped)."""
         self.last_command = None
-        return self.current_command()
+        current = self.current_command()
+        if self.run_record is not None:
+            self.run_record.start_setting = current.copy()
+            self.run_record.best_setting = None
+        return current
 
     def reseed(self, seed: int | None) -> None:
         """Forward a seed to simulated backends; real machines ignore it. A private simulator goes back

@@ -379,6 +379,11 @@ class RunJob:
                 status = session.scalar(select(Run.status).where(Run.id == preemptor))
             if status is None or status in FINISHED_STATUSES:
                 break
+            if self.cancel_requested():  # ends now, hands off: the machine is the correction's, not ours to restore
+                for recorder in self.recorders:
+                    recorder.machine.abort(f"cancelled while run {preemptor} held the machine", on_abort="hold")
+                log.info("cancelled while paused for run %s", preemptor)
+                raise RunCancelled()
             time.sleep(0.1)
         if lock is not None:
             lock.acquire(lambda: False, lambda: self._my_turn(run))  # taken back even if cancelled: it may restore

@@ -139,14 +139,24 @@ class Recorder(gym.Wrapper[Obs, Obs, Obs, Obs]):
         self.last_command = next_command
         if self.on_step is not None:
             self.on_step(info)
-        if not (terminated or truncated) and self.after_step is not None and self.after_step():
-            truncated, info = True, {**info, "preempted": True}
-            self.connection.execute(update(TransitionRow).where(
-                TransitionRow.episode_id == self.episode_id, TransitionRow.step == self.episode_steps - 1,
-            ).values(truncated=True))
-            self.connection.execute(update(Episode).where(Episode.id == self.episode_id).values(ended_at=utcnow()))
-            self.connection.commit()
+        if not (terminated or truncated) and self.after_step is not None:
+            try:
+                cut = self.after_step()
+            except RunCancelled:  # cancelled while handed over: the episode ends at this step all the same
+                self._cut_episode()
+                raise
+            if cut:
+                truncated, info = True, {**info, "preempted": True}
+                self._cut_episode()
         return obs, reward, terminated, truncated, info
+
+    def _cut_episode(self) -> None:
+        """The episode ends at the step just recorded (a pre-emption): truncated, with its end time."""
+        self.connection.execute(update(TransitionRow).where(
+            TransitionRow.episode_id == self.episode_id, TransitionRow.step == self.episode_steps - 1,
+        ).values(truncated=True))
+        self.connection.execute(update(Episode).where(Episode.id == self.episode_id).values(ended_at=utcnow()))
+        self.connection.commit()
 
     def release(self) -> None:
         """Close the recorder's connection (the env stays open: the caller closes its machine)."""

@@ -115,3 +115,64 @@ def test_only_a_training_that_holds_the_machine_is_preempted(client: TestClient,
     idle = client.post(f"{API}/machines/fermi-sim/correct", params={"preempt": "true", "wait": 30},
                        json={"optimizer": "cobyla", "max_steps": 5, "seed": 2})
     assert idle.status_code == 200 and "preempts" not in idle.json()["run"]["options"], idle.text
+
+
+def _train_and_preempt(client: TestClient, budget: int = 300) -> tuple[int, int]:
+    r = client.post(f"{API}/runs", json={"kind": "train", "machine": "fermi-sim", "algorithm": "quadfit",
+                                          "budget": budget, "seed": 0, "verify_episodes": 0,
+                                          "params": {"step_delay_s": 0.01}})
+    train = r.json()["id"]
+    deadline = time.monotonic() + 30
+    while client.get(f"{API}/runs/{train}").json()["progress"].get("machine_steps", 0) < 25:
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+    r = client.post(f"{API}/machines/fermi-sim/correct", params={"preempt": "true"},
+                    json={"optimizer": "cobyla", "max_steps": 60, "seed": 1})
+    assert r.status_code == 202, r.text
+    return train, r.json()["run"]["id"]
+
+
+def _writes(client: TestClient) -> list[dict[str, Any]]:
+    return [e for e in _all(client, "/audit") if e["event"] == "write"]
+
+
+def test_a_training_cancelled_while_paused_ends_at_once_and_never_undoes_the_correction(client: TestClient) -> None:
+    train, correction = _train_and_preempt(client)
+    deadline = time.monotonic() + 30
+    while client.get(f"{API}/runs/{train}").json()["status"] != "paused":
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
+    assert client.post(f"{API}/runs/{train}/cancel").status_code == 202
+    cancelled = wait_run(client, train)
+    done = wait_run(client, correction)
+    assert cancelled["status"] == "cancelled", cancelled
+    assert done["status"] in ("succeeded", "not_reached"), done
+    # it did not wait to take the machine back (to restore its own start over the correction's result)
+    assert cancelled["finished_at"] < done["finished_at"], (cancelled["finished_at"], done["finished_at"])
+    writes = _writes(client)
+    order = [run for run, _ in itertools.groupby(e["run_id"] for e in writes)]
+    assert order == [train, correction], order
+    steps = _all(client, f"/runs/{train}/transitions")
+    assert steps[-1]["truncated"], steps[-1]  # its last episode ends where it handed over
+
+
+def test_a_training_cancelled_after_a_preemption_returns_to_the_correction_result_not_its_own_start(
+        client: TestClient) -> None:
+    moved = client.post(f"{API}/machines/fermi-sim/faults", json={"kind": "setting", "seed": 3})
+    assert moved.status_code == 200, moved.text
+    train, correction = _train_and_preempt(client)
+    done = wait_run(client, correction)
+    assert done["status"] in ("succeeded", "not_reached"), done
+    deadline = time.monotonic() + 30
+    while (run := client.get(f"{API}/runs/{train}").json())["progress"].get("preemptions") != 1 or run[
+            "progress"].get("machine_steps", 0) < 40:
+        assert run["status"] in ("running", "paused") and time.monotonic() < deadline, run
+        time.sleep(0.02)
+    assert client.post(f"{API}/runs/{train}/cancel").status_code == 202
+    assert wait_run(client, train)["status"] == "cancelled"
+    writes = _writes(client)
+    start = writes[0]["old_raw"]  # where the training found the machine (the injected setting)
+    corrected = [e for e in writes if e["run_id"] == correction][-1]["new_raw"]
+    assert writes[-1]["run_id"] == train
+    np.testing.assert_allclose(writes[-1]["new_raw"], corrected, atol=0.5)  # the restore: the correction's result
+    assert np.max(np.abs(np.subtract(corrected, start))) > 100  # ... which is not the training's own start

@@ -30,7 +30,8 @@ from machine_interface.suggest import unknown_name
 from machine_interface.tango_backend import TangoActuator, TangoBeam, TangoConfig, TangoMachine, TangoObjective
 
 __all__ = [
-    "DEFAULT_MACHINE", "MACHINES_ENV_VAR", "TWIN_MACHINE", "AnyMachineConfig", "ControlSystemConfig", "EpicsActuator",
+    "DEFAULT_MACHINE", "MACHINES_ENV_VAR", "SIM_DAY_MACHINE", "TWIN_DAY_MACHINE", "TWIN_MACHINE", "TWIN_MONTH_MACHINE",
+    "AnyMachineConfig", "ControlSystemConfig", "EpicsActuator",
     "EpicsBeam", "EpicsConfig", "EpicsObjective", "FermiSimConfig", "FermiTwinConfig", "MachineConfigBase",
     "MachinesFile", "TangoActuator", "TangoBeam", "TangoConfig", "TangoObjective", "default_machines",
     "get_machine_config", "load_machines", "make_env", "make_fermi_sim_env", "make_fermi_twin_env", "open_machine",
@@ -39,6 +40,10 @@ __all__ = [
 MACHINES_ENV_VAR = "BEAMTUNE_MACHINES"
 DEFAULT_MACHINE = "fermi-sim"
 TWIN_MACHINE = "fermi-2020-twin"
+# The twin and the simulator with the landscape drifting on the simulated clock (machine_interface.drift).
+TWIN_DAY_MACHINE = "fermi-twin-day"
+TWIN_MONTH_MACHINE = "fermi-twin-month"
+SIM_DAY_MACHINE = "fermi-sim-day"
 
 
 class FermiSimConfig(MachineConfigBase):
@@ -88,7 +93,13 @@ class MachinesFile(BaseModel):
 
 
 def default_machines() -> dict[str, AnyMachineConfig]:
-    return {DEFAULT_MACHINE: FermiSimConfig(name=DEFAULT_MACHINE), TWIN_MACHINE: FermiTwinConfig(name=TWIN_MACHINE)}
+    return {
+        DEFAULT_MACHINE: FermiSimConfig(name=DEFAULT_MACHINE),
+        TWIN_MACHINE: FermiTwinConfig(name=TWIN_MACHINE),
+        TWIN_DAY_MACHINE: FermiTwinConfig(name=TWIN_DAY_MACHINE, twin=FermiTwinOptions(drift_regime="day")),
+        TWIN_MONTH_MACHINE: FermiTwinConfig(name=TWIN_MONTH_MACHINE, twin=FermiTwinOptions(drift_regime="month")),
+        SIM_DAY_MACHINE: FermiSimConfig(name=SIM_DAY_MACHINE, sim=FermiSimOptions(drift_regime="day")),
+    }
 
 
 def _format_validation_error(path: Path, error: ValidationError) -> str:

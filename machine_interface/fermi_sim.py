@@ -6,8 +6,9 @@ FEL intensity as the product over the two screens (1 at the expert-tuned referen
 
 Every imperfection seen on the real machine in 2020 can be switched on, each one seeded
 and off by default: intensity noise, read-back noise, bursty stale read-backs, frozen
-intensity readings, drift of the optimum and of the peak, a settle delay and injected
-faults (beam loss, read timeouts, rejected writes).
+intensity readings, drift of the optimum and of the peak (per write, or on the simulated clock:
+machine_interface.drift), a settle delay and injected faults (beam loss, read timeouts, rejected
+writes).
 """
 
 from __future__ import annotations
@@ -16,8 +17,9 @@ import time
 from typing import Any
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import ConfigDict, Field
 
+from machine_interface.drift import WRITE_S, ClockDriftOptions, ClockMixin, reading_seconds
 from machine_interface.errors import BeamUnavailable, ReadTimeout, WriteRejected
 from machine_interface.protocol import ActuatorSpec, FloatArray, ObjectiveReading
 from machine_interface.shared import SharedState
@@ -59,7 +61,7 @@ def fermi_intensity(raw: FloatArray, optimum_raw: FloatArray = REFERENCE) -> Flo
     return intensity
 
 
-class FermiSimOptions(BaseModel):
+class FermiSimOptions(ClockDriftOptions):
     """All imperfections of the simulator; every default reproduces the ideal model."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
@@ -81,13 +83,14 @@ class FermiSimOptions(BaseModel):
     seed: int | None = None
 
 
-class FermiSim(SharedState):
+class FermiSim(ClockMixin, SharedState):
     """The simulated FERMI backend; implements `machine_interface.protocol.Machine`."""
 
     def __init__(self, options: FermiSimOptions | None = None, **kwargs: Any) -> None:
         if options is not None and kwargs:
             raise TypeError("pass either options or keyword arguments, not both")
         self.options = options if options is not None else FermiSimOptions(**kwargs)
+        self._drift_rates = self.options.clock_drift_rates()
         self._actuators = tuple(
             ActuatorSpec(name=f"tt{mirror}_{axis}", lower=RAW_MIN, upper=RAW_MAX, max_step=MAX_STEP)
             for mirror in (1, 2)
@@ -109,6 +112,7 @@ class FermiSim(SharedState):
         self._forced_timeouts = 0
         self._forced_rejections = 0
         self.writes = 0
+        self._start_clock(seed)
 
     @property
     def actuators(self) -> tuple[ActuatorSpec, ...]:
@@ -118,7 +122,7 @@ class FermiSim(SharedState):
     # Not shared: whether *this* opener's read-back is stale. A stale read-back is a reading taken too
     # soon after one's own write; another process, or a later run, reads a settled one.
     _STATE = ("_rng", "optimum_raw", "peak", "_setting", "_previous_command", "_last_reading",
-              "_beam_lost_for", "_forced_timeouts", "_forced_rejections", "writes")
+              "_beam_lost_for", "_forced_timeouts", "_forced_rejections", "writes", "clock_s", "_drift_seed")
 
     # -- fault injection (deterministic, for tests) -------------------------------------
     def inject_beam_loss(self, events: int) -> None:
@@ -160,6 +164,7 @@ class FermiSim(SharedState):
         self._previous_command = self._setting.copy()
         self._setting = command
         self.writes += 1
+        self.clock_s += WRITE_S
         self._advance_processes()
         if self.options.settle_s:
             time.sleep(self.options.settle_s)
@@ -176,6 +181,7 @@ class FermiSim(SharedState):
         if self._beam_lost_for > 0:
             raise BeamUnavailable("fermi-sim: no beam")
         true_value = self.true_intensity()
+        self.clock_s += reading_seconds(self.options.shots)  # the reading belongs to the clock at its start
         if self._last_reading is not None and self.options.frozen and self._rng.random() < self.options.frozen:
             frozen = self._last_reading  # the sensor repeats its last value
             return ObjectiveReading(value=frozen.value, shots=frozen.shots, true_value=true_value)
@@ -191,7 +197,14 @@ class FermiSim(SharedState):
     # -- simulator-only views (oracles and benchmarks use these) ------------------------
     def true_intensity(self, raw: FloatArray | None = None) -> float:
         setting = self._setting if raw is None else np.asarray(raw, dtype=np.float64)
-        return float(self.peak * fermi_intensity(setting, self.optimum_raw))
+        drift = self._clock_drift(RESPONSE_MATRIX.T @ RESPONSE_MATRIX)
+        if drift is None:
+            return float(self.peak * fermi_intensity(setting, self.optimum_raw))
+        # The clock's drift works in the normalised window (raw = ref - 3000 + 6000 s), around the optimum.
+        scale = 2 * HALF_RANGE
+        point, peak = drift.base_point((setting - REFERENCE) / scale, self.clock_s,
+                                       (self.optimum_raw - REFERENCE) / scale)
+        return float(peak * self.peak * fermi_intensity(REFERENCE + scale * point, self.optimum_raw))
 
     @property
     def setting(self) -> FloatArray:

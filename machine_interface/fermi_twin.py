@@ -25,6 +25,7 @@ from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
 from scipy.optimize import least_squares
 
+from machine_interface.drift import WRITE_S, ClockDriftOptions, ClockMixin, reading_seconds
 from machine_interface.fermi_sim import HALF_RANGE, MAX_STEP, RAW_MAX, RAW_MIN, REFERENCE
 from machine_interface.protocol import ActuatorSpec, FloatArray, ObjectiveReading
 from machine_interface.shared import SharedState
@@ -249,8 +250,8 @@ def fit_twin(
 
 
 # -- the backend -----------------------------------------------------------------------------
-class FermiTwinOptions(BaseModel):
-    """Which of the measured imperfections to replay; a parameters file to load."""
+class FermiTwinOptions(ClockDriftOptions):
+    """Which of the measured imperfections to replay; a parameters file to load; drift on the clock."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
@@ -267,12 +268,13 @@ class FermiTwinOptions(BaseModel):
     seed: int | None = None
 
 
-class FermiTwin(SharedState):
+class FermiTwin(ClockMixin, SharedState):
     """The fitted twin as a `Machine`: raw counts in, the fitted intensity (with noise) out."""
 
     def __init__(self, options: FermiTwinOptions | None = None, params: TwinParams | None = None) -> None:
         self.options = options or FermiTwinOptions()
         self.params = params or TwinParams.load(self.options.params or DEFAULT_PARAMS)
+        self._drift_rates = self.options.clock_drift_rates()
         self._reference = np.asarray(self.params.reference, dtype=np.float64)
         self._scale = 2.0 * self.params.half_range
         self._actuators = tuple(
@@ -294,10 +296,12 @@ class FermiTwin(SharedState):
         self._writes_since_reading = 0
         self._reset_stale = False
         self._reset_value = self._setting.copy()
+        self._start_clock(seed)
 
     # -- one state across processes (machine_interface.shared) -------------------------
     # Not shared: this opener's stale read-backs (`_stale`, `_reset_stale`), as for the simulator.
-    _STATE = ("_rng", "_setting", "_previous", "_last", "_measured", "_writes_since_reading", "_reset_value")
+    _STATE = ("_rng", "_setting", "_previous", "_last", "_measured", "_writes_since_reading", "_reset_value",
+              "clock_s", "_drift_seed")
 
     def inject_setting(self, values: FloatArray) -> None:
         """Someone else moved the machine: the setting is now `values`, read back fresh."""
@@ -308,7 +312,12 @@ class FermiTwin(SharedState):
         return (np.asarray(raw, dtype=np.float64) - self._reference) / self._scale + 0.5
 
     def true_intensity(self, raw: FloatArray | None = None) -> float:
-        return float(self.params.intensity(self.to_state(self._setting if raw is None else raw)))
+        state = self.to_state(self._setting if raw is None else raw)
+        drift = self._clock_drift(self.params.matrix())
+        if drift is None:
+            return float(self.params.intensity(state))
+        point, peak = drift.base_point(state, self.clock_s, np.asarray(self.params.center, dtype=np.float64))
+        return float(peak * self.params.intensity(point))
 
     @property
     def setting(self) -> FloatArray:
@@ -319,6 +328,7 @@ class FermiTwin(SharedState):
         if values.shape != (len(self._actuators),):
             raise ValueError(f"expected {len(self._actuators)} set-points, got shape {values.shape}")
         self._previous, self._setting = self._setting, np.clip(np.rint(values), RAW_MIN, RAW_MAX)
+        self.clock_s += WRITE_S
         p = self.params
         # A reset is a ramp of writes without a reading between them; in July 2020 its read-back
         # returned the previous episode's final state (the setting of the last reading) now and
@@ -346,6 +356,7 @@ class FermiTwin(SharedState):
     def read_objective(self) -> ObjectiveReading:
         true = self.true_intensity()
         p = self.params
+        self.clock_s += reading_seconds(p.shots)  # the reading belongs to the clock at its start
         if self._writes_since_reading:
             self._measured, self._writes_since_reading = self._setting.copy(), 0
         if self._last is not None and self.options.frozen and p.frozen and self._rng.random() < p.frozen:

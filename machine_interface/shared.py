@@ -177,3 +177,13 @@ class SharedMachine:
     def true_intensity(self, raw: FloatArray | None = None) -> float:
         value: float = self._do(lambda: self.inner.true_intensity(raw))
         return value
+
+    def advance_clock(self, seconds: float) -> None:
+        """Idle time on the shared simulated clock (machine_interface.drift): every opener sees it."""
+        self._do(lambda: self.inner.advance_clock(seconds))
+
+    @property
+    def clock_s(self) -> float:
+        """The shared simulated clock, seconds since the machine's reseed."""
+        value: float = self._do(lambda: self.inner.clock_s)
+        return value

@@ -9,9 +9,13 @@ from machine_interface.config import get_machine_config, load_machines, make_env
 def test_default_is_the_simulated_fermi(monkeypatch):
     monkeypatch.delenv("BEAMTUNE_MACHINES", raising=False)
     machines = load_machines()
-    assert list(machines) == ["fermi-sim", "fermi-2020-twin"]
+    assert list(machines) == ["fermi-sim", "fermi-2020-twin", "fermi-twin-day", "fermi-twin-month", "fermi-sim-day"]
     assert machines["fermi-sim"].backend == "fermi_sim"
     assert machines["fermi-2020-twin"].backend == "fermi_twin"
+    # the drifting entries (machine_interface.drift): the twin with each regime, the simulator with the day's
+    assert [machines[n].twin.drift_regime for n in ("fermi-twin-day", "fermi-twin-month")] == ["day", "month"]
+    assert machines["fermi-sim-day"].sim.drift_regime == "day"
+    assert machines["fermi-2020-twin"].twin.drift_regime == machines["fermi-sim"].sim.drift_regime == "none"
 
 
 def test_machines_file_from_argument_and_environment(tmp_path, monkeypatch):

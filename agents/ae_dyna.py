@@ -218,6 +218,13 @@ class AEDyna(CommandTracker, Agent[AEDynaConfig]):
             self._pending = []
         return self.data
 
+    def clear_transitions(self) -> None:
+        """No real data left (the ensemble and the controller stay); the next learn refits on what is added."""
+        observation_space, action_space = self._spaces()
+        self.data = Transitions.empty(int(np.prod(observation_space.shape)), int(np.prod(action_space.shape)))
+        self._pending = []
+        self.since_fit = 0
+
     def add_transitions(self, data: Transitions) -> None:
         """Recorded transitions into the model's data (with `track_commands`, their commanded settings
         as the states when known); the next `learn` / `learn_offline` refits on them."""

@@ -239,6 +239,14 @@ class Agent(ABC, Generic[ConfigT]):
     def add_transitions(self, data: Transitions) -> None:
         """Recorded transitions (actions in env units) into the agent's data, learned from later."""
 
+    def clear_transitions(self) -> None:
+        """Forget every transition the agent holds; its weights (networks, model, controller) stay.
+
+        A warm start from a stored policy uses it to replace the data the policy carried with a chosen
+        part of the replay store (the recent part, on a drifting machine). Optional: an agent that
+        cannot forget raises NotImplementedError, and the warm start then keeps the policy's own data."""
+        raise NotImplementedError(f"{type(self).__name__} cannot forget its transitions")
+
     @abstractmethod
     def predict(
         self,

@@ -458,6 +458,12 @@ class NAF(CommandTracker, Agent[NAFConfig]):
             s0, a0, r0 = pending.pop(0)
             buffer.add(s0, a0, r0, next_state, terminated, horizon=len(rewards), returns=ret)
 
+    def clear_transitions(self) -> None:
+        """An empty replay buffer of the same size; networks, targets and optimiser stay."""
+        _, high = self._require_setup()
+        assert self.obs_dim is not None
+        self.buffer = _ReplayBuffer(self.obs_dim, high.size, self.config.buffer_size)
+
     def add_transitions(self, data: Transitions) -> None:
         """Put recorded transitions (actions in env units) into the replay buffer; with `track_commands`
         the commanded settings are the states, when the data has them (a stale read-back is not where

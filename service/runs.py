@@ -17,6 +17,7 @@ from machine_interface.suggest import config_error, unknown_name
 from service.db.models import ACTIVE_STATUSES, Dataset, Run, RunStatus, utcnow
 from service.db.models import Policy as PolicyRow
 from service.jobs import Dispatcher, uses_machine
+from service.jobs.training import WARM_STARTS
 from service.settings import Settings
 from service.store import active_policy, dataset_width
 
@@ -99,8 +100,14 @@ def create_run(
     created_by: str | None = None,
     schedule_id: int | None = None,
     extra_options: dict[str, Any] | None = None,
+    warm_start: str | None = None,
+    stored_data_last: int | None = None,
 ) -> Run:
-    """Validate a run request and add the queued run to `session` (the caller commits and enqueues)."""
+    """Validate a run request and add the queued run to `session` (the caller commits and enqueues).
+
+    `warm_start` (train on a machine, service.jobs.training): 'none' from scratch, 'data' fresh weights
+    on the machine's stored transitions, 'data+policy' the machine's active policy (pinned now) on
+    them; `stored_data_last` keeps only the most recent N stored transitions."""
     try:
         machines = known_machines(settings)
     except ConfigError as exc:
@@ -137,6 +144,10 @@ def create_run(
         if not algorithm:
             raise RunSpecError(("body", "algorithm"), "training needs an algorithm")
         params = validate_params(algorithm, params)
+        _warm_start_options(session, options, machine, algorithm, dataset, warm_start, stored_data_last)
+    elif warm_start is not None or stored_data_last is not None:
+        field = "warm_start" if warm_start is not None else "stored_data_last"
+        raise RunSpecError(("body", field), "only a training starts warm or from stored data")
     elif kind == "verify":
         row = session.get(PolicyRow, policy) if policy is not None else active_policy(session, machine)
         if row is None:
@@ -166,6 +177,34 @@ def create_run(
     session.add(run)
     session.flush()
     return run
+
+
+def _warm_start_options(session: Session, options: dict[str, Any], machine: str, algorithm: str,
+                        dataset: int | None, warm_start: str | None, stored_data_last: int | None) -> None:
+    """Check `warm_start` and `stored_data_last` and put them into the run's options."""
+    if warm_start is not None:
+        if warm_start not in WARM_STARTS:
+            raise RunSpecError(("body", "warm_start"), f"unknown warm start '{warm_start}'; one of "
+                                                       f"{', '.join(repr(w) for w in WARM_STARTS)}")
+        if dataset is not None:
+            raise RunSpecError(("body", "warm_start"), "an offline training on a dataset does not start from the store")
+        options["warm_start"] = warm_start
+        options["use_stored_data"] = True  # the store's handler (service.jobs.training.ScheduledRetrain) starts it
+        if warm_start == "data+policy":
+            row = active_policy(session, machine)
+            if row is None:
+                raise RunSpecError(("body", "warm_start"), f"machine '{machine}' has no active policy to start from")
+            if row.algorithm != algorithm:
+                raise RunSpecError(("body", "warm_start"), f"the active policy of '{machine}' is {row.algorithm} "
+                                                           f"(policy {row.id}), not {algorithm}")
+            options["warm_start_policy"] = row.id
+    if stored_data_last is not None:
+        if stored_data_last < 1:
+            raise RunSpecError(("body", "stored_data_last"), "keeps at least one transition")
+        if not options.get("use_stored_data") or options.get("warm_start") == "none":
+            raise RunSpecError(("body", "stored_data_last"), "only a training from stored data (warm_start 'data' "
+                                                             "or 'data+policy') keeps the recent part of it")
+        options["stored_data_last"] = stored_data_last
 
 
 class QueueUnavailable(RuntimeError):

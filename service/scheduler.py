@@ -1,12 +1,18 @@
 """Scheduled re-training: cron schedules in SQL, and the pipeline train -> verify -> promote.
 
 `tick(now)` is everything the `beamtune scheduler` loop does once; the clock is an
-argument so tests can move time. A due schedule enqueues a training run on the machine
-that starts from the machine's stored real transitions and adds fresh ones. When it
-succeeds, the new policy and the active one are verified on the same seeded starts;
-the new one is promoted only if it is verified by the rule of a promotion by hand
-(service.store.verification: VERIFIED_EPISODES confirmed episodes since its training) and
-verifies at least as well (success rate first, then mean episode length). Promotions are audited.
+argument so tests (and `bench shift`, on a simulated clock) can move time. A due schedule
+enqueues a training run on the machine that starts as `options["warm_start"]` says (service.jobs
+.training: 'none' from scratch, 'data' the machine's stored real transitions with fresh weights,
+the default, or 'data+policy' with the active policy's weights; `stored_data_last` keeps only the
+most recent stored transitions) and adds fresh ones. A schedule with `options["trigger"]` also
+fires when corrections get longer: the median machine time (writes + readings) of the machine's
+last `corrections` corrections since its last re-training is above `median_machine_time_above`.
+When a training succeeds, the new policy and the active one are verified on the same seeded
+starts; the new one is promoted only if it is verified by the rule of a promotion by hand
+(service.store.verification: VERIFIED_EPISODES confirmed episodes since its training) and the
+paired comparison on those starts shows it better at the schedule's `promotion_alpha`
+(service.promotion: a margin noise cannot fake). Promotions are audited.
 """
 
 from __future__ import annotations
@@ -17,12 +23,15 @@ import threading
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
 from croniter import CroniterBadDateError, croniter
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.db.models import FINISHED_STATUSES, Policy, Run, RunStatus, Schedule, utcnow
 from service.jobs import Dispatcher, reap_stale_runs, reconcile_queued
+from service.jobs.training import DEFAULT_WARM_START
+from service.promotion import PROMOTION_ALPHA, paired_comparison
 from service.runs import create_run
 from service.settings import Settings
 from service.store import activate_policy, active_policy, audit_event, verification
@@ -58,6 +67,7 @@ def _aware(value: dt.datetime | None) -> dt.datetime | None:
 
 
 def better_or_equal(new: dict[str, Any], old: dict[str, Any]) -> bool:
+    """The rule before the paired comparison, kept for verifications stored without per-episode outcomes."""
     if new["success_rate"] != old["success_rate"]:
         return bool(new["success_rate"] > old["success_rate"])
     return bool(new["mean_episode_length"] <= old["mean_episode_length"])
@@ -81,16 +91,17 @@ class Scheduler:
             ).all()
             fired: list[Run] = []
             for schedule in due:
-                run = create_run(
-                    session, self.settings, kind="train", machine=schedule.machine, algorithm=schedule.algorithm,
-                    budget=schedule.budget, params=schedule.params, schedule_id=schedule.id,
-                    seed=schedule.options.get("seed"), created_by=f"schedule:{schedule.name}",
-                    # the pipeline verifies the candidate beside the incumbent: no closing verification of its own
-                    extra_options={"use_stored_data": True, "verify_episodes": 0},
-                )
-                schedule.last_fired_at = now
+                fired.append(self._fire(session, schedule, now))
                 schedule.next_due_at = next_due(schedule.cron, now)
-                fired.append(run)
+            due_ids = {s.id for s in due}
+            triggered = session.scalars(
+                select(Schedule).where(Schedule.enabled.is_(True)).with_for_update(skip_locked=True)
+            ).all()
+            for schedule in triggered:
+                if schedule.id not in due_ids and schedule.options.get("trigger"):
+                    why = self._slower(session, schedule)
+                    if why is not None:
+                        fired.append(self._fire(session, schedule, now, trigger=why))
             session.commit()
         for run in fired:
             report["fired"].append(run.id)
@@ -98,6 +109,55 @@ class Scheduler:
                 self.dispatcher.enqueue(run)
         report["verifying"], report["decided"] = self._advance(now)
         return report
+
+    def _fire(self, session: Session, schedule: Schedule, now: dt.datetime,
+              trigger: dict[str, Any] | None = None) -> Run:
+        """The schedule's training run, started as its options say. A 'data+policy' warm start on a machine
+        with no active policy of the schedule's algorithm (the first re-training) starts from the data."""
+        options = schedule.options
+        warm = options.get("warm_start", DEFAULT_WARM_START)
+        # the pipeline verifies the candidate beside the incumbent: no closing verification of its own
+        extra: dict[str, Any] = {"verify_episodes": 0}
+        if warm == "data+policy":
+            current = active_policy(session, schedule.machine)
+            if current is None or current.algorithm != schedule.algorithm:
+                extra["warm_start_fallback"] = ("no active policy" if current is None else
+                                                f"the active policy is {current.algorithm}") + ": started from the data"
+                warm = "data"
+        if trigger is not None:
+            extra["trigger"] = trigger
+        run = create_run(
+            session, self.settings, kind="train", machine=schedule.machine, algorithm=schedule.algorithm,
+            budget=schedule.budget, params=schedule.params, schedule_id=schedule.id,
+            seed=options.get("seed"), created_by=f"schedule:{schedule.name}", extra_options=extra,
+            warm_start=warm, stored_data_last=options.get("stored_data_last") if warm != "none" else None,
+        )
+        schedule.last_fired_at = now
+        return run
+
+    def _slower(self, session: Session, schedule: Schedule) -> dict[str, Any] | None:
+        """Why the schedule's corrections trigger a re-training now, or None. Counted by run order (not by
+        time: a simulated shift's clock is not the rows' clock): corrections after the schedule's last
+        training, and none while one of its pipelines is still going."""
+        trigger = schedule.options["trigger"]
+        k, above = int(trigger["corrections"]), float(trigger["median_machine_time_above"])
+        last_train = session.scalar(select(Run).where(Run.schedule_id == schedule.id, Run.kind == "train")
+                                    .order_by(Run.id.desc()).limit(1))
+        if last_train is not None and (last_train.status not in FINISHED or (
+                last_train.status == RunStatus.SUCCEEDED and "promotion" not in last_train.metrics)):
+            return None
+        query = select(Run).where(Run.machine == schedule.machine, Run.kind == "correct", Run.status.in_(MEASURED))
+        if last_train is not None:
+            query = query.where(Run.id > last_train.id)
+        recent = session.scalars(query.order_by(Run.id.desc()).limit(k)).all()
+        if len(recent) < k:
+            return None
+        times = [int(r.metrics.get("writes") or 0) + int(r.metrics.get("readings") or 0) for r in recent]
+        median = float(np.median(times))
+        if median <= above:
+            return None
+        return {"corrections": [r.id for r in recent], "median_machine_time": median,
+                "median_machine_time_above": above}
 
     def _advance(self, now: dt.datetime) -> tuple[list[int], list[int]]:
         verifying: list[int] = []
@@ -155,20 +215,31 @@ class Scheduler:
             return {"promoted": False, "reason": "the active policy changed during the pipeline", "at": now.isoformat()}
         policy = session.get_one(Policy, train.result_policy_id)
         checked = verification(session, policy)  # the rule of a promotion by hand: never promoted unverified
-        promote = checked.verified and (old is None or better_or_equal(new, old))
+        comparison: dict[str, Any] | None = None
+        if old is not None:
+            schedule = session.get(Schedule, train.schedule_id)
+            alpha = float(schedule.options.get("promotion_alpha", PROMOTION_ALPHA)) if schedule else PROMOTION_ALPHA
+            if "per_episode" in new and "per_episode" in old:
+                comparison = paired_comparison(new["per_episode"], old["per_episode"], alpha)
+            else:  # verifications stored before per-episode outcomes were kept
+                comparison = {"rule": "better_or_equal", "better": better_or_equal(new, old),
+                              "why": "no per-episode outcomes to pair"}
+        promote = checked.verified and (comparison is None or bool(comparison["better"]))
         if promote:
             activate_policy(session, policy)
             audit_event(session, "promote", who=train.created_by, machine=train.machine, run_id=train.id, details={
                 "policy": policy.id, "previous": current.id if current else None, "verified": True,
                 "confirmed": checked.confirmed, "episodes": checked.episodes,
-                "verification_runs": list(checked.runs), "schedule": train.schedule_id})
+                "verification_runs": list(checked.runs), "schedule": train.schedule_id, "comparison": comparison})
         decision: dict[str, Any] = {
             "promoted": promote, "new": {k: new[k] for k in ("success_rate", "mean_episode_length")},
             "old": {k: old[k] for k in ("success_rate", "mean_episode_length")} if old else None,
-            "policy_id": train.result_policy_id, "at": now.isoformat(),
+            "policy_id": train.result_policy_id, "at": now.isoformat(), "comparison": comparison,
         }
         if not checked.verified:
             decision["reason"] = f"the new policy is {checked.words()}"
+        elif comparison is not None and not comparison["better"]:
+            decision["reason"] = f"the new policy is {comparison['why']}"
         return decision
 
 

@@ -6,12 +6,13 @@ import datetime as dt
 from typing import Annotated, Any, Generic, Literal, TypeVar
 
 from fastapi import Query
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from service.db.models import RunStatus
 
 T = TypeVar("T")
 RunKind = Literal["train", "verify", "correct"]
+WarmStart = Literal["none", "data", "data+policy"]  # service.jobs.training.WARM_STARTS
 
 
 class Page(BaseModel, Generic[T]):
@@ -56,6 +57,11 @@ class RunCreate(BaseModel):
     target_success_rate: float | None = Field(
         None, ge=0, le=1, description="train / verify: the success rate that makes the run 'succeeded' "
                                       "(default 1.0); below it the run ends 'not_reached'")
+    warm_start: WarmStart | None = Field(
+        None, description="train: 'none' from scratch; 'data' fresh weights on the machine's stored transitions; "
+                          "'data+policy' the machine's active policy fine-tuned on them")
+    stored_data_last: Count | None = Field(
+        None, description="train from stored data: only the most recent N stored transitions (forget older ones)")
 
 
 class CorrectRequest(BaseModel):
@@ -223,7 +229,24 @@ class ScheduleCreate(BaseModel):
     params: dict[str, Any] = Field(default_factory=dict)
     verify_episodes: int = Field(20, ge=1, le=1000, description="episodes of the pipeline's verification; fewer "
                                                                  "than 20 confirmed ones never promote")
+    warm_start: WarmStart = Field("data", description="how each re-training starts: 'none' (from scratch), 'data' "
+                                  "(stored transitions, fresh weights) or 'data+policy' (and the active policy's "
+                                  "weights)")
+    stored_data_last: Count | None = Field(None, description="re-train on only the most recent N stored transitions")
+    promotion_alpha: float = Field(
+        0.05, gt=0, le=0.5, description="significance of the paired test that must show the new policy better "
+                                        "than the active one on the same starts (service.promotion)")
+    trigger_corrections: int | None = Field(
+        None, ge=1, le=1000, description="also re-train when the median machine time of the machine's last N "
+                                         "corrections (since the last re-training) is above trigger_machine_time")
+    trigger_machine_time: float | None = Field(None, gt=0, description="writes + readings per correction")
     enabled: bool = True
+
+    @model_validator(mode="after")
+    def _trigger_whole(self) -> ScheduleCreate:
+        if (self.trigger_corrections is None) != (self.trigger_machine_time is None):
+            raise ValueError("give trigger_corrections and trigger_machine_time together")
+        return self
 
 
 class ScheduleOut(BaseModel):

@@ -20,6 +20,8 @@ import typer
 from service.cli.app import app
 from service.client import DEFAULT_URL, KEY_ENV_VAR, ApiError, Client, run_progress
 
+WARM_STARTS = ("none", "data", "data+policy")  # service.jobs.training.WARM_STARTS (not imported: no SQLAlchemy here)
+
 if TYPE_CHECKING:
     from rich.console import Console
 
@@ -154,6 +156,12 @@ def train(
         min=0, help="Episodes of the closing verification on the machine (default 20; 0: none).")] = None,
     target: Annotated[float | None, typer.Option(
         min=0, max=1, help="Success rate the closing verification must reach (default 1.0).")] = None,
+    warm_start: Annotated[str | None, typer.Option(
+        "--warm-start", help="'none' (from scratch), 'data' (the machine's stored transitions, fresh weights) or "
+                             "'data+policy' (and the active policy's weights, fine-tuned).")] = None,
+    stored_data_last: Annotated[int | None, typer.Option(
+        "--stored-data-last", min=1, help="With --warm-start data or data+policy: only the most recent N stored "
+                                          "transitions.")] = None,
     wait: Wait = False,
     as_json: AsJson = False,
     url: Url = DEFAULT_URL,
@@ -161,9 +169,12 @@ def train(
 ) -> None:
     """Start a training run (online on the machine, or offline on a dataset). It ends 'succeeded' when its
     closing verification reaches the target, 'not_reached' when it does not."""
+    if warm_start is not None and warm_start not in WARM_STARTS:
+        raise typer.BadParameter(f"'{warm_start}' is not one of {', '.join(WARM_STARTS)}", param_hint="--warm-start")
     _submit(url, api_key, {"kind": "train", "machine": machine, "algorithm": algorithm, "budget": budget,
                            "params": _params(param or []), "dataset": dataset, "seed": seed,
-                           "verify_episodes": verify_episodes, "target_success_rate": target}, wait, as_json)
+                           "verify_episodes": verify_episodes, "target_success_rate": target,
+                           "warm_start": warm_start, "stored_data_last": stored_data_last}, wait, as_json)
 
 
 @app.command()

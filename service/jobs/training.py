@@ -4,6 +4,19 @@ Each builds or restores its agent and its data, then trains through the agent co
 (agents.base.Agent) only; the lifecycle (service.jobs.lifecycle) claims, locks, beats and
 finishes around it. Online kinds end with a closing verification on the machine, which
 decides succeeded / not_reached; offline training touches no machine at all.
+
+A re-training starts one of three ways (the run option `warm_start`, a schedule's
+`options["warm_start"]`):
+- ``none``: from scratch, fresh weights and no stored data (what a cold re-train costs);
+- ``data``: fresh weights on the machine's stored real transitions, then fresh steps (the
+  scheduler's behaviour before `warm_start` existed, and still its default);
+- ``data+policy``: the weights of the machine's active policy (pinned when the run is created,
+  `warm_start_policy`), fine-tuned on the stored transitions and fresh steps. The policy's own
+  data is replaced by the store's selection (`Agent.clear_transitions`), so nothing is learned
+  twice and forgotten data stays forgotten; an agent that cannot forget keeps its data and gets
+  only the transitions stored after its training.
+`stored_data_last` keeps only the most recent N stored transitions (forgetting stale data on a
+drifting machine; a count, since the store's wall-clock times mean nothing to a simulated clock).
 """
 
 from __future__ import annotations
@@ -91,9 +104,68 @@ def train_on_machine(job: RunJob, run: Run, agent: Agent[Any], env: Recorder, st
     return metrics
 
 
-def stored_machine_data(job: RunJob, run: Run, until_id: int | None) -> Transitions:
-    """The machine's real, learnable transitions recorded before this run (ids up to `until_id`)."""
-    return load_transitions(job.engine, machine=run.machine, source="real", learnable_only=True, until_id=until_id)
+WARM_STARTS = ("none", "data", "data+policy")
+DEFAULT_WARM_START = "data"  # a schedule's re-training as it always was: stored data, fresh weights
+
+
+def stored_machine_data(job: RunJob, run: Run, until_id: int | None, after_id: int | None = None) -> Transitions:
+    """The machine's real, learnable transitions recorded before this run (ids up to `until_id`, after
+    `after_id`), only the last `stored_data_last` of them when the run says so."""
+    last = run.options.get("stored_data_last")
+    if last is not None:
+        with job.sessions() as session:
+            query = (select(TransitionRow.id).where(TransitionRow.machine == run.machine,
+                                                    TransitionRow.source == "real", TransitionRow.learnable.is_(True))
+                     .order_by(TransitionRow.id.desc()).offset(int(last)).limit(1))
+            if until_id is not None:
+                query = query.where(TransitionRow.id <= until_id)
+            cut = session.scalar(query)  # the newest id left out; None: fewer than `last` stored
+        if cut is not None:
+            after_id = max(after_id or 0, int(cut))
+    return load_transitions(job.engine, machine=run.machine, source="real", learnable_only=True, until_id=until_id,
+                            after_id=after_id)
+
+
+def last_run_transition_id(job: RunJob, run_id: int | None) -> int | None:
+    if run_id is None:
+        return None
+    with job.sessions() as session:
+        value = session.scalar(select(func.max(TransitionRow.id)).where(TransitionRow.run_id == run_id))
+    return int(value) if value is not None else None
+
+
+def warm_started_agent(job: RunJob, run: Run, env: Recorder, until: int) -> Agent[Any]:
+    """The agent a re-training from the store starts with (module docstring), its data added; what it
+    started from goes to the run's progress."""
+    warm = run.options.get("warm_start", DEFAULT_WARM_START)
+    if warm == "none":
+        agent = new_agent(run)
+        agent.setup(env.observation_space, env.action_space)
+        job.set_progress(warm_start="none", stored_transitions=0, stored_until_id=until)
+        return agent
+    policy_id = run.options.get("warm_start_policy") if warm == "data+policy" else None
+    after: int | None = None
+    kept_own_data = False
+    if policy_id is not None:
+        with job.sessions() as session:
+            row = session.get(PolicyRow, int(policy_id))
+            if row is None:
+                raise ValueError(f"warm start: policy {policy_id} no longer exists")
+            weights, algorithm, policy_run = row.weights, row.algorithm, row.run_id
+        agent = load_agent(algorithm, weights)
+        agent.setup(env.observation_space, env.action_space)
+        try:
+            agent.clear_transitions()
+        except NotImplementedError:  # it keeps what it learned from: add only what came after it
+            after, kept_own_data = last_run_transition_id(job, policy_run), True
+    else:
+        agent = new_agent(run)
+        agent.setup(env.observation_space, env.action_space)
+    stored = stored_machine_data(job, run, until, after)
+    agent.add_transitions(stored)
+    job.set_progress(warm_start=warm, warm_start_policy=policy_id, stored_transitions=len(stored),
+                     stored_until_id=until, policy_data_kept=kept_own_data)
+    return agent
 
 
 def last_transition_id(job: RunJob) -> int:
@@ -114,20 +186,16 @@ class TrainOnline:
 
 
 class ScheduledRetrain:
-    """A schedule's re-training (`use_stored_data`): a fresh agent that starts from everything the machine
-    has recorded, then adds fresh steps. The stored data's extent is kept in the run's progress, so a
-    resume starts from exactly the same data."""
+    """A re-training from the store (`use_stored_data`, a schedule's): the agent `warm_started_agent`
+    gives (fresh or the pinned policy's weights, on the machine's stored transitions), then fresh
+    steps. The stored data's extent is kept in the run's progress, so a resume starts from exactly
+    the same data."""
 
     name: ClassVar[str] = "scheduled-retrain"
 
     def handle(self, job: RunJob, run: Run) -> dict[str, Any]:
-        agent = new_agent(run)
         env = job.machine_env(run)
-        agent.setup(env.observation_space, env.action_space)
-        until = last_transition_id(job)
-        stored = stored_machine_data(job, run, until)
-        agent.add_transitions(stored)
-        job.set_progress(stored_transitions=len(stored), stored_until_id=until)
+        agent = warm_started_agent(job, run, env, last_transition_id(job))
         return train_on_machine(job, run, agent, env, steps_done=0)
 
 
@@ -145,14 +213,13 @@ class Resume:
         if checkpoint is not None:
             agent, since = load_agent(run.algorithm, checkpoint.weights), checkpoint.steps
             agent.setup(env.observation_space, env.action_space)
+        elif run.options.get("use_stored_data"):
+            until = run.progress.get("stored_until_id")
+            agent = warm_started_agent(job, run, env, int(until) if until is not None else last_transition_id(job))
+            since = 0
         else:
             agent, since = new_agent(run), 0
             agent.setup(env.observation_space, env.action_space)
-            if run.options.get("use_stored_data"):
-                until = run.progress.get("stored_until_id")
-                stored = stored_machine_data(job, run, int(until) if until is not None else last_transition_id(job))
-                agent.add_transitions(stored)
-                job.set_progress(stored_transitions=len(stored))
         tail = run_tail(job, run.id, since)
         agent.add_transitions(tail)
         job.set_progress(resumed_from_policy=checkpoint.id if checkpoint else None, resumed_tail=len(tail))

@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any, ClassVar
 
 from agents.base import Agent
-from agents.evaluation import FINAL_SEED, evaluate
+from agents.evaluation import FINAL_SEED, EvaluationResult, evaluate
 from agents.registry import load_agent
 from service.db.models import Policy as PolicyRow
 from service.db.models import Run
@@ -47,4 +47,18 @@ class Verify:
             policy.metrics = {**policy.metrics, "verification": {**summary, "run_id": run.id}}
             session.commit()
         job.set_progress(success_rate=summary["success_rate"], mean_episode_length=summary["mean_episode_length"])
-        return {**summary, "safety": safety}
+        return {**summary, "per_episode": per_episode(result), "safety": safety}
+
+
+def per_episode(result: EvaluationResult) -> dict[str, list[Any]]:
+    """Each episode's outcome, in start order (episode i of two verifications with the same seed starts
+    from the same state): what the promotion's paired comparison (service.promotion) needs."""
+    episodes = result.episodes
+    return {
+        "success": [bool(e.success) for e in episodes],
+        "confirmed": [bool(e.measured_success) for e in episodes],
+        "length": [int(e.length) for e in episodes],
+        # writes + readings; the episode's steps where the env does not count them
+        "machine_time": [e.writes + e.readings if e.writes is not None and e.readings is not None else e.length
+                         for e in episodes],
+    }

@@ -51,6 +51,10 @@ class QuadFit(Agent[QuadFitConfig]):
         """Nothing to build: the model is a least-squares fit."""
 
     # data and model
+    def clear_transitions(self) -> None:
+        """Forget the data; the fitted target stays until data comes in."""
+        self.states, self.intensities = np.zeros((0, 4)), np.zeros(0)
+
     def add_transitions(self, data: Transitions) -> None:
         self.states = np.concatenate([self.states, data.next_obs])
         self.intensities = np.concatenate([self.intensities, 1.0 + data.rewards])

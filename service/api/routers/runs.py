@@ -43,7 +43,8 @@ def create(body: RunCreate, state: StateDep, session: SessionDep, principal: Pri
         session, state.settings, kind=body.kind, machine=body.machine, algorithm=body.algorithm, budget=body.budget,
         params=body.params, dataset=body.dataset, policy=body.policy, seed=body.seed,
         checkpoint_every=body.checkpoint_every, verify_episodes=body.verify_episodes,
-        target_success_rate=body.target_success_rate, created_by=principal.name,
+        target_success_rate=body.target_success_rate, created_by=principal.name, warm_start=body.warm_start,
+        stored_data_last=body.stored_data_last,
     )
     submit(session, state.dispatcher, run)
     return run_out(session, run)

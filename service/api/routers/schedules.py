@@ -1,5 +1,5 @@
-"""Schedules: cron-driven re-training pipelines (train -> verify -> promote if verified and at least as good);
-creating and deleting one is audited."""
+"""Schedules: cron-driven re-training pipelines (train -> verify -> promote if verified and shown better than the
+active policy on the same starts, service.promotion); creating and deleting one is audited."""
 
 from __future__ import annotations
 
@@ -27,16 +27,24 @@ def create(body: ScheduleCreate, state: StateDep, session: SessionDep, principal
     params = validate_params(body.algorithm, body.params)
     if session.scalar(select(Schedule.id).where(Schedule.name == body.name)) is not None:
         raise HTTPException(409, detail=f"a schedule named '{body.name}' exists already")
+    options: dict[str, object] = {"verify_episodes": body.verify_episodes, "warm_start": body.warm_start,
+                                  "promotion_alpha": body.promotion_alpha}
+    if body.stored_data_last is not None:
+        if body.warm_start == "none":
+            raise RunSpecError(("body", "stored_data_last"), "warm_start 'none' uses no stored data")
+        options["stored_data_last"] = body.stored_data_last
+    if body.trigger_corrections is not None:
+        options["trigger"] = {"corrections": body.trigger_corrections,
+                              "median_machine_time_above": body.trigger_machine_time}
     schedule = Schedule(
         name=body.name, machine=body.machine, cron=body.cron, algorithm=body.algorithm, budget=body.budget,
-        params=params, options={"verify_episodes": body.verify_episodes}, enabled=body.enabled,
-        next_due_at=initial_due(body.cron),
+        params=params, options=options, enabled=body.enabled, next_due_at=initial_due(body.cron),
     )
     session.add(schedule)
     session.flush()
     audit_event(session, "schedule:create", who=principal.name, machine=body.machine, details={
         "schedule": schedule.id, "name": body.name, "cron": body.cron, "algorithm": body.algorithm,
-        "budget": body.budget, "params": params, "verify_episodes": body.verify_episodes, "enabled": body.enabled})
+        "budget": body.budget, "params": params, **options, "enabled": body.enabled})
     session.commit()
     return ScheduleOut.model_validate(schedule)
 

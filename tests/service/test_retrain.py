@@ -92,7 +92,8 @@ def test_noise_alone_does_not_promote() -> None:
         base = rng.integers(8, 20, size=20)  # the start's difficulty: the same for both (paired)
         runs = [(rng.random(20) < 0.9, base + rng.integers(-3, 4, size=20)) for _ in range(2)]
         (ok_a, t_a), (ok_b, t_b) = runs
-        promoted += paired_comparison(_per_episode(list(ok_a), list(t_a)), _per_episode(list(ok_b), list(t_b)))["better"]
+        comparison = paired_comparison(_per_episode(list(ok_a), list(t_a)), _per_episode(list(ok_b), list(t_b)))
+        promoted += comparison["better"]
         old_rule += better_or_equal({"success_rate": ok_a.mean(), "mean_episode_length": t_a.mean()},
                                     {"success_rate": ok_b.mean(), "mean_episode_length": t_b.mean()})
     assert promoted / trials <= 0.05
@@ -180,7 +181,8 @@ def test_a_warm_start_begins_with_the_active_policys_weights_and_the_stored_data
     assert buffered == 12  # the policy's 30 own transitions forgotten; the store's last 12 in their place
     assert warm.options["warm_start_policy"] == first.result_policy_id
     assert warm.progress["warm_start"] == "data+policy" and warm.progress["stored_transitions"] == 12
-    assert not np.allclose(seen["none"][0], expected) and seen["none"][1] == 0 and cold.progress["stored_transitions"] == 0
+    assert not np.allclose(seen["none"][0], expected) and seen["none"][1] == 0
+    assert cold.progress["warm_start"] == "none" and cold.progress["stored_transitions"] == 0
     # 'data': fresh weights on everything stored so far (30 + 3 + 3 real steps)
     assert not np.allclose(seen["data"][0], expected) and seen["data"][1] == data.progress["stored_transitions"] == 36
 
@@ -231,7 +233,8 @@ def test_schedule_warm_starts_and_promotes_only_a_policy_shown_better(db: str) -
     assert first["comparison"]["rule"] == "paired" and first["comparison"]["confirmed"]["p"] < 0.025
     with sessions() as s:
         train = s.get_one(Run, s.get_one(Policy, first["policy_id"]).run_id)
-        assert train.options["warm_start"] == "data+policy" and train.options["warm_start_policy"] == bad.result_policy_id
+        assert train.options["warm_start"] == "data+policy"
+        assert train.options["warm_start_policy"] == bad.result_policy_id
         assert train.options["stored_data_last"] == 200 and train.progress["stored_transitions"] == 5
         assert active_policy(s, MACHINE).id == first["policy_id"]  # type: ignore[union-attr]
     # 2. the next re-train is as good as the now-active policy: equal is not better, nothing changes
@@ -283,3 +286,26 @@ def test_corrections_that_get_longer_trigger_a_retrain(db: str) -> None:
     for _ in range(3):
         scheduler.tick(now)  # the pipeline finishes; no correction since: nothing fires again
     assert scheduler.tick(now)["fired"] == []
+
+
+def test_cli_train_sends_the_warm_start_and_refuses_an_unknown_one(monkeypatch: pytest.MonkeyPatch) -> None:
+    from typer.testing import CliRunner
+
+    from service.cli.app import app
+    from service.cli.client_commands import WARM_STARTS
+    from service.client import Client
+    from service.jobs.training import WARM_STARTS as JOB_WARM_STARTS
+
+    assert WARM_STARTS == JOB_WARM_STARTS  # the CLI keeps its own copy (it must not import SQLAlchemy)
+    sent: list[dict[str, Any]] = []
+
+    def fake(self: Client, method: str, path: str, **kwargs: Any) -> Any:
+        sent.append(kwargs.get("json", {}))
+        return {"id": 1, "kind": "train", "status": "queued", "metrics": {}, "algorithm": "quadfit", "progress": {}}
+
+    monkeypatch.setattr(Client, "json", fake)
+    runner = CliRunner()
+    bad = runner.invoke(app, ["train", MACHINE, "--warm-start", "weights"])
+    assert bad.exit_code == 2 and "--warm-start" in bad.output and not sent
+    runner.invoke(app, ["train", MACHINE, "--warm-start", "data+policy", "--stored-data-last", "500", "--json"])
+    assert sent[-1]["warm_start"] == "data+policy" and sent[-1]["stored_data_last"] == 500

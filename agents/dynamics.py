@@ -76,6 +76,10 @@ class EnsembleConfig(BaseModel):
         3.0, gt=0, le=100, description="physics-residual: anchor spread of the ridge parameters, in standard errors"
     )
     ridge_restarts: int = Field(5, ge=5, le=100, description="physics-residual: seeded starts of the ridge fit")
+    recency_half_life: int = Field(
+        0, ge=0, le=10_000_000, description="rows in time order: the newest weighs 1, a half-life older 1/2 (0: "
+        "every row alike); on a drifting machine the recent data is what is still true"
+    )
     heteroscedastic: bool = Field(
         True, description="physics-residual: noise variance a + b * (r - p), fitted to the ridge's residuals, "
         "weights the fit and sets each prediction's interval"
@@ -290,6 +294,14 @@ class _Scaler:
         return 2.0 * (x - self.low) / self.span - 1.0
 
 
+def recency_weights(n: int, half_life: int) -> FloatArray | None:
+    """Row weights (mean 1) halving every `half_life` rows back from the newest; None when off."""
+    if half_life <= 0 or n == 0:
+        return None
+    weights = 0.5 ** ((n - 1 - np.arange(n)) / half_life)
+    return np.asarray(weights / weights.mean(), dtype=np.float64)
+
+
 def _fit_batched(
     net: Anchored, x: FloatArray, y: FloatArray, config: EnsembleConfig, rng: np.random.Generator,
     weights: FloatArray | None = None,
@@ -435,13 +447,16 @@ class AnchoredEnsemble:
         y = (targets - self.y_mean) / self.y_std
         x = self._inputs(obs, actions)
         reports = {}
+        recent = recency_weights(len(obs), self.config.recency_half_life)
         if self.reward_net is None:
-            reports["joint"] = _fit_batched(self.dynamics, x, y, self.config, self.rng)
+            reports["joint"] = _fit_batched(self.dynamics, x, y, self.config, self.rng, recent)
         else:
-            reports["dynamics"] = _fit_batched(self.dynamics, x, y[:, :-1], self.config, self.rng)
-            weights = None
+            reports["dynamics"] = _fit_batched(self.dynamics, x, y[:, :-1], self.config, self.rng, recent)
+            weights = recent
             if isinstance(self.reward_net, RidgeResidual):
                 weights = self._set_ridge_prior(self.reward_net, next_obs, rewards[:, 0])
+                if recent is not None:
+                    weights = weights * recent / float(np.mean(weights * recent))
             reports["reward"] = _fit_batched(self.reward_net, self._obs_inputs(next_obs), y[:, -1:], self.config,
                                              self.rng, weights)
         self.fitted = True

@@ -233,3 +233,23 @@ def test_bad_config_errors_name_the_field() -> None:
     with pytest.raises(ValidationError, match="uncertainty"):
         make_agent("me-trpo", {"uncertainty": "optimistic"})
     assert isinstance(make_agent("me-trpo", {}, seed=1), METRPO)
+
+
+def test_recency_weighting_follows_the_newer_landscape() -> None:
+    """The same states twice: first with reward sin(6 s), later shifted by +0.5 (the machine drifted). Every
+    row alike, the fit lands between the two; with a half-life of a tenth of the rows, near the newer one."""
+    from agents.dynamics import recency_weights
+
+    assert recency_weights(10, 0) is None
+    w = recency_weights(4, 1)
+    assert w is not None and w.mean() == pytest.approx(1.0) and w[-1] == pytest.approx(2 * w[-2])
+    s, a, r, s2 = _toy(80)
+    data = (np.concatenate([s, s]), np.concatenate([a, a]), np.concatenate([r, r + 0.5]), np.concatenate([s2, s2]))
+    probe = s[:20]
+    errors = {}
+    for half_life in (0, 16):
+        model = _toy_model(recency_half_life=half_life)
+        model.fit(*data)
+        predicted = model.predict(probe, a[:20]).rewards.mean(axis=0)
+        errors[half_life] = float(np.mean(np.abs(predicted - (r[:20] + 0.5))))
+    assert errors[0] > 0.15 and errors[16] < 0.1, errors

@@ -27,7 +27,11 @@ of the (normalised) state from the drifted optimum c0 + offset(t):
 
 The random walks are sampled on a fixed grid of knots (`KNOT_S`) from generators keyed by (seed,
 chunk) and interpolated linearly, so the landscape is a pure function of the seed and the clock:
-the same whatever sequence of writes, readings and idle time brought the clock there.
+the same whatever sequence of writes, readings and idle time brought the clock there. The drift's
+seed is the backend's `seed` option (none: drawn once, from its own generator, so the noise streams
+are those of a machine without a clock). `reseed(seed)` of a private backend restarts everything,
+the clock and the drift with it (as it always restarted the per-write drift); a shared machine's
+reseed restarts only the noise (machine_interface.shared): its clock, drift seed and landscape stay.
 
 Regimes (`REGIMES`), derived from the 2020 buffers by `benchmarks/drift_regimes.py` (figures in
 benchmarks/README.md, "Drift on a clock"):

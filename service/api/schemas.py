@@ -236,6 +236,7 @@ class ScheduleCreate(BaseModel):
     promotion_alpha: float = Field(
         0.05, gt=0, le=0.5, description="significance of the paired test that must show the new policy better "
                                         "than the active one on the same starts (service.promotion)")
+    seed: Seed | None = Field(None, description="seed of each re-training run (its agent, its random starts)")
     trigger_corrections: int | None = Field(
         None, ge=1, le=1000, description="also re-train when the median machine time of the machine's last N "
                                          "corrections (since the last re-training) is above trigger_machine_time")

@@ -143,11 +143,13 @@ def test_warm_start_options_are_checked(db: str) -> None:
         bad = client.post(f"{API}/schedules", json={**base, "trigger_corrections": 5})
         assert bad.status_code == 422 and "together" in bad.text
         ok = client.post(f"{API}/schedules", json={**base, "warm_start": "data+policy", "stored_data_last": 300,
-                                                   "trigger_corrections": 5, "trigger_machine_time": 20})
+                                                   "trigger_corrections": 5, "trigger_machine_time": 20, "seed": 3})
         assert ok.status_code == 201, ok.text
         assert ok.json()["options"] == {"verify_episodes": 20, "warm_start": "data+policy", "promotion_alpha": 0.05,
-                                        "stored_data_last": 300,
+                                        "stored_data_last": 300, "seed": 3,
                                         "trigger": {"corrections": 5, "median_machine_time_above": 20.0}}
+        plain = client.post(f"{API}/schedules", json={**base, "name": "plain"}).json()
+        assert plain["options"] == {"verify_episodes": 20, "warm_start": "data", "promotion_alpha": 0.05}
 
 
 def test_a_warm_start_begins_with_the_active_policys_weights_and_the_stored_data(

@@ -33,6 +33,8 @@ def create(body: ScheduleCreate, state: StateDep, session: SessionDep, principal
         if body.warm_start == "none":
             raise RunSpecError(("body", "stored_data_last"), "warm_start 'none' uses no stored data")
         options["stored_data_last"] = body.stored_data_last
+    if body.seed is not None:
+        options["seed"] = body.seed
     if body.trigger_corrections is not None:
         options["trigger"] = {"corrections": body.trigger_corrections,
                               "median_machine_time_above": body.trigger_machine_time}

@@ -23,7 +23,9 @@ of the (normalised) state from the drifted optimum c0 + offset(t):
 - Q(t): a rotation by `rotation` deg/h x t in the plane of the landscape's stiffest direction and
   one of its flat directions (which one, and the sense, drawn from the seed): the ridge's stiff
   subspace turns by exactly that angle (its largest principal angle), as between July and October;
-- width(t), peak(t): log random walks (std `width`, `peak` per sqrt(hour)).
+- width(t), peak(t): log random walks (std `width`, `peak` per sqrt(hour)); the peak's is reflected
+  inside +-3 % (`PEAK_BOUND`; the 2020 halves differ by 2 %), so that 95 % of the reference stays
+  reachable: a FEL whose intensity fell for good is re-referenced by its operators, not chased.
 
 The random walks are sampled on a fixed grid of knots (`KNOT_S`) from generators keyed by (seed,
 chunk) and interpolated linearly, so the landscape is a pure function of the seed and the clock:
@@ -49,7 +51,7 @@ benchmarks/README.md, "Drift on a clock"):
 - ``month``: July to October/November compressed into a 24 h shift: the ridge turns 40 deg in
   24 h (1.67 deg/h; the figure of the 2020 cross-day fits, which are not among these buffers) and
   the walks are twice the day's. The rotation alone puts R^2(24 h) at -0.32 (every seed below 0);
-  with the walks the median is -0.82 (-1.79 to 0.22 over 10 seeds), R^2(8 h) 0.64, R^2(1 h) 0.98.
+  with the walks the median is -0.57 (-1.14 to 0.22 over 10 seeds), R^2(8 h) 0.66, R^2(1 h) 0.98.
 
 The rates were not tuned on any benchmark of the agents (`beamtune bench shift`).
 """
@@ -57,7 +59,7 @@ The rates were not tuned on any benchmark of the agents (`beamtune bench shift`)
 from __future__ import annotations
 
 from functools import lru_cache
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -67,6 +69,7 @@ DriftRegime = Literal["none", "day", "month"]
 KNOT_S = 60.0  # random walks are sampled every simulated minute
 CHUNK = 256  # knots per generator
 CENTRE_BOX = (0.1, 0.9)  # the drifted optimum stays reachable inside the window
+PEAK_BOUND = 0.03  # the log peak walks inside +-3 %: the 95 % target stays reachable (module docstring)
 
 # FERMI's timing of one step, split between the write and the reading (see the module docstring).
 WRITE_S = 0.5
@@ -107,6 +110,13 @@ def drift_rates(
     """The preset of `regime` with every explicitly given rate in its place."""
     given = {"optimum": optimum, "rotation": rotation, "width": width, "peak": peak}
     return REGIMES[regime].model_copy(update={k: v for k, v in given.items() if v is not None})
+
+
+def _reflect(value: Any, lo: float, hi: float) -> Any:
+    """`value` folded back into [lo, hi] (a walk reflected at the bounds)."""
+    span = hi - lo
+    folded = np.mod(np.asarray(value, dtype=np.float64) - lo, 2 * span)
+    return lo + np.where(folded > span, 2 * span - folded, folded)
 
 
 @lru_cache(maxsize=4096)
@@ -150,17 +160,13 @@ class ClockDrift:
         """(optimum, Q, width, peak) at the clock for a base optimum `centre` (normalised)."""
         walk = self._walk(clock_s)
         r = self.rates
-        lo, hi = CENTRE_BOX
-        moved = centre + r.optimum * walk[:4]
-        span = hi - lo  # reflect into [lo, hi]
-        folded = np.mod(moved - lo, 2 * span)
-        optimum = lo + np.where(folded > span, 2 * span - folded, folded)
-        optimum = np.where(r.optimum > 0, optimum, centre)
+        optimum = _reflect(centre + r.optimum * walk[:4], *CENTRE_BOX) if r.optimum > 0 else centre
         angle = np.radians(r.rotation * clock_s / 3600.0) * self._sense
         u, v = self._plane
         rotation = (np.eye(len(u)) + (np.cos(angle) - 1) * (np.outer(u, u) + np.outer(v, v))
                     + np.sin(angle) * (np.outer(v, u) - np.outer(u, v)))
-        return optimum, rotation, float(np.exp(r.width * walk[4])), float(np.exp(r.peak * walk[5]))
+        return optimum, rotation, float(np.exp(r.width * walk[4])), float(np.exp(_reflect(r.peak * walk[5],
+                                                                                           -PEAK_BOUND, PEAK_BOUND)))
 
     def base_point(self, states: NDArray[np.float64], clock_s: float, centre: NDArray[np.float64]) -> tuple[
         NDArray[np.float64], float

@@ -179,3 +179,19 @@ def test_builtin_drifting_entries_open_and_drift() -> None:
         before = inner.true_intensity(REFERENCE + 400)
         inner.advance_clock(6 * HOUR)
         assert inner.true_intensity(REFERENCE + 400) != before, name
+
+
+def test_the_target_stays_reachable() -> None:
+    """The peak walks inside +-3 % and the optimum inside [0.1, 0.9]: after days of month-rate drift the
+    top of the landscape is still above the 95 % threshold, inside the window."""
+    for seed in range(20):
+        twin = _twin(seed=seed, drift_regime="month")
+        drift = twin._clock_drift(twin.params.matrix())
+        assert drift is not None
+        for hours in (24, 100):
+            optimum, _, _, peak = drift.frame(hours * HOUR, np.asarray(twin.params.center))
+            assert np.exp(-0.03) - 1e-12 <= peak <= np.exp(0.03) + 1e-12
+            assert np.all((optimum >= 0.1) & (optimum <= 0.9))
+            twin.clock_s = hours * HOUR
+            top = (optimum - 0.5) * 2 * twin.params.half_range + np.asarray(twin.params.reference)
+            assert twin.true_intensity(top) > 0.95

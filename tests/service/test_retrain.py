@@ -1,7 +1,7 @@
 """Re-training that keeps a drifting machine tuned (issue 16): warm starts from the store and the active
 policy, forgetting stale data, promotion by a paired comparison that noise cannot fake, and the trigger
-that re-trains when corrections get longer. In-process jobs on SQLite (one backend: the job code is
-the same on both; tests/service/test_jobs.py covers PostgreSQL)."""
+that re-trains when corrections get longer. In-process jobs; the scheduler's pipelines on SQLite and
+PostgreSQL (its row locks differ), the rest on SQLite."""
 
 from __future__ import annotations
 
@@ -219,7 +219,8 @@ def _drive(scheduler: Scheduler, now: dt.datetime) -> dict[str, Any]:
     raise AssertionError("the pipeline did not decide")
 
 
-def test_schedule_warm_starts_and_promotes_only_a_policy_shown_better(db: str) -> None:
+def test_schedule_warm_starts_and_promotes_only_a_policy_shown_better(db_url: str) -> None:
+    db = db_url
     scheduler, sessions = _scheduler(db)
     # the incumbent: a policy trained on too little data (5 steps) to find the optimum, made active by hand
     bad = _train(sessions, db, budget=5)
@@ -260,8 +261,8 @@ def test_data_policy_without_an_active_policy_starts_from_the_data(db: str) -> N
         assert train.options["warm_start"] == "data" and "no active policy" in train.options["warm_start_fallback"]
 
 
-def test_corrections_that_get_longer_trigger_a_retrain(db: str) -> None:
-    scheduler, sessions = _scheduler(db)
+def test_corrections_that_get_longer_trigger_a_retrain(db_url: str) -> None:
+    scheduler, sessions = _scheduler(db_url)
     schedule = _schedule(sessions, trigger={"corrections": 3, "median_machine_time_above": 20})
     now = dt.datetime(2026, 1, 1, 0, 30, tzinfo=dt.UTC)
     with sessions() as s:

@@ -21,8 +21,9 @@ draws its noise from a stream of its own (fresh entropy), the same sensor read o
 the shared stream would make a seeded run's readings depend on how many pages watched it; peeking at
 it without consuming would show every viewer the very noise the run's next reading gets, and the same
 number on every look until the run moves. Nor does a look count as time passing (a beam loss counts
-down with a run's writes and polls), use up a fault injected for a run's next calls (`_RUN_FAULTS`),
-or change what a simulator remembers of its last reading (the frozen sensor, the twin's reset ramp).
+down with a run's writes and polls, the simulated clock of machine_interface.drift with a run's writes
+and readings and `advance_clock`), use up a fault injected for a run's next calls (`_RUN_FAULTS`), or
+change what a simulator remembers of its last reading (the frozen sensor, the twin's reset ramp).
 """
 
 from __future__ import annotations
@@ -200,6 +201,16 @@ class SharedMachine:
 
     def true_intensity(self, raw: FloatArray | None = None) -> float:
         value: float = self._do(lambda: self.inner.true_intensity(raw))
+        return value
+
+    def advance_clock(self, seconds: float) -> None:
+        """Idle time on the shared simulated clock (machine_interface.drift): every opener sees it."""
+        self._do(lambda: self.inner.advance_clock(seconds))
+
+    @property
+    def clock_s(self) -> float:
+        """The shared simulated clock, seconds since the machine's reseed."""
+        value: float = self._do(lambda: self.inner.clock_s)
         return value
 
 

@@ -39,11 +39,19 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from sb3_contrib import TRPO
 from stable_baselines3 import SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.logger import Logger
 
 from agents.base import MAX_BUFFER, MAX_LAYERS, MAX_STEPS, Agent, Callback, CommandTracker, LayerWidth, Progress
 from agents.data import Transitions, commanded_setting
 from agents.dynamics import AnchoredEnsemble, EnsembleConfig, FloatArray
 from agents.model_env import ModelVecEnv, UncertaintyMode, evaluate_on_members, unit_to_action
+
+
+def quiet(controller: BaseAlgorithm) -> BaseAlgorithm:
+    """A logger with no outputs: without one, every SB3 `learn` creates an empty /tmp/SB3-<time> folder,
+    and AE-DYNA calls `learn` once per controller epoch (thousands of folders over a service's life)."""
+    controller.set_logger(Logger(folder=None, output_formats=[]))
+    return controller
 
 
 class AEDynaConfig(BaseModel):
@@ -266,7 +274,7 @@ class AEDyna(CommandTracker, Agent[AEDynaConfig]):
             self.fits += 1
             self.since_fit = 0
             if self.controller is None or self.reset_controller:
-                self.controller = self._new_controller(self.model_env, int(self.rng.integers(2**31)))
+                self.controller = quiet(self._new_controller(self.model_env, int(self.rng.integers(2**31))))
         return {"data": float(len(d)), "fit_seconds": time.perf_counter() - t0,
                 "model_val_mse": float(np.mean([np.mean(r.val_mse) for r in reports.values()]))}
 
@@ -482,7 +490,7 @@ class AEDyna(CommandTracker, Agent[AEDynaConfig]):
                 agent.data = Transitions(f["obs"], f["actions"], f["rewards"], f["next_obs"], f["terminated"],
                                          f["truncated"])
         if "controller.zip" in names:
-            agent.controller = cls.controller_class.load(io.BytesIO(z.read("controller.zip")), device="cpu")
+            agent.controller = quiet(cls.controller_class.load(io.BytesIO(z.read("controller.zip")), device="cpu"))
         return agent
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -253,3 +254,19 @@ def test_recency_weighting_follows_the_newer_landscape() -> None:
         predicted = model.predict(probe, a[:20]).rewards.mean(axis=0)
         errors[half_life] = float(np.mean(np.abs(predicted - (r[:20] + 0.5))))
     assert errors[0] > 0.15 and errors[16] < 0.1, errors
+
+
+def test_training_and_a_reloaded_controller_leave_no_sb3_folders(tmp_path: Path,
+                                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    """SB3's default logger makes an empty /tmp/SB3-<time> folder per `learn` (one per controller epoch)."""
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
+    monkeypatch.delenv("SB3_LOGDIR", raising=False)
+    agent = AEDynaSAC(
+        AEDynaSACConfig.model_validate({**TINY, "epoch_steps": 100, "max_epochs": 2, "ensemble": {"max_epochs": 20}}),
+        seed=0,
+    )
+    data = load_fermi_pickle(BUFFER).slice(0, 60)
+    agent.learn_offline(data, budget=200)
+    restored = AEDynaSAC.load(agent.save())
+    restored.learn_offline(data, budget=100)
+    assert not list(tmp_path.glob("SB3-*"))

@@ -48,10 +48,15 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
+_STACKS = itertools.count()
+STARTUP_S = 120.0  # an API and three workers importing torch on 2 busy cores can take a minute
+
+
 class Stack:
     def __init__(self, db_url: str, tmp: Path, redis_url: str = REDIS_URL, workers: int = 2,
                  env: dict[str, str] | None = None) -> None:
-        self.prefix = f"bt-test-{os.getpid()}"
+        # a queue prefix of its own: a stack that outlived its test can never take another test's jobs
+        self.prefix = f"bt-test-{os.getpid()}-{next(_STACKS)}"
         self.redis_url = redis_url
         self.env = {
             **os.environ, "PYTHONPATH": str(ROOT), "BEAMTUNE_DATABASE_URL": db_url, "BEAMTUNE_REDIS_URL": redis_url,
@@ -67,7 +72,7 @@ class Stack:
         self.api = self._spawn("api", "serve", str(self.port))
         self.workers = [self.start_worker() for _ in range(workers)]
         self.http = httpx.Client(base_url=self.url + API, timeout=30)
-        deadline = time.monotonic() + 30
+        deadline = time.monotonic() + STARTUP_S
         while time.monotonic() < deadline:
             try:
                 if len(self.http.get("/health").json()["workers"]) >= workers:
@@ -76,7 +81,8 @@ class Stack:
                 pass
             time.sleep(0.2)
         else:
-            raise RuntimeError(f"service did not start; see {tmp}")
+            self.close()  # the caller never gets the stack to close: its processes must not outlive the test
+            raise RuntimeError(f"service did not start within {STARTUP_S:g} s; see {tmp}")
 
     def _spawn(self, label: str, *args: str) -> subprocess.Popen[bytes]:
         log = (self.tmp / f"{label}-{len(self.procs)}.log").open("wb")

@@ -120,6 +120,14 @@ class NAFConfig(BaseModel):
     bootstrap_terminal: bool = Field(
         False, description="bootstrap from V(s') on terminated transitions too (learn as if the episode went on)"
     )
+    # A reading above the threshold is followed by the success rule's confirmation readings at the same
+    # setting (the env's info["estimate"]: the mean of their fresh shots, the triggering reading left out,
+    # so not biased by having been selected). Near the top, where one reading's noise (~8 % on the twin)
+    # is as wide as the success band, that estimate ranks settings far better than the single reading.
+    reward_from_estimate: bool = Field(
+        False, description="learn from the confirmation's estimate of the intensity where the env confirmed a "
+        "reading (reward - intensity + estimate), instead of the single reading that triggered it",
+    )
     command_tolerance: float = Field(
         1e-3, gt=0, le=1, description="a read-back within this (max over axes) of the tracked command, or of the one "
         "before, confirms it; otherwise the command is resynced to the read-back",
@@ -526,6 +534,8 @@ class NAF(CommandTracker, Agent[NAFConfig]):
             self.compute_seconds += time.perf_counter() - tick
             sent = (action * high).astype(np.float32)
             next_obs, reward, terminated, truncated, info = env.step(sent)
+            if self.config.reward_from_estimate and info.get("confirmation") is not None:
+                reward = float(reward) - float(info["intensity"]) + float(info["estimate"])
             if track and "commanded_state" in info:  # a Beamtune env says what it really sent
                 next_state = np.asarray(info["commanded_state"], dtype=np.float64)
             elif track:

@@ -308,3 +308,31 @@ def test_n_step_rows_sum_the_transformed_rewards_within_an_episode() -> None:
     h, ret, term = rows[5], rows[6], rows[4]
     expected = torch.where(h > 1, ret, agent.transform_reward(rows[2])) + gamma**h * (1 - term) * next_v
     torch.testing.assert_close(target, expected)
+
+
+def test_reward_from_estimate_learns_the_confirmation_estimate_not_the_triggering_reading() -> None:
+    """On the twin (8 % noise) a reading above the threshold is confirmed by more readings; with
+    `reward_from_estimate` the stored reward is -(1 - their estimate), elsewhere the reading's."""
+    def rows(params: dict[str, Any]) -> tuple[np.ndarray, list[dict[str, Any]]]:
+        env = make_sim_env(0.0, 0.0, seed=3, env_name="twin")
+        infos: list[dict[str, Any]] = []
+        agent = make_agent("naf2", FAST | {"warmup_steps": 400} | params, seed=3)
+        # start every episode on the twin's top so that confirmations happen
+        top = env.unwrapped.machine.inner.params.center
+        reset = env.reset
+        env.reset = lambda **kw: reset(**{**kw, "options": {"state": top}})  # type: ignore[method-assign]
+        agent.learn(env, 60, lambda _a, p: infos.append(p.last_info) or True)
+        assert isinstance(agent, NAF) and agent.buffer is not None
+        learnable = [i for i in infos if i.get("learnable", True)]  # frozen readings are not stored
+        return agent.buffer.rewards[: len(agent.buffer)].numpy().astype(np.float64), learnable
+
+    plain, infos = rows({})
+    confirmed = np.array([i.get("confirmation") is not None for i in infos])
+    assert 0 < confirmed.sum() < len(infos)
+    estimate, _ = rows({"reward_from_estimate": True})  # the same seeded run: the same readings
+    reading = np.array([i["intensity"] for i in infos])
+    est = np.array([i["estimate"] for i in infos])
+    np.testing.assert_allclose(plain, -(1.0 - reading), atol=1e-6)
+    np.testing.assert_allclose(estimate[confirmed], -(1.0 - est[confirmed]), atol=1e-6)
+    np.testing.assert_allclose(estimate[~confirmed], plain[~confirmed], atol=1e-6)
+    assert not np.allclose(estimate[confirmed], plain[confirmed])

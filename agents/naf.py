@@ -124,6 +124,9 @@ class NAFConfig(BaseModel):
     # setting (the env's info["estimate"]: the mean of their fresh shots, the triggering reading left out,
     # so not biased by having been selected). Near the top, where one reading's noise (~8 % on the twin)
     # is as wide as the success band, that estimate ranks settings far better than the single reading.
+    # Measured on the twin (seeds 0-9, 1000 steps; benchmarks/README.md, issue 13): median final true
+    # success 0.63 against 0.57, but worse on four seeds of ten (spread 0.04-0.92 against 0.26-0.84),
+    # so it is off by default.
     reward_from_estimate: bool = Field(
         False, description="learn from the confirmation's estimate of the intensity where the env confirmed a "
         "reading (reward - intensity + estimate), instead of the single reading that triggered it",
@@ -535,7 +538,9 @@ class NAF(CommandTracker, Agent[NAFConfig]):
             sent = (action * high).astype(np.float32)
             next_obs, reward, terminated, truncated, info = env.step(sent)
             if self.config.reward_from_estimate and info.get("confirmation") is not None:
-                reward = float(reward) - float(info["intensity"]) + float(info["estimate"])
+                # exact readings (the noise-free simulator) confirm with the reading itself: no change
+                shift = float(info["estimate"]) - float(info["intensity"])
+                reward = float(reward) + shift if shift else reward
             if track and "commanded_state" in info:  # a Beamtune env says what it really sent
                 next_state = np.asarray(info["commanded_state"], dtype=np.float64)
             elif track:

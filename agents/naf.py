@@ -124,9 +124,9 @@ class NAFConfig(BaseModel):
     # setting (the env's info["estimate"]: the mean of their fresh shots, the triggering reading left out,
     # so not biased by having been selected). Near the top, where one reading's noise (~8 % on the twin)
     # is as wide as the success band, that estimate ranks settings far better than the single reading.
-    # Measured on the twin (seeds 0-9, 1000 steps; benchmarks/README.md, issue 13): median final true
-    # success 0.63 against 0.57, but worse on four seeds of ten (spread 0.04-0.92 against 0.26-0.84),
-    # so it is off by default.
+    # Measured on the twin (1000 steps; benchmarks/README.md, issue 13): seeds 0-9 median final true
+    # success 0.63 against 0.53 (better on seven seeds, worse on three), but on seed 10, not looked at
+    # before, 0.05 against 0.84: not a robust default, so it is off.
     reward_from_estimate: bool = Field(
         False, description="learn from the confirmation's estimate of the intensity where the env confirmed a "
         "reading (reward - intensity + estimate), instead of the single reading that triggered it",

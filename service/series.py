@@ -6,6 +6,7 @@ still in progress, one that failed, and one that finished — and needs nothing 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
 from sqlalchemy import select
@@ -26,9 +27,18 @@ def points(session: Session, run_id: int, after_id: int = 0, offset: int = 0) ->
              "episode": r.episode_id} for i, r in enumerate(rows)]
 
 
+EPISODE_COLUMNS = (Episode.id, Episode.index, Episode.length, Episode.success, Episode.initial_intensity,
+                   Episode.final_intensity, Episode.ended_at)
+
+
 def episodes(session: Session, run_id: int) -> list[dict[str, Any]]:
     """Episodes in order, with the real steps at their end and the rolling success rate over `WINDOW`."""
-    rows = session.scalars(select(Episode).where(Episode.run_id == run_id).order_by(Episode.id)).all()
+    return episode_table(session.execute(select(*EPISODE_COLUMNS).where(Episode.run_id == run_id)
+                                         .order_by(Episode.id)).all())
+
+
+def episode_table(rows: Sequence[Any]) -> list[dict[str, Any]]:
+    """`episodes` from rows of `EPISODE_COLUMNS` (or Episode objects), in order."""
     out: list[dict[str, Any]] = []
     steps, recent = 0, list[bool]()
     for e in rows:

@@ -14,6 +14,7 @@ from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
 from service import auth
+from service.api.run_feeds import RunFeeds
 from service.api.streams import StreamSlots
 from service.jobs import Dispatcher
 from service.live_machines import Samplers
@@ -31,6 +32,7 @@ class AppState:
     # poll; a revoked key stops working within KEY_CACHE_S.
     key_cache: dict[str, tuple[Principal, float]] = field(default_factory=dict)
     streams: StreamSlots = field(default_factory=StreamSlots)  # open live event streams, per key
+    feeds: RunFeeds = field(default_factory=RunFeeds)  # the streams' shared reads, per run (service.api.run_feeds)
     samplers: Samplers | None = None  # the live machines view's one sampler per machine (service.live_machines)
 
 

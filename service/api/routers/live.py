@@ -6,15 +6,12 @@ would do, without sending anything to the actuators.
 
 from __future__ import annotations
 
-import json
 from collections.abc import AsyncIterator
 from typing import Any
 
-import anyio
 from fastapi import APIRouter, Query
 from fastapi.responses import Response, StreamingResponse
 from pydantic import BaseModel, Field
-from sqlalchemy import func, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from service import series
@@ -23,7 +20,7 @@ from service.api.errors import not_found
 from service.api.run_view import run_out
 from service.api.schemas import DbId
 from service.api.streams import SlotStream
-from service.db.models import FINISHED_STATUSES, Episode, Run
+from service.db.models import FINISHED_STATUSES, Run
 from service.machine_state import make_looking_env
 from service.plots import run_figure_png
 from service.runs import known_machines
@@ -55,55 +52,15 @@ def run_plot(run_id: DbId, session: SessionDep) -> Response:
     return Response(png, media_type="image/png")
 
 
-def _sse(event: str, data: Any) -> str:
-    return f"event: {event}\ndata: {json.dumps(data, default=str)}\n\n"
-
-
-class _Updates:
-    """One stream's reads: each on a session of its own, opened and closed within the read."""
-
-    def __init__(self, sessions: sessionmaker[Session], run_id: int) -> None:
-        self.sessions, self.run_id = sessions, run_id
-        self.last_id, self.steps = 0, 0
-        self.episodes_seen: tuple[Any, ...] | None = None
-
-    def read(self) -> tuple[list[str], bool]:
-        """The events since the last read, and whether the stream ends with them."""
-        run_id = self.run_id
-        with self.sessions() as session:
-            run = session.get(Run, run_id)
-            if run is None:
-                return [_sse("end", {"status": "deleted"})], True
-            out = run_out(session, run).model_dump(mode="json")
-            new = series.points(session, run_id, self.last_id, self.steps)
-            stamp = session.execute(select(func.count(), func.max(Episode.length), func.max(Episode.id))
-                                    .where(Episode.run_id == run_id)).one()
-            episodes = series.episodes(session, run_id) if tuple(stamp) != self.episodes_seen else None
-            self.episodes_seen = tuple(stamp)
-        events = [_sse("run", out)]
-        if new:
-            self.last_id, self.steps = new[-1]["id"], new[-1]["step"]
-            events.append(_sse("points", new))
-        if episodes is not None:
-            events.append(_sse("episodes", episodes))
-        if out["status"] in FINISHED:
-            events.append(_sse("end", {"status": out["status"]}))
-            return events, True
-        return events, False
-
-
 async def event_stream(state: AppState, run_id: int, interval: float) -> AsyncIterator[str]:
     """`run` (status, progress) every tick; `points` and `episodes` when new; `end` when the run ends.
 
-    Between ticks the stream holds no database connection and no thread: it sleeps on the event loop."""
-    updates = _Updates(state.sessions, run_id)
-    while True:
-        events, finished = await state.streams.read(updates.read)
+    The streams of one run share its reads (service.api.run_feeds: one read per tick in this process,
+    however many follow it). Between ticks a stream holds no database connection and no thread: it
+    sleeps on the event loop."""
+    async for events in state.feeds.follow(state.sessions, run_id, interval, state.streams.read):
         for event in events:
             yield event
-        if finished:
-            return
-        await anyio.sleep(interval)
 
 
 def _exists(sessions: sessionmaker[Session], run_id: int) -> bool:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -31,6 +32,7 @@ class AppState:
     # sha256 of a presented key -> (principal, valid until): saves the keys-table read on every
     # poll; a revoked key stops working within KEY_CACHE_S.
     key_cache: dict[str, tuple[Principal, float]] = field(default_factory=dict)
+    key_lookups: dict[str, asyncio.Task[Principal]] = field(default_factory=dict)  # reads under way, by digest
     streams: StreamSlots = field(default_factory=StreamSlots)  # open live event streams, per key
     feeds: RunFeeds = field(default_factory=RunFeeds)  # the streams' shared reads, per run (service.api.run_feeds)
     samplers: Samplers | None = None  # the live machines view's one sampler per machine (service.live_machines)
@@ -108,7 +110,7 @@ async def current_principal(request: Request) -> Principal:
     if cached is not None and cached[1] > time.monotonic():
         principal = cached[0]
     else:
-        principal = await run_in_threadpool(_look_up_key, state, token, digest, cached)
+        principal = await _shared_look_up(state, token, digest, cached)
     path = request.url.path  # the concrete path: a route's own template lacks its router prefixes
     needed = required_role(request.method, path)
     if not auth.allows(principal.role, needed):
@@ -116,6 +118,30 @@ async def current_principal(request: Request) -> Principal:
                                         f"{request.method} {path} needs {needed}")
     request.state.principal = principal
     return principal
+
+
+async def _shared_look_up(state: AppState, token: str, digest: str,
+                          cached: tuple[Principal, float] | None) -> Principal:
+    """One keys-table read per key at a time: requests that find the key's cache entry expired while a
+    read of it is on its way wait for that read instead of starting their own. Without this, every
+    request of a busy key in the round trip after its entry expired (each KEY_CACHE_S) took a thread
+    for the same read: in the issue 17 (b) profile such reads held ~30 % of the API's busy thread time
+    and queued the routes' own work behind them. A read started before the key was revoked may still
+    admit its waiters: they arrived within the KEY_CACHE_S that a revocation takes anyway."""
+    loop = asyncio.get_running_loop()
+    task = state.key_lookups.get(digest)
+    if task is None or task.done() or task.get_loop() is not loop:
+        task = loop.create_task(run_in_threadpool(_look_up_key, state, token, digest, cached))
+        state.key_lookups[digest] = task
+
+        def forget(done: asyncio.Task[Principal]) -> None:
+            if state.key_lookups.get(digest) is done:
+                del state.key_lookups[digest]
+            if not done.cancelled():
+                done.exception()  # retrieved: its waiters may all have gone
+
+        task.add_done_callback(forget)
+    return await asyncio.shield(task)  # a waiter that leaves does not cancel the others' read
 
 
 def _look_up_key(state: AppState, token: str, digest: str, cached: tuple[Principal, float] | None) -> Principal:

@@ -130,3 +130,51 @@ def test_key_revoked_over_the_api_stops_working_at_once(tmp_path) -> None:
         assert client.get("/api/v1/runs", headers={"X-API-Key": viewer}).status_code == 200  # now cached
         assert client.delete("/api/v1/keys/eve", headers={"X-API-Key": admin}).status_code == 200
         assert client.get("/api/v1/runs", headers={"X-API-Key": viewer}).status_code == 401
+
+
+def test_concurrent_requests_of_one_key_share_one_keys_table_read(sqlite_url: str, keys: dict[str, str]) -> None:
+    """Requests of a key that is not (or no longer) cached wait for one read of it, not one read each:
+    before, each took a thread for the same keys-table read (issue 17 (b) profile: ~30 % of the API's
+    busy thread time at 200 req/s, as the 2 s cache entries of the bench's keys expired)."""
+    import asyncio
+    import time
+
+    import httpx
+    from sqlalchemy import event
+
+    app = create_app(Settings(database_url=sqlite_url, redis_url=None, auth=AuthSettings(disabled=False)))
+    state = app.state.beamtune
+    reads: list[str] = []
+
+    @event.listens_for(state.engine, "before_cursor_execute")
+    def slow_key_read(conn: object, cursor: object, statement: str, *args: object) -> None:
+        if "FROM api_keys" in statement:
+            reads.append(statement)
+            time.sleep(0.3)  # a database that answers slowly: the window in which requests pile up
+
+    async def burst() -> list[int]:
+        async with httpx.AsyncClient(transport=httpx.ASGITransport(app=app), base_url="http://test") as client:
+            answers = await asyncio.gather(*(client.get(f"{API}/runs", headers=hdr(keys["viewer"]))
+                                             for _ in range(8)))
+        return [a.status_code for a in answers]
+
+    assert asyncio.run(burst()) == [200] * 8
+    assert len(reads) == 1, reads
+    for digest, (principal, _) in list(state.key_cache.items()):
+        state.key_cache[digest] = (principal, time.monotonic() - 1)  # expired
+    assert asyncio.run(burst()) == [200] * 8
+    assert len(reads) == 2, reads
+    assert state.key_lookups == {}
+    bad = asyncio.run(_unknown_key_burst(app))
+    assert bad == [401] * 4 and len(reads) == 3
+
+
+async def _unknown_key_burst(app: object) -> list[int]:
+    import asyncio
+
+    import httpx
+
+    async with httpx.AsyncClient(transport=httpx.ASGITransport(app=app), base_url="http://test") as client:  # type: ignore[arg-type]
+        answers = await asyncio.gather(*(client.get(f"{API}/runs", headers=hdr("bt_no-such-key"))
+                                         for _ in range(4)))
+    return [a.status_code for a in answers]

@@ -46,6 +46,7 @@ from service.db.ambient import current
 from service.db.models import AuditEvent, MachineStateRow, utcnow
 
 T = TypeVar("T")
+PEEK_CONNECTIONS = 4  # idle autocommit connections a store keeps for its looks (more are opened while busy)
 
 
 class SqlStateStore:
@@ -54,7 +55,7 @@ class SqlStateStore:
     def __init__(self, engine: Engine, backend: str = "", durable: bool = True) -> None:
         self.engine, self.backend, self.durable = engine, backend, durable
         self._connection: Connection | None = None
-        self._peek_connection: Connection | None = None
+        self._peek_connections: list[Connection] = []  # idle ones, at most PEEK_CONNECTIONS
         self._peek_guard = threading.Lock()
 
     def _connect(self) -> Connection:
@@ -97,23 +98,42 @@ class SqlStateStore:
         return result, state
 
     def peek(self, machine: str) -> State | None:
-        """The stored state as it is: one SELECT, no lock, nothing written. On a connection of its own in
-        autocommit (one round trip: no pool pre-ping, BEGIN or ROLLBACK around it), opened again once
-        if the database dropped it."""
+        """The stored state as it is: one SELECT, no lock, nothing written. On an autocommit connection of
+        the store's own (one round trip: no pool pre-ping, BEGIN or ROLLBACK around it), opened again once
+        if the database dropped it. Concurrent peeks each take a connection of their own (kept for the
+        next up to PEEK_CONNECTIONS): with one, shared under a lock, the state GETs of a process queued
+        on it one round trip at a time, each holding a thread-pool thread while it waited."""
         query = select(MachineStateRow.state).where(MachineStateRow.machine == machine)
+        for attempt in (1, 2):
+            connection = self._take_peek_connection()
+            try:
+                stored = connection.scalar(query)
+            except DBAPIError as exc:
+                connection.close()
+                if attempt == 2 or not exc.connection_invalidated:
+                    raise
+                continue
+            except BaseException:
+                connection.close()
+                raise
+            self._give_back_peek_connection(connection)
+            return json.loads(stored) if stored else None
+        raise AssertionError("unreachable")
+
+    def _take_peek_connection(self) -> Connection:
         with self._peek_guard:
-            for attempt in (1, 2):
-                if self._peek_connection is None or self._peek_connection.closed:
-                    self._peek_connection = self.engine.connect().execution_options(isolation_level="AUTOCOMMIT")
-                try:
-                    stored = self._peek_connection.scalar(query)
-                    break
-                except DBAPIError as exc:
-                    self._peek_connection.close()
-                    self._peek_connection = None
-                    if attempt == 2 or not exc.connection_invalidated:
-                        raise
-        return json.loads(stored) if stored else None
+            while self._peek_connections:
+                connection = self._peek_connections.pop()
+                if not connection.closed:
+                    return connection
+        return self.engine.connect().execution_options(isolation_level="AUTOCOMMIT")
+
+    def _give_back_peek_connection(self, connection: Connection) -> None:
+        with self._peek_guard:
+            if len(self._peek_connections) < PEEK_CONNECTIONS:
+                self._peek_connections.append(connection)
+                return
+        connection.close()
 
     def _store(self, machine: str, state: State) -> None:
         """Write `state` as it is (after a guarded write rolled back: the backend's effect stays)."""
@@ -135,9 +155,9 @@ class SqlStateStore:
             self._connection.close()
             self._connection = None
         with self._peek_guard:
-            if self._peek_connection is not None:
-                self._peek_connection.close()
-                self._peek_connection = None
+            idle, self._peek_connections = self._peek_connections, []
+        for connection in idle:
+            connection.close()
 
 
 def is_simulated(config: AnyMachineConfig) -> bool:

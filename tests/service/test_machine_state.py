@@ -194,3 +194,44 @@ def test_a_look_draws_its_own_noise_and_leaves_a_seeded_run_as_it_was(db_url: st
     watched = [machine.read_objective().value for _ in range(3)]
     assert watched == quiet  # the viewers' looks took nothing from the shared stream
     assert len(set(looks)) == 4 and watched[0] / config.reference_intensity not in looks
+
+
+def test_concurrent_looks_do_not_queue_on_one_connection(db_url: str) -> None:
+    """Looks of one process at once each get a connection of their own (service.machine_state.SqlStateStore.peek):
+    before, one connection under a lock made concurrent state GETs wait for each other's round trip
+    (the issue 17 (b) profile had the API's threads waiting on that lock)."""
+    import threading
+    import time
+
+    from sqlalchemy import event
+
+    from service import machine_state
+    from service.machine_state import SqlStateStore
+
+    engine = make_engine(db_url)
+    store = SqlStateStore(engine, "fermi_sim")
+    store.ensure("fermi-sim")
+    peeks: list[float] = []
+
+    @event.listens_for(engine, "before_cursor_execute")
+    def slow(conn: Any, cursor: Any, statement: str, *args: Any) -> None:
+        if "FROM machine_states" in statement:
+            peeks.append(time.monotonic())
+            time.sleep(0.3)  # a slow round trip
+
+    start = threading.Barrier(4)
+
+    def look() -> Any:
+        start.wait()
+        return store.peek("fermi-sim")
+
+    t0 = time.monotonic()
+    with ThreadPoolExecutor(4) as pool:
+        list(pool.map(lambda _: look(), range(4)))
+    elapsed = time.monotonic() - t0
+    assert len(peeks) == 4 and max(peeks) - min(peeks) < 0.25, [p - t0 for p in peeks]  # all four at once
+    assert elapsed < 0.9, elapsed  # one after the other: >= 1.2 s
+    assert len(store._peek_connections) <= machine_state.PEEK_CONNECTIONS
+    store.close()
+    assert store._peek_connections == []
+    engine.dispose()

@@ -46,7 +46,7 @@ from service.db.ambient import current
 from service.db.models import AuditEvent, MachineStateRow, utcnow
 
 T = TypeVar("T")
-PEEK_CONNECTIONS = 4  # idle autocommit connections a store keeps for its looks (more are opened while busy)
+PEEK_CONNECTIONS = 8  # a store's autocommit connections for its looks: concurrent peeks beyond wait for one
 
 
 class SqlStateStore:
@@ -57,6 +57,7 @@ class SqlStateStore:
         self._connection: Connection | None = None
         self._peek_connections: list[Connection] = []  # idle ones, at most PEEK_CONNECTIONS
         self._peek_guard = threading.Lock()
+        self._peek_slots = threading.BoundedSemaphore(PEEK_CONNECTIONS)
 
     def _connect(self) -> Connection:
         if self._connection is None or self._connection.closed:
@@ -100,40 +101,31 @@ class SqlStateStore:
     def peek(self, machine: str) -> State | None:
         """The stored state as it is: one SELECT, no lock, nothing written. On an autocommit connection of
         the store's own (one round trip: no pool pre-ping, BEGIN or ROLLBACK around it), opened again once
-        if the database dropped it. Concurrent peeks each take a connection of their own (kept for the
-        next up to PEEK_CONNECTIONS): with one, shared under a lock, the state GETs of a process queued
-        on it one round trip at a time, each holding a thread-pool thread while it waited."""
+        if the database dropped it. Up to PEEK_CONNECTIONS peeks run at once, each on a connection of its
+        own (kept open for the next); more wait for one. With a single connection under a lock, the state
+        GETs of a process queued on it one round trip at a time, each holding a thread-pool thread; opening
+        a connection per extra peek instead (tried first) made the closed-loop bench churn connections."""
         query = select(MachineStateRow.state).where(MachineStateRow.machine == machine)
-        for attempt in (1, 2):
-            connection = self._take_peek_connection()
-            try:
-                stored = connection.scalar(query)
-            except DBAPIError as exc:
-                connection.close()
-                if attempt == 2 or not exc.connection_invalidated:
+        with self._peek_slots:
+            for attempt in (1, 2):
+                with self._peek_guard:
+                    connection = self._peek_connections.pop() if self._peek_connections else None
+                if connection is None or connection.closed:
+                    connection = self.engine.connect().execution_options(isolation_level="AUTOCOMMIT")
+                try:
+                    stored = connection.scalar(query)
+                except DBAPIError as exc:
+                    connection.close()
+                    if attempt == 2 or not exc.connection_invalidated:
+                        raise
+                    continue
+                except BaseException:
+                    connection.close()
                     raise
-                continue
-            except BaseException:
-                connection.close()
-                raise
-            self._give_back_peek_connection(connection)
-            return json.loads(stored) if stored else None
+                with self._peek_guard:
+                    self._peek_connections.append(connection)
+                return json.loads(stored) if stored else None
         raise AssertionError("unreachable")
-
-    def _take_peek_connection(self) -> Connection:
-        with self._peek_guard:
-            while self._peek_connections:
-                connection = self._peek_connections.pop()
-                if not connection.closed:
-                    return connection
-        return self.engine.connect().execution_options(isolation_level="AUTOCOMMIT")
-
-    def _give_back_peek_connection(self, connection: Connection) -> None:
-        with self._peek_guard:
-            if len(self._peek_connections) < PEEK_CONNECTIONS:
-                self._peek_connections.append(connection)
-                return
-        connection.close()
 
     def _store(self, machine: str, state: State) -> None:
         """Write `state` as it is (after a guarded write rolled back: the backend's effect stays)."""

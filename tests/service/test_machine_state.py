@@ -231,7 +231,15 @@ def test_concurrent_looks_do_not_queue_on_one_connection(db_url: str) -> None:
     elapsed = time.monotonic() - t0
     assert len(peeks) == 4 and max(peeks) - min(peeks) < 0.25, [p - t0 for p in peeks]  # all four at once
     assert elapsed < 0.9, elapsed  # one after the other: >= 1.2 s
-    assert len(store._peek_connections) <= machine_state.PEEK_CONNECTIONS
+    # more looks at once than the store has connections: they wait for one, none is opened beyond
+    opened: list[object] = []
+    event.listen(engine, "engine_connect", lambda conn: opened.append(conn))
+    many = machine_state.PEEK_CONNECTIONS + 4
+    start = threading.Barrier(many)
+    with ThreadPoolExecutor(many) as pool:
+        list(pool.map(lambda _: look(), range(many)))
+    assert len(opened) == machine_state.PEEK_CONNECTIONS - 4, len(opened)  # 4 were open already
+    assert len(store._peek_connections) == machine_state.PEEK_CONNECTIONS
     store.close()
     assert store._peek_connections == []
     engine.dispose()

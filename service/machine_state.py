@@ -46,6 +46,7 @@ from service.db.ambient import current
 from service.db.models import AuditEvent, MachineStateRow, utcnow
 
 T = TypeVar("T")
+PEEK_CONNECTIONS = 8  # a store's autocommit connections for its looks: concurrent peeks beyond wait for one
 
 
 class SqlStateStore:
@@ -54,8 +55,9 @@ class SqlStateStore:
     def __init__(self, engine: Engine, backend: str = "", durable: bool = True) -> None:
         self.engine, self.backend, self.durable = engine, backend, durable
         self._connection: Connection | None = None
-        self._peek_connection: Connection | None = None
+        self._peek_connections: list[Connection] = []  # idle ones, at most PEEK_CONNECTIONS
         self._peek_guard = threading.Lock()
+        self._peek_slots = threading.BoundedSemaphore(PEEK_CONNECTIONS)
 
     def _connect(self) -> Connection:
         if self._connection is None or self._connection.closed:
@@ -97,23 +99,33 @@ class SqlStateStore:
         return result, state
 
     def peek(self, machine: str) -> State | None:
-        """The stored state as it is: one SELECT, no lock, nothing written. On a connection of its own in
-        autocommit (one round trip: no pool pre-ping, BEGIN or ROLLBACK around it), opened again once
-        if the database dropped it."""
+        """The stored state as it is: one SELECT, no lock, nothing written. On an autocommit connection of
+        the store's own (one round trip: no pool pre-ping, BEGIN or ROLLBACK around it), opened again once
+        if the database dropped it. Up to PEEK_CONNECTIONS peeks run at once, each on a connection of its
+        own (kept open for the next); more wait for one. With a single connection under a lock, the state
+        GETs of a process queued on it one round trip at a time, each holding a thread-pool thread; opening
+        a connection per extra peek instead (tried first) made the closed-loop bench churn connections."""
         query = select(MachineStateRow.state).where(MachineStateRow.machine == machine)
-        with self._peek_guard:
+        with self._peek_slots:
             for attempt in (1, 2):
-                if self._peek_connection is None or self._peek_connection.closed:
-                    self._peek_connection = self.engine.connect().execution_options(isolation_level="AUTOCOMMIT")
+                with self._peek_guard:
+                    connection = self._peek_connections.pop() if self._peek_connections else None
+                if connection is None or connection.closed:
+                    connection = self.engine.connect().execution_options(isolation_level="AUTOCOMMIT")
                 try:
-                    stored = self._peek_connection.scalar(query)
-                    break
+                    stored = connection.scalar(query)
                 except DBAPIError as exc:
-                    self._peek_connection.close()
-                    self._peek_connection = None
+                    connection.close()
                     if attempt == 2 or not exc.connection_invalidated:
                         raise
-        return json.loads(stored) if stored else None
+                    continue
+                except BaseException:
+                    connection.close()
+                    raise
+                with self._peek_guard:
+                    self._peek_connections.append(connection)
+                return json.loads(stored) if stored else None
+        raise AssertionError("unreachable")
 
     def _store(self, machine: str, state: State) -> None:
         """Write `state` as it is (after a guarded write rolled back: the backend's effect stays)."""
@@ -135,9 +147,9 @@ class SqlStateStore:
             self._connection.close()
             self._connection = None
         with self._peek_guard:
-            if self._peek_connection is not None:
-                self._peek_connection.close()
-                self._peek_connection = None
+            idle, self._peek_connections = self._peek_connections, []
+        for connection in idle:
+            connection.close()
 
 
 def is_simulated(config: AnyMachineConfig) -> bool:

@@ -96,7 +96,9 @@ def test_machine_row_follows_the_machine_within_3_s(server: tuple[str, dict[str,
         expect(row.locator(".machine-state")).to_have_text("idle")
         r = httpx.post(f"{base}/api/v1/machines/fermi-sim/correct", params={"wait": 30}, timeout=40, headers=op,
                        json={"optimizer": "cobyla", "max_steps": 60, "seed": 1})
-        assert r.status_code == 200 and r.json()["success"], r.text  # its last write is behind us now
+        # its last write is behind us now (whether it reached the target is not this test's concern: the
+        # simulator's noise decides that, and viewers no longer draw from the machine's noise stream)
+        assert r.status_code == 200 and r.json()["run"]["status"] in ("succeeded", "not_reached"), r.text
         after = httpx.get(f"{base}/api/v1/machines/fermi-sim/state", headers=op).json()["raw_actuators"]
         assert after != moved["new_raw"]
         expect(row.locator(".setting")).to_have_text(_setting_text(after), timeout=3000)

@@ -18,6 +18,7 @@ import httpx
 import pytest
 import typer
 
+from machine_interface.config import default_machines
 from service.cli import app
 from service.db import migrate
 from service.db.engine import make_engine, make_sessionmaker
@@ -175,7 +176,8 @@ def test_did_you_mean_for_params_and_machines(server: Any) -> None:
         assert r.status_code == 404, r.text
         assert "did you mean 'fermi-sim'?" in r.json()["detail"] and "fermi-2020-twin" in r.json()["detail"]
     r = httpx.get(f"{base}{API}/machines/zzz/state", headers={"X-API-Key": tokens["viewer"]})
-    assert r.json()["detail"] == "unknown machine 'zzz'; known: fermi-2020-twin, fermi-sim"  # no wild guess
+    known = ", ".join(sorted(default_machines()))
+    assert r.json()["detail"] == f"unknown machine 'zzz'; known: {known}"  # no wild guess
     local = beamtune("correct", "fermi-sm", "--local", env={"BEAMTUNE_DATABASE_URL": "sqlite:////nonexistent/x.db"})
     assert local.returncode == 2 and "did you mean 'fermi-sim'?" in local.stderr
 

@@ -14,6 +14,7 @@ from service.cli import (  # noqa: F401  (registers commands)
     bench_pendulum,
     bench_sample_efficiency,
     bench_service,
+    bench_shift,
     client_commands,
     correct,
     demo,

@@ -149,7 +149,13 @@ class SharedMachine:
         return self._do(self.inner.beam_available)
 
     def close(self) -> None:
+        """Close the backend and the store's connection (a store reopens it if the machine is used again):
+        a job in a long-lived process (embedded mode, a shift of hundreds of runs) must not leave one
+        connection per run to the garbage collector, which exhausts the pool."""
         self.inner.close()
+        close = getattr(self.store, "close", None)
+        if callable(close):
+            close()
 
     # simulator extras, on the shared state
     def reseed(self, seed: int | None) -> None:

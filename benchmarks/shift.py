@@ -215,7 +215,7 @@ class ShiftRunner:
     def clock(self) -> float:
         """Simulated seconds since the shift's start: the machine's clock (its shared state)."""
         if self.has_clock:
-            return float(self._shared._do(lambda: self._shared.inner.clock_s))
+            return float(self._shared.clock_s)
         return self._idle_s + self._machine_seconds()
 
     def _machine_seconds(self) -> float:
@@ -233,7 +233,7 @@ class ShiftRunner:
         if seconds <= 0:
             return
         if self.has_clock:
-            self._shared._do(lambda: self._shared.inner.advance_clock(seconds))
+            self._shared.advance_clock(seconds)
         else:
             self._idle_s += seconds
 
@@ -253,12 +253,13 @@ class ShiftRunner:
         from service.db.models import Schedule
 
         body = {"name": name, "machine": MACHINE, "cron": cron, "algorithm": self.config.algorithm,
-                "budget": budget, "params": self.config.params, "verify_episodes": self.config.verify_episodes}
+                "budget": budget, "params": self.config.params, "verify_episodes": self.config.verify_episodes,
+                "warm_start": warm_start}
         created = self.post("/schedules", json=body)
-        with self.sessions() as session:
+        with self.sessions() as session:  # the API has no field for these two: the simulated clock, the seed
             schedule = session.get_one(Schedule, created["id"])
             schedule.next_due_at = first_due
-            schedule.options = {**schedule.options, "warm_start": warm_start, "seed": self.config.seed}
+            schedule.options = {**schedule.options, "seed": self.config.seed}
             session.commit()
         return int(created["id"])
 
@@ -416,26 +417,32 @@ class ShiftRunner:
         next_tick = 0.0
         forced_initial, busy = False, False
         while True:
-            now = self.clock()
             self._track()
-            if pending and now >= pending[0].due_s and self._fault(pending[0]):
-                pending.pop(0)
-                continue
-            if now >= next_tick:
-                self._tick()
-                next_tick = (math.floor(now / self.config.tick_s) + 1) * self.config.tick_s
-            if not forced_initial and self.strategy != "no-policy":
-                forced_initial = self._promote_initial_if_refused(schedules["initial"])
+            now = self.clock()
             if self._active():
                 busy = True
-                time.sleep(0.02)
+                # a trip that lands on a training pre-empts it; anything else waits for the machine to be free
+                if pending and now >= pending[0].due_s and self._fault(pending[0]):
+                    pending.pop(0)
+                else:
+                    time.sleep(0.02)
                 continue
-            if busy:  # a run just ended: the pipeline goes on at once (its verifications, its decision)
-                busy = False
-                self._tick()
+            # the machine is idle: the clock moves only here, so everything below happens at the same
+            # simulated time in every run with the same seed. A trip that had to wait comes first (the
+            # operator's call), then the end of the shift (nothing starts after it: no re-training fired at
+            # its last second), then the scheduler.
+            if pending and now >= pending[0].due_s:
+                self._fault(pending.pop(0))
                 continue
             if now >= end:
                 break
+            if busy or now >= next_tick:  # a run just ended (the pipeline goes on at once) or the period is up
+                busy = False
+                self._tick()
+                next_tick = (math.floor(now / self.config.tick_s) + 1) * self.config.tick_s
+                continue
+            if not forced_initial and self.strategy != "no-policy":
+                forced_initial = self._promote_initial_if_refused(schedules["initial"])
             self._sample()
             target = min([end, next_tick, *(f.due_s for f in pending[:1]), *self._next_due()])
             self.advance(max(target - now, 0.0))
@@ -550,10 +557,11 @@ def settings_of(config: ShiftConfig) -> dict[str, Any]:
 
 
 def run(config: ShiftConfig, strategies: tuple[str, ...] = STRATEGIES, workdir: Path | None = None,
-        log: Callable[[str], None] | None = None) -> dict[str, Any]:
-    """Every strategy's shift, one after the other, each on its own store in `workdir` (default: a temp dir)."""
+        log: Callable[[str], None] | None = None, partial: Path | None = None) -> dict[str, Any]:
+    """Every strategy's shift, one after the other, each on its own store in `workdir` (default: a temp dir);
+    with `partial`, the report so far is written there after each strategy."""
     with _workdir(workdir) as root:
-        rows = []
+        rows: list[dict[str, Any]] = []
         for strategy in strategies:
             with ShiftRunner(strategy, config, root / strategy, log=log) as runner:
                 rows.append(runner.run())
@@ -561,6 +569,12 @@ def run(config: ShiftConfig, strategies: tuple[str, ...] = STRATEGIES, workdir: 
                 log(f"{strategy}: {rows[-1]['corrections']} corrections, confirmed true "
                     f"{rows[-1]['confirmed_true_success_rate']}, median machine time "
                     f"{rows[-1]['median_machine_time']}, wall {rows[-1]['wall_s']} s")
+            if partial is not None:
+                write_json(_report(config, strategies, rows), partial)
+    return _report(config, strategies, rows)
+
+
+def _report(config: ShiftConfig, strategies: tuple[str, ...], rows: list[dict[str, Any]]) -> dict[str, Any]:
     return {
         "benchmark": "shift",
         "command": command_line(config, strategies),

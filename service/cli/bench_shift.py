@@ -66,7 +66,8 @@ def bench_shift(
                                warm_budget=warm_budget, cold_budget=cold_budget, cron=cron,
                                verify_episodes=verify_episodes, fault_every_s=fault_every_min * 60,
                                correct_max_steps=correct_max_steps, on_training=on_training, threads=threads)
-    report = shift.run(config, names, workdir=workdir, log=console.log)
+    report = shift.run(config, names, workdir=workdir, log=console.log,
+                       partial=json_path.with_suffix(".partial.json") if json_path is not None else None)
     table = Table("strategy", "corrections", "confirmed true", "median machine time", "re-training steps",
                   "re-trainings", "promotions", "pre-emptions", "wall s", title=report["command"])
     for r in report["strategies"]:

@@ -108,3 +108,21 @@ def test_the_settings_and_the_contract(tmp_path: Path) -> None:
 def test_unknown_strategy_is_refused() -> None:
     with pytest.raises(ValueError, match="unknown strategy"):
         shift.ShiftRunner("sometimes", SHORT, Path("/nonexistent"))
+
+
+def test_the_command_writes_the_contract(tmp_path: Path) -> None:
+    import json
+
+    from typer.testing import CliRunner
+
+    from service.cli import app
+
+    path = tmp_path / "shift.json"
+    result = CliRunner().invoke(app, ["bench", "shift", "--env", "sim", "--regime", "none", "--hours", "0.1",
+                                      "--seed", "1", "--strategies", "no-policy", "--fault-every-min", "2",
+                                      "--json", str(path)])
+    assert result.exit_code == 0, result.output
+    report = json.loads(path.read_text())
+    assert [r["name"] for r in report["strategies"]] == ["no-policy"] and report["strategies"][0]["corrections"] >= 1
+    assert path.with_suffix(".png").stat().st_size > 1000 and report["settings"]["seed"] == 1
+    assert CliRunner().invoke(app, ["bench", "shift", "--strategies", "sometimes"]).exit_code == 2

@@ -641,7 +641,7 @@ def write_json(report: dict[str, Any], path: Path) -> None:
 
 def plot(report: dict[str, Any], path: Path) -> None:
     """Over the shift, one panel per strategy: the true intensity while idle, the corrections (green:
-    confirmed true target, red: not; size: machine time), re-trainings (grey spans), promotions (^)."""
+    confirmed true target, red: not; area ~ sqrt of machine time), re-trainings (grey spans), promotions (^)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -665,7 +665,7 @@ def plot(report: dict[str, Any], path: Path) -> None:
                         color="tab:green" if promotion.get("promoted") else "tab:red", ms=8, clip_on=False)
         for c in row["correction_rows"]:
             y = c["true_final_intensity"] if c["true_final_intensity"] is not None else 0.0
-            ax.scatter([c["end_h"]], [y], s=8 + 2 * c["machine_time"], alpha=0.8,
+            ax.scatter([c["end_h"]], [y], s=8 * math.sqrt(max(c["machine_time"], 1)), alpha=0.7,
                        color="tab:green" if c["confirmed_true"] else "tab:red", zorder=3)
         rate = row["confirmed_true_success_rate"]
         ax.set_title(f"{row['name']}: {row['corrections']} corrections, confirmed true "
@@ -676,7 +676,9 @@ def plot(report: dict[str, Any], path: Path) -> None:
         ax.set_ylabel("intensity")
     axes[-1, 0].set_xlabel("shift time (simulated hours)")
     axes[-1, 0].set_xlim(0, hours)
-    fig.suptitle(report["command"], fontsize=8)
+    command = report["command"]
+    cut = command.find(" --verify-episodes")
+    fig.suptitle(command if cut < 0 else f"{command[:cut]}\n{command[cut + 1:]}", fontsize=7)
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)

@@ -1,7 +1,7 @@
 """Re-training that keeps a drifting machine tuned (issue 16): warm starts from the store and the active
 policy, forgetting stale data, promotion by a paired comparison that noise cannot fake, and the trigger
-that re-trains when corrections get longer. In-process jobs on SQLite (one backend: the job code is
-the same on both; tests/service/test_jobs.py covers PostgreSQL)."""
+that re-trains when corrections get longer. In-process jobs; the scheduler's pipelines on SQLite and
+PostgreSQL (its row locks differ), the rest on SQLite."""
 
 from __future__ import annotations
 
@@ -92,7 +92,8 @@ def test_noise_alone_does_not_promote() -> None:
         base = rng.integers(8, 20, size=20)  # the start's difficulty: the same for both (paired)
         runs = [(rng.random(20) < 0.9, base + rng.integers(-3, 4, size=20)) for _ in range(2)]
         (ok_a, t_a), (ok_b, t_b) = runs
-        promoted += paired_comparison(_per_episode(list(ok_a), list(t_a)), _per_episode(list(ok_b), list(t_b)))["better"]
+        comparison = paired_comparison(_per_episode(list(ok_a), list(t_a)), _per_episode(list(ok_b), list(t_b)))
+        promoted += comparison["better"]
         old_rule += better_or_equal({"success_rate": ok_a.mean(), "mean_episode_length": t_a.mean()},
                                     {"success_rate": ok_b.mean(), "mean_episode_length": t_b.mean()})
     assert promoted / trials <= 0.05
@@ -142,11 +143,13 @@ def test_warm_start_options_are_checked(db: str) -> None:
         bad = client.post(f"{API}/schedules", json={**base, "trigger_corrections": 5})
         assert bad.status_code == 422 and "together" in bad.text
         ok = client.post(f"{API}/schedules", json={**base, "warm_start": "data+policy", "stored_data_last": 300,
-                                                   "trigger_corrections": 5, "trigger_machine_time": 20})
+                                                   "trigger_corrections": 5, "trigger_machine_time": 20, "seed": 3})
         assert ok.status_code == 201, ok.text
         assert ok.json()["options"] == {"verify_episodes": 20, "warm_start": "data+policy", "promotion_alpha": 0.05,
-                                        "stored_data_last": 300,
+                                        "stored_data_last": 300, "seed": 3,
                                         "trigger": {"corrections": 5, "median_machine_time_above": 20.0}}
+        plain = client.post(f"{API}/schedules", json={**base, "name": "plain"}).json()
+        assert plain["options"] == {"verify_episodes": 20, "warm_start": "data", "promotion_alpha": 0.05}
 
 
 def test_a_warm_start_begins_with_the_active_policys_weights_and_the_stored_data(
@@ -180,7 +183,8 @@ def test_a_warm_start_begins_with_the_active_policys_weights_and_the_stored_data
     assert buffered == 12  # the policy's 30 own transitions forgotten; the store's last 12 in their place
     assert warm.options["warm_start_policy"] == first.result_policy_id
     assert warm.progress["warm_start"] == "data+policy" and warm.progress["stored_transitions"] == 12
-    assert not np.allclose(seen["none"][0], expected) and seen["none"][1] == 0 and cold.progress["stored_transitions"] == 0
+    assert not np.allclose(seen["none"][0], expected) and seen["none"][1] == 0
+    assert cold.progress["warm_start"] == "none" and cold.progress["stored_transitions"] == 0
     # 'data': fresh weights on everything stored so far (30 + 3 + 3 real steps)
     assert not np.allclose(seen["data"][0], expected) and seen["data"][1] == data.progress["stored_transitions"] == 36
 
@@ -215,7 +219,8 @@ def _drive(scheduler: Scheduler, now: dt.datetime) -> dict[str, Any]:
     raise AssertionError("the pipeline did not decide")
 
 
-def test_schedule_warm_starts_and_promotes_only_a_policy_shown_better(db: str) -> None:
+def test_schedule_warm_starts_and_promotes_only_a_policy_shown_better(db_url: str) -> None:
+    db = db_url
     scheduler, sessions = _scheduler(db)
     # the incumbent: a policy trained on too little data (5 steps) to find the optimum, made active by hand
     bad = _train(sessions, db, budget=5)
@@ -231,7 +236,8 @@ def test_schedule_warm_starts_and_promotes_only_a_policy_shown_better(db: str) -
     assert first["comparison"]["rule"] == "paired" and first["comparison"]["confirmed"]["p"] < 0.025
     with sessions() as s:
         train = s.get_one(Run, s.get_one(Policy, first["policy_id"]).run_id)
-        assert train.options["warm_start"] == "data+policy" and train.options["warm_start_policy"] == bad.result_policy_id
+        assert train.options["warm_start"] == "data+policy"
+        assert train.options["warm_start_policy"] == bad.result_policy_id
         assert train.options["stored_data_last"] == 200 and train.progress["stored_transitions"] == 5
         assert active_policy(s, MACHINE).id == first["policy_id"]  # type: ignore[union-attr]
     # 2. the next re-train is as good as the now-active policy: equal is not better, nothing changes
@@ -255,8 +261,8 @@ def test_data_policy_without_an_active_policy_starts_from_the_data(db: str) -> N
         assert train.options["warm_start"] == "data" and "no active policy" in train.options["warm_start_fallback"]
 
 
-def test_corrections_that_get_longer_trigger_a_retrain(db: str) -> None:
-    scheduler, sessions = _scheduler(db)
+def test_corrections_that_get_longer_trigger_a_retrain(db_url: str) -> None:
+    scheduler, sessions = _scheduler(db_url)
     schedule = _schedule(sessions, trigger={"corrections": 3, "median_machine_time_above": 20})
     now = dt.datetime(2026, 1, 1, 0, 30, tzinfo=dt.UTC)
     with sessions() as s:
@@ -283,3 +289,26 @@ def test_corrections_that_get_longer_trigger_a_retrain(db: str) -> None:
     for _ in range(3):
         scheduler.tick(now)  # the pipeline finishes; no correction since: nothing fires again
     assert scheduler.tick(now)["fired"] == []
+
+
+def test_cli_train_sends_the_warm_start_and_refuses_an_unknown_one(monkeypatch: pytest.MonkeyPatch) -> None:
+    from typer.testing import CliRunner
+
+    from service.cli.app import app
+    from service.cli.client_commands import WARM_STARTS
+    from service.client import Client
+    from service.jobs.training import WARM_STARTS as JOB_WARM_STARTS
+
+    assert WARM_STARTS == JOB_WARM_STARTS  # the CLI keeps its own copy (it must not import SQLAlchemy)
+    sent: list[dict[str, Any]] = []
+
+    def fake(self: Client, method: str, path: str, **kwargs: Any) -> Any:
+        sent.append(kwargs.get("json", {}))
+        return {"id": 1, "kind": "train", "status": "queued", "metrics": {}, "algorithm": "quadfit", "progress": {}}
+
+    monkeypatch.setattr(Client, "json", fake)
+    runner = CliRunner()
+    bad = runner.invoke(app, ["train", MACHINE, "--warm-start", "weights"])
+    assert bad.exit_code == 2 and "--warm-start" in bad.output and not sent
+    runner.invoke(app, ["train", MACHINE, "--warm-start", "data+policy", "--stored-data-last", "500", "--json"])
+    assert sent[-1]["warm_start"] == "data+policy" and sent[-1]["stored_data_last"] == 500

@@ -248,18 +248,17 @@ class ShiftRunner:
         return response.json()
 
     def _schedule(self, name: str, cron: str, budget: int, warm_start: str, first_due: dt.datetime) -> int:
-        """A schedule made through the API; its first due time on the simulated clock (the API computes it
-        on the wall clock), its warm start in its options (schedule.options["warm_start"])."""
+        """A schedule made through the API (warm start and seed in its options); its first due time set on
+        the simulated clock (the API computes it on the wall clock)."""
         from service.db.models import Schedule
 
         body = {"name": name, "machine": MACHINE, "cron": cron, "algorithm": self.config.algorithm,
                 "budget": budget, "params": self.config.params, "verify_episodes": self.config.verify_episodes,
-                "warm_start": warm_start}
+                "warm_start": warm_start, "seed": self.config.seed}
         created = self.post("/schedules", json=body)
-        with self.sessions() as session:  # the API has no field for these two: the simulated clock, the seed
+        with self.sessions() as session:  # the API computes the first due time on the wall clock
             schedule = session.get_one(Schedule, created["id"])
             schedule.next_due_at = first_due
-            schedule.options = {**schedule.options, "seed": self.config.seed}
             session.commit()
         return int(created["id"])
 

@@ -16,12 +16,14 @@ from fastapi.testclient import TestClient
 from sqlalchemy.orm import Session, sessionmaker
 
 from agents.registry import load_agent
+from machine_interface.config import get_machine_config
 from service.api.app import create_app
 from service.db import migrate
 from service.db.engine import make_engine, make_sessionmaker
 from service.db.models import Policy, Run, RunStatus, Schedule
 from service.jobs import execute_run
 from service.jobs import training as training_module
+from service.machine_state import FaultRequest, inject_fault
 from service.promotion import paired_comparison
 from service.runs import RunSpecError, create_run
 from service.scheduler import Scheduler, initial_due
@@ -222,6 +224,9 @@ def _drive(scheduler: Scheduler, now: dt.datetime) -> dict[str, Any]:
 def test_schedule_warm_starts_and_promotes_only_a_policy_shown_better(db_url: str) -> None:
     db = db_url
     scheduler, sessions = _scheduler(db)
+    # the machine at its reference, whatever an earlier test left in this process (audited, like any move)
+    inject_fault(make_engine(db), get_machine_config(MACHINE, None), FaultRequest(kind="setting", state=[0.5] * 4),
+                 "test")
     # the incumbent: a policy trained on too little data (5 steps) to find the optimum, made active by hand
     bad = _train(sessions, db, budget=5)
     with sessions() as s:

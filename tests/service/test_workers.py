@@ -25,10 +25,10 @@ from typing import Any
 import httpx
 import pytest
 import redis
-from sqlalchemy import select
+from sqlalchemy import select, update
 
 from service.db.engine import make_engine, make_sessionmaker
-from service.db.models import AuditEvent, Episode, Schedule
+from service.db.models import AuditEvent, Episode, Policy, Schedule
 from service.jobs import RQDispatcher
 from service.scheduler import Scheduler
 from service.settings import Settings
@@ -302,7 +302,8 @@ def test_cancel_kill_and_resume(stack: Stack) -> None:
 def test_schedule_fires_and_promotes_only_a_better_policy(stack: Stack) -> None:
     sessions = make_sessionmaker(make_engine(stack.settings.database_url))
     scheduler = Scheduler(sessions, RQDispatcher(stack.settings), stack.settings)
-    base = {"machine": "fermi-sim", "cron": "0 2 * * *", "algorithm": "quadfit", "budget": 40, "verify_episodes": 20}
+    base = {"machine": "fermi-sim", "cron": "0 2 * * *", "algorithm": "quadfit", "budget": 40, "verify_episodes": 20,
+            "seed": 0}  # seeded: unseeded, the 40-step quadfit verified at 0.1-0.3 in 6 of 7 runs on 18 Dec
     good = stack.post("/schedules", json={**base, "name": "nightly-good"}).json()
     bad = stack.post("/schedules", json={**base, "name": "nightly-bad", "enabled": False,
                                          "params": {"target_offset": 0.3}}).json()
@@ -323,7 +324,13 @@ def test_schedule_fires_and_promotes_only_a_better_policy(stack: Stack) -> None:
             time.sleep(0.2)
         raise AssertionError("pipeline did not finish")
 
+    # no incumbent: a policy that an earlier test of this stack promoted would be one, and the paired rule
+    # (rightly) does not promote an equally good candidate over it
+    with sessions() as s:
+        s.execute(update(Policy).where(Policy.machine == "fermi-sim").values(active=False))
+        s.commit()
     active_before = stack.active_policy("fermi-sim")
+    assert active_before is None
     first = drive(due)
     assert first["promoted"], first
     active = stack.active_policy("fermi-sim")

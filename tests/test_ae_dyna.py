@@ -175,6 +175,12 @@ class UntouchableMachine:
         pass
 
 
+def _tiny_sac(epoch_steps: int, max_epochs: int, model_epochs: int) -> AEDynaSAC:
+    """A seeded AE-DYNA-SAC small enough for offline training in seconds."""
+    config = {**TINY, "epoch_steps": epoch_steps, "max_epochs": max_epochs, "ensemble": {"max_epochs": model_epochs}}
+    return AEDynaSAC(AEDynaSACConfig.model_validate(config), seed=0)
+
+
 def test_offline_training_on_a_shared_buffer_never_touches_a_machine() -> None:
     data = load_fermi_pickle(BUFFER).slice(0, 120)
     env = MachineEnv(
@@ -193,19 +199,13 @@ def test_offline_training_on_a_shared_buffer_never_touches_a_machine() -> None:
     assert action.shape == (5, 4) and np.all(np.abs(action) <= 1 / 12 + 1e-6)
     assert agent.model is not None and agent.model.fitted and agent.controller is not None
     # without any spaces at all, read off the data
-    agent2 = AEDynaSAC(
-        AEDynaSACConfig.model_validate({**TINY, "epoch_steps": 200, "max_epochs": 1, "ensemble": {"max_epochs": 40}}),
-        seed=0,
-    )
+    agent2 = _tiny_sac(epoch_steps=200, max_epochs=1, model_epochs=40)
     agent2.learn_offline(data, budget=200)
     assert agent2.action_space is not None and np.allclose(agent2.action_space.high, np.abs(data.actions).max(0))
 
 
 def test_save_load_round_trip() -> None:
-    agent = AEDynaSAC(
-        AEDynaSACConfig.model_validate({**TINY, "epoch_steps": 200, "max_epochs": 1, "ensemble": {"max_epochs": 40}}),
-        seed=0,
-    )
+    agent = _tiny_sac(epoch_steps=200, max_epochs=1, model_epochs=40)
     data = load_fermi_pickle(BUFFER).slice(0, 100)
     agent.learn_offline(data, budget=200)
     restored = AEDynaSAC.load(agent.save())
@@ -261,10 +261,7 @@ def test_training_and_a_reloaded_controller_leave_no_sb3_folders(tmp_path: Path,
     """SB3's default logger makes an empty /tmp/SB3-<time> folder per `learn` (one per controller epoch)."""
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
     monkeypatch.delenv("SB3_LOGDIR", raising=False)
-    agent = AEDynaSAC(
-        AEDynaSACConfig.model_validate({**TINY, "epoch_steps": 100, "max_epochs": 2, "ensemble": {"max_epochs": 20}}),
-        seed=0,
-    )
+    agent = _tiny_sac(epoch_steps=100, max_epochs=2, model_epochs=20)
     data = load_fermi_pickle(BUFFER).slice(0, 60)
     agent.learn_offline(data, budget=200)
     restored = AEDynaSAC.load(agent.save())

@@ -49,9 +49,10 @@ def _all(client: TestClient, path: str) -> list[dict[str, Any]]:
             return items
 
 
-def test_a_correction_preempts_a_training_which_resumes_without_learning_from_it(client: TestClient) -> None:
+def _train_and_preempt(client: TestClient, budget: int = 300, max_steps: int = 60) -> tuple[int, int]:
+    """A training that has made 25 steps, and a correction that pre-empts it (its run id)."""
     r = client.post(f"{API}/runs", json={"kind": "train", "machine": "fermi-sim", "algorithm": "quadfit",
-                                          "budget": 300, "seed": 0, "verify_episodes": 0,
+                                          "budget": budget, "seed": 0, "verify_episodes": 0,
                                           "params": {"step_delay_s": 0.01}})
     train = r.json()["id"]
     deadline = time.monotonic() + 30
@@ -59,9 +60,15 @@ def test_a_correction_preempts_a_training_which_resumes_without_learning_from_it
         assert time.monotonic() < deadline
         time.sleep(0.05)
     r = client.post(f"{API}/machines/fermi-sim/correct", params={"preempt": "true"},
-                    json={"optimizer": "cobyla", "max_steps": 40, "seed": 1})
+                    json={"optimizer": "cobyla", "max_steps": max_steps, "seed": 1})
     assert r.status_code == 202, r.text
-    correction = r.json()["run"]
+    return train, r.json()["run"]["id"]
+
+
+
+def test_a_correction_preempts_a_training_which_resumes_without_learning_from_it(client: TestClient) -> None:
+    train, correction_id = _train_and_preempt(client, max_steps=40)
+    correction = client.get(f"{API}/runs/{correction_id}").json()
     assert correction["options"]["preempts"] == train
     again = client.post(f"{API}/machines/fermi-sim/correct", params={"preempt": "true"}, json={"max_steps": 5})
     assert again.status_code == 409 and f"run {correction['id']} pre-empts run {train}" in again.json()["detail"]
@@ -115,21 +122,6 @@ def test_only_a_training_that_holds_the_machine_is_preempted(client: TestClient,
     idle = client.post(f"{API}/machines/fermi-sim/correct", params={"preempt": "true", "wait": 30},
                        json={"optimizer": "cobyla", "max_steps": 5, "seed": 2})
     assert idle.status_code == 200 and "preempts" not in idle.json()["run"]["options"], idle.text
-
-
-def _train_and_preempt(client: TestClient, budget: int = 300) -> tuple[int, int]:
-    r = client.post(f"{API}/runs", json={"kind": "train", "machine": "fermi-sim", "algorithm": "quadfit",
-                                          "budget": budget, "seed": 0, "verify_episodes": 0,
-                                          "params": {"step_delay_s": 0.01}})
-    train = r.json()["id"]
-    deadline = time.monotonic() + 30
-    while client.get(f"{API}/runs/{train}").json()["progress"].get("machine_steps", 0) < 25:
-        assert time.monotonic() < deadline
-        time.sleep(0.05)
-    r = client.post(f"{API}/machines/fermi-sim/correct", params={"preempt": "true"},
-                    json={"optimizer": "cobyla", "max_steps": 60, "seed": 1})
-    assert r.status_code == 202, r.text
-    return train, r.json()["run"]["id"]
 
 
 def _writes(client: TestClient) -> list[dict[str, Any]]:

@@ -32,14 +32,14 @@ import httpx
 import numpy as np
 import psutil
 import psycopg
-from sqlalchemy import insert
+from sqlalchemy import insert, update
 
 from agents.data import Transitions
 from machine_interface.config import get_machine_config, make_env
 from service.auth import create_key
 from service.db import migrate
 from service.db.engine import make_engine, make_sessionmaker
-from service.db.models import Dataset, Run, TransitionRow, utcnow
+from service.db.models import Dataset, Run, RunStatus, TransitionRow, utcnow
 from service.store import Recorder, insert_transitions, load_transitions, pack
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -103,6 +103,9 @@ def bench_online(url: str, n: int, seed: int) -> dict[str, Any]:
             recorder.reset()
     recorder_elapsed = time.perf_counter() - start
     recorder.release()
+    with sessions() as session:  # done: a queued run on fermi-sim would hold up the open-loop training behind it
+        session.execute(update(Run).where(Run.id == run2.id).values(status=RunStatus.SUCCEEDED, finished_at=utcnow()))
+        session.commit()
     engine.dispose()
     result.update(recorder_steps=steps, recorder_seconds=recorder_elapsed,
                   recorder_steps_per_s=steps / recorder_elapsed)
@@ -321,7 +324,9 @@ def bench_open_loop(url: str, redis_url: str, fixture: tuple[int, list[str], str
         deadline = time.monotonic() + 120
         while int((_get(base, f"/api/v1/runs/{run_id}", viewers[0]).get("progress") or {}).get("steps", 0)) < 50:
             if time.monotonic() > deadline:
-                raise RuntimeError("the training did not start writing transitions")
+                seen = _get(base, f"/api/v1/runs/{run_id}", viewers[0])
+                raise RuntimeError(f"the training did not start writing transitions in 120 s: status "
+                                   f"{seen.get('status')}, progress {seen.get('progress')}")
             time.sleep(0.5)
         steps_before = int(_get(base, f"/api/v1/runs/{run_id}", viewers[0])["progress"]["steps"])
         paths = _paths(endpoints, run_id)

@@ -126,11 +126,13 @@ def stored_machine_data(job: RunJob, run: Run, until_id: int | None, after_id: i
                             after_id=after_id)
 
 
-def last_run_transition_id(job: RunJob, run_id: int | None) -> int | None:
-    if run_id is None:
-        return None
+def last_transition_id(job: RunJob, run_id: int | None = None) -> int | None:
+    """The newest stored transition's id: of the whole store, or of run `run_id`; None if there is none."""
+    query = select(func.max(TransitionRow.id))
+    if run_id is not None:
+        query = query.where(TransitionRow.run_id == run_id)
     with job.sessions() as session:
-        value = session.scalar(select(func.max(TransitionRow.id)).where(TransitionRow.run_id == run_id))
+        value = session.scalar(query)
     return int(value) if value is not None else None
 
 
@@ -157,7 +159,8 @@ def warm_started_agent(job: RunJob, run: Run, env: Recorder, until: int) -> Agen
         try:
             agent.clear_transitions()
         except NotImplementedError:  # it keeps what it learned from: add only what came after it
-            after, kept_own_data = last_run_transition_id(job, policy_run), True
+            after = last_transition_id(job, policy_run) if policy_run is not None else None
+            kept_own_data = True
     else:
         agent = new_agent(run)
         agent.setup(env.observation_space, env.action_space)
@@ -166,11 +169,6 @@ def warm_started_agent(job: RunJob, run: Run, env: Recorder, until: int) -> Agen
     job.set_progress(warm_start=warm, warm_start_policy=policy_id, stored_transitions=len(stored),
                      stored_until_id=until, policy_data_kept=kept_own_data)
     return agent
-
-
-def last_transition_id(job: RunJob) -> int:
-    with job.sessions() as session:
-        return int(session.scalar(select(func.max(TransitionRow.id))) or 0)
 
 
 class TrainOnline:
@@ -195,7 +193,7 @@ class ScheduledRetrain:
 
     def handle(self, job: RunJob, run: Run) -> dict[str, Any]:
         env = job.machine_env(run)
-        agent = warm_started_agent(job, run, env, last_transition_id(job))
+        agent = warm_started_agent(job, run, env, last_transition_id(job) or 0)
         return train_on_machine(job, run, agent, env, steps_done=0)
 
 
@@ -215,7 +213,7 @@ class Resume:
             agent.setup(env.observation_space, env.action_space)
         elif run.options.get("use_stored_data"):
             until = run.progress.get("stored_until_id")
-            agent = warm_started_agent(job, run, env, int(until) if until is not None else last_transition_id(job))
+            agent = warm_started_agent(job, run, env, int(until) if until is not None else last_transition_id(job) or 0)
             since = 0
         else:
             agent, since = new_agent(run), 0

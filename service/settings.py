@@ -43,6 +43,9 @@ class Settings(BaseSettings):
     max_streams: int = Field(100, ge=1)  # open event streams in this API process
     # The live machines view (service.live_machines): one sample per machine every live_period_s while watched.
     live_period_s: float = Field(1.0, gt=0, le=60)
+    # GET /runs/{id} and GET /machines/{name}/state answers shared by one API process's requests for this
+    # long (service.api.polled_views); 0: every request reads anew.
+    poll_cache_s: float = Field(0.25, ge=0, le=5)
     auth: AuthSettings = Field(default_factory=AuthSettings)
 
     @property

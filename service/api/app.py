@@ -17,6 +17,7 @@ from fastapi import Depends, FastAPI
 from service import metrics
 from service.api import errors, robust, web
 from service.api.deps import AppState, current_principal
+from service.api.polled_views import PolledViews
 from service.api.routers import audit, datasets, health, keys, live, machines, policies, runs, schedules
 from service.db.engine import make_sessionmaker
 from service.db.migrate import check_current
@@ -35,7 +36,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     engine = engine_for(settings.database_url)
     check_current(engine)  # raises DatabaseBehind before anything listens
     state = AppState(settings=settings, engine=engine, sessions=make_sessionmaker(engine),
-                     dispatcher=make_dispatcher(settings))
+                     dispatcher=make_dispatcher(settings), views=PolledViews(settings.poll_cache_s))
     live_redis = redis_client(settings.redis_url, socket_timeout=2) if settings.redis_url else None
 
     def sampler(name: str) -> MachineSampler:

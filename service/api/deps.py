@@ -15,6 +15,7 @@ from sqlalchemy.exc import OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
 from service import auth
+from service.api.polled_views import PolledViews
 from service.api.run_feeds import RunFeeds
 from service.api.streams import StreamSlots
 from service.jobs import Dispatcher
@@ -36,6 +37,7 @@ class AppState:
     streams: StreamSlots = field(default_factory=StreamSlots)  # open live event streams, per key
     feeds: RunFeeds = field(default_factory=RunFeeds)  # the streams' shared reads, per run (service.api.run_feeds)
     samplers: Samplers | None = None  # the live machines view's one sampler per machine (service.live_machines)
+    views: PolledViews = field(default_factory=lambda: PolledViews(0.0))  # the polled GETs' shared answers
 
 
 KEY_CACHE_S = 2.0

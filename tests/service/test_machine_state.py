@@ -189,7 +189,9 @@ def test_a_look_draws_its_own_noise_and_leaves_a_seeded_run_as_it_was(db_url: st
     machine.reseed(5)
     quiet = [machine.read_objective().value for _ in range(3)]
     machine.reseed(5)
-    with TestClient(create_app(Settings(database_url=db_url, redis_url=None, machines=str(machines)))) as client:
+    # poll_cache_s=0: each GET is a look of its own (within poll_cache_s, one process's GETs share one look)
+    with TestClient(create_app(Settings(database_url=db_url, redis_url=None, machines=str(machines),
+                                        poll_cache_s=0))) as client:
         looks = [client.get(f"{API}/machines/fermi-sim/state").json()["intensity"] for _ in range(4)]
     watched = [machine.read_objective().value for _ in range(3)]
     assert watched == quiet  # the viewers' looks took nothing from the shared stream

@@ -6,10 +6,11 @@ import time
 from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Query, Response
+from fastapi.concurrency import run_in_threadpool
 from sqlalchemy import select
 from sqlalchemy.orm import Session
 
-from service.api.deps import PrincipalDep, SessionDep, StateDep
+from service.api.deps import AppState, PrincipalDep, SessionDep, StateDep
 from service.api.errors import not_found
 from service.api.run_view import policies_out, run_out
 from service.api.schemas import (
@@ -59,12 +60,21 @@ def live_machines(
             for name in sorted(known_machines(state.settings))]
 
 
-@router.get("/{name}/state")
-def machine_state(name: str, state: StateDep) -> MachineState:
+@router.get("/{name}/state", response_model=MachineState)
+async def machine_state(name: str, state: StateDep) -> Response:
     """Read-only: actuators (raw and normalised), intensity and beam; nothing is written. A simulated
     machine is its one shared state (service.machine_state): what the last run or fault left, looked at
     with one SELECT that neither waits for a run's step nor moves the machine (no lock, no write, its
-    own noise: machine_interface.shared); a real one is read."""
+    own noise: machine_interface.shared); a real one is read. The requests of one API process within
+    `poll_cache_s` share one look (service.api.polled_views): a real machine is read once, not per screen."""
+    body = state.views.get(("machine", name))
+    if body is None:
+        body = await run_in_threadpool(_machine_state_json, state, name)
+        state.views.put(("machine", name), body)
+    return Response(body, media_type="application/json")
+
+
+def _machine_state_json(state: AppState, name: str) -> bytes:
     machines = known_machines(state.settings)
     if name not in machines:
         raise not_found("machine", name)
@@ -76,7 +86,7 @@ def machine_state(name: str, state: StateDep) -> MachineState:
     return MachineState(
         name=name, state=[float(v) for v in window.to_state(raw)], raw_actuators=[float(v) for v in raw],
         intensity=intensity, beam_available=bool(readout.beam) and intensity is not None,
-    )
+    ).model_dump_json().encode()
 
 
 @router.post("/{name}/correct", status_code=202, responses={
@@ -126,6 +136,9 @@ def correct_now(
     session.expire_all()
     run = session.get_one(Run, run.id)
     done = run.status in FINISHED
+    state.views.forget(("machine", name))  # this caller asks again next: it sees what the correction did
+    if "preempts" in options:
+        state.views.forget(("run", options["preempts"]))
     if done:
         response.status_code = 200
     summary = correction_summary(run.metrics) if run.status in (RunStatus.SUCCEEDED, RunStatus.NOT_REACHED) else {}
@@ -166,6 +179,7 @@ def inject(name: str, body: FaultRequest, state: StateDep, session: SessionDep, 
         raise HTTPException(409, detail=str(exc)) from None
     except ValueError as exc:
         raise HTTPException(422, detail=[{"loc": ["body", "state"], "msg": str(exc), "type": "value_error"}]) from None
+    state.views.forget(("machine", name))  # the caller looks next: it sees the fault
     return FaultOut(**result)
 
 

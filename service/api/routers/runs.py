@@ -4,11 +4,12 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from fastapi import APIRouter, HTTPException, Query
+from fastapi import APIRouter, HTTPException, Query, Response
+from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import PlainTextResponse
 from sqlalchemy import func, select, update
 
-from service.api.deps import PrincipalDep, SessionDep, StateDep
+from service.api.deps import AppState, PrincipalDep, SessionDep, StateDep
 from service.api.errors import not_found
 from service.api.run_view import run_out
 from service.api.schemas import (
@@ -71,11 +72,20 @@ def list_runs(
     return Page[RunOut](items=[run_out(session, r) for r in rows], total=total, limit=limit, offset=offset)
 
 
-@router.get("/{run_id}")
-def get_run(run_id: DbId, state: StateDep) -> RunOut:
-    """The status poll: one primary-key read on a short-lived session (no per-request session dependency)."""
+@router.get("/{run_id}", response_model=RunOut)
+async def get_run(run_id: DbId, state: StateDep) -> Response:
+    """The status poll: answered from this process's shared answer while it is fresh (service.api.polled_views),
+    else one primary-key read on a short-lived session in the thread pool."""
+    body = state.views.get(("run", run_id))
+    if body is None:
+        body = await run_in_threadpool(_run_json, state, run_id)
+        state.views.put(("run", run_id), body)
+    return Response(body, media_type="application/json")
+
+
+def _run_json(state: AppState, run_id: int) -> bytes:
     with state.sessions() as session:
-        return run_out(session, _get(session, run_id))
+        return run_out(session, _get(session, run_id)).model_dump_json().encode()
 
 
 @router.get("/{run_id}/episodes")
@@ -120,8 +130,9 @@ def transitions(
 
 
 @router.post("/{run_id}/cancel", status_code=202)
-def cancel(run_id: DbId, session: SessionDep, _: PrincipalDep) -> RunOut:
+def cancel(run_id: DbId, state: StateDep, session: SessionDep, _: PrincipalDep) -> RunOut:
     """Queued: cancelled at once. Running: the job stops before its next machine step."""
+    state.views.forget(("run", run_id))
     run = _get(session, run_id)
     if run.status not in ACTIVE_STATUSES:
         raise HTTPException(409, detail=f"run {run_id} is {run.status}; only queued or running runs can be cancelled")
@@ -141,5 +152,6 @@ def resume(run_id: DbId, state: StateDep, session: SessionDep, _: PrincipalDep) 
         raise HTTPException(409, detail=f"only failed or cancelled training runs resume; run {run_id} is a "
                                         f"{run.status} {run.kind} run")
     run.status, run.cancel_requested, run.error, run.finished_at = RunStatus.QUEUED, False, None, None
+    state.views.forget(("run", run_id))
     submit(session, state.dispatcher, run)
     return run_out(session, run)

@@ -155,7 +155,8 @@ class CpuMeter:
 
     Groups are process trees (a server and its uvicorn workers) or processes found by name (PostgreSQL's
     backends, Redis: shared with whatever else uses them on this machine). `machine` is the whole machine
-    as /proc/stat sees it, and `others` what no group explains (other users' jobs on a shared machine)."""
+    as /proc/stat sees it, `others` what no group explains (other users' jobs on a shared machine), and
+    `steal` the time the hypervisor gave this virtual machine's cores to someone else."""
 
     def __init__(self, trees: dict[str, int], by_name: dict[str, str]) -> None:
         self.trees, self.by_name = trees, by_name
@@ -192,9 +193,12 @@ class CpuMeter:
                   for label, now in after.items()}
         machine1 = psutil.cpu_times()
         busy = sum(getattr(machine1, f) - getattr(self.machine0, f) for f in ("user", "system", "nice", "irq",
-                                                                             "softirq", "steal"))
+                                                                             "softirq"))
         shares["machine"] = busy / wall
         shares["others"] = max(0.0, shares["machine"] - sum(v for k, v in shares.items() if k != "machine"))
+        # On a virtual machine the hypervisor can take cores away (another guest's load): that is not this
+        # machine's work, but a run with steal is not a run on a quiet 2-core machine, so it is reported.
+        shares["steal"] = (getattr(machine1, "steal", 0.0) - getattr(self.machine0, "steal", 0.0)) / wall
         return {k: round(v, 3) for k, v in shares.items()}
 
 

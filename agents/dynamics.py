@@ -84,6 +84,11 @@ class EnsembleConfig(BaseModel):
         True, description="physics-residual: noise variance a + b * (r - p), fitted to the ridge's residuals, "
         "weights the fit and sets each prediction's interval"
     )
+    ridge_center_in_box: bool = Field(
+        False, description="physics-residual: keep the ridge's centre inside the observation box in the fit "
+        "(an early fit, before the data reaches the peak, can put it far outside: benchmarks/README.md, "
+        "\"The physics-residual model in the loop\")"
+    )
 
     @model_validator(mode="after")
     def _ridge_on_next_state(self) -> EnsembleConfig:
@@ -249,14 +254,15 @@ class RidgeResidual(nn.Module):
 
 
 def fit_ridge_prior(states: FloatArray, rewards: FloatArray, seed: int, restarts: int,
-                    heteroscedastic: bool) -> tuple[FloatArray, FloatArray, FloatArray]:
+                    heteroscedastic: bool, center_bounds: tuple[FloatArray, FloatArray] | None = None,
+                    ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """The ridge with pedestal fitted to (s', r): theta, its standard errors and the noise model (a, b).
 
     Heteroscedastic: the noise variance a + b * (ridge - p) (relative noise near the top, the
     pedestal's far from it) is fitted to the squared residuals (NNLS) and the ridge refitted with
     weights 1 / variance, twice; otherwise b = 0. Standard errors from the (weighted) Jacobian.
     """
-    theta, _ = fit_landscape(states, rewards, seed, pedestal=True, restarts=restarts)
+    theta, _ = fit_landscape(states, rewards, seed, pedestal=True, restarts=restarts, center_bounds=center_bounds)
     weights = np.ones(len(rewards))
     coef = np.array([float(np.mean((ridge_intensity(states, theta) - rewards) ** 2)), 0.0])
     for _ in range(2 if heteroscedastic else 0):
@@ -264,7 +270,8 @@ def fit_ridge_prior(states: FloatArray, rewards: FloatArray, seed: int, restarts
         features = np.stack([np.ones(len(pred)), np.maximum(pred - theta[-1], 0.0)], axis=1)
         coef, _ = nnls(features, (pred - rewards) ** 2)
         weights = 1.0 / np.maximum(features @ coef, 1e-8)
-        theta, _ = fit_landscape(states, rewards, seed, pedestal=True, restarts=restarts, weights=weights)
+        theta, _ = fit_landscape(states, rewards, seed, pedestal=True, restarts=restarts, weights=weights,
+                                 center_bounds=center_bounds)
     eps = 1e-6
     jac = np.stack([(ridge_intensity(states, theta + eps * e) - ridge_intensity(states, theta - eps * e)) / (2 * eps)
                     for e in np.eye(len(theta))], axis=1)
@@ -468,8 +475,9 @@ class AnchoredEnsemble:
         returns the rows' weights (inverse noise variance, mean 1)."""
         assert self.obs_bounds is not None
         c = self.config
+        box = (np.asarray(self.obs_bounds[0], dtype=np.float64), np.asarray(self.obs_bounds[1], dtype=np.float64))
         theta, std, noise = fit_ridge_prior(next_obs, rewards, int(self.rng.integers(2**31)), c.ridge_restarts,
-                                            c.heteroscedastic)
+                                            c.heteroscedastic, box if c.ridge_center_in_box else None)
         low = np.asarray(self.obs_bounds[0], dtype=np.float64)
         net.set_prior(theta, std, low, _Scaler(*self.obs_bounds).span, float(self.y_mean[-1]), float(self.y_std[-1]),
                       noise)

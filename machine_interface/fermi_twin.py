@@ -121,13 +121,15 @@ def ridge_intensity(states: FloatArray, theta: FloatArray) -> FloatArray:
 
 def fit_landscape(
     states: FloatArray, intensity: FloatArray, seed: int = 0, *, pedestal: bool = False, restarts: int = 5,
-    weights: FloatArray | None = None,
+    weights: FloatArray | None = None, center_bounds: tuple[FloatArray, FloatArray] | None = None,
 ) -> tuple[FloatArray, float]:
     """Least-squares fit of (amp, beta, c, A[, p]) from `restarts` starts; returns (theta, cost).
 
     Four starts on a grid (widths 0.1 and 0.25, beta 1 and 2, at the centre of the top decile)
     and `restarts - 4` seeded random ones around it; `weights` (one per row, e.g. 1/variance)
-    make it weighted least squares. The twin's fit is the default (no pedestal, 5 starts).
+    make it weighted least squares; `center_bounds` (low, high) keep the centre c inside them (a
+    fit to data that has not reached the peak can put it anywhere). The twin's fit is the default
+    (no pedestal, 5 starts, c free).
     """
     if restarts < 5:
         raise ValueError("the fit needs at least 5 starts (4 on the grid, 1 random)")
@@ -142,6 +144,14 @@ def fit_landscape(
                for _ in range(restarts - 4)]
     if pedestal:
         starts = [np.r_[theta0, base] for theta0 in starts]
+    lower_bounds = np.full(len(starts[0]), -np.inf)
+    upper_bounds = np.full(len(starts[0]), np.inf)
+    if center_bounds is not None:
+        lower_bounds[2 : 2 + n], upper_bounds[2 : 2 + n] = center_bounds
+        inside = (lower_bounds[2 : 2 + n] + upper_bounds[2 : 2 + n]) / 2.0
+        for theta0 in starts:  # least squares starts strictly inside its bounds
+            theta0[2 : 2 + n] = np.where((theta0[2 : 2 + n] > lower_bounds[2 : 2 + n])
+                                         & (theta0[2 : 2 + n] < upper_bounds[2 : 2 + n]), theta0[2 : 2 + n], inside)
     root_w = np.ones(len(intensity)) if weights is None else np.sqrt(np.asarray(weights, dtype=np.float64))
 
     def residuals(theta: FloatArray) -> FloatArray:
@@ -149,7 +159,7 @@ def fit_landscape(
 
     best: Any = None
     for theta0 in starts:
-        result = least_squares(residuals, theta0, method="trf", max_nfev=4000)
+        result = least_squares(residuals, theta0, method="trf", max_nfev=4000, bounds=(lower_bounds, upper_bounds))
         if best is None or result.cost < best.cost:
             best = result
     return np.asarray(best.x), float(best.cost)

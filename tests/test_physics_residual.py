@@ -54,6 +54,37 @@ def test_physics_fit_recovers_known_parameters_with_pedestal() -> None:
     assert np.sqrt(np.mean((ridge_intensity(probe, theta) - ridge_intensity(probe, truth)) ** 2)) < 0.01
 
 
+def test_the_centre_can_be_kept_in_the_box_where_data_that_missed_the_peak_puts_it_outside() -> None:
+    truth = known_ridge()
+    box = (np.zeros(4), np.ones(4))
+    # 40 readings in one corner, far below the peak: the free fit's centre leaves the box
+    rng = np.random.default_rng(0)
+    states = rng.uniform(0, 0.2, (40, 4))
+    intensity = ridge_intensity(states, truth) + rng.normal(0, 0.02, 40)
+    free, _ = fit_landscape(states, intensity, 0, pedestal=True, restarts=5)
+    kept, _ = fit_landscape(states, intensity, 0, pedestal=True, restarts=5, center_bounds=box)
+    assert np.any((free[2:6] < 0) | (free[2:6] > 1))
+    assert np.all((kept[2:6] >= 0) & (kept[2:6] <= 1))
+    _, _, rewards, states = transitions(truth, n=400)  # data that covers the peak: the bound changes nothing
+    free, free_cost = fit_landscape(states, rewards + 1.0, seed=0, pedestal=True, restarts=6)
+    kept, kept_cost = fit_landscape(states, rewards + 1.0, seed=0, pedestal=True, restarts=6, center_bounds=box)
+    assert np.all((free[2:6] > 0) & (free[2:6] < 1))
+    assert kept_cost == pytest.approx(free_cost, rel=1e-3)
+    np.testing.assert_allclose(ridge_intensity(states, kept), ridge_intensity(states, free), atol=5e-3)
+
+
+def test_the_model_keeps_its_prior_centre_in_the_observation_box_when_told() -> None:
+    model = residual_model(ridge_center_in_box=True, heteroscedastic=False)  # one fit, not three
+    rng = np.random.default_rng(0)  # the corner of the test above: far from the peak
+    next_obs = rng.uniform(0, 0.2, (40, 4))
+    actions = rng.uniform(-1 / 12, 1 / 12, next_obs.shape)
+    rewards = ridge_intensity(next_obs, known_ridge()) - 1.0 + rng.normal(0, 0.02, 40)
+    model.fit(np.clip(next_obs - actions, 0, 1), actions, rewards, next_obs)
+    assert isinstance(model.reward_net, RidgeResidual)
+    centre = model.reward_net.start_theta.numpy()[2:6]
+    assert np.all((centre >= 0) & (centre <= 1))
+
+
 def test_physics_fit_needs_five_starts_and_the_twin_fit_has_no_pedestal() -> None:
     _, _, rewards, states = transitions(known_ridge(pedestal=0.0), n=100)
     with pytest.raises(ValueError, match="at least 5"):

@@ -36,7 +36,9 @@ def url(tmp_path: Path) -> str:
 
 @pytest.fixture
 def client(url: str) -> Iterator[TestClient]:
-    with TestClient(create_app(Settings(database_url=url, redis_url=None))) as c:
+    # poll_cache_s 0: these tests watch a training's pause, which can last less than the 0.25 s for which a
+    # process shares its polled answers (a change made by the executor, not by this API, shows up that late)
+    with TestClient(create_app(Settings(database_url=url, redis_url=None, poll_cache_s=0))) as c:
         yield c
 
 

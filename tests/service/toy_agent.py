@@ -124,7 +124,8 @@ class QuadFit(Agent[QuadFitConfig]):
     def save(self) -> bytes:
         out = io.BytesIO()
         np.savez(out, states=self.states, intensities=self.intensities, target=self.target,
-                 config=np.array(json.dumps(self.config.model_dump())))
+                 config=np.array(json.dumps(self.config.model_dump())),
+                 rng=np.array(json.dumps(self.rng.bit_generator.state)))
         return out.getvalue()
 
     @classmethod
@@ -132,6 +133,10 @@ class QuadFit(Agent[QuadFitConfig]):
         with np.load(io.BytesIO(data), allow_pickle=False) as z:
             agent = cls(QuadFitConfig.model_validate(json.loads(str(z["config"]))))
             agent.states, agent.intensities, agent.target = z["states"], z["intensities"], z["target"]
+            # like the real agents, a loaded one explores on from its saved random state: a warm start from it
+            # is reproducible (unseeded, the scheduler's warm-start test failed now and then in full runs)
+            if "rng" in z.files:
+                agent.rng.bit_generator.state = json.loads(str(z["rng"]))
         return agent
 
 

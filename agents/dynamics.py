@@ -475,10 +475,9 @@ class AnchoredEnsemble:
         returns the rows' weights (inverse noise variance, mean 1)."""
         assert self.obs_bounds is not None
         c = self.config
-        box = (np.asarray(self.obs_bounds[0], dtype=np.float64), np.asarray(self.obs_bounds[1], dtype=np.float64))
+        low, high = (np.asarray(bound, dtype=np.float64) for bound in self.obs_bounds)
         theta, std, noise = fit_ridge_prior(next_obs, rewards, int(self.rng.integers(2**31)), c.ridge_restarts,
-                                            c.heteroscedastic, box if c.ridge_center_in_box else None)
-        low = np.asarray(self.obs_bounds[0], dtype=np.float64)
+                                            c.heteroscedastic, (low, high) if c.ridge_center_in_box else None)
         net.set_prior(theta, std, low, _Scaler(*self.obs_bounds).span, float(self.y_mean[-1]), float(self.y_std[-1]),
                       noise)
         variance = noise[0] + noise[1] * np.maximum(ridge_intensity(next_obs, theta) - theta[-1], 0.0)

@@ -32,7 +32,7 @@ import itertools
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass
-from typing import Literal, Protocol
+from typing import Any, Literal, Protocol
 
 import numpy as np
 import torch
@@ -88,6 +88,11 @@ class EnsembleConfig(BaseModel):
         False, description="physics-residual: keep the ridge's centre inside the observation box in the fit "
         "(an early fit, before the data reaches the peak, can put it far outside: benchmarks/README.md, "
         "\"The physics-residual model in the loop\")"
+    )
+    ridge_members: Literal["anchored", "bootstrap"] = Field(
+        "anchored", description="physics-residual: each member's ridge anchored at the one fit plus its draw of "
+        "standard errors, or at its own fit to a bootstrap resample (members then disagree where the data "
+        "does not identify the peak, which local standard errors of one fit do not show)"
     )
 
     @model_validator(mode="after")
@@ -203,7 +208,7 @@ class RidgeResidual(nn.Module):
         self.theta = nn.Parameter(torch.zeros(n_members, size, dtype=torch.float64))
         self.register_buffer("z", torch.randn(n_members, size, generator=generator, dtype=torch.float64))
         self.register_buffer("anchor_theta", torch.zeros(n_members, size, dtype=torch.float64))
-        self.register_buffer("start_theta", torch.zeros(size, dtype=torch.float64))
+        self.register_buffer("start_theta", torch.zeros(n_members, size, dtype=torch.float64))
         self.register_buffer("theta_std", torch.ones(size, dtype=torch.float64))
         self.register_buffer("low", torch.zeros(n_in, dtype=torch.float64))
         self.register_buffer("span", torch.ones(n_in, dtype=torch.float64))
@@ -214,22 +219,35 @@ class RidgeResidual(nn.Module):
         self.prior_scale = config.ridge_prior_scale
 
     def set_prior(self, theta: FloatArray, std: FloatArray, low: FloatArray, span: FloatArray, y_mean: float,
-                  y_std: float, noise: FloatArray) -> None:
+                  y_std: float, noise: FloatArray, member_thetas: FloatArray | None = None) -> None:
+        """`member_thetas` (M, size): each member's own fit (bootstrap), its anchor and start; without
+        them every member starts at `theta` and is anchored at theta + z * prior std."""
         with torch.no_grad():
             prior_std = torch.as_tensor(self.prior_scale * std)
             self.theta_std.copy_(prior_std)
-            self.anchor_theta.copy_(torch.as_tensor(theta)[None] + self.z * prior_std)
-            self.start_theta.copy_(torch.as_tensor(theta))
+            if member_thetas is None:
+                self.anchor_theta.copy_(torch.as_tensor(theta)[None] + self.z * prior_std)
+                self.start_theta.copy_(torch.as_tensor(theta).expand_as(self.start_theta))
+            else:
+                self.anchor_theta.copy_(torch.as_tensor(member_thetas))
+                self.start_theta.copy_(torch.as_tensor(member_thetas))
             self.low.copy_(torch.as_tensor(low))
             self.span.copy_(torch.as_tensor(span))
             self.y_stats.copy_(torch.tensor([y_mean, y_std]))
             self.noise.copy_(torch.as_tensor(noise))
 
+    def _load_from_state_dict(self, state_dict: dict[str, Any], prefix: str, *args: Any, **kwargs: Any) -> None:
+        start = state_dict.get(prefix + "start_theta")
+        if start is not None and start.dim() == 1:  # saved before members had their own starts
+            state_dict[prefix + "start_theta"] = start.expand(self.n_members, -1).clone()
+        super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
+
     def reset_to_anchors(self) -> None:
-        """Ridges start at the prior fit, not at their anchors: started one draw away, gradient
-        descent on the non-convex ridge sometimes ends in another basin (a member at RMSE 0.5)."""
+        """Ridges start at the prior fit (bootstrap: their own fit), not at their anchors: started one
+        draw away, gradient descent on the non-convex ridge sometimes ends in another basin (a member
+        at RMSE 0.5)."""
         with torch.no_grad():
-            self.theta.copy_(self.start_theta.expand_as(self.theta))
+            self.theta.copy_(self.start_theta)
         if self.residual is not None:
             self.residual.reset_to_anchors()
 
@@ -280,6 +298,21 @@ def fit_ridge_prior(states: FloatArray, rewards: FloatArray, seed: int, restarts
     cov = np.linalg.pinv(jac.T @ (weights[:, None] * jac))
     std = np.clip(np.sqrt(np.maximum(np.diag(cov), 0.0)), 1e-4, 0.5)
     return theta, std, coef
+
+
+def bootstrap_ridges(states: FloatArray, rewards: FloatArray, weights: FloatArray, n_members: int,
+                     rng: np.random.Generator, restarts: int,
+                     center_bounds: tuple[FloatArray, FloatArray] | None = None) -> FloatArray:
+    """One ridge per member, each fitted (with the prior's weights) to its own bootstrap resample of
+    the rows: (n_members, size). Where the data pins the peak they agree; where it does not (the data
+    has not reached the top), resamples land in different basins and the members say so."""
+    fits = []
+    for _ in range(n_members):
+        rows = rng.integers(0, len(rewards), len(rewards))
+        theta, _ = fit_landscape(states[rows], rewards[rows], int(rng.integers(2**31)), pedestal=True,
+                                 restarts=restarts, weights=weights[rows], center_bounds=center_bounds)
+        fits.append(theta)
+    return np.stack(fits)
 
 
 @dataclass
@@ -476,12 +509,15 @@ class AnchoredEnsemble:
         assert self.obs_bounds is not None
         c = self.config
         low, high = (np.asarray(bound, dtype=np.float64) for bound in self.obs_bounds)
+        center_bounds = (low, high) if c.ridge_center_in_box else None
         theta, std, noise = fit_ridge_prior(next_obs, rewards, int(self.rng.integers(2**31)), c.ridge_restarts,
-                                            c.heteroscedastic, (low, high) if c.ridge_center_in_box else None)
-        net.set_prior(theta, std, low, _Scaler(*self.obs_bounds).span, float(self.y_mean[-1]), float(self.y_std[-1]),
-                      noise)
+                                            c.heteroscedastic, center_bounds)
         variance = noise[0] + noise[1] * np.maximum(ridge_intensity(next_obs, theta) - theta[-1], 0.0)
         weights = 1.0 / np.maximum(variance, 1e-8)
+        members = (bootstrap_ridges(next_obs, rewards, weights, c.n_members, self.rng, c.ridge_restarts, center_bounds)
+                   if c.ridge_members == "bootstrap" else None)
+        net.set_prior(theta, std, low, _Scaler(*self.obs_bounds).span, float(self.y_mean[-1]), float(self.y_std[-1]),
+                      noise, members)
         return np.asarray(weights / weights.mean(), dtype=np.float64)
 
     # -- prediction --------------------------------------------------------------------------

@@ -10,7 +10,7 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
-from agents.dynamics import AnchoredEnsemble, BatchedMLP, EnsembleConfig, RidgeResidual, torch_ridge
+from agents.dynamics import AnchoredEnsemble, BatchedMLP, EnsembleConfig, RidgeResidual, bootstrap_ridges, torch_ridge
 from benchmarks import model_fit
 from machine_interface.fermi_twin import _pack, fit_landscape, ridge_intensity, ridge_size
 from service.cli.app import app
@@ -81,8 +81,8 @@ def test_the_model_keeps_its_prior_centre_in_the_observation_box_when_told() -> 
     rewards = ridge_intensity(next_obs, known_ridge()) - 1.0 + rng.normal(0, 0.02, 40)
     model.fit(np.clip(next_obs - actions, 0, 1), actions, rewards, next_obs)
     assert isinstance(model.reward_net, RidgeResidual)
-    centre = model.reward_net.start_theta.numpy()[2:6]
-    assert np.all((centre >= 0) & (centre <= 1))
+    centres = model.reward_net.start_theta.numpy()[:, 2:6]
+    assert np.all((centres >= 0) & (centres <= 1))
 
 
 def test_physics_fit_needs_five_starts_and_the_twin_fit_has_no_pedestal() -> None:
@@ -117,8 +117,10 @@ def test_members_are_anchored_around_the_refitted_prior_and_differ() -> None:
     net = model.reward_net
     assert isinstance(net, RidgeResidual)
     anchors, prior_std = net.anchor_theta.numpy(), net.theta_std.numpy()
-    prior = net.start_theta.numpy().copy()  # a copy: the buffer is refilled at the next fit
-    # Each member's anchor is the refitted prior plus its own fixed draw of prior stds.
+    starts = net.start_theta.numpy()
+    prior = starts[0].copy()  # a copy: the buffer is refilled at the next fit
+    # Every member starts at the refitted prior and is anchored at it plus its own fixed draw of prior stds.
+    np.testing.assert_allclose(starts, np.broadcast_to(prior, starts.shape))
     np.testing.assert_allclose(anchors, prior + net.z.numpy() * prior_std)
     assert np.abs(prior[[0, -1]] - (truth[[0, -1]] - [0, 1])).max() < 0.05  # amp, pedestal (reward = I - 1)
     assert len({tuple(a) for a in np.round(anchors, 6)}) == 3
@@ -133,7 +135,7 @@ def test_members_are_anchored_around_the_refitted_prior_and_differ() -> None:
     # A re-train on data from a ridge that moved refits the prior: the anchors follow.
     moved = known_ridge(center=(0.3, 0.7, 0.4, 0.6))
     model.fit(*transitions(moved, n=150))
-    new_prior = net.start_theta.numpy()
+    new_prior = net.start_theta.numpy()[0]
     assert np.abs(new_prior - prior).max() > 0.05
     np.testing.assert_allclose(net.anchor_theta.numpy(), new_prior + net.z.numpy() * net.theta_std.numpy())
 
@@ -182,6 +184,46 @@ def test_physics_residual_state_round_trip() -> None:
     other = residual_model(seed=9)
     other.load_state_dict(model.state_dict())
     np.testing.assert_allclose(other.predict(obs, actions).rewards, model.predict(obs, actions).rewards, rtol=1e-6)
+
+
+def test_bootstrap_members_agree_where_the_data_pins_the_peak_and_disagree_where_it_does_not() -> None:
+    truth = known_ridge()
+    near_peak = np.clip(truth[2:6] + np.random.default_rng(1).uniform(-0.1, 0.1, (200, 4)), 0, 1)
+
+    def disagreement(thetas: np.ndarray) -> float:
+        """The members' std of the intensity around the true peak, averaged."""
+        return float(np.mean(np.std([ridge_intensity(near_peak, theta) for theta in thetas], axis=0)))
+
+    _, _, rewards, states = transitions(truth, n=150)
+    covered = bootstrap_ridges(states, rewards, np.ones(150), 3, np.random.default_rng(0), restarts=5)
+    _, _, rewards, states = transitions(truth, n=600)
+    dim = ridge_intensity(states, truth) < 0.3  # only the dim flanks: the top is never read
+    missed = bootstrap_ridges(states[dim], rewards[dim], np.ones(int(dim.sum())), 3, np.random.default_rng(0),
+                              restarts=5)
+    assert disagreement(covered) < 0.01 < 0.05 < disagreement(missed)
+
+
+def test_bootstrap_members_are_anchored_at_and_start_from_their_own_fits() -> None:
+    model = residual_model(ridge_members="bootstrap", heteroscedastic=False)
+    model.fit(*transitions(known_ridge(), n=150))
+    net = model.reward_net
+    assert isinstance(net, RidgeResidual)
+    starts = net.start_theta.numpy()
+    np.testing.assert_allclose(net.anchor_theta.numpy(), starts)
+    assert len({tuple(theta) for theta in np.round(starts, 6)}) == 3  # three resamples, three fits
+
+
+def test_a_model_saved_before_members_had_their_own_starts_loads() -> None:
+    model = residual_model()
+    model.fit(*transitions(known_ridge(), n=60))
+    state = model.state_dict()
+    reward = dict(state["reward"])  # type: ignore[call-overload]
+    reward["start_theta"] = reward["start_theta"][0].clone()  # the old (size,) buffer
+    other = residual_model(seed=9)
+    other.load_state_dict({**state, "reward": reward})
+    assert isinstance(other.reward_net, RidgeResidual)
+    assert isinstance(model.reward_net, RidgeResidual)
+    np.testing.assert_allclose(other.reward_net.start_theta.numpy(), model.reward_net.start_theta.numpy())
 
 
 def fermi_buffer(tmp_path: Path, n: int = 80) -> Path:

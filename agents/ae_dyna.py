@@ -84,6 +84,23 @@ class AEDynaConfig(BaseModel):
     )
     ensemble: EnsembleConfig = Field(default_factory=EnsembleConfig)
 
+    # The model both variants use by default (issue 15, benchmarks/README.md "The centre kept in the box"):
+    # the physics-residual ensemble with the ridge's centre kept in the box. On the twin AE-DYNA-SAC solved
+    # 3 of 10 seeds within 300 real steps against 1 of 10 with the MLP ensemble; on the noise-free simulator
+    # AE-DYNA-SAC's median fell from 150 to 100 steps and ME-TRPO's from 150 to 100 (twin: 450 both).
+    # A partial `ensemble` (e.g. {"max_epochs": 30}) is laid over these, so overriding one setting does not
+    # silently switch the model back to the EnsembleConfig defaults (the MLP ensemble, {"model": "ensemble"}).
+    default_ensemble: ClassVar[dict[str, Any]] = {"model": "physics-residual", "ridge_center_in_box": True}
+
+    @model_validator(mode="before")
+    @classmethod
+    def _ensemble_over_defaults(cls, data: Any) -> Any:
+        if isinstance(data, dict) and cls.default_ensemble:
+            given = data.get("ensemble", {})
+            if isinstance(given, dict):
+                data = {**data, "ensemble": {**cls.default_ensemble, **given}}
+        return data
+
 
 class AEDynaSACConfig(AEDynaConfig):
     """AE-DYNA-SAC: SB3 SAC on the model, reset after each refit.

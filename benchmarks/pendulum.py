@@ -41,7 +41,7 @@ AE_DYNA_PENDULUM: dict[str, Any] = {
     "horizon": 20,
     "terminate_above": None,
     "gamma": 0.99,
-    "ensemble": {"reward_input": "joint", "hidden_units": 32},
+    "ensemble": {"model": "ensemble", "reward_input": "joint", "hidden_units": 32},  # no ridge on a pendulum
 }
 PENDULUM_DEFAULTS: dict[str, dict[str, Any]] = {
     "naf": NAF_PENDULUM, "naf2": NAF_PENDULUM, "ae-dyna-sac": AE_DYNA_PENDULUM, "me-trpo": AE_DYNA_PENDULUM,

@@ -12,7 +12,7 @@ from pydantic import ValidationError
 
 from agents.ae_dyna import METRPO, AEDynaSAC, AEDynaSACConfig, METRPOConfig
 from agents.data import load_fermi_pickle
-from agents.dynamics import AnchoredEnsemble, EnsembleConfig
+from agents.dynamics import AnchoredEnsemble, EnsembleConfig, RidgeResidual
 from agents.evaluation import evaluate
 from agents.model_env import ModelVecEnv, unit_to_action
 from agents.registry import make_agent
@@ -234,6 +234,20 @@ def test_bad_config_errors_name_the_field() -> None:
     with pytest.raises(ValidationError, match="uncertainty"):
         make_agent("me-trpo", {"uncertainty": "optimistic"})
     assert isinstance(make_agent("me-trpo", {}, seed=1), METRPO)
+
+
+def test_both_variants_model_the_reward_with_the_ridge_by_default_and_a_partial_override_keeps_it() -> None:
+    for config in (AEDynaSACConfig(), METRPOConfig()):
+        assert (config.ensemble.model, config.ensemble.ridge_center_in_box) == ("physics-residual", True)
+    tuned = AEDynaSACConfig.model_validate({"ensemble": {"max_epochs": 30}}).ensemble
+    assert (tuned.model, tuned.ridge_center_in_box, tuned.max_epochs) == ("physics-residual", True, 30)
+    saved = AEDynaSACConfig.model_validate({"ensemble": {"model": "ensemble"}})
+    assert AEDynaSACConfig.model_validate(saved.model_dump()).ensemble.model == "ensemble"  # a saved choice stays
+    agent = make_agent("ae-dyna-sac", {}, seed=0)
+    env = make_fermi_sim_env(max_episode_steps=10)
+    agent.setup(env.observation_space, env.action_space)
+    assert isinstance(agent, AEDynaSAC) and agent.model is not None
+    assert isinstance(agent.model.reward_net, RidgeResidual)
 
 
 def test_recency_weighting_follows_the_newer_landscape() -> None:

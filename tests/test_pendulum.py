@@ -41,7 +41,7 @@ def test_pendulum_benchmark_record(tmp_path: Path) -> None:
 def test_pendulum_runs_ae_dyna_with_its_own_settings_and_rejects_unknown_algorithms() -> None:
     torch.set_num_threads(1)
     params = {"initial_steps": 30, "batch_steps": 30, "epoch_steps": 200, "max_epochs": 1, "learning_starts": 50,
-              "ensemble": {"reward_input": "joint", "max_epochs": 20}}
+              "ensemble": {"model": "ensemble", "reward_input": "joint", "max_epochs": 20}}
     result = run_pendulum_benchmark("ae-dyna-sac", [0], budget=60, eval_every=60, params=params)
     assert result["params"]["terminate_above"] is None and result["params"]["horizon"] == 20
     assert result["per_seed"][0]["learning_curve"][0][0] == 60

@@ -375,15 +375,17 @@ class RunJob:
         if lock is not None:
             lock.release()
         while True:
-            with self.sessions() as session:
-                status = session.scalar(select(Run.status).where(Run.id == preemptor))
-            if status is None or status in FINISHED_STATUSES:
-                break
-            if self.cancel_requested():  # ends now, hands off: the machine is the correction's, not ours to restore
+            # a cancel first, even if the correction has just ended: the training ends without taking the machine
+            # back, so it never writes over the correction's result (the machine is the correction's, not ours)
+            if self.cancel_requested():
                 for recorder in self.recorders:
                     recorder.machine.abort(f"cancelled while run {preemptor} held the machine", on_abort="hold")
                 log.info("cancelled while paused for run %s", preemptor)
                 raise RunCancelled()
+            with self.sessions() as session:
+                status = session.scalar(select(Run.status).where(Run.id == preemptor))
+            if status is None or status in FINISHED_STATUSES:
+                break
             time.sleep(0.1)
         if lock is not None:
             lock.acquire(lambda: False, lambda: self._my_turn(run))  # taken back even if cancelled: it may restore

@@ -141,8 +141,10 @@ def test_a_training_cancelled_while_paused_ends_at_once_and_never_undoes_the_cor
     done = wait_run(client, correction)
     assert cancelled["status"] == "cancelled", cancelled
     assert done["status"] in ("succeeded", "not_reached"), done
-    # it did not wait to take the machine back (to restore its own start over the correction's result)
-    assert cancelled["finished_at"] < done["finished_at"], (cancelled["finished_at"], done["finished_at"])
+    # it ended while paused: it never took the machine back (to restore its own start over the correction's
+    # result), whichever of the two finished first (a short correction can end within the training's poll)
+    assert cancelled["progress"]["preempted_by"] == correction, cancelled["progress"]
+    assert "preemptions" not in cancelled["progress"], cancelled["progress"]
     writes = _writes(client)
     order = [run for run, _ in itertools.groupby(e["run_id"] for e in writes)]
     assert order == [train, correction], order

@@ -113,10 +113,18 @@ def run_episode(
 
 
 def evaluate(
-    policy: Policy, env: gym.Env[Any, Any], n_episodes: int = 50, seed: int = VERIFY_SEED, max_steps: int = 10
+    policy: Policy, env: gym.Env[Any, Any], n_episodes: int = 50, seed: int = VERIFY_SEED, max_steps: int = 10,
+    stop_after_failures: int | None = None,
 ) -> EvaluationResult:
+    """`stop_after_failures`: end after that many episodes without a confirmed success (the verdict is
+    known by then and the rest would only cost machine time); the episodes run are the first ones of
+    the full protocol (the starts do not depend on `n_episodes`)."""
     dim = int(np.prod(env.observation_space.shape or (4,)))
-    episodes = [run_episode(policy, env, start, max_steps) for start in random_starts(n_episodes, seed, dim)]
+    episodes: list[EpisodeResult] = []
+    for start in random_starts(n_episodes, seed, dim):
+        episodes.append(run_episode(policy, env, start, max_steps))
+        if stop_after_failures is not None and sum(not e.measured_success for e in episodes) >= stop_after_failures:
+            break
     lengths = np.array([e.length for e in episodes], dtype=float)
     return EvaluationResult(
         success_rate=float(np.mean([e.success for e in episodes])),

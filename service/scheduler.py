@@ -8,11 +8,13 @@ the default, or 'data+policy' with the active policy's weights; `stored_data_las
 most recent stored transitions) and adds fresh ones. A schedule with `options["trigger"]` also
 fires when corrections get longer: the median machine time (writes + readings) of the machine's
 last `corrections` corrections since its last re-training is above `median_machine_time_above`.
-When a training succeeds, the new policy and the active one are verified on the same seeded
-starts; the new one is promoted only if it is verified by the rule of a promotion by hand
-(service.store.verification: VERIFIED_EPISODES confirmed episodes since its training) and the
-paired comparison on those starts shows it better at the schedule's `promotion_alpha`
-(service.promotion: a margin noise cannot fake). Promotions are audited.
+When a training succeeds, the new policy is verified; then, if it is verified by the rule of a
+promotion by hand (service.store.verification: VERIFIED_EPISODES confirmed episodes since its
+training), the active one on the same seeded starts; the new one is promoted only if the paired
+comparison on those starts shows it better at the schedule's `promotion_alpha` (service.promotion: a
+margin noise cannot fake). The new policy's verification stops as soon as it can no longer be
+verified, and then the active one is not verified at all: on a real machine the verifications are
+most of a re-training's machine time (`bench shift`). Promotions are audited.
 """
 
 from __future__ import annotations
@@ -177,21 +179,33 @@ class Scheduler:
                         select(Run).where(Run.kind == "verify", Run.schedule_id == train.schedule_id)
                     ).all() if r.options.get("pipeline_train_run") == train.id
                 ]
-                if not verifies:
-                    candidates = [("candidate", train.result_policy_id)]
-                    incumbent = active_policy(session, train.machine)
-                    if incumbent is not None and incumbent.id != train.result_policy_id:
-                        candidates.append(("incumbent", incumbent.id))
-                    for role, policy_id in candidates:
-                        run = create_run(
-                            session, self.settings, kind="verify", machine=train.machine, budget=episodes,
-                            policy=policy_id, schedule_id=train.schedule_id, created_by=train.created_by,
-                            extra_options={"pipeline_train_run": train.id, "role": role},
-                        )
-                        to_enqueue.append(run)
-                    verifying.append(train.id)
-                    continue
                 if any(r.status not in FINISHED for r in verifies):
+                    continue
+                roles = {r.options.get("role"): r for r in verifies}
+                candidate = session.get_one(Policy, train.result_policy_id)
+                incumbent = active_policy(session, train.machine)
+                step: tuple[str, int, int, dict[str, Any]] | None = None
+                if "candidate" not in roles:
+                    # stops once it can no longer reach the confirmed episodes that verify it: the verdict is
+                    # known, the rest (and the incumbent's episodes) would only cost machine time
+                    so_far = verification(session, candidate)
+                    missing = so_far.needed - so_far.confirmed
+                    stop = {"stop_after_failures": episodes - missing + 1} if 0 < missing <= episodes else {}
+                    step = ("candidate", candidate.id, episodes, stop)
+                elif (incumbent is not None and incumbent.id != candidate.id and "incumbent" not in roles
+                      and roles["candidate"].status in MEASURED and verification(session, candidate).verified):
+                    # the incumbent on the same starts, only for a verified candidate (one that is not cannot
+                    # be promoted whatever the incumbent does)
+                    step = ("incumbent", incumbent.id, int(roles["candidate"].metrics.get("n_episodes", episodes)),
+                            {})
+                if step is not None:
+                    role, policy_id, budget, extra = step
+                    to_enqueue.append(create_run(
+                        session, self.settings, kind="verify", machine=train.machine, budget=budget,
+                        policy=policy_id, schedule_id=train.schedule_id, created_by=train.created_by,
+                        extra_options={"pipeline_train_run": train.id, "role": role, **extra},
+                    ))
+                    verifying.append(train.id)
                     continue
                 train.metrics = {**train.metrics, "promotion": self._decide(session, train, verifies, now)}
                 decided.append(train.id)
@@ -235,6 +249,7 @@ class Scheduler:
             "promoted": promote, "new": {k: new[k] for k in ("success_rate", "mean_episode_length")},
             "old": {k: old[k] for k in ("success_rate", "mean_episode_length")} if old else None,
             "policy_id": train.result_policy_id, "at": now.isoformat(), "comparison": comparison,
+            "verification_runs": {str(role): r.id for role, r in by_role.items()},
         }
         if not checked.verified:
             decision["reason"] = f"the new policy is {checked.words()}"

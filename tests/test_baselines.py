@@ -37,6 +37,24 @@ def test_oracles_follow_a_drifting_optimum():
     assert result.success_rate >= 0.9
 
 
+class _StandStill:
+    """Never moves: succeeds only from starts already at the target."""
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=True):
+        return np.zeros(4, dtype=np.float32), state
+
+
+def test_a_verification_that_stops_after_its_failures_runs_the_first_episodes_of_the_full_one(env):
+    full = evaluate(_StandStill(), env, n_episodes=12, seed=3)
+    failures = [i for i, e in enumerate(full.episodes) if not e.measured_success]
+    assert len(failures) >= 3  # the setting of this test: standing still fails from most starts
+    stopped = evaluate(_StandStill(), env, n_episodes=12, seed=3, stop_after_failures=3)
+    assert len(stopped.episodes) == failures[2] + 1 < 12  # ends at its third failure
+    for short, long in zip(stopped.episodes, full.episodes, strict=False):
+        assert (short.initial_intensity, short.length, short.measured_success) == (
+            long.initial_intensity, long.length, long.measured_success)
+
+
 def test_oracle_needs_the_simulator():
     with pytest.raises(TypeError):
         TimeOptimalOracle(object())

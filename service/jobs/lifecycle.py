@@ -454,7 +454,7 @@ def outcome(run: Run, metrics: dict[str, Any]) -> RunStatus:
     if run.kind == "correct":
         reached = bool(metrics.get("success"))
     elif run.kind == "verify":
-        reached = float(metrics["success_rate"]) >= float(metrics["target"])
+        reached = float(metrics["success_rate"]) >= float(metrics["target"]) and "stopped_early" not in metrics
     else:
         verification = metrics.get("verification")
         if verification is not None:

@@ -32,16 +32,22 @@ class Verify:
         row, agent = policy_for(job, run)
         env = job.machine_env(run)
         episodes = int(run.budget or 20)
+        # the scheduler's pipeline: a candidate that can no longer be verified stops (service.scheduler)
+        stop_after = run.options.get("stop_after_failures")
         job.set_progress(policy_id=row.id, episodes=episodes)
         try:
             with env.machine.run():
-                result = evaluate(agent, env, n_episodes=episodes, seed=int(run.options.get("seed", FINAL_SEED)))
+                result = evaluate(agent, env, n_episodes=episodes, seed=int(run.options.get("seed", FINAL_SEED)),
+                                  stop_after_failures=int(stop_after) if stop_after is not None else None)
             safety = job.safety_report(env)
         finally:
             env.machine.close()
         summary: dict[str, Any] = dict(result.summary())
-        summary.update(policy_id=row.id, n_episodes=episodes,
+        summary.update(policy_id=row.id, n_episodes=len(result.episodes),
                        target=float(run.options.get("target_success_rate", DEFAULT_TARGET_SUCCESS_RATE)))
+        if len(result.episodes) < episodes:
+            summary["stopped_early"] = f"after {len(result.episodes)} of {episodes} episodes: {stop_after} without " \
+                                       "a confirmed success, too many to be verified"
         with job.sessions() as session:
             policy = session.get_one(PolicyRow, row.id)
             policy.metrics = {**policy.metrics, "verification": {**summary, "run_id": run.id}}

@@ -239,6 +239,8 @@ def test_schedule_warm_starts_and_promotes_only_a_policy_shown_better(db_url: st
     first = _drive(scheduler, due)
     assert first["promoted"], first
     assert first["comparison"]["rule"] == "paired" and first["comparison"]["confirmed"]["p"] < 0.025
+    assert set(first["verification_runs"]) == {"candidate", "incumbent"}  # verified: then the incumbent
+    assert first["comparison"]["pairs"] == 20
     with sessions() as s:
         train = s.get_one(Run, s.get_one(Policy, first["policy_id"]).run_id)
         assert train.options["warm_start"] == "data+policy"

@@ -341,7 +341,12 @@ def test_schedule_fires_and_promotes_only_a_better_policy(stack: Stack) -> None:
         s.commit()
     later = due + dt.timedelta(days=1, minutes=1)
     second = drive(later)
-    assert not second["promoted"] and second["new"]["success_rate"] < second["old"]["success_rate"], second
+    assert not second["promoted"] and "not verified" in second["reason"], second
+    # it stopped at the first episode that made 20 confirmed of 20 out of reach, and the incumbent was not
+    # verified at all (the candidate could not be promoted whatever it did)
+    assert list(second["verification_runs"]) == ["candidate"] and second["old"] is None, second
+    stopped = stack.run(second["verification_runs"]["candidate"])["metrics"]
+    assert stopped["n_episodes"] < 20 and "1 without a confirmed success" in stopped["stopped_early"], stopped
     assert stack.active_policy("fermi-sim") == active
     assert stack.http.delete(f"/schedules/{bad['id']}").status_code == 204
 

@@ -17,7 +17,7 @@ from the best setting seen when it saw any light, else from a seeded random sett
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Any, Literal
 
 import gymnasium as gym
@@ -65,6 +65,7 @@ class CorrectionResult:
     confirmation: dict[str, Any] | None = None  # the verdict at the final setting
     summary: str = ""  # "reached the target (confirmed by N readings)" or "did not reach it"
     trace: list[CorrectionStep] = field(default_factory=list)
+    handed_over_after: int | None = None  # policy steps before the default optimiser took over (None: it did not)
 
     @property
     def machine_time(self) -> int:
@@ -374,6 +375,36 @@ def correct_with_policy(
 # noisy simulator's targets (benchmarks/README.md, "Confirmed success").
 DEFAULT_METHOD = "peak-model"
 CORRECTION_METHODS: tuple[str, ...] = (*OPTIMIZERS, "xopt-bo")
+
+
+def correct_with_policy_then_optimizer(
+    env: gym.Env[Any, Any],
+    policy: Policy,
+    max_steps: int = 100,
+    hand_over_after: int = 10,
+    seed: int | None = None,
+) -> CorrectionResult:
+    """A trained policy first; if it has not confirmed a success within `hand_over_after` steps, the
+    default optimiser goes on from where the policy left the machine (its best setting, dialled in)
+    for the rest of `max_steps`. A policy is verified on 10-step episodes; past them it can wander
+    near the top without the success rule ever confirming (`bench shift`: 100-step corrections at a
+    true intensity of 0.97-0.99), where an optimiser that models the peak from its readings confirms.
+    The two parts are two safety-layer runs: a cancel in the optimiser's part applies `on_abort` from
+    the setting the policy handed over."""
+    first = correct_with_policy(env, policy, max_steps=min(hand_over_after, max_steps))
+    if first.success or first.steps >= max_steps:
+        return first
+    rest = correct(env, DEFAULT_METHOD, max_evals=max_steps - first.steps, seed=seed)
+    # the optimiser's step 0 is its reading where the policy left the machine: the policy's last
+    trace = first.trace + [replace(step, step=step.step + first.steps) for step in rest.trace[1:]]
+    result = replace(
+        rest, method=f"{first.method}+{rest.method}", steps=first.steps + rest.steps,
+        initial_intensity=first.initial_intensity, best_intensity=max(first.best_intensity, rest.best_intensity),
+        restarts=first.restarts + rest.restarts, writes=first.writes + rest.writes,
+        readings=first.readings + rest.readings, trace=trace, handed_over_after=first.steps,
+    )
+    result.summary = f"{rest.summary} (the policy for {first.steps} steps, then {rest.method})"
+    return result
 
 
 def correct(

@@ -78,6 +78,7 @@ class ShiftConfig:
     verify_episodes: int = 25  # the pipeline's verification of candidate and incumbent (>= 20 to promote)
     fault_every_s: float = 1800.0  # mean time between injector trips (exponential, seeded)
     correct_max_steps: int = 100  # "correct now"'s budget (the API's default)
+    hand_over_after: int = 0  # a policy's correction hands over to the default optimiser after N steps (0: never)
     tick_s: float = 300.0  # the scheduler's period on the simulated clock
     on_training: str = "preempt"  # preempt | queue (what a trip does to a training that holds the machine)
     threads: int = 1  # torch threads
@@ -332,7 +333,13 @@ class ShiftRunner:
                             who="shift:injector-trip")
 
     def _correct_body(self) -> dict[str, Any]:
-        return {"max_steps": self.config.correct_max_steps, "seed": self.config.seed}
+        from service.store import active_policy
+
+        body: dict[str, Any] = {"max_steps": self.config.correct_max_steps, "seed": self.config.seed}
+        with self.sessions() as session:
+            if self.config.hand_over_after and active_policy(session, MACHINE) is not None:
+                body["hand_over_after"] = self.config.hand_over_after  # a policy's correction
+        return body
 
     def _correct(self) -> int:
         """"Correct now" on an idle machine: the active policy if there is one, else the default optimiser."""
@@ -391,6 +398,7 @@ class ShiftRunner:
             "writes": int(metrics.get("writes", 0)), "readings": int(metrics.get("readings", 0)),
             "machine_time": int(metrics.get("writes", 0)) + int(metrics.get("readings", 0)),
             "initial_intensity": metrics.get("initial_intensity"), "final_intensity": metrics.get("final_intensity"),
+            "handed_over_after": metrics.get("handed_over_after"),
         })
         self.log(f"{self.strategy}: trip {fault.index} at {fault.due_s / 3600:.2f} h -> run {run.id} "
                  f"{run.algorithm} {run.status} ({self.corrections[-1]['machine_time']} writes + readings)"
@@ -541,6 +549,7 @@ class ShiftRunner:
             "retrainings": sum(1 for r in retrain if r["kind"] == "train"),
             "promotions": len(promotions),
             "policy_corrections": sum(1 for c in corrections if c["method"] == "policy"),
+            "handed_over": sum(1 for c in corrections if c["handed_over_after"] is not None),
             "preemptions": sum(1 for c in corrections if c["preempted"]),
             "initial_forced": getattr(self, "forced_initial", None),
             "correction_rows": corrections,
@@ -600,6 +609,8 @@ def command_line(config: ShiftConfig, strategies: tuple[str, ...]) -> str:
              f"--warm-budget {config.warm_budget} --cold-budget {config.cold_budget} --cron '{config.cron}' "
              f"--verify-episodes {config.verify_episodes} --fault-every-min {config.fault_every_s / 60:g} "
              f"--on-training {config.on_training} --threads {config.threads}"]
+    if config.hand_over_after:
+        parts.append(f"--hand-over-after {config.hand_over_after}")
     if tuple(strategies) != STRATEGIES:
         parts.append(f"--strategies {','.join(strategies)}")
     return " ".join(parts)

@@ -9,7 +9,12 @@ import pytest
 from agents.base import Progress
 from agents.data import InvalidBufferError, UnsafePickleError, load_fermi_pickle
 from agents.evaluation import VerificationCallback, evaluate, random_starts
-from agents.optimizers import OPTIMIZERS, correct_with_optimizer, correct_with_policy
+from agents.optimizers import (
+    OPTIMIZERS,
+    correct_with_optimizer,
+    correct_with_policy,
+    correct_with_policy_then_optimizer,
+)
 from agents.oracles import StraightLineOracle, TimeOptimalOracle
 from machine_interface.config import FermiSimConfig, make_env
 from machine_interface.fermi_sim import FermiSimOptions
@@ -116,6 +121,20 @@ def test_policy_correction_stops_at_success(env):
     env.reset(options={"state": [0.1, 0.9, 0.2, 0.8]})
     result = correct_with_policy(env, TimeOptimalOracle(env), max_steps=10)
     assert result.success and 3 <= result.steps <= 6
+
+
+def test_a_policy_that_does_not_confirm_hands_over_to_the_optimiser_for_the_rest_of_the_budget(env):
+    env.reset(options={"state": [0.35, 0.6, 0.55, 0.45]})
+    writes, readings = env.machine.writes, env.machine.readings
+    result = correct_with_policy_then_optimizer(env, _StandStill(), max_steps=80, hand_over_after=3, seed=0)
+    assert result.success and result.handed_over_after == 3 and result.method == "policy+peak-model"
+    assert 3 < result.steps <= 80 and [s.step for s in result.trace] == list(range(result.steps + 1))
+    assert (result.writes, result.readings) == (env.machine.writes - writes, env.machine.readings - readings)
+    assert result.initial_intensity < 0.95 and "the policy for 3 steps, then peak-model" in result.summary
+    # a policy that confirms in time never hands over
+    env.reset(options={"state": [0.1, 0.9, 0.2, 0.8]})
+    direct = correct_with_policy_then_optimizer(env, TimeOptimalOracle(env), max_steps=80, hand_over_after=10)
+    assert direct.success and direct.handed_over_after is None and direct.method == "policy"
 
 
 def test_verification_callback_records_curve_and_steps_to_solve(env):

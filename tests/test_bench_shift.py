@@ -93,6 +93,19 @@ def test_a_trip_during_a_training_pre_empts_it(tmp_path: Path) -> None:
             assert training.status == RunStatus.SUCCEEDED and training.progress["preemptions"] >= 1
 
 
+def test_policy_corrections_hand_over_to_the_optimiser_when_asked(tmp_path: Path) -> None:
+    config = shift.ShiftConfig(**{**SHORT.__dict__, "hand_over_after": 1})
+    report = shift.run(config, ("trained-once",), workdir=tmp_path)
+    row = _rows(report, "trained-once")
+    assert "--hand-over-after 1" in report["command"] and row["policy_corrections"] >= 1
+    with _sessions(tmp_path, "trained-once")() as session:
+        for c in row["correction_rows"]:
+            run = session.get_one(Run, c["run_id"])
+            assert run.options.get("hand_over_after") == (1 if c["method"] == "policy" else None)
+            assert c["handed_over_after"] == run.metrics.get("handed_over_after")
+    assert row["handed_over"] == sum(c["handed_over_after"] == 1 for c in row["correction_rows"]) >= 1
+
+
 def test_the_settings_and_the_contract(tmp_path: Path) -> None:
     report = shift.run(SHORT.__class__(**{**SHORT.__dict__, "hours": 0.1}), ("no-policy",), workdir=tmp_path)
     row = report["strategies"][0]

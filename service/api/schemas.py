@@ -71,6 +71,10 @@ class CorrectRequest(BaseModel):
     optimizer: str | None = Field(None, description="cobyla, nelder-mead, powell")
     max_steps: int = Field(100, ge=1, le=10_000)
     seed: Seed | None = None
+    hand_over_after: int | None = Field(
+        None, ge=1, le=10_000, description="a policy's correction: if the policy has not confirmed a success after "
+                                           "this many steps, the default optimiser goes on from there for the rest "
+                                           "of max_steps; null: the policy for all of them")
 
 
 class QueuedBehind(BaseModel):

@@ -31,6 +31,9 @@ def bench_shift(
     fault_every_min: float = typer.Option(30.0, "--fault-every-min", min=0.1,
                                           help="Mean simulated minutes between injector trips."),
     correct_max_steps: int = typer.Option(100, "--correct-max-steps", min=1, help="Budget of a correction."),
+    hand_over_after: int = typer.Option(0, "--hand-over-after", min=0,
+                                        help="A policy's correction hands over to the default optimiser after "
+                                             "this many steps without a confirmed success (0: never)."),
     on_training: str = typer.Option("preempt", "--on-training",
                                     help="A trip during a training: preempt (pause it) or queue (after it)."),
     threads: int = typer.Option(1, "--threads", min=1, help="Torch threads."),
@@ -65,7 +68,8 @@ def bench_shift(
                                params=_pairs(param, "--param"), initial_budget=initial_budget,
                                warm_budget=warm_budget, cold_budget=cold_budget, cron=cron,
                                verify_episodes=verify_episodes, fault_every_s=fault_every_min * 60,
-                               correct_max_steps=correct_max_steps, on_training=on_training, threads=threads)
+                               correct_max_steps=correct_max_steps, hand_over_after=hand_over_after,
+                               on_training=on_training, threads=threads)
     report = shift.run(config, names, workdir=workdir, log=console.log,
                        partial=json_path.with_suffix(".partial.json") if json_path is not None else None)
     table = Table("strategy", "corrections", "confirmed true", "median machine time", "re-training steps",

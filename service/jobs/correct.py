@@ -15,7 +15,7 @@ class Correct:
     name: ClassVar[str] = "correct"
 
     def handle(self, job: RunJob, run: Run) -> dict[str, Any]:
-        from agents.optimizers import correct, correct_with_policy
+        from agents.optimizers import correct, correct_with_policy, correct_with_policy_then_optimizer
 
         env = job.machine_env(run)
         max_steps = int(run.budget or 100)
@@ -25,7 +25,12 @@ class Correct:
             # nothing is written before the first step. Both run inside `env.machine.run()`
             # (agents.optimizers): cancel or failure applies on_abort.
             # `success` in the metrics is a *confirmed* success (machine_interface.success).
-            if run.algorithm == "policy":
+            hand_over_after = run.options.get("hand_over_after")
+            if run.algorithm == "policy" and hand_over_after:
+                _, agent = policy_for(job, run)
+                result = correct_with_policy_then_optimizer(env, agent, max_steps=max_steps,
+                                                            hand_over_after=int(hand_over_after), seed=seed)
+            elif run.algorithm == "policy":
                 _, agent = policy_for(job, run)
                 result = correct_with_policy(env, agent, max_steps=max_steps)
             else:

@@ -75,6 +75,19 @@ def test_train_verify_promote_correct_embedded(client: TestClient) -> None:
     assert stored == body["steps"]
     runs = client.get(f"{API}/runs", params={"kind": "train", "limit": 1}).json()
     assert runs["total"] == 1 and runs["items"][0]["id"] == train["id"]
+    # a policy that has not confirmed a success after one step (a clipped step from an injector trip's setting)
+    # hands over to the default optimiser, which finishes; every step of both is recorded
+    assert client.post(f"{API}/machines/fermi-sim/faults", json={"kind": "setting", "seed": 3}).status_code == 200
+    r = client.post(f"{API}/machines/fermi-sim/correct", params={"wait": 60},
+                    json={"max_steps": 60, "seed": 5, "hand_over_after": 1})
+    body = r.json()
+    assert r.status_code == 200 and body["success"], r.text
+    run = client.get(f"{API}/runs/{body['run']['id']}").json()
+    assert run["options"]["hand_over_after"] == 1 and run["metrics"]["handed_over_after"] == 1, run["metrics"]
+    assert run["metrics"]["method"] == "policy+peak-model" and body["steps"] > 1
+    assert client.get(f"{API}/runs/{run['id']}/transitions").json()["total"] == body["steps"]
+    r = client.post(f"{API}/machines/fermi-sim/correct", json={"optimizer": "cobyla", "hand_over_after": 5})
+    assert r.status_code == 422 and "applies to a policy's correction; this one uses cobyla" in r.json()["detail"]
 
 
 @pytest.mark.parametrize(

@@ -111,7 +111,13 @@ def correct_now(
     that run, unless the caller asks to queue, or to pre-empt a training (operator)."""
     if name not in known_machines(state.settings):
         raise not_found("machine", name)
-    options: dict[str, int] = {}
+    algorithm = body.optimizer if body.optimizer else ("policy" if body.policy is not None else None)
+    if body.policy is None and body.optimizer is None and active_policy(session, name) is not None:
+        algorithm = "policy"
+    if body.hand_over_after is not None and algorithm != "policy":
+        raise HTTPException(422, detail="hand_over_after applies to a policy's correction; this one uses "
+                                        f"{algorithm or 'the default optimiser (the machine has no active policy)'}")
+    options: dict[str, int] = {} if body.hand_over_after is None else {"hand_over_after": body.hand_over_after}
     busy = machine_busy(session, name) if preempt or not queue else None
     if busy is not None and preempt:
         options["preempts"] = preemptable(session, name, busy).id
@@ -119,9 +125,6 @@ def correct_now(
         hint = "ask again with queue=true to run the correction after it" + (
             ", or with preempt=true to pause the training for it" if busy.kind == "train" else "")
         raise HTTPException(409, detail=busy_detail(session, name, busy, hint))
-    algorithm = body.optimizer if body.optimizer else ("policy" if body.policy is not None else None)
-    if body.policy is None and body.optimizer is None and active_policy(session, name) is not None:
-        algorithm = "policy"
     run = create_run(
         session, state.settings, kind="correct", machine=name, algorithm=algorithm, budget=body.max_steps,
         policy=body.policy, seed=body.seed, created_by=principal.name, extra_options=options,

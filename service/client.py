@@ -121,6 +121,7 @@ def correct_via_api(
     queue: bool = False,
     preempt: bool = False,
     on_queued: Callable[[str], None] | None = None,
+    hand_over_after: int | None = None,
 ) -> dict[str, Any]:
     """Ask the service to correct `machine` now; with `wait`, block (optionally with a rich progress bar).
 
@@ -128,7 +129,8 @@ def correct_via_api(
     `preempt` (an operator pauses a training for the correction). While the correction waits,
     `on_queued` (and the progress bar) get one line naming the run it waits behind."""
     client = Client(url, key=key)
-    body = {"optimizer": optimizer, "policy": policy, "max_steps": max_steps, "seed": seed}
+    body = {"optimizer": optimizer, "policy": policy, "max_steps": max_steps, "seed": seed} | (
+        {"hand_over_after": hand_over_after} if hand_over_after is not None else {})
     params = {"queue": "true" if queue else "false"} | ({"preempt": "true"} if preempt else {})
     answer = client.json("POST", f"/machines/{machine}/correct", json=body, params=params)
     run = answer["run"]

@@ -99,6 +99,7 @@ def test_correct_local_table():
         (["correct", "nope", "--local"], "unknown machine 'nope'"),
         (["--machines", "/nonexistent.toml", "correct", "fermi-sim", "--local"], "machines file not found"),
         (["correct", "fermi-sim", "--local", "--optimizer", "magic"], "unknown optimiser"),
+        (["correct", "fermi-sim", "--local", "--hand-over-after", "3"], "only through the service"),
     ],
 )
 def test_bad_input_gives_one_line_and_exit_code_2(args, message):

@@ -62,6 +62,9 @@ def correct(
     ),
     policy: int | None = typer.Option(None, "--policy", help="Policy id to correct with (API only)."),
     max_steps: int = typer.Option(100, "--max-steps", min=1, help="Maximal machine evaluations."),
+    hand_over_after: int | None = typer.Option(
+        None, "--hand-over-after", min=1, help="Through the API, a policy's correction: if the policy has not "
+        "confirmed a success after this many steps, the default optimiser goes on for the rest of --max-steps."),
     seed: int = typer.Option(0, "--seed", help="Seed of the optimiser's restarts."),
     detune: int | None = typer.Option(
         None, "--detune", help="--local on a simulator without a service: first put it at the setting this seed "
@@ -85,10 +88,13 @@ def correct(
         raise typer.BadParameter("give --queue (wait behind the run) or --preempt (pause it), not both")
     if not local:
         _correct_via_service(url, api_key, machine, optimizer, policy, max_steps, seed, wait, as_json,
-                             queue=queue, preempt=preempt)
+                             queue=queue, preempt=preempt, hand_over_after=hand_over_after)
         return
     if policy is not None:
         raise typer.BadParameter("--policy needs the service (policies live in its database)", param_hint="--policy")
+    if hand_over_after is not None:
+        raise typer.BadParameter("only through the service (a policy's correction)",
+                                 param_hint="--hand-over-after")
     import numpy as np
     from rich.table import Table
 
@@ -211,7 +217,7 @@ def _correct_as_a_run(settings: Settings, machine: str, optimizer: str, max_step
 
 def _correct_via_service(
     url: str, key: str | None, machine: str, optimizer: str | None, policy: int | None, max_steps: int, seed: int,
-    wait: bool, as_json: bool, *, queue: bool, preempt: bool,
+    wait: bool, as_json: bool, *, queue: bool, preempt: bool, hand_over_after: int | None = None,
 ) -> None:
     """The control-room button in one line: ask the API to correct now, optionally wait for it.
 
@@ -223,7 +229,7 @@ def _correct_via_service(
     try:
         result = correct_via_api(url, machine, optimizer=optimizer, policy=policy, max_steps=max_steps, wait=wait,
                                  seed=seed, progress=wait and not as_json, key=key, queue=queue, preempt=preempt,
-                                 on_queued=say)
+                                 on_queued=say, hand_over_after=hand_over_after)
     except ApiError as exc:
         if exc.status == 409:
             typer.echo(f"beamtune: error: {exc.detail}; --queue waits behind it, --preempt pauses a training",

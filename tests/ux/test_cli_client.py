@@ -94,6 +94,14 @@ def test_run_summary_in_words_and_json_on_request(server: Any) -> None:
     assert raw["id"] == run_id and "metrics" in raw
 
 
+def test_hand_over_reaches_the_api_which_refuses_it_for_an_optimiser(server: Any) -> None:
+    base, tokens, _ = server
+    out = beamtune("correct", "fermi-sim", "--optimizer", "cobyla", "--hand-over-after", "3", "--url", base,
+                   "--api-key", tokens["operator"])
+    assert out.returncode == 2 and "Traceback" not in out.stderr and out.stderr.count("\n") == 1, out.stderr
+    assert "hand_over_after applies to a policy's correction; this one uses cobyla" in out.stderr
+
+
 def test_runs_list_shows_the_servers_outcome_and_tone(server: Any) -> None:
     """The list's outcome column is the server's `outcome` (green/yellow by its tone), not the bare status."""
     base, tokens, _ = server

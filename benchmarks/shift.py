@@ -78,7 +78,8 @@ class ShiftConfig:
     verify_episodes: int = 25  # the pipeline's verification of candidate and incumbent (>= 20 to promote)
     fault_every_s: float = 1800.0  # mean time between injector trips (exponential, seeded)
     correct_max_steps: int = 100  # "correct now"'s budget (the API's default)
-    hand_over_after: int = 0  # a policy's correction hands over to the default optimiser after N steps (0: never)
+    hand_over_after: int = 10  # a policy's correction hands over to the default optimiser after N steps (0: never;
+    # the API's default, service.api.schemas.HAND_OVER_AFTER)
     tick_s: float = 300.0  # the scheduler's period on the simulated clock
     on_training: str = "preempt"  # preempt | queue (what a trip does to a training that holds the machine)
     threads: int = 1  # torch threads
@@ -337,8 +338,8 @@ class ShiftRunner:
 
         body: dict[str, Any] = {"max_steps": self.config.correct_max_steps, "seed": self.config.seed}
         with self.sessions() as session:
-            if self.config.hand_over_after and active_policy(session, MACHINE) is not None:
-                body["hand_over_after"] = self.config.hand_over_after  # a policy's correction
+            if active_policy(session, MACHINE) is not None:
+                body["hand_over_after"] = self.config.hand_over_after  # a policy's correction (0: never)
         return body
 
     def _correct(self) -> int:
@@ -608,9 +609,8 @@ def command_line(config: ShiftConfig, strategies: tuple[str, ...]) -> str:
              f"--seed {config.seed} --algorithm {config.algorithm} --initial-budget {config.initial_budget} "
              f"--warm-budget {config.warm_budget} --cold-budget {config.cold_budget} --cron '{config.cron}' "
              f"--verify-episodes {config.verify_episodes} --fault-every-min {config.fault_every_s / 60:g} "
-             f"--on-training {config.on_training} --threads {config.threads}"]
-    if config.hand_over_after:
-        parts.append(f"--hand-over-after {config.hand_over_after}")
+             f"--hand-over-after {config.hand_over_after} --on-training {config.on_training} "
+             f"--threads {config.threads}"]
     if tuple(strategies) != STRATEGIES:
         parts.append(f"--strategies {','.join(strategies)}")
     return " ".join(parts)

@@ -101,7 +101,7 @@ def test_policy_corrections_hand_over_to_the_optimiser_when_asked(tmp_path: Path
     with _sessions(tmp_path, "trained-once")() as session:
         for c in row["correction_rows"]:
             run = session.get_one(Run, c["run_id"])
-            assert run.options.get("hand_over_after") == (1 if c["method"] == "policy" else None)
+            assert run.options.get("hand_over_after") == (1 if c["method"] == "policy" else None)  # asked, not 10
             assert c["handed_over_after"] == run.metrics.get("handed_over_after")
     assert row["handed_over"] == sum(c["handed_over_after"] == 1 for c in row["correction_rows"]) >= 1
 

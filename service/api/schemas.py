@@ -64,6 +64,13 @@ class RunCreate(BaseModel):
         None, description="train from stored data: only the most recent N stored transitions (forget older ones)")
 
 
+# A policy is verified on 10-step episodes (agents.evaluation); past them it can wander near the top
+# without confirming (bench shift: 100-step corrections that never confirmed), so "correct now" hands
+# over to the default optimiser after as many steps (benchmarks/README.md, "The verification that
+# stops and the hand-over")
+HAND_OVER_AFTER = 10
+
+
 class CorrectRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
@@ -71,10 +78,10 @@ class CorrectRequest(BaseModel):
     optimizer: str | None = Field(None, description="cobyla, nelder-mead, powell")
     max_steps: int = Field(100, ge=1, le=10_000)
     seed: Seed | None = None
-    hand_over_after: int | None = Field(
-        None, ge=1, le=10_000, description="a policy's correction: if the policy has not confirmed a success after "
-                                           "this many steps, the default optimiser goes on from there for the rest "
-                                           "of max_steps; null: the policy for all of them")
+    hand_over_after: int = Field(
+        HAND_OVER_AFTER, ge=0, le=10_000,
+        description="a policy's correction: if the policy has not confirmed a success after this many steps, the "
+                    "default optimiser goes on from there for the rest of max_steps; 0: the policy for all of them")
 
 
 class QueuedBehind(BaseModel):

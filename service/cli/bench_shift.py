@@ -31,7 +31,7 @@ def bench_shift(
     fault_every_min: float = typer.Option(30.0, "--fault-every-min", min=0.1,
                                           help="Mean simulated minutes between injector trips."),
     correct_max_steps: int = typer.Option(100, "--correct-max-steps", min=1, help="Budget of a correction."),
-    hand_over_after: int = typer.Option(0, "--hand-over-after", min=0,
+    hand_over_after: int = typer.Option(10, "--hand-over-after", min=0,
                                         help="A policy's correction hands over to the default optimiser after "
                                              "this many steps without a confirmed success (0: never)."),
     on_training: str = typer.Option("preempt", "--on-training",

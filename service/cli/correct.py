@@ -63,8 +63,9 @@ def correct(
     policy: int | None = typer.Option(None, "--policy", help="Policy id to correct with (API only)."),
     max_steps: int = typer.Option(100, "--max-steps", min=1, help="Maximal machine evaluations."),
     hand_over_after: int | None = typer.Option(
-        None, "--hand-over-after", min=1, help="Through the API, a policy's correction: if the policy has not "
-        "confirmed a success after this many steps, the default optimiser goes on for the rest of --max-steps."),
+        None, "--hand-over-after", min=0, help="Through the API, a policy's correction: if the policy has not "
+        "confirmed a success after this many steps, the default optimiser goes on for the rest of --max-steps "
+        "(the API's default: 10; 0: the policy for all of them)."),
     seed: int = typer.Option(0, "--seed", help="Seed of the optimiser's restarts."),
     detune: int | None = typer.Option(
         None, "--detune", help="--local on a simulator without a service: first put it at the setting this seed "

@@ -71,6 +71,7 @@ def test_train_verify_promote_correct_embedded(client: TestClient) -> None:
     assert r.status_code == 200, r.text
     body = r.json()
     assert body["success"] and body["final_intensity"] > 0.95 and body["run"]["algorithm"] == "policy"
+    assert body["run"]["options"]["hand_over_after"] == 10  # the default hand-over of a policy's correction
     stored = client.get(f"{API}/runs/{body['run']['id']}/transitions").json()["total"]
     assert stored == body["steps"]
     runs = client.get(f"{API}/runs", params={"kind": "train", "limit": 1}).json()
@@ -86,6 +87,13 @@ def test_train_verify_promote_correct_embedded(client: TestClient) -> None:
     assert run["options"]["hand_over_after"] == 1 and run["metrics"]["handed_over_after"] == 1, run["metrics"]
     assert run["metrics"]["method"] == "policy+peak-model" and body["steps"] > 1
     assert client.get(f"{API}/runs/{run['id']}/transitions").json()["total"] == body["steps"]
+    # 0: the policy for all of its steps
+    assert client.post(f"{API}/machines/fermi-sim/faults", json={"kind": "setting", "seed": 4}).status_code == 200
+    r = client.post(f"{API}/machines/fermi-sim/correct", params={"wait": 60},
+                    json={"max_steps": 3, "seed": 5, "hand_over_after": 0})
+    run = client.get(f"{API}/runs/{r.json()['run']['id']}").json()
+    assert run["options"]["hand_over_after"] == 0 and run["metrics"]["handed_over_after"] is None, run["metrics"]
+    assert run["metrics"]["method"] == "policy"
     r = client.post(f"{API}/machines/fermi-sim/correct", json={"optimizer": "cobyla", "hand_over_after": 5})
     assert r.status_code == 422 and "applies to a policy's correction; this one uses cobyla" in r.json()["detail"]
 

@@ -114,10 +114,10 @@ def correct_now(
     algorithm = body.optimizer if body.optimizer else ("policy" if body.policy is not None else None)
     if body.policy is None and body.optimizer is None and active_policy(session, name) is not None:
         algorithm = "policy"
-    if body.hand_over_after is not None and algorithm != "policy":
+    if "hand_over_after" in body.model_fields_set and body.hand_over_after and algorithm != "policy":
         raise HTTPException(422, detail="hand_over_after applies to a policy's correction; this one uses "
                                         f"{algorithm or 'the default optimiser (the machine has no active policy)'}")
-    options: dict[str, int] = {} if body.hand_over_after is None else {"hand_over_after": body.hand_over_after}
+    options: dict[str, int] = {"hand_over_after": body.hand_over_after} if algorithm == "policy" else {}
     busy = machine_busy(session, name) if preempt or not queue else None
     if busy is not None and preempt:
         options["preempts"] = preemptable(session, name, busy).id

@@ -121,9 +121,11 @@ def evaluate(
     the full protocol (the starts do not depend on `n_episodes`)."""
     dim = int(np.prod(env.observation_space.shape or (4,)))
     episodes: list[EpisodeResult] = []
+    failures = 0
     for start in random_starts(n_episodes, seed, dim):
         episodes.append(run_episode(policy, env, start, max_steps))
-        if stop_after_failures is not None and sum(not e.measured_success for e in episodes) >= stop_after_failures:
+        failures += not episodes[-1].measured_success
+        if stop_after_failures is not None and failures >= stop_after_failures:
             break
     lengths = np.array([e.length for e in episodes], dtype=float)
     return EvaluationResult(

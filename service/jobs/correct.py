@@ -25,14 +25,12 @@ class Correct:
             # nothing is written before the first step. Both run inside `env.machine.run()`
             # (agents.optimizers): cancel or failure applies on_abort.
             # `success` in the metrics is a *confirmed* success (machine_interface.success).
-            hand_over_after = run.options.get("hand_over_after")
-            if run.algorithm == "policy" and hand_over_after:
+            if run.algorithm == "policy":
                 _, agent = policy_for(job, run)
-                result = correct_with_policy_then_optimizer(env, agent, max_steps=max_steps,
-                                                            hand_over_after=int(hand_over_after), seed=seed)
-            elif run.algorithm == "policy":
-                _, agent = policy_for(job, run)
-                result = correct_with_policy(env, agent, max_steps=max_steps)
+                hand_over_after = int(run.options.get("hand_over_after") or 0)  # 0 or absent: the policy only
+                result = correct_with_policy_then_optimizer(
+                    env, agent, max_steps=max_steps, hand_over_after=hand_over_after, seed=seed,
+                ) if hand_over_after else correct_with_policy(env, agent, max_steps=max_steps)
             else:
                 result = correct(env, run.algorithm, max_evals=max_steps, seed=seed)
             safety = job.safety_report(env)

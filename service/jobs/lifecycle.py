@@ -142,7 +142,9 @@ def reap_stale_runs(sessions: sessionmaker[Session], stale_after_s: float, now: 
             select(Run).where(
                 Run.status.in_(LIVE),
                 or_(Run.heartbeat_at < cutoff, (Run.heartbeat_at.is_(None)) & (Run.started_at < cutoff)),
-            ).with_for_update(skip_locked=True)
+            # FOR NO KEY UPDATE: a frozen worker's uncommitted audit or transition row holds a foreign-key
+            # lock (FOR KEY SHARE) on its run row, which FOR UPDATE would skip for as long as it sleeps.
+            ).with_for_update(skip_locked=True, key_share=True)
         ).all()
         for run in stale:
             run.status = RunStatus.FAILED

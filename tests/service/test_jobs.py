@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from sqlalchemy import func, select
+from sqlalchemy import func, insert, select
 
 from service.db.engine import make_engine, make_sessionmaker
 from service.db.models import AuditEvent, Policy, Run, TransitionRow
@@ -107,3 +107,28 @@ def test_reaper_fails_runs_without_heartbeat(db_url: str) -> None:
     with sessions() as s:
         assert s.get_one(Run, stale).status == "failed" and "w1" in (s.get_one(Run, stale).error or "")
         assert s.get_one(Run, fresh).status == "running"
+
+
+def test_reaper_fails_a_stale_run_whose_worker_froze_inside_a_transaction(pg_url: str) -> None:
+    """A worker SIGSTOPped between inserting a row that references its run (an audit row, a transition)
+    and the commit leaves PostgreSQL's foreign-key lock (FOR KEY SHARE) on the run row. The reaper's
+    row lock must not conflict with it, or the frozen run stays 'running' for as long as the worker
+    sleeps (seen in test_faults at load 4.5: the paused training was never reaped)."""
+    import datetime as dt
+
+    engine = make_engine(pg_url)
+    sessions = make_sessionmaker(engine)
+    old = dt.datetime.now(dt.UTC) - dt.timedelta(seconds=60)
+    stale = _run(sessions, kind="train", algorithm="quadfit", status="running", heartbeat_at=old, worker="w1")
+    frozen = engine.connect()
+    transaction = frozen.begin()
+    try:
+        frozen.execute(insert(AuditEvent).values(time=old, machine="fermi-sim", run_id=stale, old_raw=[0.0] * 4,
+                                                 new_raw=[1.0] * 4))
+        assert stale in reap_stale_runs(sessions, stale_after_s=10)
+        with sessions() as s:
+            assert s.get_one(Run, stale).status == "failed"
+    finally:
+        transaction.rollback()
+        frozen.close()
+        engine.dispose()

@@ -1,8 +1,10 @@
-"""How well does the anchored ensemble model real FERMI data? (issue 4, `beamtune bench model`)
+"""How well does the agents' model fit real FERMI data? (issues 4 and 15, `beamtune bench model`)
 
 Fit on the first 80 % of a replay buffer in time order, test on the last 20 % (the
-machine drifts, so a chronological split is the honest one), and compare in the same
-run with a single network (one anchored member, same settings) and a constant predictor.
+machine drifts, so a chronological split is the honest one). `ensemble` is the model
+AE-DYNA-SAC and ME-TRPO fit by default (the physics-residual ensemble, centre in the box);
+beside it in the same run: the MLP ensemble (with a joint reward net and as a single
+network), a constant predictor and the physics peer.
 
 What the model predicts: in the 2020 runs ~27 % of read-backs are stale (obs2 = the
 previous command) while the intensity belongs to the *commanded* setting
@@ -11,9 +13,9 @@ is the command (`--state-target commanded`, default): it predicts where the mach
 sent and the intensity there, not a sensor artefact. `state_rmse` is reported against
 that target and, as `state_rmse_readback`, against the recorded read-back.
 
-Peers on the same split: the physics fit (the 17-parameter ridge with pedestal, least squares;
-it predicts the reward only) and the physics-residual ensemble (`EnsembleConfig.model`), both
-scored also like for like (`reward_rmse_at_target_state`, `reward_rmse_at_predicted_state`).
+The physics peer is the 17-parameter ridge with pedestal (least squares; it predicts the
+reward only, at the commanded state); `ensemble_vs_physics_like_for_like` also compares the
+two at one kind of state (`reward_rmse_at_target_state`, `reward_rmse_at_predicted_state`).
 
 Reproduce: beamtune bench model --data shared/data/fermi2020/naf2_double_q_training_buffer.pkl
 """
@@ -29,6 +31,7 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
+from agents.ae_dyna import AEDynaConfig
 from agents.data import Transitions, commanded_setting, load_fermi_pickle
 from agents.dynamics import AnchoredEnsemble, EnsembleConfig
 from machine_interface.fermi_twin import fit_landscape, ridge_intensity, ridge_size
@@ -118,7 +121,10 @@ def evaluate_constant(train: Transitions, test: Transitions, state_target: State
 
 def run(data_path: str | Path, seed: int = 0, train_fraction: float = 0.8, members: int = 3,
         state_target: StateTarget = "commanded", ensemble: dict[str, Any] | None = None,
-        physics_restarts: int = 8, physics_residual: dict[str, Any] | None = None) -> dict[str, Any]:
+        physics_restarts: int = 8, model: dict[str, Any] | None = None) -> dict[str, Any]:
+    """`ensemble` is the model AE-DYNA-SAC and ME-TRPO fit by default (`AEDynaConfig.default_ensemble`,
+    or `model`'s keys), so the bench scores the model the agents use; `mlp_ensemble` is the MLP ensemble,
+    with its joint-reward and single-network variants. `ensemble` overrides apply to every ensemble."""
     torch.set_num_threads(1)
     data = load_fermi_pickle(data_path)
     if len(data) < 10:
@@ -127,10 +133,9 @@ def run(data_path: str | Path, seed: int = 0, train_fraction: float = 0.8, membe
         raise ValueError("train_fraction must lie in (0, 1)")
     cut = round(train_fraction * len(data))
     train, test = data.slice(0, cut), data.slice(cut, None)
-    params = {**DEFAULT_REAL_DATA, **(ensemble or {})}
-    config = EnsembleConfig.model_validate({**params, "n_members": members})
-    single = config.model_copy(update={"n_members": 1})
-    joint = config.model_copy(update={"reward_input": "joint"})
+    shared = {**DEFAULT_REAL_DATA, **(ensemble or {}), "n_members": members}
+    config = EnsembleConfig.model_validate({**shared, **AEDynaConfig.default_ensemble, **(model or {})})
+    mlp = EnsembleConfig.model_validate({**shared, "model": "ensemble"})
     result: dict[str, Any] = {
         "data": str(data_path),
         "seed": seed,
@@ -138,21 +143,32 @@ def run(data_path: str | Path, seed: int = 0, train_fraction: float = 0.8, membe
         "n_train": len(train),
         "n_test": len(test),
         "ensemble_config": config.model_dump(),
+        "mlp_ensemble_config": mlp.model_dump(),
         "load_avg_before": list(os.getloadavg()),
     }
     result["ensemble"] = evaluate_ensemble(train, test, config, seed, state_target)
-    result["ensemble_joint_reward"] = evaluate_ensemble(train, test, joint, seed, state_target)
-    result["single_network"] = evaluate_ensemble(train, test, single, seed, state_target)
+    result["mlp_ensemble"] = evaluate_ensemble(train, test, mlp, seed, state_target)
+    result["ensemble_joint_reward"] = evaluate_ensemble(
+        train, test, mlp.model_copy(update={"reward_input": "joint"}), seed, state_target)
+    result["single_network"] = evaluate_ensemble(train, test, mlp.model_copy(update={"n_members": 1}), seed,
+                                                 state_target)
     result["constant"] = evaluate_constant(train, test, state_target)
-    predicted = result["ensemble"]["_predicted_next_obs"]  # physics_residual has the same state model (seed, settings)
-    result["physics"] = evaluate_physics(train, test, seed, physics_restarts, predicted)
-    residual = EnsembleConfig.model_validate({**config.model_dump(), "model": "physics-residual",
-                                              **DEFAULT_PHYSICS_RESIDUAL, **(physics_residual or {})})
-    result["physics_residual_config"] = residual.model_dump()
-    result["physics_residual"] = evaluate_ensemble(train, test, residual, seed, state_target)
-    for key in ("ensemble", "physics_residual"):
+    result["physics"] = evaluate_physics(train, test, seed, physics_restarts,
+                                         result["ensemble"]["_predicted_next_obs"])
+    for key in ("ensemble", "mlp_ensemble"):
         result[f"{key}_vs_physics"] = result[key]["reward_rmse"] / result["physics"]["reward_rmse"]
-    for key in ("ensemble", "ensemble_joint_reward", "single_network", "physics_residual"):
+    # Like for like: the peer predicts at the commanded state, the ensemble at its own predicted next
+    # state; these compare both at one kind of state (benchmarks/README.md, "A model that beats the physics fit").
+    physics = result["physics"]
+    result["ensemble_vs_physics_like_for_like"] = {
+        "at_commanded_state": result["ensemble"]["reward_rmse_at_target_state"] / physics["reward_rmse"]
+        if state_target == "commanded" else None,
+        "at_predicted_state": result["ensemble"]["reward_rmse"] / physics["reward_rmse_at_predicted_state"],
+    }
+    if config.model == "physics-residual":  # the name earlier reports used for this model
+        result["physics_residual"] = result["ensemble"]
+        result["physics_residual_vs_physics"] = result["ensemble_vs_physics"]
+    for key in ("ensemble", "mlp_ensemble", "ensemble_joint_reward", "single_network"):
         result[key].pop("_predicted_next_obs")
     for key in ("reward_rmse", "state_rmse", "coverage_95"):
         result[key] = result["ensemble"][key]
@@ -168,11 +184,6 @@ def run(data_path: str | Path, seed: int = 0, train_fraction: float = 0.8, membe
 DEFAULT_REAL_DATA: dict[str, Any] = {
     "sigma_eps": 0.5, "learning_rate": 3e-3, "max_epochs": 500, "hidden_units": 10, "patience": 40,
 }
-
-
-# The physics-residual model's settings on the real buffers (benchmarks/README.md, "A model that
-# beats the physics fit").
-DEFAULT_PHYSICS_RESIDUAL: dict[str, Any] = {}
 
 
 def main(data: str, out: str | None, **kw: Any) -> dict[str, Any]:

@@ -10,6 +10,7 @@ import pytest
 import torch
 from typer.testing import CliRunner
 
+from agents.ae_dyna import AEDynaConfig
 from agents.dynamics import AnchoredEnsemble, BatchedMLP, EnsembleConfig, RidgeResidual, bootstrap_ridges, torch_ridge
 from benchmarks import model_fit
 from machine_interface.fermi_twin import _pack, fit_landscape, ridge_intensity, ridge_size
@@ -236,21 +237,32 @@ def fermi_buffer(tmp_path: Path, n: int = 80) -> Path:
     return path
 
 
-def test_bench_model_reports_the_physics_peer(tmp_path: Path) -> None:
+def test_bench_model_scores_the_agents_model_beside_the_physics_peer(tmp_path: Path) -> None:
     path = fermi_buffer(tmp_path)
-    fast = {"max_epochs": 10, "patience": 5}
-    report = model_fit.run(path, ensemble=fast, physics_residual=fast)
+    report = model_fit.run(path, ensemble={"max_epochs": 10, "patience": 5})
     physics = report["physics"]
     assert physics["n_params"] == 17 and physics["restarts"] >= 5
     assert physics["reward_rmse"] < 0.04  # the peer is the true model class: near the 0.02 noise
     assert 0.8 <= physics["coverage_95"] <= 1.0
+    # The headline model is the one the agents fit by default, not the MLP ensemble beside it.
+    assert report["ensemble_config"]["model"] == AEDynaConfig.default_ensemble["model"] == "physics-residual"
+    assert report["ensemble_config"]["ridge_center_in_box"] is True
+    assert report["mlp_ensemble_config"]["model"] == "ensemble"
+    assert report["reward_rmse"] == report["ensemble"]["reward_rmse"]
     assert report["ensemble_vs_physics"] == pytest.approx(report["ensemble"]["reward_rmse"] / physics["reward_rmse"])
-    assert physics["reward_rmse_at_predicted_state"] > 0  # the peer also at the ensembles' predicted states
-    residual = report["physics_residual"]
-    assert len(residual["member_reward_rmse"]) == 3 and residual["epistemic_reward_std"] > 0
-    assert residual["reward_rmse_at_target_state"] < 0.05  # the reward head alone at the commanded state
-    assert "_predicted_next_obs" not in residual
+    assert report["mlp_ensemble_vs_physics"] == pytest.approx(
+        report["mlp_ensemble"]["reward_rmse"] / physics["reward_rmse"])
+    like = report["ensemble_vs_physics_like_for_like"]
+    assert like["at_commanded_state"] == pytest.approx(
+        report["ensemble"]["reward_rmse_at_target_state"] / physics["reward_rmse"])
+    assert like["at_predicted_state"] == pytest.approx(
+        report["ensemble"]["reward_rmse"] / physics["reward_rmse_at_predicted_state"])
+    ensemble = report["ensemble"]
+    assert len(ensemble["member_reward_rmse"]) == 3 and ensemble["epistemic_reward_std"] > 0
+    assert ensemble["reward_rmse_at_target_state"] < 0.05  # the reward head alone at the commanded state
+    assert "_predicted_next_obs" not in ensemble
+    assert report["physics_residual"] is ensemble  # the earlier reports' name for this model
     out = CliRunner().invoke(app, ["bench", "model", "--data", str(path), "--max-epochs", "10",
                                    "--json", str(tmp_path / "r.json")])
     assert out.exit_code == 0, out.output
-    assert "physics" in out.output and "physics_residual" in out.output
+    assert "physics" in out.output and "mlp_ensemble" in out.output

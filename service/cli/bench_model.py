@@ -1,4 +1,4 @@
-"""`beamtune bench model`: the anchored ensemble on a real replay buffer, chronological 80/20 split."""
+"""`beamtune bench model`: the agents' model on a real replay buffer, chronological 80/20 split."""
 
 from __future__ import annotations
 
@@ -25,8 +25,9 @@ def bench_model(
 ) -> None:
     """Fit on the first 80 % in time order; reward/state RMSE and 95 % coverage on the last 20 %.
 
-    Beside the ensemble: the physics peer (the 17-parameter ridge, least squares) and the
-    physics-residual ensemble (`model = "physics-residual"` of the dynamics model)."""
+    `ensemble` is the model AE-DYNA-SAC and ME-TRPO fit by default (the physics-residual ensemble);
+    beside it: the MLP ensemble and its variants, a constant, and the physics peer (the 17-parameter
+    ridge, least squares)."""
     from rich.console import Console
     from rich.table import Table
 
@@ -45,13 +46,12 @@ def bench_model(
     try:
         report = model_fit.main(str(data), str(json_path) if json_path else None, seed=seed, members=members,
                                 state_target=state_target, physics_restarts=physics_restarts,
-                                ensemble={"sigma_eps": sigma_eps, "max_epochs": max_epochs},
-                                physics_residual={"max_epochs": max_epochs})
+                                ensemble={"sigma_eps": sigma_eps, "max_epochs": max_epochs})
     except (InvalidBufferError, UnsafePickleError) as exc:
         raise ValueError(f"{data}: {exc}") from None
     table = Table("model", "reward RMSE", "state RMSE", "read-back RMSE", "coverage 95 %",
                   title=f"{data.name}: train {report['n_train']}, test {report['n_test']} (chronological)")
-    for key in ("ensemble", "ensemble_joint_reward", "single_network", "constant", "physics", "physics_residual"):
+    for key in ("ensemble", "mlp_ensemble", "ensemble_joint_reward", "single_network", "constant", "physics"):
         r = report[key]
         states = [f"{r[k]:.4f}" if k in r else "-" for k in ("state_rmse", "state_rmse_readback")]
         table.add_row(key, f"{r['reward_rmse']:.3f}", *states, f"{r['coverage_95']:.1%}")
@@ -59,6 +59,7 @@ def bench_model(
     if json_path is not None:
         console.print(f"wrote {json_path}")
     elif not console.is_terminal:
-        keys = ("reward_rmse", "state_rmse", "coverage_95", "n_train", "n_test", "ensemble_vs_physics")
+        keys = ("reward_rmse", "state_rmse", "coverage_95", "n_train", "n_test", "ensemble_vs_physics",
+                "mlp_ensemble_vs_physics")
         physics = {"physics_reward_rmse": report["physics"]["reward_rmse"]}
         typer.echo(json.dumps({**{k: report[k] for k in keys}, **physics}))

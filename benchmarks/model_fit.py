@@ -167,6 +167,7 @@ def run(data_path: str | Path, seed: int = 0, train_fraction: float = 0.8, membe
     }
     if config.model == "physics-residual":  # the name earlier reports used for this model
         result["physics_residual"] = result["ensemble"]
+        result["physics_residual_config"] = result["ensemble_config"]
         result["physics_residual_vs_physics"] = result["ensemble_vs_physics"]
     for key in ("ensemble", "mlp_ensemble", "ensemble_joint_reward", "single_network"):
         result[key].pop("_predicted_next_obs")

@@ -138,12 +138,12 @@ def reap_stale_runs(sessions: sessionmaker[Session], stale_after_s: float, now: 
     now = now or utcnow()
     cutoff = now - dt.timedelta(seconds=stale_after_s)
     with sessions() as session:
+        # FOR NO KEY UPDATE (key_share): a frozen worker's uncommitted audit or transition row holds a
+        # foreign-key lock (FOR KEY SHARE) on its run row, which FOR UPDATE would skip while it sleeps.
         stale = session.scalars(
             select(Run).where(
                 Run.status.in_(LIVE),
                 or_(Run.heartbeat_at < cutoff, (Run.heartbeat_at.is_(None)) & (Run.started_at < cutoff)),
-            # FOR NO KEY UPDATE: a frozen worker's uncommitted audit or transition row holds a foreign-key
-            # lock (FOR KEY SHARE) on its run row, which FOR UPDATE would skip for as long as it sleeps.
             ).with_for_update(skip_locked=True, key_share=True)
         ).all()
         for run in stale:

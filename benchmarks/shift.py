@@ -375,7 +375,11 @@ class ShiftRunner:
                     return False
                 if answer.status_code >= 400:
                     raise RuntimeError(f"correct now: {answer.status_code} {answer.text}")
-                correction = int(answer.json()["run"]["id"])
+                created = answer.json()["run"]
+                correction = int(created["id"])
+                # The service's word, not ours: a training that ended between our look and the request
+                # is not pre-empted, and the correction is then an ordinary one.
+                preempts = (created.get("options") or {}).get("preempts")
                 self._wait(holder.id, lambda r: r.status == RunStatus.PAUSED or r.status in FINISHED_STATUSES,
                            "pause for the correction")
                 trip = self._inject(fault)
@@ -384,7 +388,7 @@ class ShiftRunner:
                     if line.holder == INJECTOR:
                         line.holder = None
                     line.condition.notify_all()
-            preempted = holder.id
+            preempted = int(preempts) if preempts is not None else None
         run = self._wait(correction, lambda r: r.status in FINISHED_STATUSES, "finish the correction")
         metrics = run.metrics or {}
         true_final = metrics.get("true_final_intensity")

@@ -203,7 +203,7 @@ class AEDyna(CommandTracker, Agent[AEDynaConfig]):
         self.model_env: ModelVecEnv | None = None
         self.data: Transitions | None = None  # every real transition learned from, states as learned
         self._pending: list[tuple[Any, ...]] = []  # rows of the running batch, not yet in `data`
-        self.since_fit = 0  # rows added since the last model fit
+        self.since_fit = 0  # real steps taken (learnable or not) and rows added since the last model fit
         self.fits = 0
         self.history: list[dict[str, Any]] = []  # per fit: data size, model losses, member scores, epochs
 
@@ -262,9 +262,13 @@ class AEDyna(CommandTracker, Agent[AEDynaConfig]):
         self.since_fit += len(data)
 
     def _rows_to_next_fit(self) -> int:
-        """Rows still to collect before the next refit: the random walk first, then a batch."""
+        """Real steps (or added rows) still to go before the next refit: the random walk first, then a batch.
+
+        A batch is counted in real steps, not in learnable rows: a frozen reading or a step the safety
+        layer paused (not learned from) would otherwise push every later refit off the 50-step grid, and
+        the verification at step 200 would see the controller fitted at 150 (measured on the twin)."""
         if self.fits == 0:
-            return self.config.initial_steps - len(self._all_data())
+            return self.config.initial_steps - max(len(self._all_data()), self.since_fit)
         return self.config.batch_steps - self.since_fit
 
     # -- the model-based part ------------------------------------------------------------------------
@@ -394,7 +398,7 @@ class AEDyna(CommandTracker, Agent[AEDynaConfig]):
                 row = (obs, action, float(reward), next_obs, bool(terminated), bool(truncated))
             if info.get("learnable", True):  # like NAF: a step the safety layer paused is not learned from
                 self._pending.append(row)
-                self.since_fit += 1
+            self.since_fit += 1
             steps += 1
             self.steps += 1
             if terminated or truncated:

@@ -11,6 +11,7 @@ import torch
 from pydantic import ValidationError
 
 from agents.ae_dyna import METRPO, AEDynaSAC, AEDynaSACConfig, METRPOConfig
+from agents.base import Progress
 from agents.data import load_fermi_pickle
 from agents.dynamics import AnchoredEnsemble, EnsembleConfig, RidgeResidual
 from agents.evaluation import evaluate
@@ -281,3 +282,35 @@ def test_training_and_a_reloaded_controller_leave_no_sb3_folders(tmp_path: Path,
     restored = AEDynaSAC.load(agent.save())
     restored.learn_offline(data, budget=100)
     assert not list(tmp_path.glob("SB3-*"))
+
+
+def test_refits_follow_real_steps_when_frozen_readings_are_not_learned_from(tmp_path: Path) -> None:
+    """A twin whose readings freeze a third of the time (July 2020: 1.2 %): the frozen steps are not learned
+    from, and the model is still refitted on the grid of real steps (random walk 20, batches of 10), so a
+    verification every 10 steps sees the controller that learned from every step counted so far."""
+    from machine_interface.config import FermiTwinConfig, make_env
+    from machine_interface.fermi_twin import DEFAULT_PARAMS, FermiTwinOptions, TwinParams
+
+    params = TwinParams.load(DEFAULT_PARAMS).model_copy(update={"frozen": 0.3})
+    path = tmp_path / "frozen_twin.json"
+    path.write_text(params.model_dump_json())
+    env = make_env(FermiTwinConfig(name="frozen", twin=FermiTwinOptions(params=str(path), seed=0)),
+                   max_episode_steps=10)
+    agent = AEDynaSAC(AEDynaSACConfig.model_validate(
+        {**TINY, "initial_steps": 20, "batch_steps": 10, "epoch_steps": 100, "max_epochs": 1,
+         "learning_starts": 50, "ensemble": {"max_epochs": 5}}), seed=0)
+    fitted_at: list[tuple[int, int]] = []
+    frozen = unlearnable = 0
+
+    def record(a: object, progress: Progress) -> bool:
+        nonlocal frozen, unlearnable
+        frozen += bool(progress.last_info.get("frozen"))
+        unlearnable += not progress.last_info.get("learnable", True)
+        if "fit_seconds" in progress.metrics:
+            fitted_at.append((progress.steps, int(progress.metrics["data"])))
+        return True
+
+    agent.learn(env, 40, record)
+    assert frozen >= 4
+    assert [steps for steps, _ in fitted_at] == [20, 30, 40]
+    assert all(rows <= steps for steps, rows in fitted_at) and fitted_at[-1][1] == 40 - unlearnable

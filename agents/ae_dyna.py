@@ -37,6 +37,7 @@ import torch
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from sb3_contrib import TRPO
+from scipy.stats import qmc
 from stable_baselines3 import SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.logger import Logger
@@ -45,6 +46,9 @@ from agents.base import MAX_BUFFER, MAX_LAYERS, MAX_STEPS, Agent, Callback, Comm
 from agents.data import Transitions, commanded_setting
 from agents.dynamics import AnchoredEnsemble, EnsembleConfig, FloatArray
 from agents.model_env import ModelVecEnv, UncertaintyMode, evaluate_on_members, unit_to_action
+
+AIM_POINTS = 512  # search points per round of the final approach (`AEDyna._aimed`)
+AIM_ROUNDS = 3  # rounds, each in a box a quarter as wide around the best so far
 
 
 def quiet(controller: BaseAlgorithm) -> BaseAlgorithm:
@@ -82,6 +86,11 @@ class AEDynaConfig(BaseModel):
         1e-3, gt=0, le=1, description="a read-back within this (max over axes) of the tracked command, or of the one "
         "before, confirms it; otherwise the command is resynced to the read-back (when the env does not say)",
     )
+    aim_above: float | None = Field(
+        None, ge=-1e6, le=1e6,
+        description="the final approach: when the model's best setting within one step is rated at least this "
+        "reward (-0.05: I >= 0.95), step there instead of where the policy points; None: the policy alone",
+    )
     ensemble: EnsembleConfig = Field(default_factory=EnsembleConfig)
 
     # The model both variants use by default (issue 15, benchmarks/README.md "The centre kept in the box"):
@@ -116,6 +125,15 @@ class AEDynaSACConfig(AEDynaConfig):
     """
 
     terminate_above: float | None = Field(None, description="reward ending a synthetic episode; None: never")
+    # On by default (issue 13, benchmarks/README.md "the final approach"): on twin seeds 0-9 it raised the
+    # verifications' confirmed success from 0.94 to 0.97 (mean over the checkpoints at 200-300 real steps) and
+    # the seeds solved within 300 from 5 to 7 of 10 (held-out seeds 10-14: 0 to 3 of 5). ME-TRPO was not
+    # measured with it and keeps it off.
+    aim_above: float | None = Field(
+        -0.05, ge=-1e6, le=1e6,
+        description="the final approach: when the model's best setting within one step is rated at least this "
+        "reward (-0.05: I >= 0.95), step there instead of where the policy points; None: the policy alone",
+    )
 
     epoch_steps: int = Field(1500, ge=1, le=10_000_000, description="synthetic steps per controller epoch")
     max_epochs: int = Field(6, ge=1, le=1000, description="controller epochs per model fit at most")
@@ -206,6 +224,7 @@ class AEDyna(CommandTracker, Agent[AEDynaConfig]):
         self.since_fit = 0  # real steps taken (learnable or not) and rows added since the last model fit
         self.fits = 0
         self.history: list[dict[str, Any]] = []  # per fit: data size, model losses, member scores, epochs
+        self._aim_points: FloatArray | None = None  # the final approach's search points (`_aimed`)
 
     # -- the controller (subclasses) ---------------------------------------------------------------
     def _new_controller(self, env: ModelVecEnv, seed: int) -> BaseAlgorithm:
@@ -347,6 +366,40 @@ class AEDyna(CommandTracker, Agent[AEDynaConfig]):
         return (np.asarray(action_space.high, np.float64), np.asarray(observation_space.low, np.float64),
                 np.asarray(observation_space.high, np.float64))
 
+    def _aimed(self, settings: NDArray[Any], actions: NDArray[Any]) -> NDArray[np.float64]:
+        """The final approach (`aim_above`): where the model rates the best setting within one step at least
+        `aim_above`, the step to that setting; elsewhere the policy's step.
+
+        Why: the confirmed success needs the top of the ridge (per attempt 81 % confirm at the twin's peak,
+        39 % at I = 1.00), and a policy trained on synthetic episodes lands near the top but not on it,
+        while the model it was trained on has the top as a fitted parameter. A fixed scrambled Sobol set,
+        searched three times in a shrinking box, keeps `predict` deterministic."""
+        c = self.config
+        actions = np.asarray(actions, np.float64)
+        if c.aim_above is None or self.model is None or not self.model.fitted or self.model.reward_net is None:
+            return actions
+        max_action, low, high = self._command_bounds()
+        if self._aim_points is None:
+            self._aim_points = qmc.Sobol(len(max_action), scramble=True, seed=0).random(AIM_POINTS)
+        flat_settings = np.asarray(settings, np.float64).reshape(-1, len(max_action))
+        flat_actions = actions.reshape(flat_settings.shape).copy()
+        for i, setting in enumerate(flat_settings):
+            reach_low, reach_high = np.maximum(setting - max_action, low), np.minimum(setting + max_action, high)
+            best = commanded_setting(setting, flat_actions[i], -max_action, max_action, low, high)
+            value = float(self.model.predict_reward(best[None]).mean())
+            box_low, box_high = reach_low, reach_high
+            for _ in range(AIM_ROUNDS):
+                candidates = box_low + (box_high - box_low) * self._aim_points
+                rated = self.model.predict_reward(candidates).mean(axis=0)
+                k = int(np.argmax(rated))
+                if rated[k] > value:
+                    best, value = candidates[k], float(rated[k])
+                half = (box_high - box_low) / 8
+                box_low, box_high = np.maximum(best - half, reach_low), np.minimum(best + half, reach_high)
+            if value >= c.aim_above:
+                flat_actions[i] = np.clip(best - setting, -max_action, max_action)
+        return flat_actions.reshape(actions.shape)
+
     def predict(self, observation: NDArray[np.float32], state: Any = None, episode_start: Any = None,
                 deterministic: bool = True) -> tuple[NDArray[np.float32], Any]:
         """SB3-style. With `track_commands`, `state` is the tracked command (agents.base.CommandTracker):
@@ -358,6 +411,7 @@ class AEDyna(CommandTracker, Agent[AEDynaConfig]):
             return zero, (self.tracked_state(np.asarray(observation), zero) if self.is_setup else None)
         acting_on = self.acting_on(observation, state, episode_start)
         action, _ = _RealUnits(self.controller, self.action_space).predict(acting_on, deterministic=deterministic)
+        action = self._aimed(acting_on, action).astype(np.float32)
         return action, self.tracked_state(acting_on, action)
 
     def _explore(self, obs: NDArray[np.float32]) -> NDArray[np.float64]:

@@ -12,7 +12,7 @@ from pydantic import ValidationError
 
 from agents.ae_dyna import METRPO, AEDynaSAC, AEDynaSACConfig, METRPOConfig
 from agents.base import Progress
-from agents.data import load_fermi_pickle
+from agents.data import Transitions, load_fermi_pickle
 from agents.dynamics import AnchoredEnsemble, EnsembleConfig, RidgeResidual
 from agents.evaluation import evaluate
 from agents.model_env import ModelVecEnv, unit_to_action
@@ -282,6 +282,36 @@ def test_training_and_a_reloaded_controller_leave_no_sb3_folders(tmp_path: Path,
     restored = AEDynaSAC.load(agent.save())
     restored.learn_offline(data, budget=100)
     assert not list(tmp_path.glob("SB3-*"))
+
+
+def test_the_final_approach_steps_to_the_models_top_only_where_the_model_rates_it_above_the_bar() -> None:
+    """`aim_above`: within one step of the top the agent steps onto the model's top (the twin's confirmation
+    needs the top, not the threshold); far from it, or with the option off, the policy's own step."""
+    peak = np.array([0.45, 0.55, 0.5, 0.6])
+    rng = np.random.default_rng(3)
+    s = rng.uniform(0, 1, (400, 4))
+    a = rng.uniform(-1 / 12, 1 / 12, (400, 4))
+    s2 = np.clip(s + a, 0, 1)
+    r = -(1 - np.exp(-np.sum(((s2 - peak) / 0.15) ** 2, axis=1)))
+    data = Transitions(s, a, r, s2, np.zeros(400, bool), np.zeros(400, bool))
+    env = make_fermi_sim_env(max_episode_steps=10)
+    assert AEDynaSACConfig().aim_above == -0.05 and METRPOConfig().aim_above is None  # measured on SAC only
+    agent = _tiny_sac(epoch_steps=200, max_epochs=1, model_epochs=60)
+    agent.config = agent.config.model_copy(update={"aim_above": None})
+    agent.setup(env.observation_space, env.action_space)
+    agent.learn_offline(data, budget=200)
+    near = (peak + np.array([0.05, -0.04, 0.03, -0.05])).astype(np.float32)
+    far = np.array([0.05, 0.95, 0.05, 0.05], np.float32)
+    policy_near, policy_far = agent.predict(near)[0], agent.predict(far)[0]
+
+    agent.config = agent.config.model_copy(update={"aim_above": -0.05})
+    aimed_near, aimed_far = agent.predict(near)[0], agent.predict(far)[0]
+    assert np.all(np.abs(aimed_near) <= 1 / 12 + 1e-6)
+    assert np.linalg.norm(near + aimed_near - peak) < 0.02 < np.linalg.norm(near + policy_near - peak)
+    np.testing.assert_array_equal(aimed_far, policy_far)  # the top is out of reach: the policy's step
+    np.testing.assert_array_equal(agent.predict(near)[0], aimed_near)  # deterministic
+    restored = AEDynaSAC.load(agent.save())
+    np.testing.assert_allclose(restored.predict(near)[0], aimed_near, atol=1e-6)  # the option is saved
 
 
 def test_refits_follow_real_steps_when_frozen_readings_are_not_learned_from(tmp_path: Path) -> None:

@@ -29,6 +29,7 @@ import io
 import json
 import time
 import zipfile
+from functools import cache
 from typing import Annotated, Any, ClassVar, Literal, Self, cast
 
 import gymnasium as gym
@@ -49,6 +50,15 @@ from agents.model_env import ModelVecEnv, UncertaintyMode, evaluate_on_members, 
 
 AIM_POINTS = 512  # search points per round of the final approach (`AEDyna._aimed`)
 AIM_ROUNDS = 3  # rounds, each in a box a quarter as wide around the best so far
+AIM_DESCRIPTION = ("the final approach: when the model's best setting within one step is rated at least this "
+                   "reward (-0.05: I >= 0.95), step there instead of where the policy points; None: the policy alone")
+
+
+@cache
+def aim_points(dim: int) -> FloatArray:
+    """The final approach's search points in [0, 1]^dim: one fixed scrambled Sobol set, so `predict` is
+    deterministic."""
+    return np.asarray(qmc.Sobol(dim, scramble=True, seed=0).random(AIM_POINTS), dtype=np.float64)
 
 
 def quiet(controller: BaseAlgorithm) -> BaseAlgorithm:
@@ -86,11 +96,7 @@ class AEDynaConfig(BaseModel):
         1e-3, gt=0, le=1, description="a read-back within this (max over axes) of the tracked command, or of the one "
         "before, confirms it; otherwise the command is resynced to the read-back (when the env does not say)",
     )
-    aim_above: float | None = Field(
-        None, ge=-1e6, le=1e6,
-        description="the final approach: when the model's best setting within one step is rated at least this "
-        "reward (-0.05: I >= 0.95), step there instead of where the policy points; None: the policy alone",
-    )
+    aim_above: float | None = Field(None, ge=-1e6, le=1e6, description=AIM_DESCRIPTION)
     ensemble: EnsembleConfig = Field(default_factory=EnsembleConfig)
 
     # The model both variants use by default (issue 15, benchmarks/README.md "The centre kept in the box"):
@@ -129,11 +135,7 @@ class AEDynaSACConfig(AEDynaConfig):
     # verifications' confirmed success from 0.94 to 0.97 (mean over the checkpoints at 200-300 real steps) and
     # the seeds solved within 300 from 5 to 7 of 10 (held-out seeds 10-14: 0 to 3 of 5). ME-TRPO was not
     # measured with it and keeps it off.
-    aim_above: float | None = Field(
-        -0.05, ge=-1e6, le=1e6,
-        description="the final approach: when the model's best setting within one step is rated at least this "
-        "reward (-0.05: I >= 0.95), step there instead of where the policy points; None: the policy alone",
-    )
+    aim_above: float | None = Field(-0.05, ge=-1e6, le=1e6, description=AIM_DESCRIPTION)
 
     epoch_steps: int = Field(1500, ge=1, le=10_000_000, description="synthetic steps per controller epoch")
     max_epochs: int = Field(6, ge=1, le=1000, description="controller epochs per model fit at most")
@@ -224,7 +226,6 @@ class AEDyna(CommandTracker, Agent[AEDynaConfig]):
         self.since_fit = 0  # real steps taken (learnable or not) and rows added since the last model fit
         self.fits = 0
         self.history: list[dict[str, Any]] = []  # per fit: data size, model losses, member scores, epochs
-        self._aim_points: FloatArray | None = None  # the final approach's search points (`_aimed`)
 
     # -- the controller (subclasses) ---------------------------------------------------------------
     def _new_controller(self, env: ModelVecEnv, seed: int) -> BaseAlgorithm:
@@ -372,24 +373,23 @@ class AEDyna(CommandTracker, Agent[AEDynaConfig]):
 
         Why: the confirmed success needs the top of the ridge (per attempt 81 % confirm at the twin's peak,
         39 % at I = 1.00), and a policy trained on synthetic episodes lands near the top but not on it,
-        while the model it was trained on has the top as a fitted parameter. A fixed scrambled Sobol set,
-        searched three times in a shrinking box, keeps `predict` deterministic."""
+        while the model it was trained on has the top as a fitted parameter. The fixed `aim_points`,
+        searched three times in a shrinking box, keep `predict` deterministic."""
         c = self.config
         actions = np.asarray(actions, np.float64)
         if c.aim_above is None or self.model is None or not self.model.fitted or self.model.reward_net is None:
             return actions
         max_action, low, high = self._command_bounds()
-        if self._aim_points is None:
-            self._aim_points = qmc.Sobol(len(max_action), scramble=True, seed=0).random(AIM_POINTS)
+        points = aim_points(len(max_action))
         flat_settings = np.asarray(settings, np.float64).reshape(-1, len(max_action))
         flat_actions = actions.reshape(flat_settings.shape).copy()
         for i, setting in enumerate(flat_settings):
             reach_low, reach_high = np.maximum(setting - max_action, low), np.minimum(setting + max_action, high)
-            best = commanded_setting(setting, flat_actions[i], -max_action, max_action, low, high)
+            best = self.next_command(setting, flat_actions[i])
             value = float(self.model.predict_reward(best[None]).mean())
             box_low, box_high = reach_low, reach_high
             for _ in range(AIM_ROUNDS):
-                candidates = box_low + (box_high - box_low) * self._aim_points
+                candidates = box_low + (box_high - box_low) * points
                 rated = self.model.predict_reward(candidates).mean(axis=0)
                 k = int(np.argmax(rated))
                 if rated[k] > value:

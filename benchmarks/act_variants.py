@@ -12,6 +12,9 @@ checkpoint where it stopped. So each variant's row is what the bench run with th
     python -m benchmarks.act_variants train --algo ae-dyna-sac --env twin --seed 0 --budget 300 --out DIR
     python -m benchmarks.act_variants verify --algo ae-dyna-sac --env twin --seeds 0,1 --dir DIR \\
         --variants '{"policy": {"aim_above": null}, "aim": {"aim_above": -0.05}}' --json OUT.json
+
+`--every-checkpoint --mean-from 200` also verifies the checkpoints after the first 50 / 50 and averages the
+confirmed success from step 200 on: a steadier comparison than one 50 / 50, which turns on one episode.
 """
 
 from __future__ import annotations
@@ -64,35 +67,57 @@ def train(algo: str, env_name: str, seed: int, budget: int, out: Path, noise: fl
     return time.perf_counter() - start
 
 
+def load_variant(algo: str, folder: Path, seed: int, steps: int, variant: dict[str, Any]) -> Any:
+    agent = agent_class(algo).load(checkpoint(folder, algo, seed, steps).read_bytes())
+    agent.config = agent.config.model_copy(update=variant)
+    return agent
+
+
 def verify(algo: str, env_name: str, seed: int, folder: Path, variant: dict[str, Any], noise: float = 0.0,
-           lag: float = 0.0, eval_every: int = 50) -> dict[str, Any]:
-    """One variant of one seed: the bench's verifications of the checkpoints in order, then its final check."""
+           lag: float = 0.0, eval_every: int = 50, every_checkpoint: bool = False) -> dict[str, Any]:
+    """One variant of one seed: the bench's verifications of the checkpoints in order, then its final check.
+
+    `every_checkpoint` goes on verifying past the first 50 / 50, on the same env, so that the curve shows
+    every checkpoint (the bench's row is unchanged: its verifications before the stop see the same episodes).
+    """
     eval_env = make_sim_env(noise, lag, seed + _VERIFY_ENV_SEED, env_name)
     curve: list[list[float]] = []
     solved: int | None = None
-    agent: Any = None
     steps = eval_every
     while checkpoint(folder, algo, seed, steps).exists():
-        agent = agent_class(algo).load(checkpoint(folder, algo, seed, steps).read_bytes())
-        agent.config = agent.config.model_copy(update=variant)
-        result = evaluate(agent, eval_env, VERIFY_EPISODES, VERIFY_SEED)
+        result = evaluate(load_variant(algo, folder, seed, steps, variant), eval_env, VERIFY_EPISODES, VERIFY_SEED)
         curve.append([steps, result.success_rate, result.mean_episode_length, result.measured_success_rate])
-        if result.measured_success_rate >= 1.0:
+        if solved is None and result.measured_success_rate >= 1.0:
             solved = steps
-            break
+            if not every_checkpoint:
+                break
         steps += eval_every
-    if agent is None:
+    if not curve:
         raise FileNotFoundError(f"no checkpoint {checkpoint(folder, algo, seed, eval_every)}")
-    final = evaluate(agent, make_sim_env(noise, lag, seed + _FINAL_ENV_SEED, env_name), FINAL_EPISODES, FINAL_SEED)
-    return {"seed": seed, "steps_to_solve": solved, "steps_used": int(curve[-1][0]),
+    stopped = solved if solved is not None else int(curve[-1][0])
+    final = evaluate(load_variant(algo, folder, seed, stopped, variant),
+                     make_sim_env(noise, lag, seed + _FINAL_ENV_SEED, env_name), FINAL_EPISODES, FINAL_SEED)
+    return {"seed": seed, "steps_to_solve": solved, "steps_used": stopped,
             "final_success_rate": final.success_rate, "final_measured_success_rate": final.measured_success_rate,
             "final_mean_episode_length": final.mean_episode_length,
             "final_median_machine_time": final.summary().get("median_machine_time"), "learning_curve": curve}
 
 
-def aggregate(rows: list[dict[str, Any]]) -> dict[str, Any]:
+def mean_confirmed(row: dict[str, Any], from_steps: int) -> float | None:
+    """The confirmed success averaged over the checkpoints from `from_steps` on: steadier than one 50 / 50."""
+    rates = [point[3] for point in row["learning_curve"] if point[0] >= from_steps]
+    return statistics.fmean(rates) if rates else None
+
+
+def aggregate(rows: list[dict[str, Any]], mean_from: int | None = None) -> dict[str, Any]:
     solved = [r["steps_to_solve"] for r in rows]
     finals = [r["final_success_rate"] for r in rows]
+    steady: dict[str, Any] = {}
+    if mean_from is not None:
+        means = [mean_confirmed(r, mean_from) for r in rows]
+        known = [m for m in means if m is not None]
+        steady = {"mean_confirmed_from": mean_from, "per_seed_mean_confirmed": means,
+                  "mean_of_mean_confirmed": statistics.fmean(known) if known else None}
     return {
         "median_steps_to_solve": median_steps_to_solve(solved),
         "solved": f"{sum(s is not None for s in solved)}/{len(solved)}",
@@ -100,6 +125,7 @@ def aggregate(rows: list[dict[str, Any]]) -> dict[str, Any]:
         "median_final_measured_success_rate": statistics.median(r["final_measured_success_rate"] for r in rows),
         "median_final_mean_episode_length": statistics.median(r["final_mean_episode_length"] for r in rows),
         "median_final_machine_time": statistics.median(r["final_median_machine_time"] for r in rows),
+        **steady,
     }
 
 
@@ -118,6 +144,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", "--dir", dest="folder", type=Path, required=True, help="checkpoint folder")
     parser.add_argument("--variants", default='{"policy": {}}', help="JSON: {name: {config field: value}}")
     parser.add_argument("--json", type=Path, help="verify: the result document")
+    parser.add_argument("--every-checkpoint", action="store_true",
+                        help="verify: go on past the first 50 / 50 and verify every checkpoint")
+    parser.add_argument("--mean-from", type=int,
+                        help="verify: also average the confirmed success over the checkpoints from this step on "
+                             "(with --every-checkpoint)")
     args = parser.parse_args(argv)
     torch.set_num_threads(args.threads)
     if args.phase == "train":
@@ -128,18 +159,22 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     if not args.seeds or args.json is None:
         parser.error("verify needs --seeds and --json")
+    if args.mean_from is not None and not args.every_checkpoint:
+        parser.error("--mean-from needs --every-checkpoint (the bench's stop leaves later checkpoints unverified)")
     seeds = [int(s) for s in args.seeds.split(",")]
     variants: dict[str, dict[str, Any]] = json.loads(args.variants)
     document: dict[str, Any] = {"algo": args.algo, "env": args.env, "noise": args.noise, "lag": args.lag,
-                                "seeds": seeds, "eval_every": args.eval_every, "variants": {},
+                                "seeds": seeds, "eval_every": args.eval_every,
+                                "every_checkpoint": args.every_checkpoint, "variants": {},
                                 "load_average": list(os.getloadavg()), "command": " ".join(["python", "-m",
                                                                                            "benchmarks.act_variants",
                                                                                            *sys.argv[1:]])}
     for name, fields in variants.items():
-        rows = [verify(args.algo, args.env, s, args.folder, fields, args.noise, args.lag, args.eval_every)
-                for s in seeds]
-        document["variants"][name] = {"fields": fields, **aggregate(rows), "per_seed": rows}
-        print(name, json.dumps(aggregate(rows)), flush=True)
+        rows = [verify(args.algo, args.env, s, args.folder, fields, args.noise, args.lag, args.eval_every,
+                       args.every_checkpoint) for s in seeds]
+        summary = aggregate(rows, args.mean_from)
+        document["variants"][name] = {"fields": fields, **summary, "per_seed": rows}
+        print(name, json.dumps(summary), flush=True)
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(document, indent=2) + "\n")
     return 0

@@ -16,8 +16,9 @@ On top of that, for every backend alike (`SafetyPolicy` holds the settings):
   is worse by more than a tolerance, and measures once more;
 - every write passes the run's `WriteGuard` (the service's fencing token) immediately
   before it reaches the backend; a refused write ends the run without any restoring move;
-- each write stays within `max_step` of the last command *and* of the latest read-back
-  (a lagging read-back cannot add up to a double step); a read-back that neither explains
+- each write stays within `max_step` of the last command *and* of the latest read-back that
+  placed the machine at the last command or the one before (a lagging read-back cannot add up
+  to a double step, and one write behind it still lets a ramp go on); a read-back that neither explains
   is someone else's move: the run stops with `MovedFromOutside` and restores nothing;
 - a start outside the limits is reported and ramped into them in max-step writes (or
   refused, `outside_limits = "refuse"`); audit rows carry the real old setting.
@@ -258,7 +259,8 @@ class SafeMachine:
         self._checked_command: FloatArray | None = None  # command whose read-back was already checked
         self._restoring = False
         self.write_guard: WriteGuard | None = None
-        self._fresh: FloatArray | None = None  # the latest read-back that agreed with its command
+        self._fresh: FloatArray | None = None  # the latest read-back agreeing with the last command or the one before
+        self._previous_command: FloatArray | None = None  # the command before the last one
         self._adopted: FloatArray | None = None  # the first read-back, until one of our writes reads back
         # Settings the machine may be at: the last agreeing read-back and every command since it.
         self._positions: collections.deque[FloatArray] = collections.deque(maxlen=RECENT_COMMANDS)
@@ -327,6 +329,7 @@ class SafeMachine:
         if not np.allclose(target, values):
             self.clipped_writes += 1
         old = self.current_command()
+        self._previous_command = old
         guard = self.write_guard.guarded(old, target) if self.write_guard is not None else contextlib.nullcontext()
         with guard:  # the fencing check sits immediately before the backend write
             self.inner.write_actuators(target)
@@ -363,7 +366,7 @@ class SafeMachine:
         outside the limits: the next write's step is measured from where the machine really is)."""
         if self.last_command is None:
             raw = np.asarray(self.inner.read_actuators(), dtype=np.float64)
-            self.last_command, self._fresh = raw, raw
+            self.last_command, self._fresh, self._previous_command = raw, raw, None
             self._positions.clear()
             self._positions.append(raw)
             self._checked_command = raw
@@ -387,6 +390,12 @@ class SafeMachine:
             self._fresh = raw
             if command is not self._adopted:
                 self._adopted = None  # synced: our own command read back
+        elif self._previous_command is not None and self._agrees(raw, self._previous_command):
+            # A read-back one write behind (FERMI's stale read-backs: the previous command) still places the
+            # machine at the command before: the next write may go one step from there. Anchored only on
+            # agreeing read-backs, a burst of them held every write of the burst at the last one that agreed
+            # (the FERMI twin: 30 % stale, in bursts of ~4 writes; measured in benchmarks/README.md).
+            self._fresh = raw
         return raw
 
     def _check_stale(self, raw: FloatArray, command: FloatArray) -> FloatArray:

@@ -125,3 +125,23 @@ def test_window_around_the_current_setting() -> None:
     np.testing.assert_allclose(window.to_raw(np.full(4, 0.5)), REFERENCE + 1000)
     config = FermiSimConfig.model_validate({"name": "s", "window": "current", "on_abort": "hold", "floor": 0.2})
     assert config.window_mode == "current" and config.safety_policy().floor == 0.2
+
+
+
+def test_a_read_back_one_write_behind_lets_a_ramp_go_on_a_step_from_where_it_places_the_machine() -> None:
+    """FERMI's stale read-backs return the previous command, in bursts (the twin: 30 %, ~4 writes). Anchored
+    only on read-backs that agree with the last command, a burst held three axes asked to ramp at the last
+    read-back that agreed while a fourth made small moves (so no read-back ever agreed): the FERMI twin's
+    policies sat at zero intensity for up to 8 writes. One write behind still says where the machine was:
+    the ramp goes on, and no write is ever more than a step from the machine's latest read-back."""
+    machine = safe(lag=0.95, lag_persistence=0.95, seed=0)  # stale 95 % of the time, in long bursts
+    step = machine.max_step
+    start = machine.current_command()
+    ask = np.array([5.0, 5.0, 5.0, 0.3]) * step  # three axes far, one a small move each write
+    for _ in range(8):
+        before = np.asarray(machine.inner.read_actuators(), dtype=np.float64)
+        machine.write_actuators(machine.current_command() + ask)
+        assert np.all(np.abs(machine.last_command - before) <= step + machine.policy.readback_tolerance + 1e-9)
+    assert machine.readback.stale >= 6  # the read-back really lagged
+    ramped = ((machine.last_command - start) / step)[:3]
+    assert np.all(ramped >= 3.9)  # a step per two writes (anchored on agreeing read-backs only: ~1)

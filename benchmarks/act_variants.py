@@ -13,6 +13,7 @@ checkpoint where it stopped. So each variant's row is what the bench run with th
     python -m benchmarks.act_variants verify --algo ae-dyna-sac --env twin --seeds 0,1 --dir DIR \\
         --variants '{"policy": {"aim_above": null}, "aim": {"aim_above": -0.05}}' --json OUT.json
 
+`merge --inputs A.json B.json --json OUT.json` joins verify runs of other seeds made side by side.
 `--every-checkpoint --mean-from 200` also verifies the checkpoints after the first 50 / 50 and averages the
 confirmed success from step 200 on: a steadier comparison than one 50 / 50, which turns on one episode.
 """
@@ -129,10 +130,28 @@ def aggregate(rows: list[dict[str, Any]], mean_from: int | None = None) -> dict[
     }
 
 
+def merge(documents: list[dict[str, Any]]) -> dict[str, Any]:
+    """One document from verify runs of other seeds (run side by side): per variant, all seeds' rows."""
+    first = documents[0]
+    same = ("algo", "env", "noise", "lag", "eval_every", "every_checkpoint")
+    for other in documents[1:]:
+        if any(other.get(k) != first.get(k) for k in same) or set(other["variants"]) != set(first["variants"]):
+            raise ValueError(f"documents differ in {same} or in their variants; merge only runs of one protocol")
+    merged: dict[str, Any] = {**{k: first.get(k) for k in same}, "seeds": [], "variants": {},
+                              "merged_from": [{"command": d["command"], "load_average": d["load_average"]}
+                                              for d in documents]}
+    for name, first_variant in first["variants"].items():
+        rows = sorted((row for d in documents for row in d["variants"][name]["per_seed"]), key=lambda r: r["seed"])
+        mean_from = first_variant.get("mean_confirmed_from")
+        merged["variants"][name] = {"fields": first_variant["fields"], **aggregate(rows, mean_from), "per_seed": rows}
+    merged["seeds"] = [row["seed"] for row in merged["variants"][next(iter(first["variants"]))]["per_seed"]]
+    return merged
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m benchmarks.act_variants", description=__doc__.split("\n")[0])
-    parser.add_argument("phase", choices=("train", "verify"))
-    parser.add_argument("--algo", required=True)
+    parser.add_argument("phase", choices=("train", "verify", "merge"))
+    parser.add_argument("--algo")
     parser.add_argument("--env", default="twin", choices=("sim", "twin"))
     parser.add_argument("--noise", type=float, default=0.0)
     parser.add_argument("--lag", type=float, default=0.0)
@@ -141,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--budget", type=int, default=300)
     parser.add_argument("--eval-every", type=int, default=50)
     parser.add_argument("--threads", type=int, default=1)
-    parser.add_argument("--out", "--dir", dest="folder", type=Path, required=True, help="checkpoint folder")
+    parser.add_argument("--out", "--dir", dest="folder", type=Path, help="checkpoint folder")
     parser.add_argument("--variants", default='{"policy": {}}', help="JSON: {name: {config field: value}}")
     parser.add_argument("--json", type=Path, help="verify: the result document")
     parser.add_argument("--every-checkpoint", action="store_true",
@@ -149,7 +168,15 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--mean-from", type=int,
                         help="verify: also average the confirmed success over the checkpoints from this step on "
                              "(with --every-checkpoint)")
+    parser.add_argument("--inputs", type=Path, nargs="+", help="merge: verify documents of other seeds")
     args = parser.parse_args(argv)
+    if args.phase == "merge":
+        if not args.inputs or args.json is None:
+            parser.error("merge needs --inputs and --json")
+        args.json.write_text(json.dumps(merge([json.loads(p.read_text()) for p in args.inputs]), indent=2) + "\n")
+        return 0
+    if args.algo is None or args.folder is None:
+        parser.error(f"{args.phase} needs --algo and --out/--dir")
     torch.set_num_threads(args.threads)
     if args.phase == "train":
         if args.seed is None:

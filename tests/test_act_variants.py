@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import copy
+import json
 from pathlib import Path
 
 import pytest
@@ -43,3 +45,19 @@ def test_mean_from_without_every_checkpoint_is_refused(checkpoints: Path, capsys
                            "--json", str(checkpoints / "out.json"), "--mean-from", "20"])
     assert exit_info.value.code == 2
     assert "--mean-from needs --every-checkpoint" in capsys.readouterr().err
+
+
+def test_merge_joins_seeds_and_refuses_other_protocols(checkpoints: Path) -> None:
+    out = checkpoints / "seed0.json"
+    assert act_variants.main(["verify", "--algo", "naf", "--env", "sim", "--seeds", "0", "--dir", str(checkpoints),
+                              "--eval-every", "10", "--every-checkpoint", "--mean-from", "20", "--json", str(out)]) == 0
+    document = json.loads(out.read_text())
+    other_seed = copy.deepcopy(document)
+    other_seed["variants"]["policy"]["per_seed"][0]["seed"] = 7
+    merged = act_variants.merge([other_seed, document])
+    assert merged["seeds"] == [0, 7]
+    policy = merged["variants"]["policy"]
+    assert policy["solved"].endswith("/2") and len(policy["per_seed_mean_confirmed"]) == 2
+    noisy = {**document, "noise": 0.03}
+    with pytest.raises(ValueError, match="merge only runs of one protocol"):
+        act_variants.merge([document, noisy])

@@ -96,7 +96,12 @@ class AEDynaConfig(BaseModel):
         1e-3, gt=0, le=1, description="a read-back within this (max over axes) of the tracked command, or of the one "
         "before, confirms it; otherwise the command is resynced to the read-back (when the env does not say)",
     )
-    aim_above: float | None = Field(None, ge=-1e6, le=1e6, description=AIM_DESCRIPTION)
+    # On by default for both variants (issue 13, benchmarks/README.md "the final approach"). AE-DYNA-SAC, twin
+    # seeds 0-9: the verifications' confirmed success from 0.94 to 0.97 (mean over the checkpoints at 200-300
+    # real steps), seeds solved within 300 from 5 to 7 of 10 (held-out 10-14: 0 to 3 of 5). ME-TRPO, twin seeds
+    # 0-9 within 450: solved 9 to 10 of 10, median 300 to 100 real steps, confirmed success 0.985 to 0.997 (mean
+    # over the checkpoints at 250-450).
+    aim_above: float | None = Field(-0.05, ge=-1e6, le=1e6, description=AIM_DESCRIPTION)
     ensemble: EnsembleConfig = Field(default_factory=EnsembleConfig)
 
     # The model both variants use by default (issue 15, benchmarks/README.md "The centre kept in the box"):
@@ -131,11 +136,6 @@ class AEDynaSACConfig(AEDynaConfig):
     """
 
     terminate_above: float | None = Field(None, description="reward ending a synthetic episode; None: never")
-    # On by default (issue 13, benchmarks/README.md "the final approach"): on twin seeds 0-9 it raised the
-    # verifications' confirmed success from 0.94 to 0.97 (mean over the checkpoints at 200-300 real steps) and
-    # the seeds solved within 300 from 5 to 7 of 10 (held-out seeds 10-14: 0 to 3 of 5). ME-TRPO was not
-    # measured with it and keeps it off.
-    aim_above: float | None = Field(-0.05, ge=-1e6, le=1e6, description=AIM_DESCRIPTION)
 
     epoch_steps: int = Field(1500, ge=1, le=10_000_000, description="synthetic steps per controller epoch")
     max_epochs: int = Field(6, ge=1, le=1000, description="controller epochs per model fit at most")

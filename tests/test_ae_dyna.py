@@ -295,7 +295,7 @@ def test_the_final_approach_steps_to_the_models_top_only_where_the_model_rates_i
     r = -(1 - np.exp(-np.sum(((s2 - peak) / 0.15) ** 2, axis=1)))
     data = Transitions(s, a, r, s2, np.zeros(400, bool), np.zeros(400, bool))
     env = make_fermi_sim_env(max_episode_steps=10)
-    assert AEDynaSACConfig().aim_above == -0.05 and METRPOConfig().aim_above is None  # measured on SAC only
+    assert AEDynaSACConfig().aim_above == METRPOConfig().aim_above == -0.05  # on by default, measured on both
     agent = _tiny_sac(epoch_steps=200, max_epochs=1, model_epochs=60)
     agent.config = agent.config.model_copy(update={"aim_above": None})
     agent.setup(env.observation_space, env.action_space)

@@ -152,6 +152,17 @@ class NAF2Config(NAFConfig):
     reward transform mattered far more in every measurement.
     """
 
+    # On by default for NAF2 (issue 13, benchmarks/README.md "A read-back one write behind"): since the safety layer
+    # lets a ramp go on through a burst of stale read-backs, the read-back is the previous command far more often
+    # while the machine has moved on. On the twin, seeds 0-4 at 1000 real steps, the final true success fell to
+    # 0.02-0.77 (median 0.15) learning from the read-backs; from the tracked commands it is 0.29-1.00 over seeds
+    # 0-9 (median 0.975; 2 of 10 solved). Noise-free (command and read-back agree) it is a different seeded run
+    # of the same thing: median 650 against 550 real steps on seeds 0-4, seed 2 unsolved within 1000 either way.
+    track_commands: bool = Field(
+        True,
+        description="learn from and act on the tracked commanded setting instead of the read-back "
+        "(predict carries it as the SB3 recurrent state)",
+    )
     smoothing_sigma: float = Field(0.2, ge=0, le=100, description="smoothing noise std, units of the half action range")
     smoothing_clip: float = Field(0.5, ge=0, le=100, description="the smoothing noise is clipped to +-this")
 

@@ -237,7 +237,7 @@ def test_track_commands_learns_from_the_commanded_setting_under_lag() -> None:
     # half the read-backs are stale; the tracked command is wrong only until the first fresh
     # read-back of an episode whose reset read-back was stale
     assert readback_wrong.mean() > 0.3 and tracked_wrong.mean() < 0.3 * readback_wrong.mean()
-    without = make_agent("naf2", FAST, seed=0)
+    without = make_agent("naf2", FAST | {"track_commands": False}, seed=0)
     without.learn(env := _RecordCommands(make_sim_env(0.0, 0.5, seed=0)), budget=200)
     assert without.buffer is not None
     assert np.abs(without.buffer.next_obs[:200].numpy() - np.array(env.commanded)).max(axis=1).__gt__(1e-3).mean() > 0.3
@@ -265,7 +265,7 @@ def test_track_commands_predict_carries_the_command_as_state() -> None:
     _, restart = agent.predict(obs, state, np.array([True]))
     np.testing.assert_allclose(restart[1], agent.next_command(obs, agent.predict(obs)[0]))
     # without tracking the state stays None, as for any SB3 feed-forward policy
-    assert _setup(make_agent("naf2", FAST, seed=1)).predict(obs, state)[1] is None
+    assert _setup(make_agent("naf2", FAST | {"track_commands": False}, seed=1)).predict(obs, state)[1] is None
 
 
 def test_recent_fraction_draws_that_share_from_the_newest_transitions() -> None:

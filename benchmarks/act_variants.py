@@ -162,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--out", "--dir", dest="folder", type=Path, help="checkpoint folder")
     parser.add_argument("--variants", default='{"policy": {}}', help="JSON: {name: {config field: value}}")
-    parser.add_argument("--json", type=Path, help="verify: the result document")
+    parser.add_argument("--json", type=Path, help="verify: the result document; train: its wall time")
     parser.add_argument("--every-checkpoint", action="store_true",
                         help="verify: go on past the first 50 / 50 and verify every checkpoint")
     parser.add_argument("--mean-from", type=int,
@@ -181,8 +181,18 @@ def main(argv: list[str] | None = None) -> int:
     if args.phase == "train":
         if args.seed is None:
             parser.error("train needs --seed")
+        load_before = list(os.getloadavg())
         wall = train(args.algo, args.env, args.seed, args.budget, args.folder, args.noise, args.lag, args.eval_every)
         print(f"seed {args.seed}: {args.budget} real steps in {wall:.0f} s")
+        if args.json is not None:  # the whole training's wall time per real step: an upper bound on its compute
+            args.json.parent.mkdir(parents=True, exist_ok=True)
+            args.json.write_text(json.dumps({
+                "algo": args.algo, "env": args.env, "noise": args.noise, "lag": args.lag, "seed": args.seed,
+                "budget": args.budget, "threads": args.threads, "wall_s": wall,
+                "wall_s_per_real_step": wall / args.budget, "load_average_before": load_before,
+                "load_average_after": list(os.getloadavg()),
+                "command": " ".join(["python", "-m", "benchmarks.act_variants", *sys.argv[1:]]),
+            }, indent=2) + "\n")
         return 0
     if not args.seeds or args.json is None:
         parser.error("verify needs --seeds and --json")

@@ -61,3 +61,13 @@ def test_merge_joins_seeds_and_refuses_other_protocols(checkpoints: Path) -> Non
     noisy = {**document, "noise": 0.03}
     with pytest.raises(ValueError, match="merge only runs of one protocol"):
         act_variants.merge([document, noisy])
+
+
+def test_train_records_its_wall_time_per_real_step(tmp_path: Path) -> None:
+    out = tmp_path / "train.json"
+    assert act_variants.main(["train", "--algo", "naf", "--env", "sim", "--seed", "1", "--budget", "10",
+                              "--eval-every", "10", "--out", str(tmp_path / "ck"), "--json", str(out)]) == 0
+    record = json.loads(out.read_text())
+    assert record["budget"] == 10 and record["threads"] == 1 and record["wall_s"] > 0
+    assert record["wall_s_per_real_step"] == pytest.approx(record["wall_s"] / 10)
+    assert (tmp_path / "ck" / "naf_s1_10.zip").exists()

@@ -170,6 +170,7 @@ def main(argv: list[str] | None = None) -> int:
                              "(with --every-checkpoint)")
     parser.add_argument("--inputs", type=Path, nargs="+", help="merge: verify documents of other seeds")
     args = parser.parse_args(argv)
+    command = " ".join(["python", "-m", "benchmarks.act_variants", *(sys.argv[1:] if argv is None else argv)])
     if args.phase == "merge":
         if not args.inputs or args.json is None:
             parser.error("merge needs --inputs and --json")
@@ -191,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
                 "budget": args.budget, "threads": args.threads, "wall_s": wall,
                 "wall_s_per_real_step": wall / args.budget, "load_average_before": load_before,
                 "load_average_after": list(os.getloadavg()),
-                "command": " ".join(["python", "-m", "benchmarks.act_variants", *sys.argv[1:]]),
+                "command": command,
             }, indent=2) + "\n")
         return 0
     if not args.seeds or args.json is None:
@@ -203,9 +204,7 @@ def main(argv: list[str] | None = None) -> int:
     document: dict[str, Any] = {"algo": args.algo, "env": args.env, "noise": args.noise, "lag": args.lag,
                                 "seeds": seeds, "eval_every": args.eval_every,
                                 "every_checkpoint": args.every_checkpoint, "variants": {},
-                                "load_average": list(os.getloadavg()), "command": " ".join(["python", "-m",
-                                                                                           "benchmarks.act_variants",
-                                                                                           *sys.argv[1:]])}
+                                "load_average": list(os.getloadavg()), "command": command}
     for name, fields in variants.items():
         rows = [verify(args.algo, args.env, s, args.folder, fields, args.noise, args.lag, args.eval_every,
                        args.every_checkpoint) for s in seeds]

@@ -71,3 +71,4 @@ def test_train_records_its_wall_time_per_real_step(tmp_path: Path) -> None:
     assert record["budget"] == 10 and record["threads"] == 1 and record["wall_s"] > 0
     assert record["wall_s_per_real_step"] == pytest.approx(record["wall_s"] / 10)
     assert (tmp_path / "ck" / "naf_s1_10.zip").exists()
+    assert record["command"].startswith("python -m benchmarks.act_variants train --algo naf")

@@ -534,19 +534,15 @@ class ShiftRunner:
                                pipeline_train_run=run.options.get("pipeline_train_run"))
                 trainings.append(row)
         corrections = self.corrections
-        machine_times = [c["machine_time"] for c in corrections]
         retrain = [r for r in trainings if r["schedule"] == "retrain"]
         initial = [r for r in trainings if r["schedule"] == "initial"]
         promotions = [r for r in retrain if (r.get("promotion") or {}).get("promoted")]
+        half = len(corrections) // 2
         return {
             "name": self.strategy,
-            "corrections": len(corrections),
-            "confirmed_true_success_rate": (sum(c["confirmed_true"] for c in corrections) / len(corrections)
-                                            if corrections else None),
-            "reported_success_rate": (sum(c["success"] for c in corrections) / len(corrections)
-                                      if corrections else None),
-            "median_machine_time": statistics.median(machine_times) if machine_times else None,
-            "mean_machine_time": statistics.fmean(machine_times) if machine_times else None,
+            **correction_figures(corrections),
+            # a policy that the drift leaves behind shows in the second half: more hand-overs, longer corrections
+            "halves": [correction_figures(corrections[:half]), correction_figures(corrections[half:])],
             "training_real_steps": sum(r["real_steps"] for r in retrain),
             "retrain_training_steps": sum(r["real_steps"] for r in retrain if r["kind"] == "train"),
             "retrain_verification_steps": sum(r["real_steps"] for r in retrain if r["kind"] == "verify"),
@@ -554,7 +550,6 @@ class ShiftRunner:
             "retrainings": sum(1 for r in retrain if r["kind"] == "train"),
             "promotions": len(promotions),
             "policy_corrections": sum(1 for c in corrections if c["method"] == "policy"),
-            "handed_over": sum(1 for c in corrections if c["handed_over_after"] is not None),
             "preemptions": sum(1 for c in corrections if c["preempted"]),
             "initial_forced": getattr(self, "forced_initial", None),
             "correction_rows": corrections,
@@ -562,6 +557,21 @@ class ShiftRunner:
             "ticks": self.ticks,
             "samples": [[round(h, 4), round(v, 4)] for h, v in self.samples],
         }
+
+
+def correction_figures(corrections: list[dict[str, Any]]) -> dict[str, Any]:
+    """What the operator sees of a set of corrections: how many reached a confirmed true target, their
+    machine time (writes + readings), and how many a policy handed over to the default optimiser."""
+    machine_times = [c["machine_time"] for c in corrections]
+    n = len(corrections)
+    return {
+        "corrections": n,
+        "confirmed_true_success_rate": sum(c["confirmed_true"] for c in corrections) / n if n else None,
+        "reported_success_rate": sum(c["success"] for c in corrections) / n if n else None,
+        "median_machine_time": statistics.median(machine_times) if machine_times else None,
+        "mean_machine_time": statistics.fmean(machine_times) if machine_times else None,
+        "handed_over": sum(1 for c in corrections if c["handed_over_after"] is not None),
+    }
 
 
 def settings_of(config: ShiftConfig) -> dict[str, Any]:
@@ -636,15 +646,14 @@ def targets(rows: list[dict[str, Any]]) -> dict[str, Any]:
         if warm["confirmed_true_success_rate"] is not None and cold["confirmed_true_success_rate"] is not None:
             out["warm_success_not_worse_than_cold"] = (
                 warm["confirmed_true_success_rate"] >= cold["confirmed_true_success_rate"])
-    if once and once["correction_rows"]:
-        rows_once = once["correction_rows"]
-        half = len(rows_once) // 2
-        first = [c["confirmed_true"] for c in rows_once[:half]]
-        second = [c["confirmed_true"] for c in rows_once[half:]]
-        if first and second:
-            out["trained_once_first_half_success"] = sum(first) / len(first)
-            out["trained_once_second_half_success"] = sum(second) / len(second)
-            out["trained_once_degrades"] = sum(second) / len(second) < sum(first) / len(first)
+    if once and all(h["corrections"] for h in once.get("halves", [])):
+        first, second = once["halves"]
+        out["trained_once_first_half_success"] = first["confirmed_true_success_rate"]
+        out["trained_once_second_half_success"] = second["confirmed_true_success_rate"]
+        out["trained_once_degrades"] = second["confirmed_true_success_rate"] < first["confirmed_true_success_rate"]
+        # with the hand-over every correction may still succeed: the drift then shows as machine time
+        out["trained_once_median_machine_time_halves"] = [first["median_machine_time"], second["median_machine_time"]]
+        out["trained_once_handed_over_halves"] = [first["handed_over"], second["handed_over"]]
     return out
 
 

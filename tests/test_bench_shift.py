@@ -7,6 +7,7 @@ clock, and the same seed gives the same shift, with the same trips for every str
 from __future__ import annotations
 
 import datetime as dt
+import statistics
 from pathlib import Path
 from typing import Any
 
@@ -104,6 +105,13 @@ def test_policy_corrections_hand_over_to_the_optimiser_when_asked(tmp_path: Path
             assert run.options.get("hand_over_after") == (1 if c["method"] == "policy" else None)  # asked, not 10
             assert c["handed_over_after"] == run.metrics.get("handed_over_after")
     assert row["handed_over"] == sum(c["handed_over_after"] == 1 for c in row["correction_rows"]) >= 1
+    # the halves of the shift split the corrections in order, so the drift's effect can be read off them
+    first, second = row["halves"]
+    assert first["corrections"] + second["corrections"] == row["corrections"] >= 2
+    assert first["handed_over"] + second["handed_over"] == row["handed_over"]
+    half = row["corrections"] // 2
+    assert second["median_machine_time"] == statistics.median(c["machine_time"] for c in row["correction_rows"][half:])
+    assert report["targets"]["trained_once_handed_over_halves"] == [first["handed_over"], second["handed_over"]]
 
 
 def test_the_settings_and_the_contract(tmp_path: Path) -> None:

@@ -74,6 +74,7 @@ class ShiftConfig:
     initial_budget: int = 300  # real steps of the training at the start
     warm_budget: int = 50  # real steps of a warm re-training
     cold_budget: int = 300  # real steps of a re-training from scratch (the initial one's, by default)
+    stored_data_last: int | None = None  # a warm re-training learns from only the latest N stored transitions
     cron: str = "0 */8 * * *"  # the re-training schedule (UTC on the simulated clock)
     verify_episodes: int = 25  # the pipeline's verification of candidate and incumbent (>= 20 to promote)
     fault_every_s: float = 1800.0  # mean time between injector trips (exponential, seeded)
@@ -257,6 +258,8 @@ class ShiftRunner:
         body = {"name": name, "machine": MACHINE, "cron": cron, "algorithm": self.config.algorithm,
                 "budget": budget, "params": self.config.params, "verify_episodes": self.config.verify_episodes,
                 "warm_start": warm_start, "seed": self.config.seed}
+        if warm_start == "data+policy" and self.config.stored_data_last is not None:
+            body["stored_data_last"] = self.config.stored_data_last  # forget what the drift made stale
         created = self.post("/schedules", json=body)
         with self.sessions() as session:  # the API computes the first due time on the wall clock
             schedule = session.get_one(Schedule, created["id"])
@@ -625,6 +628,8 @@ def command_line(config: ShiftConfig, strategies: tuple[str, ...]) -> str:
              f"--verify-episodes {config.verify_episodes} --fault-every-min {config.fault_every_s / 60:g} "
              f"--hand-over-after {config.hand_over_after} --on-training {config.on_training} "
              f"--threads {config.threads}"]
+    if config.stored_data_last is not None:
+        parts.append(f"--stored-data-last {config.stored_data_last}")
     if tuple(strategies) != STRATEGIES:
         parts.append(f"--strategies {','.join(strategies)}")
     return " ".join(parts)

@@ -12,11 +12,11 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from sqlalchemy import select
+from sqlalchemy import func, select
 
 from benchmarks import shift
 from service.db.engine import make_engine, make_sessionmaker
-from service.db.models import AuditEvent, Run, RunStatus, Schedule
+from service.db.models import AuditEvent, Run, RunStatus, Schedule, TransitionRow
 from tests.service import toy_agent
 
 toy_agent.register()
@@ -112,6 +112,19 @@ def test_policy_corrections_hand_over_to_the_optimiser_when_asked(tmp_path: Path
     half = row["corrections"] // 2
     assert second["median_machine_time"] == statistics.median(c["machine_time"] for c in row["correction_rows"][half:])
     assert report["targets"]["trained_once_handed_over_halves"] == [first["handed_over"], second["handed_over"]]
+
+
+def test_a_warm_re_training_forgets_all_but_the_latest_stored_transitions_when_asked(tmp_path: Path) -> None:
+    config = shift.ShiftConfig(**{**SHORT.__dict__, "stored_data_last": 30})
+    report = shift.run(config, ("warm-retrain",), workdir=tmp_path)
+    assert "--stored-data-last 30" in report["command"]
+    retrains = [t for t in _rows(report, "warm-retrain")["training_rows"]
+                if t["kind"] == "train" and t["schedule"] == "retrain"]
+    assert retrains and all(t["stored_transitions"] == 30 for t in retrains)  # the store holds more by then
+    with _sessions(tmp_path, "warm-retrain")() as session:
+        schedule = session.scalars(select(Schedule).where(Schedule.name == "retrain")).one()
+        assert schedule.options["stored_data_last"] == 30
+        assert session.scalar(select(func.count()).select_from(TransitionRow)) > 60
 
 
 def test_the_settings_and_the_contract(tmp_path: Path) -> None:

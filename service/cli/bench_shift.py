@@ -25,6 +25,9 @@ def bench_shift(
     initial_budget: int = typer.Option(300, "--initial-budget", min=1, help="Real steps of the first training."),
     warm_budget: int = typer.Option(50, "--warm-budget", min=1, help="Real steps of a warm re-training."),
     cold_budget: int = typer.Option(300, "--cold-budget", min=1, help="Real steps of a re-training from scratch."),
+    stored_data_last: int | None = typer.Option(
+        None, "--stored-data-last", min=1,
+        help="A warm re-training learns from only the latest N stored transitions (default: all)."),
     cron: str = typer.Option("0 */8 * * *", "--cron", help="Re-training schedule (UTC of the simulated clock)."),
     verify_episodes: int = typer.Option(25, "--verify-episodes", min=1,
                                         help="Episodes of the pipeline's verifications (20 confirmed promote)."),
@@ -66,7 +69,8 @@ def bench_shift(
         raise typer.BadParameter(problem, param_hint="--cron")
     config = shift.ShiftConfig(env=env, regime=regime, hours=hours, seed=seed, algorithm=algorithm,
                                params=_pairs(param, "--param"), initial_budget=initial_budget,
-                               warm_budget=warm_budget, cold_budget=cold_budget, cron=cron,
+                               warm_budget=warm_budget, cold_budget=cold_budget,
+                               stored_data_last=stored_data_last, cron=cron,
                                verify_episodes=verify_episodes, fault_every_s=fault_every_min * 60,
                                correct_max_steps=correct_max_steps, hand_over_after=hand_over_after,
                                on_training=on_training, threads=threads)

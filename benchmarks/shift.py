@@ -75,6 +75,9 @@ class ShiftConfig:
     warm_budget: int = 50  # real steps of a warm re-training
     cold_budget: int = 300  # real steps of a re-training from scratch (the initial one's, by default)
     stored_data_last: int | None = None  # a warm re-training learns from only the latest N stored transitions
+    # besides the cron, re-train when the median machine time of the last K corrections is above T
+    trigger_corrections: int | None = None
+    trigger_machine_time: float | None = None
     cron: str = "0 */8 * * *"  # the re-training schedule (UTC on the simulated clock)
     verify_episodes: int = 25  # the pipeline's verification of candidate and incumbent (>= 20 to promote)
     fault_every_s: float = 1800.0  # mean time between injector trips (exponential, seeded)
@@ -260,6 +263,9 @@ class ShiftRunner:
                 "warm_start": warm_start, "seed": self.config.seed}
         if warm_start == "data+policy" and self.config.stored_data_last is not None:
             body["stored_data_last"] = self.config.stored_data_last  # forget what the drift made stale
+        if name == "retrain" and self.config.trigger_corrections is not None:
+            body.update(trigger_corrections=self.config.trigger_corrections,
+                        trigger_machine_time=self.config.trigger_machine_time)
         created = self.post("/schedules", json=body)
         with self.sessions() as session:  # the API computes the first due time on the wall clock
             schedule = session.get_one(Schedule, created["id"])
@@ -530,6 +536,7 @@ class ShiftRunner:
                        "preemptions": int((run.progress or {}).get("preemptions", 0)),
                        "stored_transitions": (run.progress or {}).get("stored_transitions")}
                 if run.kind == "train":
+                    row["fired_by"] = "trigger" if run.options.get("trigger") else "cron"
                     row["promotion"] = run.metrics.get("promotion")
                     row["policy_id"] = run.result_policy_id
                 else:
@@ -630,6 +637,9 @@ def command_line(config: ShiftConfig, strategies: tuple[str, ...]) -> str:
              f"--threads {config.threads}"]
     if config.stored_data_last is not None:
         parts.append(f"--stored-data-last {config.stored_data_last}")
+    if config.trigger_corrections is not None:
+        parts.append(f"--trigger-corrections {config.trigger_corrections} "
+                     f"--trigger-machine-time {config.trigger_machine_time:g}")
     if tuple(strategies) != STRATEGIES:
         parts.append(f"--strategies {','.join(strategies)}")
     return " ".join(parts)

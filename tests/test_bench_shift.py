@@ -127,6 +127,21 @@ def test_a_warm_re_training_forgets_all_but_the_latest_stored_transitions_when_a
         assert session.scalar(select(func.count()).select_from(TransitionRow)) > 60
 
 
+def test_longer_corrections_trigger_a_re_training_between_the_cron_times(tmp_path: Path) -> None:
+    # a cron that never comes in the shift: every re-training is the trigger's
+    config = shift.ShiftConfig(**{**SHORT.__dict__, "cron": "0 0 1 1 *", "trigger_corrections": 1,
+                                  "trigger_machine_time": 1.0})
+    report = shift.run(config, ("cold-retrain",), workdir=tmp_path)
+    assert "--trigger-corrections 1 --trigger-machine-time 1" in report["command"]
+    retrains = [t for t in _rows(report, "cold-retrain")["training_rows"]
+                if t["kind"] == "train" and t["schedule"] == "retrain"]
+    assert retrains and {t["fired_by"] for t in retrains} == {"trigger"}
+    with _sessions(tmp_path, "cold-retrain")() as session:
+        for t in retrains:
+            why = session.get_one(Run, t["id"]).options["trigger"]
+            assert why["median_machine_time"] > why["median_machine_time_above"] == 1.0
+
+
 def test_the_settings_and_the_contract(tmp_path: Path) -> None:
     report = shift.run(SHORT.__class__(**{**SHORT.__dict__, "hours": 0.1}), ("no-policy",), workdir=tmp_path)
     row = report["strategies"][0]

@@ -28,6 +28,11 @@ def bench_shift(
     stored_data_last: int | None = typer.Option(
         None, "--stored-data-last", min=1,
         help="A warm re-training learns from only the latest N stored transitions (default: all)."),
+    trigger_corrections: int | None = typer.Option(
+        None, "--trigger-corrections", min=1,
+        help="Also re-train when the median machine time of this many corrections is above --trigger-machine-time."),
+    trigger_machine_time: float | None = typer.Option(
+        None, "--trigger-machine-time", min=1.0, help="Writes + readings per correction."),
     cron: str = typer.Option("0 */8 * * *", "--cron", help="Re-training schedule (UTC of the simulated clock)."),
     verify_episodes: int = typer.Option(25, "--verify-episodes", min=1,
                                         help="Episodes of the pipeline's verifications (20 confirmed promote)."),
@@ -67,10 +72,14 @@ def bench_shift(
     problem = cron_problem(cron)
     if problem:
         raise typer.BadParameter(problem, param_hint="--cron")
+    if (trigger_corrections is None) != (trigger_machine_time is None):
+        raise typer.BadParameter("give --trigger-corrections and --trigger-machine-time together",
+                                 param_hint="--trigger-corrections")
     config = shift.ShiftConfig(env=env, regime=regime, hours=hours, seed=seed, algorithm=algorithm,
                                params=_pairs(param, "--param"), initial_budget=initial_budget,
                                warm_budget=warm_budget, cold_budget=cold_budget,
-                               stored_data_last=stored_data_last, cron=cron,
+                               stored_data_last=stored_data_last, trigger_corrections=trigger_corrections,
+                               trigger_machine_time=trigger_machine_time, cron=cron,
                                verify_episodes=verify_episodes, fault_every_s=fault_every_min * 60,
                                correct_max_steps=correct_max_steps, hand_over_after=hand_over_after,
                                on_training=on_training, threads=threads)

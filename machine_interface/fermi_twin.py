@@ -82,7 +82,8 @@ def twin_intensity(
 ) -> FloatArray:
     d = states - center
     q = np.maximum(np.einsum("...i,ij,...j->...", d, matrix, d), 0.0)
-    return np.asarray(amp * np.exp(-((q / 2.0) ** beta)), dtype=np.float64)
+    with np.errstate(over="ignore"):  # far in the dark (q / 2) ** beta overflows to inf: exp(-inf) = 0, as it should
+        return np.asarray(amp * np.exp(-((q / 2.0) ** beta)), dtype=np.float64)
 
 
 # -- fitting ---------------------------------------------------------------------------------

@@ -124,9 +124,8 @@ class NAFConfig(BaseModel):
     # setting (the env's info["estimate"]: the mean of their fresh shots, the triggering reading left out,
     # so not biased by having been selected). Near the top, where one reading's noise (~8 % on the twin)
     # is as wide as the success band, that estimate ranks settings far better than the single reading.
-    # Measured on the twin (1000 steps; benchmarks/README.md, issue 13): seeds 0-9 median final true
-    # success 0.63 against 0.53 (better on seven seeds, worse on three), but on seed 10, not looked at
-    # before, 0.05 against 0.84: not a robust default, so it is off.
+    # Off for plain NAF (never measured there). On for NAF2 since the read-back anchor (NAF2Config below); before
+    # the anchor, learning from read-backs, it was not robust on the twin (seed 10: 0.05 against 0.84 true).
     reward_from_estimate: bool = Field(
         False, description="learn from the confirmation's estimate of the intensity where the env confirmed a "
         "reading (reward - intensity + estimate), instead of the single reading that triggered it",
@@ -162,6 +161,15 @@ class NAF2Config(NAFConfig):
         True,
         description="learn from and act on the tracked commanded setting instead of the read-back "
         "(predict carries it as the SB3 recurrent state)",
+    )
+    # On by default for NAF2 (issue 13, benchmarks/README.md "NAF2 learns from the confirmation's estimate"): on the
+    # twin, seeds 0-9 at 1000 real steps, 5 of 10 solved against 2 (measured final success 0.94 against 0.89, length
+    # 4.79 against 5.29; seed 2 falls from 0.99 to 0.17 true), held-out seeds 10-13 2 of 4 against 1 (true 0.98-1.00
+    # against 0.53-1.00); noise 0.03 + lag 0.3 5 of 5 solved, median 950, against 4 of 5, 900. Readings that are exact
+    # (the noise-free simulator) are their own estimate: the same run either way.
+    reward_from_estimate: bool = Field(
+        True, description="learn from the confirmation's estimate of the intensity where the env confirmed a "
+        "reading (reward - intensity + estimate), instead of the single reading that triggered it",
     )
     smoothing_sigma: float = Field(0.2, ge=0, le=100, description="smoothing noise std, units of the half action range")
     smoothing_clip: float = Field(0.5, ge=0, le=100, description="the smoothing noise is clipped to +-this")

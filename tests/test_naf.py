@@ -312,7 +312,7 @@ def test_n_step_rows_sum_the_transformed_rewards_within_an_episode() -> None:
 
 def test_reward_from_estimate_learns_the_confirmation_estimate_not_the_triggering_reading() -> None:
     """On the twin (8 % noise) a reading above the threshold is confirmed by more readings; with
-    `reward_from_estimate` the stored reward is -(1 - their estimate), elsewhere the reading's."""
+    `reward_from_estimate` (NAF2's default) the stored reward is -(1 - their estimate), elsewhere the reading's."""
     def rows(params: dict[str, Any]) -> tuple[np.ndarray, list[dict[str, Any]]]:
         env = make_sim_env(0.0, 0.0, seed=3, env_name="twin")
         infos: list[dict[str, Any]] = []
@@ -326,10 +326,10 @@ def test_reward_from_estimate_learns_the_confirmation_estimate_not_the_triggerin
         learnable = [i for i in infos if i.get("learnable", True)]  # frozen readings are not stored
         return agent.buffer.rewards[: len(agent.buffer)].numpy().astype(np.float64), learnable
 
-    plain, infos = rows({})
+    plain, infos = rows({"reward_from_estimate": False})
     confirmed = np.array([i.get("confirmation") is not None for i in infos])
     assert 0 < confirmed.sum() < len(infos)
-    estimate, _ = rows({"reward_from_estimate": True})  # the same seeded run: the same readings
+    estimate, _ = rows({})  # NAF2's default; the same seeded run: the same readings
     reading = np.array([i["intensity"] for i in infos])
     est = np.array([i["estimate"] for i in infos])
     np.testing.assert_allclose(plain, -(1.0 - reading), atol=1e-6)

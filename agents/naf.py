@@ -164,8 +164,8 @@ class NAF2Config(NAFConfig):
     )
     # On by default for NAF2 (issue 13, benchmarks/README.md "NAF2 learns from the confirmation's estimate"): on the
     # twin, seeds 0-9 at 1000 real steps, 5 of 10 solved against 2 (measured final success 0.94 against 0.89, length
-    # 4.79 against 5.29; seed 2 falls from 0.99 to 0.17 true), held-out seeds 10-13 2 of 4 against 1 (true 0.98-1.00
-    # against 0.53-1.00); noise 0.03 + lag 0.3 5 of 5 solved, median 950, against 4 of 5, 900. Readings that are exact
+    # 4.79 against 5.29; seed 2 falls from 0.99 to 0.17 true), held-out seeds 10-14 2 of 5 against 1 (true median 1.00
+    # against 0.80); noise 0.03 + lag 0.3 5 of 5 solved, median 950, against 4 of 5, 900. Readings that are exact
     # (the noise-free simulator) are their own estimate: the same run either way.
     reward_from_estimate: bool = Field(
         True, description="learn from the confirmation's estimate of the intensity where the env confirmed a "

@@ -157,20 +157,13 @@ class NAF2Config(NAFConfig):
     # 0.02-0.77 (median 0.15) learning from the read-backs; from the tracked commands it is 0.29-1.00 over seeds
     # 0-9 (median 0.975; 2 of 10 solved). Noise-free (command and read-back agree) it is a different seeded run
     # of the same thing: median 650 against 550 real steps on seeds 0-4, seed 2 unsolved within 1000 either way.
-    track_commands: bool = Field(
-        True,
-        description="learn from and act on the tracked commanded setting instead of the read-back "
-        "(predict carries it as the SB3 recurrent state)",
-    )
+    track_commands: bool = Field(True, description=NAFConfig.model_fields["track_commands"].description)
     # On by default for NAF2 (issue 13, benchmarks/README.md "NAF2 learns from the confirmation's estimate"): on the
     # twin, seeds 0-9 at 1000 real steps, 5 of 10 solved against 2 (measured final success 0.94 against 0.89, length
     # 4.79 against 5.29; seed 2 falls from 0.99 to 0.17 true), held-out seeds 10-14 2 of 5 against 1 (true median 1.00
     # against 0.80); noise 0.03 + lag 0.3 5 of 5 solved, median 950, against 4 of 5, 900. Readings that are exact
     # (the noise-free simulator) are their own estimate: the same run either way.
-    reward_from_estimate: bool = Field(
-        True, description="learn from the confirmation's estimate of the intensity where the env confirmed a "
-        "reading (reward - intensity + estimate), instead of the single reading that triggered it",
-    )
+    reward_from_estimate: bool = Field(True, description=NAFConfig.model_fields["reward_from_estimate"].description)
     smoothing_sigma: float = Field(0.2, ge=0, le=100, description="smoothing noise std, units of the half action range")
     smoothing_clip: float = Field(0.5, ge=0, le=100, description="the smoothing noise is clipped to +-this")
 

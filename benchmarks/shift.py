@@ -661,7 +661,7 @@ def targets(rows: list[dict[str, Any]]) -> dict[str, Any]:
         if warm["confirmed_true_success_rate"] is not None and cold["confirmed_true_success_rate"] is not None:
             out["warm_success_not_worse_than_cold"] = (
                 warm["confirmed_true_success_rate"] >= cold["confirmed_true_success_rate"])
-    if once and all(h["corrections"] for h in once.get("halves", [])):
+    if once and all(h["corrections"] for h in once["halves"]):
         first, second = once["halves"]
         out["trained_once_first_half_success"] = first["confirmed_true_success_rate"]
         out["trained_once_second_half_success"] = second["confirmed_true_success_rate"]

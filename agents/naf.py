@@ -166,6 +166,11 @@ class NAF2Config(NAFConfig):
     reward_from_estimate: bool = Field(True, description=NAFConfig.model_fields["reward_from_estimate"].description)
     smoothing_sigma: float = Field(0.2, ge=0, le=100, description="smoothing noise std, units of the half action range")
     smoothing_clip: float = Field(0.5, ge=0, le=100, description="the smoothing noise is clipped to +-this")
+    # The min of the twins is pessimistic by about the spread of their errors, and on FERMI the reading noise
+    # grows with the intensity (shot noise is relative): the min then undervalues the top against the slope below.
+    twin_target: Literal["min", "mean"] = Field(
+        "min", description="the TD target's value of the next state: min over the twins (clipped double Q) or mean"
+    )
 
 
 class EnsembleLinear(nn.Module):
@@ -432,7 +437,7 @@ class NAF(CommandTracker, Agent[NAFConfig]):
         Rows spanning `horizon` > 1 steps use their discounted transformed return and gamma^horizon."""
         _, target, _ = self._nets()
         with torch.no_grad():
-            next_v = target(next_obs)[0].min(dim=0).values
+            next_v = self._combine_twins(target(next_obs)[0])
             rewards = self.transform_reward(rewards)
             if self.config.bootstrap_terminal:
                 terminated = torch.zeros_like(terminated)
@@ -445,6 +450,10 @@ class NAF(CommandTracker, Agent[NAFConfig]):
     def _replayed_actions(self, actions: torch.Tensor) -> torch.Tensor:
         """NAF: the actions as stored. NAF2 overrides this with target smoothing."""
         return actions
+
+    def _combine_twins(self, values: torch.Tensor) -> torch.Tensor:
+        """The target value from the members' (members, batch) values: the min (clipped double Q)."""
+        return values.min(dim=0).values
 
     def update(self) -> dict[str, float]:
         """One gradient step of every network on one minibatch, then the Polyak update of the targets."""
@@ -671,3 +680,8 @@ class NAF2(NAF):
         noise = torch.randn(actions.shape, generator=self.torch_gen) * config.smoothing_sigma
         noise = noise.clamp(-config.smoothing_clip, config.smoothing_clip)
         return (actions + noise).clamp(-1.0, 1.0)
+
+    def _combine_twins(self, values: torch.Tensor) -> torch.Tensor:
+        config = self.config
+        assert isinstance(config, NAF2Config)
+        return values.mean(dim=0) if config.twin_target == "mean" else values.min(dim=0).values

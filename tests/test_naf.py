@@ -74,6 +74,9 @@ def test_twin_target_takes_the_min() -> None:
     expected = rewards + 0.9 * (1 - terminated) * torch.minimum(v_each[0], v_each[1])
     assert torch.allclose(y, expected)
     assert torch.allclose(y[terminated == 1], rewards[terminated == 1]), "no bootstrap past termination"
+    agent.config = NAF2Config(gamma=0.9, reward_power=1.0, twin_target="mean")
+    y_mean = agent._td_target(rewards, next_obs, terminated)
+    assert torch.allclose(y_mean, rewards + 0.9 * (1 - terminated) * (v_each[0] + v_each[1]) / 2)
 
 
 def test_reward_power_sharpens_rewards_near_zero() -> None:

@@ -59,6 +59,18 @@ class EvaluationResult:
         """Writes + readings of each episode (empty when the env does not count them)."""
         return [e.writes + e.readings for e in self.episodes if e.writes is not None and e.readings is not None]
 
+    def failure_kinds(self, threshold: float) -> dict[str, int]:
+        """Why the episodes without a confirmed success failed, from their readings (the start's included):
+        `dark` never read a tenth of the threshold (no light found), `below` found light but no reading
+        crossed the threshold, `unconfirmed` crossed it and the success rule did not confirm it."""
+        kinds = {"dark": 0, "below": 0, "unconfirmed": 0}
+        for episode in self.episodes:
+            if episode.measured_success:
+                continue
+            top = max(episode.intensities, default=0.0)
+            kinds["dark" if top < 0.1 * threshold else "below" if top <= threshold else "unconfirmed"] += 1
+        return kinds
+
     def summary(self) -> dict[str, float]:
         out = {
             "success_rate": self.success_rate,

@@ -190,6 +190,8 @@ class SeedResult:
     verify_readings: int = 0
     final_median_machine_time: float | None = None
     compute_s_per_real_step: float | None = None
+    # the final check's episodes without a confirmed success, by why (EvaluationResult.failure_kinds)
+    final_failures: dict[str, int] = field(default_factory=dict)
     extra: dict[str, Any] = field(default_factory=dict)
 
     def as_dict(self) -> dict[str, Any]:
@@ -258,6 +260,7 @@ def run_seed(
         verify_readings=eval_env.machine.readings,
         final_median_machine_time=final.summary().get("median_machine_time"),
         compute_s_per_real_step=compute_s,
+        final_failures=final.failure_kinds(final_env.threshold * final_env.reference_intensity),
     )
 
 

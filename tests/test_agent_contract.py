@@ -15,7 +15,7 @@ import torch
 from agents.ae_dyna import AEDyna
 from agents.base import Agent, Progress
 from agents.data import Transitions
-from agents.evaluation import evaluate
+from agents.evaluation import EpisodeResult, EvaluationResult, evaluate
 from agents.naf import NAF
 from agents.registry import ALGORITHMS, agent_class, config_class, load_agent, make_agent
 from machine_interface.config import make_fermi_sim_env
@@ -235,3 +235,18 @@ def test_the_tracked_command_survives_a_burst_of_stale_read_backs(name: str) -> 
     untracked = make_agent(name, {"track_commands": False}, seed=0)
     untracked.setup(env.observation_space, env.action_space)
     assert untracked.predict(obs, state)[1] is None  # without tracking, a feed-forward policy
+
+
+def test_the_final_checks_failures_are_sorted_by_why_from_their_readings() -> None:
+    def episode(readings: list[float], confirmed: bool) -> EpisodeResult:
+        return EpisodeResult(len(readings) - 1, confirmed, confirmed, readings[0], readings[-1], readings)
+
+    result = EvaluationResult(0.2, 0.2, 10.0, 0.0, [
+        episode([0.0, 0.01, 0.09], False),  # never a tenth of the threshold
+        episode([0.0, 0.5, 0.95], False),  # light, but never above the threshold
+        episode([0.3, 0.97, 0.9], False),  # crossed it, not confirmed
+        episode([0.3, 0.99], True),  # confirmed: not a failure
+        episode([0.01, 0.02, 0.99], False),  # a late crossing that was not confirmed
+    ])
+    assert result.failure_kinds(0.95) == {"dark": 1, "below": 1, "unconfirmed": 2}
+    assert result.failure_kinds(0.05) == {"dark": 0, "below": 0, "unconfirmed": 4}

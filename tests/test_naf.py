@@ -202,6 +202,10 @@ def test_benchmark_harness_json(tmp_path: Path) -> None:
     assert oracle["per_seed"][0]["steps_to_solve"] == 0 and oracle["median_final_mean_episode_length"] < 4.6
     assert [point[0] for point in naf2["per_seed"][0]["learning_curve"]] == [10, 20]
     assert naf2["per_seed"][0]["compute_s_per_real_step"] > 0
+    for run in runs:  # 100 final-check starts: every one without a confirmed success is counted once, by why
+        seed = run["per_seed"][0]
+        assert set(seed["final_failures"]) == {"dark", "below", "unconfirmed"}
+        assert sum(seed["final_failures"].values()) == round(100 * (1 - seed["final_measured_success_rate"]))
     assert png.stat().st_size > 1000
     bad = CliRunner().invoke(app, ["bench", "sample-efficiency", "--algo", "naf2", "--param", "nope=1"])
     assert bad.exit_code == 2 and "nope" in bad.output

@@ -32,7 +32,6 @@ from torch import nn
 
 from agents.base import MAX_BUFFER, MAX_LAYERS, MAX_STEPS, Agent, Callback, CommandTracker, LayerWidth, Progress
 from agents.data import Transitions
-from agents.peak_model import VERTEX_CURVATURE, fit_log_quadratic, vertex
 
 CHECKPOINT_FORMAT = 1
 
@@ -134,20 +133,6 @@ class NAFConfig(BaseModel):
     command_tolerance: float = Field(
         1e-3, gt=0, le=1, description="a read-back within this (max over axes) of the tracked command, or of the one "
         "before, confirms it; otherwise the command is resynced to the read-back",
-    )
-    # The final approach (issue 13). On the twin most of a trained NAF2's missed final-check corrections cross
-    # the threshold and are not confirmed (benchmarks/README.md, "Why NAF2's final checks fail"): mu lands near
-    # the top, where one attempt confirms 17-39 %, not on it (81 % at the peak). The readings it has taken there
-    # say where the top is: a quadratic of log I fitted to the replay buffer's readings near the setting (the
-    # peak-model correction's fit, agents/peak_model.py) has it as its vertex.
-    aim_above: float | None = Field(
-        None, ge=-1e6, le=1e6, description="the final approach: when the vertex of a quadratic of log I fitted to the "
-        "replay buffer's readings within `aim_radius` max steps is within one step and predicted at least this reward "
-        "(-0.05: I >= 0.95), step there instead of to mu; None: mu alone",
-    )
-    aim_radius: float = Field(2.0, gt=0, le=100, description="the final approach's neighbourhood, in max steps")
-    aim_min_readings: int = Field(
-        10, ge=2, le=MAX_BUFFER, description="the final approach needs at least this many readings in its neighbourhood"
     )
 
     def noise_at(self, steps: int, episodes: int) -> float:
@@ -433,40 +418,9 @@ class NAF(CommandTracker, Agent[NAFConfig]):
         if not deterministic:
             sigma = self.config.noise_at(self.steps, self.episodes)
             mu = np.clip(mu + sigma * self.rng.standard_normal(mu.shape), -1.0, 1.0)
-        action = self._aimed(acting_on, mu * high).astype(np.float32)
+        action = (mu * high).astype(np.float32)
         action = action[0] if obs.ndim == 1 else action
         return action, self.tracked_state(acting_on, action)
-
-    def _aimed(self, settings: NDArray[Any], actions: NDArray[Any]) -> NDArray[np.float64]:
-        """The final approach (`aim_above`): the step to the fitted top where it is within one step and rated at
-        least `aim_above`; elsewhere the policy's step. Deterministic (a least-squares fit), not used in training."""
-        c = self.config
-        actions = np.array(actions, dtype=np.float64)
-        buffer, high = self._require_setup()
-        n = len(buffer)
-        if c.aim_above is None or n < c.aim_min_readings:
-            return actions
-        high_box, low_obs, high_obs = self._command_bounds()
-        step = float(np.min(high))
-        readings_at = buffer.next_obs[:n].numpy().astype(np.float64)
-        values = 1.0 + buffer.rewards[:n].numpy().astype(np.float64)  # the env's reward is -(1 - I)
-        flat_settings = np.asarray(settings, dtype=np.float64).reshape(-1, high.size)
-        flat_actions = actions.reshape(flat_settings.shape)
-        for i, setting in enumerate(flat_settings):
-            near = np.max(np.abs(readings_at - setting), axis=1) <= c.aim_radius * step
-            if near.sum() < c.aim_min_readings:
-                continue
-            fit = fit_log_quadratic(readings_at[near], values[near], setting, step)
-            if fit is None:
-                continue
-            level, gradient, hessian = fit
-            jump = np.clip(vertex(gradient, hessian, floor=VERTEX_CURVATURE), -1.0, 1.0)
-            goal = np.clip(setting + step * jump, low_obs, high_obs)
-            d = (goal - setting) / step
-            predicted = float(np.exp(level + gradient @ d + 0.5 * d @ hessian @ d))
-            if predicted - 1.0 >= c.aim_above:
-                flat_actions[i] = np.clip(goal - setting, -high_box, high_box)
-        return flat_actions.reshape(actions.shape)
 
     # -- learning -------------------------------------------------------------------------------
     def transform_reward(self, rewards: torch.Tensor) -> torch.Tensor:

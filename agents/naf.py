@@ -168,6 +168,8 @@ class NAF2Config(NAFConfig):
     smoothing_clip: float = Field(0.5, ge=0, le=100, description="the smoothing noise is clipped to +-this")
     # The min of the twins is pessimistic by about the spread of their errors, and on FERMI the reading noise
     # grows with the intensity (shot noise is relative): the min then undervalues the top against the slope below.
+    # Measured (issue 13, benchmarks/README.md "Held-out seeds 15-19"): the mean solves 5 of 10 twin seeds like the
+    # min, with final true success 0.965 against 0.98 (seeds 1-3 fall to 0.25-0.32). The paper's min stays.
     twin_target: Literal["min", "mean"] = Field(
         "min", description="the TD target's value of the next state: min over the twins (clipped double Q) or mean"
     )

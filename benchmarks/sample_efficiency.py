@@ -260,7 +260,7 @@ def run_seed(
         verify_readings=eval_env.machine.readings,
         final_median_machine_time=final.summary().get("median_machine_time"),
         compute_s_per_real_step=compute_s,
-        final_failures=final.failure_kinds(final_env.threshold * final_env.reference_intensity),
+        final_failures=final.failure_kinds(final_env.threshold),  # the episodes' intensities are relative too
     )
 
 

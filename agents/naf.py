@@ -686,4 +686,4 @@ class NAF2(NAF):
     def _combine_twins(self, values: torch.Tensor) -> torch.Tensor:
         config = self.config
         assert isinstance(config, NAF2Config)
-        return values.mean(dim=0) if config.twin_target == "mean" else values.min(dim=0).values
+        return values.mean(dim=0) if config.twin_target == "mean" else super()._combine_twins(values)

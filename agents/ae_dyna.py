@@ -29,7 +29,6 @@ import io
 import json
 import time
 import zipfile
-from functools import cache
 from typing import Annotated, Any, ClassVar, Literal, Self, cast
 
 import gymnasium as gym
@@ -38,27 +37,15 @@ import torch
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from sb3_contrib import TRPO
-from scipy.stats import qmc
 from stable_baselines3 import SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.logger import Logger
 
+from agents.aim import AIM_DESCRIPTION, aimed_actions
 from agents.base import MAX_BUFFER, MAX_LAYERS, MAX_STEPS, Agent, Callback, CommandTracker, LayerWidth, Progress
 from agents.data import Transitions, commanded_setting
 from agents.dynamics import AnchoredEnsemble, EnsembleConfig, FloatArray
 from agents.model_env import ModelVecEnv, UncertaintyMode, evaluate_on_members, unit_to_action
-
-AIM_POINTS = 512  # search points per round of the final approach (`AEDyna._aimed`)
-AIM_ROUNDS = 3  # rounds, each in a box a quarter as wide around the best so far
-AIM_DESCRIPTION = ("the final approach: when the model's best setting within one step is rated at least this "
-                   "reward (-0.05: I >= 0.95), step there instead of where the policy points; None: the policy alone")
-
-
-@cache
-def aim_points(dim: int) -> FloatArray:
-    """The final approach's search points in [0, 1]^dim: one fixed scrambled Sobol set, so `predict` is
-    deterministic."""
-    return np.asarray(qmc.Sobol(dim, scramble=True, seed=0).random(AIM_POINTS), dtype=np.float64)
 
 
 def quiet(controller: BaseAlgorithm) -> BaseAlgorithm:
@@ -373,32 +360,14 @@ class AEDyna(CommandTracker, Agent[AEDynaConfig]):
 
         Why: the confirmed success needs the top of the ridge (per attempt 81 % confirm at the twin's peak,
         39 % at I = 1.00), and a policy trained on synthetic episodes lands near the top but not on it,
-        while the model it was trained on has the top as a fitted parameter. The fixed `aim_points`,
-        searched three times in a shrinking box, keep `predict` deterministic."""
+        while the model it was trained on has the top as a fitted parameter (agents.aim)."""
         c = self.config
-        actions = np.asarray(actions, np.float64)
-        if c.aim_above is None or self.model is None or not self.model.fitted or self.model.reward_net is None:
-            return actions
+        model = self.model
+        if c.aim_above is None or model is None or not model.fitted or model.reward_net is None:
+            return np.asarray(actions, np.float64)
         max_action, low, high = self._command_bounds()
-        points = aim_points(len(max_action))
-        flat_settings = np.asarray(settings, np.float64).reshape(-1, len(max_action))
-        flat_actions = actions.reshape(flat_settings.shape).copy()
-        for i, setting in enumerate(flat_settings):
-            reach_low, reach_high = np.maximum(setting - max_action, low), np.minimum(setting + max_action, high)
-            best = self.next_command(setting, flat_actions[i])
-            value = float(self.model.predict_reward(best[None]).mean())
-            box_low, box_high = reach_low, reach_high
-            for _ in range(AIM_ROUNDS):
-                candidates = box_low + (box_high - box_low) * points
-                rated = self.model.predict_reward(candidates).mean(axis=0)
-                k = int(np.argmax(rated))
-                if rated[k] > value:
-                    best, value = candidates[k], float(rated[k])
-                half = (box_high - box_low) / 8
-                box_low, box_high = np.maximum(best - half, reach_low), np.minimum(best + half, reach_high)
-            if value >= c.aim_above:
-                flat_actions[i] = np.clip(best - setting, -max_action, max_action)
-        return flat_actions.reshape(actions.shape)
+        return aimed_actions(settings, actions, lambda x: model.predict_reward(x).mean(axis=0), c.aim_above,
+                             max_action, low, high, self.next_command)
 
     def predict(self, observation: NDArray[np.float32], state: Any = None, episode_start: Any = None,
                 deterministic: bool = True) -> tuple[NDArray[np.float32], Any]:

@@ -20,6 +20,7 @@ from __future__ import annotations
 import io
 import json
 import time
+from collections.abc import Callable
 from typing import Any, ClassVar, Literal, Self, cast
 
 import gymnasium as gym
@@ -30,10 +31,15 @@ from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
 from torch import nn
 
+from agents.aim import AIM_DESCRIPTION, aimed_actions
 from agents.base import MAX_BUFFER, MAX_LAYERS, MAX_STEPS, Agent, Callback, CommandTracker, LayerWidth, Progress
 from agents.data import Transitions
+from machine_interface.fermi_twin import fit_landscape, ridge_intensity, ridge_size
 
 CHECKPOINT_FORMAT = 1
+# The final approach's ridge is fitted to the newest rows only: the fit costs ~1 s per 1000 rows (2 cores),
+# and a long-lived buffer holds an older machine than the one being corrected.
+AIM_FIT_ROWS = 2000
 
 
 class NAFConfig(BaseModel):
@@ -134,6 +140,12 @@ class NAFConfig(BaseModel):
         1e-3, gt=0, le=1, description="a read-back within this (max over axes) of the tracked command, or of the one "
         "before, confirms it; otherwise the command is resynced to the read-back",
     )
+    # The policy lands near the top but often not on it, where the confirmed success needs the top (the
+    # twin: 48 of 72 missed final checks crossed the threshold unconfirmed). With `aim_above` the
+    # deterministic policy takes the final approach of AE-DYNA (agents.aim) on a ridge with pedestal
+    # fitted to the replay buffer's (setting, intensity) rows; it needs the env's reward -(1 - I).
+    # Training is unchanged: exploration acts on mu.
+    aim_above: float | None = Field(None, ge=-1e6, le=1e6, description=AIM_DESCRIPTION)
 
     def noise_at(self, steps: int, episodes: int) -> float:
         if self.noise_schedule == "constant":
@@ -164,6 +176,12 @@ class NAF2Config(NAFConfig):
     # against 0.80); noise 0.03 + lag 0.3 5 of 5 solved, median 950, against 4 of 5, 900. Readings that are exact
     # (the noise-free simulator) are their own estimate: the same run either way.
     reward_from_estimate: bool = Field(True, description=NAFConfig.model_fields["reward_from_estimate"].description)
+    # On by default for NAF2 (issue 13, benchmarks/README.md "NAF2's final approach on a ridge fitted to its buffer"):
+    # on the twin at 1000 real steps, 13 of 20 seeds (0-19) solved against 7 of 15 (0-14) and 2 of 5 (15-19), median
+    # 700 on seeds 0-4, 5-9 and 10-14 (2 of 5 on 15-19); final confirmed success 0.97 against 0.94, length 4.04
+    # against 4.79. Noise-free seeds 0-4: median 400, all solved, length 4.11 (against 650, seed 2 unsolved, 4.56);
+    # noise 0.03 + lag 0.3: median 600 against 950. Training is the same run either way.
+    aim_above: float | None = Field(-0.05, ge=-1e6, le=1e6, description=AIM_DESCRIPTION)
     smoothing_sigma: float = Field(0.2, ge=0, le=100, description="smoothing noise std, units of the half action range")
     smoothing_clip: float = Field(0.5, ge=0, le=100, description="the smoothing noise is clipped to +-this")
     # The min of the twins is pessimistic by about the spread of their errors, and on FERMI the reading noise
@@ -343,6 +361,7 @@ class NAF(CommandTracker, Agent[NAFConfig]):
         self._seeded_env = False
         self._params: list[torch.Tensor] = []
         self._target_params: list[torch.Tensor] = []
+        self._ridge: tuple[int, NDArray[np.float64] | None] | None = None  # (buffer count, theta) of the last fit
 
     # -- set-up ---------------------------------------------------------------------------------
     def _build(self, observation_space: spaces.Box, action_space: spaces.Box) -> None:
@@ -421,8 +440,34 @@ class NAF(CommandTracker, Agent[NAFConfig]):
             sigma = self.config.noise_at(self.steps, self.episodes)
             mu = np.clip(mu + sigma * self.rng.standard_normal(mu.shape), -1.0, 1.0)
         action = (mu * high).astype(np.float32)
+        if deterministic and self.config.aim_above is not None:
+            rate = self._fitted_landscape()
+            if rate is not None:
+                _, low_obs, high_obs = self._command_bounds()
+                settings = np.asarray(acting_on, np.float64).reshape(action.shape)
+                action = aimed_actions(settings, action, rate, self.config.aim_above, high, low_obs, high_obs,
+                                       self.next_command).astype(np.float32)
         action = action[0] if obs.ndim == 1 else action
         return action, self.tracked_state(acting_on, action)
+
+    def _fitted_landscape(self) -> Callable[[NDArray[np.float64]], NDArray[np.float64]] | None:
+        """The reward -(1 - I) of a ridge with pedestal fitted to the buffer's newest `AIM_FIT_ROWS` one-step rows
+        (refitted when the buffer has grown); None while they are fewer than five per parameter."""
+        buffer, high = self._require_setup()
+        if self._ridge is None or self._ridge[0] != buffer.count:
+            rows = min(len(buffer), AIM_FIT_ROWS)
+            newest = torch.as_tensor((buffer.pos - rows + np.arange(rows)) % buffer.size)  # oldest first
+            newest = newest[buffer.horizon[newest] == 1]
+            states = buffer.next_obs[newest].double().numpy()
+            intensity = 1.0 + buffer.rewards[newest].double().numpy()
+            theta = None
+            if len(intensity) >= 5 * ridge_size(high.size, pedestal=True):
+                _, low_obs, high_obs = self._command_bounds()
+                theta, _ = fit_landscape(states, intensity, self.seed or 0, pedestal=True, restarts=5,
+                                         center_bounds=(low_obs, high_obs))
+            self._ridge = (buffer.count, theta)
+        theta = self._ridge[1]
+        return None if theta is None else (lambda x: ridge_intensity(x, theta) - 1.0)
 
     # -- learning -------------------------------------------------------------------------------
     def transform_reward(self, rewards: torch.Tensor) -> torch.Tensor:
@@ -497,6 +542,7 @@ class NAF(CommandTracker, Agent[NAFConfig]):
         _, high = self._require_setup()
         assert self.obs_dim is not None
         self.buffer = _ReplayBuffer(self.obs_dim, high.size, self.config.buffer_size)
+        self._ridge = None
 
     def add_transitions(self, data: Transitions) -> None:
         """Put recorded transitions (actions in env units) into the replay buffer; with `track_commands`

@@ -31,6 +31,7 @@ NAF_PENDULUM: dict[str, Any] = {
     "noise_sigma": 0.3,
     "noise_final": 0.3,
     "mu_scale": 1.0,
+    "aim_above": None,  # NAF2's final approach fits a ridge to -(1 - I) rewards: no ridge on a pendulum
 }
 # AE-DYNA: Pendulum's reward depends on the state before the step and on the torque, so the
 # reward is learnt jointly from (s, a); one real episode (200 steps) before the first fit and

@@ -12,7 +12,7 @@ from pydantic import ValidationError
 
 from agents.ae_dyna import METRPO, AEDynaSAC, AEDynaSACConfig, METRPOConfig
 from agents.base import Progress
-from agents.data import Transitions, load_fermi_pickle
+from agents.data import load_fermi_pickle
 from agents.dynamics import AnchoredEnsemble, EnsembleConfig, RidgeResidual
 from agents.evaluation import evaluate
 from agents.model_env import ModelVecEnv, unit_to_action
@@ -21,6 +21,7 @@ from machine_interface.config import make_fermi_sim_env
 from machine_interface.env import MachineEnv
 from machine_interface.fermi_sim import HALF_RANGE, MAX_STEP, REFERENCE, FermiSim
 from machine_interface.safety import SafeMachine, Window
+from tests.landscapes import peak_transitions
 
 torch.set_num_threads(1)
 
@@ -288,12 +289,7 @@ def test_the_final_approach_steps_to_the_models_top_only_where_the_model_rates_i
     """`aim_above`: within one step of the top the agent steps onto the model's top (the twin's confirmation
     needs the top, not the threshold); far from it, or with the option off, the policy's own step."""
     peak = np.array([0.45, 0.55, 0.5, 0.6])
-    rng = np.random.default_rng(3)
-    s = rng.uniform(0, 1, (400, 4))
-    a = rng.uniform(-1 / 12, 1 / 12, (400, 4))
-    s2 = np.clip(s + a, 0, 1)
-    r = -(1 - np.exp(-np.sum(((s2 - peak) / 0.15) ** 2, axis=1)))
-    data = Transitions(s, a, r, s2, np.zeros(400, bool), np.zeros(400, bool))
+    data = peak_transitions(peak, np.random.default_rng(3))
     env = make_fermi_sim_env(max_episode_steps=10)
     assert AEDynaSACConfig().aim_above == METRPOConfig().aim_above == -0.05  # on by default, measured on both
     agent = _tiny_sac(epoch_steps=200, max_epochs=1, model_epochs=60)

@@ -19,6 +19,7 @@ from agents.evaluation import evaluate
 from agents.naf import NAF, NAF2, NAF2Config, NAFConfig, NAFNetwork
 from agents.registry import load_agent, make_agent
 from benchmarks.sample_efficiency import make_sim_env, run_benchmark
+from tests.landscapes import peak_transitions
 
 FAST = {"hidden_sizes": [32, 32], "warmup_steps": 10, "gradient_steps": 2, "batch_size": 32}
 
@@ -343,3 +344,44 @@ def test_reward_from_estimate_learns_the_confirmation_estimate_not_the_triggerin
     np.testing.assert_allclose(estimate[confirmed], -(1.0 - est[confirmed]), atol=1e-6)
     np.testing.assert_allclose(estimate[~confirmed], plain[~confirmed], atol=1e-6)
     assert not np.allclose(estimate[confirmed], plain[confirmed])
+
+
+def test_aim_above_steps_to_the_top_of_a_ridge_fitted_to_the_buffer() -> None:
+    """NAF2's optional final approach: the deterministic policy steps onto the top of a ridge fitted to its
+    replay buffer where the top is within one step and rated above the bar; far from it, with too few rows,
+    or with the option off, mu's step; exploration never aims."""
+    peak = np.array([0.45, 0.55, 0.5, 0.6])
+    data = peak_transitions(peak, np.random.default_rng(3))
+    agent = _setup(NAF2(NAF2Config(track_commands=False), seed=0))
+    near = (peak + np.array([0.05, -0.04, 0.03, -0.05])).astype(np.float32)
+    far = np.array([0.05, 0.95, 0.05, 0.05], np.float32)
+    agent.add_transitions(data.slice(0, 50))  # fewer rows than five per ridge parameter: no fit, mu's step
+    agent.config = NAF2Config(track_commands=False, aim_above=-0.05)
+    policy_near, policy_far = (agent.predict(x)[0] for x in (near, far))
+    np.testing.assert_allclose(policy_near, agent._mu(near)[0] / 12, atol=1e-6)
+    agent.add_transitions(data.slice(50, 400))
+    aimed_near, aimed_far = agent.predict(near)[0], agent.predict(far)[0]
+    assert np.all(np.abs(aimed_near) <= 1 / 12 + 1e-6)
+    assert np.linalg.norm(near + aimed_near - peak) < 0.02 < np.linalg.norm(near + policy_near - peak)
+    np.testing.assert_array_equal(aimed_far, policy_far)  # the top is out of reach: mu's step
+    restored = NAF2.load(agent.save())  # the fit is the buffer's: a restored agent aims the same
+    np.testing.assert_allclose(restored.predict(near)[0], aimed_near, atol=1e-6)
+    explored = np.array([agent.predict(near, deterministic=False)[0] for _ in range(50)])
+    assert np.linalg.norm(explored.mean(axis=0) - policy_near) < np.linalg.norm(explored.mean(axis=0) - aimed_near)
+
+
+def test_aim_fits_the_newest_rows_so_an_older_machine_in_the_buffer_does_not_pull_the_aim(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import agents.naf as naf_module
+
+    monkeypatch.setattr(naf_module, "AIM_FIT_ROWS", 400)
+    rng = np.random.default_rng(4)
+    old_peak, new_peak = np.array([0.3, 0.3, 0.3, 0.3]), np.array([0.36, 0.36, 0.24, 0.24])
+    agent = _setup(NAF2(NAF2Config(track_commands=False, aim_above=-0.05, buffer_size=600), seed=0))
+    # the ring buffer (600) wraps: its newest 400 rows are the new machine's
+    agent.add_transitions(peak_transitions(old_peak, rng))
+    agent.add_transitions(peak_transitions(new_peak, rng))
+    start = np.full(4, 0.3, dtype=np.float32)
+    aimed = start + agent.predict(start)[0]
+    assert np.linalg.norm(aimed - new_peak) < 0.02

@@ -3,7 +3,7 @@
 The confirmed success needs the top of the ridge (on the twin one confirmation attempt succeeds 81 % of
 the time at the peak, 39 % at I = 1.00), and a policy lands near the top but not on it. A model of the
 landscape has the top as a fitted parameter. AE-DYNA rates settings with its ensemble's reward model,
-NAF2 (optionally) with a ridge fitted to its replay buffer; both search the same way here.
+NAF2 with a ridge fitted to its replay buffer; both search the same way here.
 """
 
 from __future__ import annotations

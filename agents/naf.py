@@ -177,10 +177,11 @@ class NAF2Config(NAFConfig):
     # (the noise-free simulator) are their own estimate: the same run either way.
     reward_from_estimate: bool = Field(True, description=NAFConfig.model_fields["reward_from_estimate"].description)
     # On by default for NAF2 (issue 13, benchmarks/README.md "NAF2's final approach on a ridge fitted to its buffer"):
-    # on the twin at 1000 real steps, 13 of 20 seeds (0-19) solved against 7 of 15 (0-14) and 2 of 5 (15-19), median
-    # 700 on seeds 0-4, 5-9 and 10-14 (2 of 5 on 15-19); final confirmed success 0.97 against 0.94, length 4.04
-    # against 4.79. Noise-free seeds 0-4: median 400, all solved, length 4.11 (against 650, seed 2 unsolved, 4.56);
-    # noise 0.03 + lag 0.3: median 600 against 950. Training is the same run either way.
+    # on the twin at 1000 real steps, 13 of 20 seeds (0-19) solved against 9 of 20, and 17 of 25 (0-24), median 700
+    # on seeds 0-4, 5-9 and 10-14, 450 on 20-24 (2 of 5 on 15-19); on seeds 0-9 final confirmed success 0.98 against
+    # 0.94, length 4.08 against 4.79. Noise-free: median 400 on seeds 0-4 and 5-9, all solved, length 4.11 and 4.25
+    # (against 650 with seed 2 unsolved, 4.56); noise 0.03 + lag 0.3: median 600 against 950. Training is the same
+    # run either way (exploration acts on mu).
     aim_above: float | None = Field(-0.05, ge=-1e6, le=1e6, description=AIM_DESCRIPTION)
     smoothing_sigma: float = Field(0.2, ge=0, le=100, description="smoothing noise std, units of the half action range")
     smoothing_clip: float = Field(0.5, ge=0, le=100, description="the smoothing noise is clipped to +-this")

@@ -347,16 +347,16 @@ def test_reward_from_estimate_learns_the_confirmation_estimate_not_the_triggerin
 
 
 def test_aim_above_steps_to_the_top_of_a_ridge_fitted_to_the_buffer() -> None:
-    """NAF2's optional final approach: the deterministic policy steps onto the top of a ridge fitted to its
-    replay buffer where the top is within one step and rated above the bar; far from it, with too few rows,
+    """NAF2's final approach (on by default): the deterministic policy steps onto the top of a ridge fitted to
+    its replay buffer where the top is within one step and rated above the bar; far from it, with too few rows,
     or with the option off, mu's step; exploration never aims."""
     peak = np.array([0.45, 0.55, 0.5, 0.6])
     data = peak_transitions(peak, np.random.default_rng(3))
+    assert NAF2Config().aim_above == -0.05 and NAFConfig().aim_above is None
     agent = _setup(NAF2(NAF2Config(track_commands=False), seed=0))
     near = (peak + np.array([0.05, -0.04, 0.03, -0.05])).astype(np.float32)
     far = np.array([0.05, 0.95, 0.05, 0.05], np.float32)
     agent.add_transitions(data.slice(0, 50))  # fewer rows than five per ridge parameter: no fit, mu's step
-    agent.config = NAF2Config(track_commands=False, aim_above=-0.05)
     policy_near, policy_far = (agent.predict(x)[0] for x in (near, far))
     np.testing.assert_allclose(policy_near, agent._mu(near)[0] / 12, atol=1e-6)
     agent.add_transitions(data.slice(50, 400))
@@ -364,6 +364,9 @@ def test_aim_above_steps_to_the_top_of_a_ridge_fitted_to_the_buffer() -> None:
     assert np.all(np.abs(aimed_near) <= 1 / 12 + 1e-6)
     assert np.linalg.norm(near + aimed_near - peak) < 0.02 < np.linalg.norm(near + policy_near - peak)
     np.testing.assert_array_equal(aimed_far, policy_far)  # the top is out of reach: mu's step
+    agent.config = NAF2Config(track_commands=False, aim_above=None)  # off: mu's step at the same buffer
+    np.testing.assert_allclose(agent.predict(near)[0], policy_near, atol=1e-6)
+    agent.config = NAF2Config(track_commands=False)
     restored = NAF2.load(agent.save())  # the fit is the buffer's: a restored agent aims the same
     np.testing.assert_allclose(restored.predict(near)[0], aimed_near, atol=1e-6)
     explored = np.array([agent.predict(near, deterministic=False)[0] for _ in range(50)])

@@ -31,13 +31,13 @@ import gymnasium as gym
 import numpy as np
 from numpy.typing import NDArray
 
-from agents.optimizers import (
+from agents.correction import (
     PLATEAU_INTENSITY,
     CorrectionLog,
     CorrectionResult,
     CorrectionStep,
     FirstProbe,
-    _run_correction,
+    run_correction,
 )
 from machine_interface.env import MachineEnv
 
@@ -176,4 +176,4 @@ def correct_with_peak_model(
                 trust = max(trust / 2.0, TRUST_MIN)
         return probes
 
-    return _run_correction(env, METHOD, None, max_evals, on_step, drive, CorrectionLog)
+    return run_correction(env, METHOD, None, max_evals, on_step, drive, CorrectionLog)

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from agents.optimizers import CorrectionLog, CorrectionResult, CorrectionStep, _run_correction
+from agents.correction import CorrectionLog, CorrectionResult, CorrectionStep, run_correction
 from machine_interface.env import MachineEnv
 
 OBJECTIVE = "intensity"
@@ -91,6 +91,6 @@ def correct_with_xopt(
     torch.set_default_dtype(torch.float64)
     try:
         # the evaluation budget, not the episode horizon, ends a correction
-        return _run_correction(env, "xopt-bo", None, max_evals, on_step, drive, MachineEvaluator)
+        return run_correction(env, "xopt-bo", None, max_evals, on_step, drive, MachineEvaluator)
     finally:
         torch.set_default_dtype(previous_dtype)

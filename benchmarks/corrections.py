@@ -23,12 +23,12 @@ from typing import Any, Literal
 
 import numpy as np
 
+from agents.correction import CorrectionResult
 from agents.evaluation import random_starts
 from agents.optimizers import (
     CORRECTION_METHODS,
     DEFAULT_METHOD,
     OPTIMIZERS,
-    CorrectionResult,
     correct,
     correct_with_policy,
 )

@@ -109,7 +109,7 @@ def outcome(run: Run) -> tuple[str, Tone] | None:
         return None
     reached = run.status == RunStatus.SUCCEEDED
     if run.kind == "correct":
-        from agents.optimizers import correction_verdict
+        from agents.correction import correction_verdict
 
         words = m.get("summary") or correction_verdict(m)
         after = f" after {int(m['steps'])} steps" if m.get("steps") is not None else ""

@@ -19,7 +19,7 @@ from service.cli.client_commands import ApiKey, console
 from service.client import DEFAULT_URL, ApiError, correct_via_api
 
 if TYPE_CHECKING:
-    from agents.optimizers import CorrectionResult
+    from agents.correction import CorrectionResult
     from machine_interface.env import MachineEnv
     from service.settings import Settings
 
@@ -99,7 +99,8 @@ def correct(
     import numpy as np
     from rich.table import Table
 
-    from agents.optimizers import CorrectionStep, correct_with_optimizer
+    from agents.correction import CorrectionStep
+    from agents.optimizers import correct_with_optimizer
     from machine_interface.config import get_machine_config, make_env
     from service.settings import get_settings
 
@@ -166,7 +167,7 @@ def _correct_as_a_run(settings: Settings, machine: str, optimizer: str, max_step
     import numpy as np
     from rich.table import Table
 
-    from agents.optimizers import CorrectionResult
+    from agents.correction import CorrectionResult
     from service.db.engine import make_sessionmaker
     from service.db.migrate import DatabaseBehind, check_current
     from service.db.models import Run, RunStatus

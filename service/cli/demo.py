@@ -19,7 +19,7 @@ from service.cli.client_commands import console
 if TYPE_CHECKING:
     from rich.table import Table
 
-    from agents.optimizers import CorrectionResult
+    from agents.correction import CorrectionResult
 
 DEMO_ALGORITHM = "naf2"
 DEMO_BUDGET = 800  # real steps; NAF2 usually verifies at 100 % well before this

@@ -44,7 +44,7 @@ class Correct:
 
 def correction_summary(metrics: dict[str, Any]) -> dict[str, Any]:
     """What the API answers for a finished correction; `success` means a confirmed success."""
-    from agents.optimizers import correction_verdict
+    from agents.correction import correction_verdict
 
     keys = ("success", "steps", "initial_intensity", "final_intensity", "confirmed", "writes", "readings",
             "true_final_intensity", "success_rule")

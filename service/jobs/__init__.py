@@ -1,19 +1,19 @@
 """Job functions: everything a worker does, given only a run id (the parameters live in SQL).
 
-- `lifecycle`: claim, heartbeat, machine lock and fencing token, checkpoint, finish (`execute_run`);
-- `handlers`: which handler runs a run; `training` (online, offline, resume, scheduled re-train),
-  `verify` and `correct` do the work;
+- `lifecycle`: claim, heartbeat, machine lock and fencing token, checkpoint, finish;
+- `handlers`: which handler runs a run, and `execute_run` (the lifecycle with that choice);
+  `training` (online, offline, resume, scheduled re-train), `verify` and `correct` do the work;
 - `dispatch`: RQ or embedded threads, and the reconciler of runs the queue lost.
 RQ enqueues `service.jobs.execute_run` by name.
 """
 
 from service.jobs.correct import correction_summary
 from service.jobs.dispatch import Dispatcher, EmbeddedDispatcher, RQDispatcher, make_dispatcher, reconcile_queued
+from service.jobs.handlers import execute_run
 from service.jobs.lifecycle import (
     Heartbeat,
     RunJob,
     engine_for,
-    execute_run,
     outcome,
     reap_stale_runs,
     uses_machine,

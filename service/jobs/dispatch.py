@@ -12,7 +12,8 @@ from sqlalchemy import select, update
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.db.models import Run, RunStatus, utcnow
-from service.jobs.lifecycle import execute_run, uses_machine
+from service.jobs.handlers import execute_run
+from service.jobs.lifecycle import uses_machine
 from service.locks import redis_client
 from service.settings import Settings
 

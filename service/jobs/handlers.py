@@ -1,25 +1,20 @@
-"""Which handler runs a run: one per kind, and for trainings one per way of starting."""
+"""Which handler runs a run (one per kind, and for trainings one per way of starting), and
+`execute_run`, the entry point that gives the lifecycle that choice."""
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING, Any, ClassVar, Protocol
+import logging
 
 from service.db.models import Run
 from service.jobs.correct import Correct
+from service.jobs.lifecycle import Handler, RunJob, engine_for, worker_name
 from service.jobs.training import Resume, ScheduledRetrain, TrainOffline, TrainOnline
 from service.jobs.verify import Verify
+from service.logs import job_context
+from service.settings import Settings, get_settings
 from service.store import latest_checkpoint
 
-if TYPE_CHECKING:
-    from service.jobs.lifecycle import RunJob
-
-
-class Handler(Protocol):
-    """Does a run's work between claim and finish; returns the run's metrics."""
-
-    name: ClassVar[str]
-
-    def handle(self, job: RunJob, run: Run) -> dict[str, Any]: ...
+log = logging.getLogger("beamtune.jobs")
 
 
 def handler_for(run: Run, job: RunJob) -> Handler:
@@ -40,3 +35,23 @@ def handler_for(run: Run, job: RunJob) -> Handler:
     if run.options.get("use_stored_data"):
         return ScheduledRetrain()
     return TrainOnline()
+
+
+def execute_run(run_id: int, database_url: str | None = None, settings: Settings | None = None) -> str:
+    """Run one run to its end; returns its final status. RQ and embedded mode both call this.
+
+    RQ workers read their settings from the environment; embedded mode passes the API's own
+    (so a machines file given to the app is the one its jobs drive)."""
+    settings = settings or get_settings()
+    if database_url:
+        settings = settings.model_copy(update={"database_url": database_url})
+    engine = engine_for(settings.database_url)
+    job = RunJob(run_id, engine, settings)
+    with job.sessions() as session:
+        row = session.get(Run, run_id)
+        machine, kind = (row.machine, row.kind) if row is not None else (None, None)
+    with job_context(run_id, machine):
+        log.info("run started", extra={"kind": kind, "worker": worker_name()})
+        status = job.execute(handler_for)
+        log.info("run ended: %s", status, extra={"kind": kind, "status": status})
+        return status

@@ -1,7 +1,8 @@
 """One run lifecycle for every kind: claim, heartbeat, machine lock and fencing token, checkpoint, finish.
 
-`execute_run(run_id)` is what RQ calls on a worker and what embedded mode calls in a
-thread of the API process: the same code either way. A job claims its run, keeps a
+`service.jobs.handlers.execute_run(run_id)` is what RQ calls on a worker and what embedded
+mode calls in a thread of the API process: the same code either way. The lifecycle is given
+the function that picks a run's handler, so it imports no handler. A job claims its run, keeps a
 heartbeat (and its progress) in the run row, holds the machine lock and the machine's
 fencing token while it drives a machine (every write is checked against the token, see
 service.fencing), and hands the run to its kind's handler (service.jobs.handlers), which
@@ -21,7 +22,8 @@ import socket
 import threading
 import time
 import traceback
-from typing import Any
+from collections.abc import Callable
+from typing import Any, ClassVar, Protocol
 
 from sqlalchemy import Engine, func, or_, select, update
 from sqlalchemy.orm import Session, sessionmaker
@@ -41,9 +43,8 @@ from service.db.models import (
 )
 from service.fencing import LeaseLost, SqlWriteGuard, claim_machine
 from service.locks import LocalMachineLock, MachineLock, RedisMachineLock, redis_client
-from service.logs import job_context
 from service.machine_state import make_shared_env
-from service.settings import Settings, get_settings
+from service.settings import Settings
 from service.store import Recorder, RunCancelled, save_policy
 
 log = logging.getLogger("beamtune.jobs")
@@ -159,24 +160,15 @@ def reap_stale_runs(sessions: sessionmaker[Session], stale_after_s: float, now: 
 
 
 # -- the job -----------------------------------------------------------------------------------
-def execute_run(run_id: int, database_url: str | None = None, settings: Settings | None = None) -> str:
-    """Run one run to its end; returns its final status. RQ and embedded mode both call this.
+class Handler(Protocol):
+    """Does a run's work between claim and finish; returns the run's metrics."""
 
-    RQ workers read their settings from the environment; embedded mode passes the API's own
-    (so a machines file given to the app is the one its jobs drive)."""
-    settings = settings or get_settings()
-    if database_url:
-        settings = settings.model_copy(update={"database_url": database_url})
-    engine = engine_for(settings.database_url)
-    job = RunJob(run_id, engine, settings)
-    with job.sessions() as session:
-        row = session.get(Run, run_id)
-        machine, kind = (row.machine, row.kind) if row is not None else (None, None)
-    with job_context(run_id, machine):
-        log.info("run started", extra={"kind": kind, "worker": worker_name()})
-        status = job.execute()
-        log.info("run ended: %s", status, extra={"kind": kind, "status": status})
-        return status
+    name: ClassVar[str]
+
+    def handle(self, job: RunJob, run: Run) -> dict[str, Any]: ...
+
+
+HandlerChooser = Callable[[Run, "RunJob"], Handler]
 
 
 class RunJob:
@@ -253,9 +245,8 @@ class RunJob:
                     reaped.error = f"{reaped.error or ''} The job woke up after it was reaped: {error}".strip()
             session.commit()
 
-    def execute(self) -> str:
-        from service.jobs.handlers import handler_for
-
+    def execute(self, handler_for: HandlerChooser) -> str:
+        """Claim, take the machine, let the handler `handler_for` picks do the work, finish."""
         if not self.claim():
             return self.run().status  # cancelled while queued, or another worker has it
         run = self.run()

@@ -7,6 +7,7 @@ COPY machine_interface ./machine_interface
 COPY agents ./agents
 COPY service ./service
 COPY benchmarks ./benchmarks
+COPY beamtune_cli ./beamtune_cli
 COPY migrations ./migrations
 COPY data ./data
 # A non-editable install: the code, the web page and the Alembic migrations (the `migrations` package) all

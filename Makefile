@@ -16,7 +16,7 @@ demo: install
 	$(BIN)/beamtune demo
 
 lint: install
-	$(BIN)/ruff check machine_interface agents service benchmarks tests
+	$(BIN)/ruff check machine_interface agents service benchmarks beamtune_cli tests
 	$(BIN)/mypy
 
 # The suite includes the cernml-coi bridge check, which runs in its own small venv (see below).

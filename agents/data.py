@@ -8,12 +8,15 @@ from __future__ import annotations
 
 import io
 import pickle
+from collections.abc import Sequence
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
+
+from machine_interface.protocol import FloatArray
 
 FERMI_KEYS = ("obs1", "acts", "rews", "obs2", "done")
 
@@ -219,3 +222,30 @@ def load_fermi_pickle(source: str | Path | bytes, max_values: int | None = None)
     `max_values`, expand beyond that many numbers)."""
     data = source if isinstance(source, bytes) else Path(source).read_bytes()
     return transitions_from_fermi_dict(restricted_loads(data), max_values=max_values)
+
+
+def load_fermi_buffers(
+    paths: Sequence[str | Path],
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    """obs, actions, next_obs, intensity (1 + reward) and done of FERMI-style buffers, in time order.
+
+    Buffers may overlap (the 2020 verification buffer holds the training buffer): a
+    transition seen before is skipped. Files are read with the restricted unpickler.
+    """
+    seen: set[bytes] = set()
+    rows: list[tuple[FloatArray, FloatArray, FloatArray, float, float]] = []
+    for path in map(Path, paths):
+        if not path.is_file():
+            raise ValueError(f"no such data file: {path}")
+        data = load_fermi_pickle(path)
+        for i in range(len(data)):
+            key = np.concatenate([data.obs[i], data.actions[i], [data.rewards[i]]]).tobytes()
+            if key not in seen:
+                seen.add(key)
+                rows.append((data.obs[i], data.actions[i], data.next_obs[i], 1.0 + float(data.rewards[i]),
+                             float(data.terminated[i])))
+    if len(rows) < 30:
+        raise ValueError(f"{len(rows)} distinct transitions: too few to fit a twin (at least 30)")
+    obs, actions, next_obs = (np.asarray([row[k] for row in rows], dtype=np.float64) for k in range(3))
+    intensity, done = (np.asarray([row[k] for row in rows], dtype=np.float64) for k in (3, 4))
+    return obs, actions, next_obs, intensity, done

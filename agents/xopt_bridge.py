@@ -1,6 +1,6 @@
 """Xopt over a Beamtune machine: an evaluator function, and Xopt's Bayesian optimisation as a correction.
 
-The protocol is the one every correction follows (agents/optimizers.py): each machine
+The protocol is the one every correction follows (agents/correction.py): each machine
 evaluation is one write of at most `max_action` (1/12 of the window) per axis, and the run
 stops as soon as the intensity exceeds the threshold. Xopt's `max_travel_distances` keeps
 each BO proposal within one such step of the last point, so a proposal is reached by exactly

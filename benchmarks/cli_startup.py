@@ -3,7 +3,7 @@
 
     python -m benchmarks.cli_startup --json benchmarks/results/cli_startup.json
 
-Each command runs in a fresh process (`python -m service.cli ...`, what the console script does),
+Each command runs in a fresh process (`python -m beamtune_cli ...`, what the console script does),
 `--repeat` times against a `beamtune serve` this script starts on a scratch SQLite database; the
 figure is the median wall time. `plot` is timed twice: the first request (the server draws its first
 figure: matplotlib's import is paid there) and warm. The machine is shared: the load average is
@@ -39,7 +39,7 @@ def _free_port() -> int:
 
 def _timed(args: list[str], env: dict[str, str]) -> float:
     t0 = time.perf_counter()
-    out = subprocess.run([sys.executable, "-m", "service.cli", *args], env=env, capture_output=True, text=True,
+    out = subprocess.run([sys.executable, "-m", "beamtune_cli", *args], env=env, capture_output=True, text=True,
                          timeout=120)
     wall = time.perf_counter() - t0
     if out.returncode != 0:
@@ -48,8 +48,8 @@ def _timed(args: list[str], env: dict[str, str]) -> float:
 
 
 def _torch_free(env: dict[str, str]) -> bool:
-    """Does `import service.cli` leave torch (and numpy) out? The reason the client commands are quick."""
-    code = "import sys, service.cli; sys.exit(int('torch' in sys.modules or 'numpy' in sys.modules))"
+    """Does `import beamtune_cli` leave torch (and numpy) out? The reason the client commands are quick."""
+    code = "import sys, beamtune_cli; sys.exit(int('torch' in sys.modules or 'numpy' in sys.modules))"
     return subprocess.run([sys.executable, "-c", code], env=env).returncode == 0
 
 
@@ -71,7 +71,7 @@ def run(repeat: int = 7) -> dict[str, Any]:
         env = {k: v for k, v in os.environ.items() if not k.startswith("BEAMTUNE_")}
         env.update(PYTHONPATH=str(ROOT), BEAMTUNE_DATABASE_URL=url, BEAMTUNE_URL=base, BEAMTUNE_API_KEY=key,
                    OMP_NUM_THREADS="1")
-        server = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--port", str(port)], env=env,
+        server = subprocess.Popen([sys.executable, "-m", "beamtune_cli", "serve", "--port", str(port)], env=env,
                                   cwd=tmp, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         try:
             for _ in range(300):

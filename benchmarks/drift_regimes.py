@@ -43,9 +43,9 @@ def principal_angles(a: NDArray[np.float64], b: NDArray[np.float64]) -> list[flo
 
 
 def measure_buffers(seed: int = 0) -> dict[str, Any]:
-    from service.cli.twin import load_transitions
+    from agents.data import load_fermi_buffers
 
-    obs, actions, _, intensity, _ = load_transitions(BUFFERS)
+    obs, actions, _, intensity, _ = load_fermi_buffers(BUFFERS)
     states = np.clip(obs + actions, 0.0, 1.0)
     halves = np.array_split(np.arange(len(intensity)), 2)
     fits = [_unpack(fit_landscape(states[h], intensity[h], seed)[0], 4) for h in halves]
@@ -82,9 +82,9 @@ def landscape_at(twin: FermiTwin, raw: NDArray[np.float64], clock_s: float) -> N
 
 
 def measure_regime(regime: str, seeds: range) -> dict[str, Any]:
-    from service.cli.twin import load_transitions
+    from agents.data import load_fermi_buffers
 
-    obs, actions, *_ = load_transitions(BUFFERS)
+    obs, actions, *_ = load_fermi_buffers(BUFFERS)
     twin0 = FermiTwin(FermiTwinOptions(seed=0))
     states = np.clip(obs + actions, 0.0, 1.0)
     raw = (states - 0.5) * 2 * twin0.params.half_range + np.asarray(twin0.params.reference)

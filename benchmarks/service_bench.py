@@ -224,7 +224,7 @@ def _service_env(url: str, redis_url: str, prefix: str) -> dict[str, str]:
 def _serve(env: dict[str, str], workers: int) -> tuple[subprocess.Popen[bytes], int]:
     """`beamtune serve --workers N`, as an operator starts it."""
     port = _free_port()
-    server = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--port", str(port), "--workers",
+    server = subprocess.Popen([sys.executable, "-m", "beamtune_cli", "serve", "--port", str(port), "--workers",
                                str(workers)], env=env, cwd=ROOT, stderr=subprocess.DEVNULL)
     _wait_healthy(f"http://127.0.0.1:{port}")
     return server, port
@@ -317,7 +317,7 @@ def bench_open_loop(url: str, redis_url: str, fixture: tuple[int, list[str], str
     _, viewers, operator = fixture
     env = _service_env(url, redis_url, f"bench-open-{os.getpid()}")
     server, port = _serve(env, workers)
-    worker = subprocess.Popen([sys.executable, "-m", "service.cli", "worker", "--queues", "machine"], env=env,
+    worker = subprocess.Popen([sys.executable, "-m", "beamtune_cli", "worker", "--queues", "machine"], env=env,
                               cwd=ROOT, stderr=subprocess.DEVNULL)
     base = f"http://127.0.0.1:{port}"
     try:

@@ -226,6 +226,6 @@ def toml_file(path: Path, entries: list[dict[str, Any]]) -> Path:
 def beamtune_cli(*args: str) -> subprocess.CompletedProcess[str]:
     """The `beamtune` CLI in a subprocess of this checkout, as an operator would run it."""
     return subprocess.run(
-        [sys.executable, "-c", "from service.cli import main; main()", *args],
+        [sys.executable, "-c", "from beamtune_cli import main; main()", *args],
         cwd=REPO, capture_output=True, text=True, timeout=120, env={**os.environ, "PYTHONPATH": str(REPO)},
     )

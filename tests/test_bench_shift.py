@@ -164,7 +164,7 @@ def test_the_command_writes_the_contract(tmp_path: Path) -> None:
 
     from typer.testing import CliRunner
 
-    from service.cli import app
+    from beamtune_cli import app
 
     path = tmp_path / "shift.json"
     result = CliRunner().invoke(app, ["bench", "shift", "--env", "sim", "--regime", "none", "--hours", "0.1",

@@ -14,7 +14,7 @@ STANDALONE = {"BEAMTUNE_DATABASE_URL": "sqlite:////nonexistent/beamtune.db"}
 
 def beamtune(*args: str, env: dict | None = None) -> subprocess.CompletedProcess:
     return subprocess.run(
-        [sys.executable, "-c", "from service.cli import main; main()", *args],
+        [sys.executable, "-c", "from beamtune_cli import main; main()", *args],
         capture_output=True,
         text=True,
         timeout=120,
@@ -131,7 +131,7 @@ def test_bench_corrections_writes_json(tmp_path):
 def test_correct_spells_the_optimisers_as_the_agents_do():
     """`beamtune correct` names the optimisers without importing SciPy; the names must be the agents' own."""
     from agents.optimizers import DEFAULT_METHOD, OPTIMIZERS
-    from service.cli.correct import DEFAULT_OPTIMIZER, OPTIMIZER_NAMES
+    from beamtune_cli.correct import DEFAULT_OPTIMIZER, OPTIMIZER_NAMES
 
     assert OPTIMIZER_NAMES == OPTIMIZERS and DEFAULT_OPTIMIZER == DEFAULT_METHOD
 
@@ -139,7 +139,7 @@ def test_correct_spells_the_optimisers_as_the_agents_do():
 def test_the_cli_loads_no_heavy_library():
     """`beamtune --help` and the client commands must start quickly: torch, numpy, SciPy, SQLAlchemy and
     matplotlib are imported by the commands that use them, not by the command line itself."""
-    code = ("import sys, service.cli, service.client; "
+    code = ("import sys, beamtune_cli, service.client; "
             "print(sorted(m for m in ('torch', 'numpy', 'scipy', 'sqlalchemy', 'matplotlib', 'httpx', "
             "'gymnasium') if m in sys.modules))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)

@@ -92,7 +92,7 @@ def test_twin_reward_belongs_to_the_commanded_state() -> None:
 
 def beamtune(*args: str) -> subprocess.CompletedProcess[str]:
     return subprocess.run(
-        [sys.executable, "-c", "from service.cli import main; main()", *args],
+        [sys.executable, "-c", "from beamtune_cli import main; main()", *args],
         cwd=REPO, capture_output=True, text=True, timeout=120, env={**os.environ, "PYTHONPATH": str(REPO)},
     )
 
@@ -118,7 +118,7 @@ def test_twin_fit_bad_input_is_one_line(
     tmp_path: Path, content: bytes | None, message: str, monkeypatch: pytest.MonkeyPatch,
     capsys: pytest.CaptureFixture[str],
 ) -> None:
-    from service.cli import main
+    from beamtune_cli import main
 
     path = tmp_path / "bad.pkl"
     if content is not None:

@@ -177,7 +177,7 @@ def test_pretrain_on_recorded_buffer_then_continue_online(fermi_training_buffer:
 
 
 def test_benchmark_harness_json(tmp_path: Path) -> None:
-    from service.cli.app import app
+    from beamtune_cli.app import app
 
     path = tmp_path / "se.json"
     png = tmp_path / "se.png"

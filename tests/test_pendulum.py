@@ -29,7 +29,7 @@ def test_pendulum_benchmark_record(tmp_path: Path) -> None:
     assert [c[0] for c in run["learning_curve"]] == [30, 60]
     assert run["steps_to_solve"] is None and result["median_steps_to_solve"] is None  # 60 steps cannot swing up
     assert result["params"]["gamma"] == 0.99 and result["params"]["warmup_steps"] == 20
-    from service.cli import app
+    from beamtune_cli import app
 
     out = tmp_path / "p.json"
     cli = CliRunner().invoke(app, ["bench", "pendulum", "--budget", "40", "--eval-every", "20", "--param",

@@ -12,9 +12,9 @@ from typer.testing import CliRunner
 
 from agents.ae_dyna import AEDynaConfig
 from agents.dynamics import AnchoredEnsemble, BatchedMLP, EnsembleConfig, RidgeResidual, bootstrap_ridges, torch_ridge
+from beamtune_cli.app import app
 from benchmarks import model_fit
 from machine_interface.fermi_twin import _pack, fit_landscape, ridge_intensity, ridge_size
-from service.cli.app import app
 
 UNIT = (np.zeros(4), np.ones(4))
 STEP = (-np.ones(4) / 12, np.ones(4) / 12)

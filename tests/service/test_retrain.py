@@ -301,8 +301,8 @@ def test_corrections_that_get_longer_trigger_a_retrain(db_url: str) -> None:
 def test_cli_train_sends_the_warm_start_and_refuses_an_unknown_one(monkeypatch: pytest.MonkeyPatch) -> None:
     from typer.testing import CliRunner
 
-    from service.cli.app import app
-    from service.cli.client_commands import WARM_STARTS
+    from beamtune_cli.app import app
+    from beamtune_cli.client_commands import WARM_STARTS
     from service.client import Client
     from service.jobs.training import WARM_STARTS as JOB_WARM_STARTS
 

@@ -398,7 +398,7 @@ def test_cli_client_commands(stack: Stack, tmp_path: Path) -> None:
 
     from typer.testing import CliRunner
 
-    from service.cli import app
+    from beamtune_cli import app
 
     runner = CliRunner()
     env = {"BEAMTUNE_URL": stack.url}

@@ -11,8 +11,8 @@ from fastapi.testclient import TestClient
 from sqlalchemy import select
 from typer.testing import CliRunner
 
+from beamtune_cli.app import app as cli
 from service.api.app import create_app
-from service.cli.app import app as cli
 from service.db.engine import make_engine, make_sessionmaker
 from service.db.models import ApiKey, AuditEvent
 from service.settings import AuthSettings, Settings

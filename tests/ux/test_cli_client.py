@@ -18,8 +18,8 @@ import httpx
 import pytest
 import typer
 
+from beamtune_cli import app
 from machine_interface.config import default_machines
-from service.cli import app
 from service.db import migrate
 from service.db.engine import make_engine, make_sessionmaker
 from service.db.models import AuditEvent, Episode, MachineLease, Policy, Run
@@ -31,7 +31,7 @@ API = "/api/v1"
 def beamtune(*args: str, env: dict[str, str] | None = None, timeout: float = 120) -> subprocess.CompletedProcess[str]:
     """The CLI in its own process, as a user runs it, with no key from the caller's environment."""
     base = {k: v for k, v in os.environ.items() if k not in ("BEAMTUNE_API_KEY", "BEAMTUNE_URL")}
-    return subprocess.run([sys.executable, "-m", "service.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "beamtune_cli", *args], capture_output=True, text=True,
                           timeout=timeout, env={**base, "PYTHONPATH": str(ROOT), **(env or {})})
 
 
@@ -221,7 +221,7 @@ def test_correct_on_a_busy_machine_names_the_run_and_waits_behind_it_on_request(
         assert refused.returncode == 3 and "Traceback" not in refused.stderr
         assert refused.stderr.count("\n") == 1 and f"run {holder}" in refused.stderr and "--queue" in refused.stderr
         env = {k: v for k, v in os.environ.items() if k != "BEAMTUNE_API_KEY"} | {"PYTHONPATH": str(ROOT)}
-        waiting = subprocess.Popen([sys.executable, "-m", "service.cli", "correct", "fermi-sim", "--queue", "--wait",
+        waiting = subprocess.Popen([sys.executable, "-m", "beamtune_cli", "correct", "fermi-sim", "--queue", "--wait",
                                     "--json", "--max-steps", "10", *key], env=env, stdout=subprocess.PIPE,
                                    stderr=subprocess.PIPE, text=True)
         try:
@@ -286,7 +286,7 @@ def test_serve_worker_and_scheduler_say_when_ready(tmp_path: Path) -> None:
     port = _free_port()
 
     def start(*args: str, **extra: str) -> subprocess.Popen[str]:
-        return subprocess.Popen([sys.executable, "-m", "service.cli", *args], env=env | extra, text=True,
+        return subprocess.Popen([sys.executable, "-m", "beamtune_cli", *args], env=env | extra, text=True,
                                 stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, cwd=tmp_path)
 
     procs = [start("serve", "--port", str(port)), start("scheduler", "--interval", "60"),

@@ -9,8 +9,8 @@ from pathlib import Path
 import yaml
 from typer.testing import CliRunner
 
+from beamtune_cli import app as cli
 from machine_interface.config import load_machines
-from service.cli import app as cli
 from service.settings import AuthSettings, Settings
 
 ROOT = Path(__file__).resolve().parents[2]

@@ -37,7 +37,7 @@ def test_two_uvicorn_workers_and_the_load_generator(tmp_path: Path) -> None:
     env.update(PYTHONPATH=str(ROOT), BEAMTUNE_DATABASE_URL=url, BEAMTUNE_REDIS_URL="redis://127.0.0.1:6379/0",
                BEAMTUNE_QUEUE_PREFIX=f"load-{os.getpid()}", BEAMTUNE_STALE_AFTER_S="3600")
     port = _free_port()
-    server = subprocess.Popen([sys.executable, "-m", "service.cli", "serve", "--port", str(port), "--workers", "2"],
+    server = subprocess.Popen([sys.executable, "-m", "beamtune_cli", "serve", "--port", str(port), "--workers", "2"],
                               env=env, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         assert "(2 workers;" in _first_line(server, "API ready")

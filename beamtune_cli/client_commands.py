@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
-from service.cli.app import app
+from beamtune_cli.app import app
 from service.client import DEFAULT_URL, KEY_ENV_VAR, ApiError, Client, run_progress
 
 WARM_STARTS = ("none", "data", "data+policy")  # service.jobs.training.WARM_STARTS (not imported: no SQLAlchemy here)

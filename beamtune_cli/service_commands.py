@@ -15,7 +15,7 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
-from service.cli.app import app
+from beamtune_cli.app import app
 
 if TYPE_CHECKING:
     from sqlalchemy import Engine

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import sys
 
-from service.cli import (  # noqa: F401  (registers commands)
+from beamtune_cli import (  # noqa: F401  (registers commands)
     bench,
     bench_model,
     bench_pendulum,
@@ -23,7 +23,7 @@ from service.cli import (  # noqa: F401  (registers commands)
     service_commands,
     twin,
 )
-from service.cli.app import app
+from beamtune_cli.app import app
 
 
 def main() -> None:

@@ -10,8 +10,8 @@ from typing import TYPE_CHECKING, Annotated
 
 import typer
 
-from service.cli.app import app
-from service.cli.service_commands import _checked_engine
+from beamtune_cli.app import app
+from beamtune_cli.service_commands import _checked_engine
 
 if TYPE_CHECKING:
     from sqlalchemy.orm import Session, sessionmaker

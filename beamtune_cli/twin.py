@@ -9,50 +9,14 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import typer
 
-from service.cli.app import app
-
-if TYPE_CHECKING:
-    from machine_interface.protocol import FloatArray
+from beamtune_cli.app import app
 
 twin_app = typer.Typer(help="The FERMI twin fitted to real data.", no_args_is_help=True)
 app.add_typer(twin_app, name="twin")
-
-
-def load_transitions(
-    paths: Sequence[str | Path],
-) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
-    """obs, actions, next_obs, intensity (1 + reward) and done of FERMI-style buffers, in time order.
-
-    Buffers may overlap (the 2020 verification buffer holds the training buffer): a
-    transition seen before is skipped. Files are read with the restricted unpickler.
-    """
-    import numpy as np
-
-    from agents.data import load_fermi_pickle
-
-    seen: set[bytes] = set()
-    rows: list[tuple[FloatArray, FloatArray, FloatArray, float, float]] = []
-    for path in map(Path, paths):
-        if not path.is_file():
-            raise ValueError(f"no such data file: {path}")
-        data = load_fermi_pickle(path)
-        for i in range(len(data)):
-            key = np.concatenate([data.obs[i], data.actions[i], [data.rewards[i]]]).tobytes()
-            if key not in seen:
-                seen.add(key)
-                rows.append((data.obs[i], data.actions[i], data.next_obs[i], 1.0 + float(data.rewards[i]),
-                             float(data.terminated[i])))
-    if len(rows) < 30:
-        raise ValueError(f"{len(rows)} distinct transitions: too few to fit a twin (at least 30)")
-    obs, actions, next_obs = (np.asarray([row[k] for row in rows], dtype=np.float64) for k in range(3))
-    intensity, done = (np.asarray([row[k] for row in rows], dtype=np.float64) for k in (3, 4))
-    return obs, actions, next_obs, intensity, done
 
 
 @twin_app.command("fit")
@@ -67,9 +31,10 @@ def fit(
     """Fit the super-Gaussian landscape and the measured imperfections; report held-out R^2."""
     import numpy as np
 
+    from agents.data import load_fermi_buffers
     from machine_interface.fermi_twin import fit_twin
 
-    obs, actions, next_obs, intensity, done = load_transitions(data)
+    obs, actions, next_obs, intensity, done = load_fermi_buffers(data)
     params, fit_report = fit_twin(
         obs, actions, next_obs, intensity, seed=seed, shots=shots, sources=[p.name for p in data], done=done
     )

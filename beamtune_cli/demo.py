@@ -13,8 +13,8 @@ from typing import TYPE_CHECKING, Any
 
 import typer
 
-from service.cli.app import app
-from service.cli.client_commands import console
+from beamtune_cli.app import app
+from beamtune_cli.client_commands import console
 
 if TYPE_CHECKING:
     from rich.table import Table

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from service.cli.app import bench_app
+from beamtune_cli.app import bench_app
 
 
 @bench_app.command("model")

@@ -9,7 +9,7 @@ from typing import Annotated
 
 import typer
 
-from service.cli.app import bench_app
+from beamtune_cli.app import bench_app
 
 
 def _ints(text: str, option: str) -> tuple[int, ...]:

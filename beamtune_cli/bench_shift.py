@@ -7,8 +7,8 @@ from pathlib import Path
 
 import typer
 
-from service.cli.app import bench_app
-from service.cli.bench import _pairs
+from beamtune_cli.app import bench_app
+from beamtune_cli.bench import _pairs
 
 
 @bench_app.command("shift")

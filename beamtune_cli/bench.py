@@ -8,7 +8,7 @@ from typing import Any
 
 import typer
 
-from service.cli.app import bench_app
+from beamtune_cli.app import bench_app
 
 
 def _fmt(value: float | None, spec: str = ".2f") -> str:

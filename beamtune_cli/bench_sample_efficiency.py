@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
-from service.cli.app import bench_app
+from beamtune_cli.app import bench_app
 
 if TYPE_CHECKING:
     from benchmarks.sample_efficiency import SeedResult

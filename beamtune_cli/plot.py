@@ -10,8 +10,8 @@ from typing import Annotated
 
 import typer
 
-from service.cli.app import app
-from service.cli.client_commands import ApiKey, Url, _api
+from beamtune_cli.app import app
+from beamtune_cli.client_commands import ApiKey, Url, _api
 from service.client import DEFAULT_URL
 
 

@@ -8,8 +8,8 @@ from typing import Annotated
 
 import typer
 
-from service.cli.app import bench_app
-from service.cli.bench_sample_efficiency import _fail, _parse_params, _parse_seeds
+from beamtune_cli.app import bench_app
+from beamtune_cli.bench_sample_efficiency import _fail, _parse_params, _parse_seeds
 
 
 @bench_app.command("pendulum")

@@ -14,8 +14,8 @@ from typing import TYPE_CHECKING, Any
 
 import typer
 
-from service.cli.app import app, machines_path
-from service.cli.client_commands import ApiKey, console
+from beamtune_cli.app import app, machines_path
+from beamtune_cli.client_commands import ApiKey, console
 from service.client import DEFAULT_URL, ApiError, correct_via_api
 
 if TYPE_CHECKING:

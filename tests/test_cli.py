@@ -8,6 +8,8 @@ from typing import Any
 
 import pytest
 
+from tests.databases import migrated_sqlite
+
 # Standalone unless a test says otherwise: no service database (a beamtune.db in the checkout would be one).
 STANDALONE = {"BEAMTUNE_DATABASE_URL": "sqlite:////nonexistent/beamtune.db"}
 
@@ -26,13 +28,11 @@ def test_correct_local_beside_a_service_is_a_run_with_the_lock_and_token(tmp_pat
     """With a service database, `--local` is a run of it: same lock, fencing token and audit as any run."""
     from sqlalchemy import func, select
 
-    from service.db import migrate
     from service.db.engine import make_engine, make_sessionmaker
     from service.db.models import AuditEvent, Run
     from service.fencing import current_holder
 
-    url = f"sqlite:///{tmp_path / 'service.db'}"
-    migrate.upgrade(url)
+    url = migrated_sqlite(tmp_path / 'service.db')
     from machine_interface.config import get_machine_config
     from service.machine_state import FaultRequest, inject_fault
 

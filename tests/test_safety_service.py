@@ -27,12 +27,12 @@ from agents.data import Transitions
 from machine_interface.config import AnyMachineConfig, EpicsConfig, TangoConfig, open_machine
 from service import auth
 from service.api.app import create_app
-from service.db import migrate
 from service.db.engine import make_engine, make_sessionmaker
 from service.db.models import AuditEvent, MachineStateRow, Policy, TransitionRow
 from service.settings import Settings
 from service.store import activate_policy, save_policy
 from tests.control_systems import EPICS_ENV, EpicsIOC, TangoServer, toml_file
+from tests.databases import migrated_sqlite
 from tests.service import toy_agent
 
 for _key, _value in EPICS_ENV.items():
@@ -121,8 +121,7 @@ def stack(tango: TangoServer, epics: EpicsIOC, tmp_path_factory: pytest.TempPath
         tango.machine_entry("fermi-tango", limits=LIMITS, max_step=MAX_STEP),
         epics.machine_entry("fermi-epics", limits=LIMITS, max_step=MAX_STEP),
     ])
-    url = f"sqlite:///{tmp / 'beamtune.db'}"
-    migrate.upgrade(url)
+    url = migrated_sqlite(tmp / 'beamtune.db')
     engine = make_engine(url)
     sessions = make_sessionmaker(engine)
     with sessions() as session:

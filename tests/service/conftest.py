@@ -16,6 +16,7 @@ from sqlalchemy import Engine, text
 
 from service.db import migrate
 from service.db.engine import make_engine
+from tests.databases import migrated_sqlite
 
 PG_ADMIN = os.environ.get("BEAMTUNE_TEST_PG", "postgresql://postgres@127.0.0.1:5432/test")
 PG_DB = f"beamtune_test_service_{os.getpid()}"  # own database per test session
@@ -54,8 +55,7 @@ def _truncate(engine: Engine) -> None:
 def db_url(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
     """A migrated, empty database on each backend."""
     if request.param == "sqlite":
-        url = f"sqlite:///{tmp_path / 'beamtune.db'}"
-        migrate.upgrade(url)
+        url = migrated_sqlite(tmp_path / 'beamtune.db')
         yield url
         return
     url = request.getfixturevalue("pg_url")

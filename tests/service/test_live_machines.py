@@ -17,10 +17,10 @@ from fastapi.testclient import TestClient
 
 from machine_interface.config import get_machine_config
 from service.api.app import create_app
-from service.db import migrate
 from service.db.engine import make_engine, make_sessionmaker
 from service.live_machines import MachineSampler, RedisShare
 from service.settings import Settings
+from tests.databases import migrated_sqlite
 from tests.service import toy_agent
 from tests.service.conftest import REDIS_URL
 from tests.service.test_api import wait_run
@@ -32,8 +32,7 @@ PERIOD = 0.25  # BEAMTUNE_LIVE_PERIOD_S for these tests (1 s in service), stale 
 
 @pytest.fixture
 def client(tmp_path: Path) -> Iterator[TestClient]:
-    url = f"sqlite:///{tmp_path / 'beamtune.db'}"
-    migrate.upgrade(url)
+    url = migrated_sqlite(tmp_path / 'beamtune.db')
     with TestClient(create_app(Settings(database_url=url, redis_url=None, live_period_s=PERIOD))) as c:
         yield c
 
@@ -115,8 +114,7 @@ def test_a_run_between_slow_steps_makes_the_view_stale(client: TestClient) -> No
 def test_one_sampler_per_machine_across_processes_with_redis(tmp_path: Path) -> None:
     """Two API processes (two apps, two sets of samplers, one Redis): one of them reads the machine, both
     show the same readings; when it stops, the other takes the lease and goes on."""
-    url = f"sqlite:///{tmp_path / 'beamtune.db'}"
-    migrate.upgrade(url)
+    url = migrated_sqlite(tmp_path / 'beamtune.db')
     client = redis.Redis.from_url(REDIS_URL)
     prefix = f"live-test-{uuid.uuid4().hex[:8]}"
     engine = make_engine(url)
@@ -147,8 +145,7 @@ def test_one_sampler_per_machine_across_processes_with_redis(tmp_path: Path) -> 
 
 
 def test_two_api_processes_sample_a_watched_machine_once(tmp_path: Path) -> None:
-    url = f"sqlite:///{tmp_path / 'beamtune.db'}"
-    migrate.upgrade(url)
+    url = migrated_sqlite(tmp_path / 'beamtune.db')
     prefix = f"live-test-{uuid.uuid4().hex[:8]}"
     settings = Settings(database_url=url, redis_url=REDIS_URL, queue_prefix=prefix, live_period_s=PERIOD)
     try:

@@ -10,8 +10,8 @@ import pytest
 from fastapi.testclient import TestClient
 
 from service.api.app import create_app
-from service.db import migrate
 from service.settings import Settings
+from tests.databases import migrated_sqlite
 from tests.service import toy_agent
 from tests.service.test_api import wait_run
 
@@ -22,8 +22,7 @@ API = "/api/v1"
 @pytest.fixture
 def client(tmp_path: Path) -> Iterator[TestClient]:
     """SQLite: the words do not depend on the backend (test_busy covers both), and it is the fastest."""
-    url = f"sqlite:///{tmp_path / 'beamtune.db'}"
-    migrate.upgrade(url)
+    url = migrated_sqlite(tmp_path / 'beamtune.db')
     with TestClient(create_app(Settings(database_url=url, redis_url=None))) as c:
         yield c
 

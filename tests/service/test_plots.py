@@ -15,9 +15,9 @@ from matplotlib.figure import Figure
 
 from service.api.app import create_app
 from service.api.routers import live
-from service.db import migrate
 from service.plots import EPISODE_GID, run_figure
 from service.settings import Settings
+from tests.databases import migrated_sqlite
 from tests.service import toy_agent
 from tests.service.test_api import wait_run
 
@@ -27,8 +27,7 @@ API = "/api/v1"
 
 @pytest.fixture(scope="module")
 def client(tmp_path_factory: pytest.TempPathFactory) -> Iterator[TestClient]:
-    url = f"sqlite:///{tmp_path_factory.mktemp('plots') / 'beamtune.db'}"
-    migrate.upgrade(url)
+    url = migrated_sqlite(tmp_path_factory.mktemp('plots') / 'beamtune.db')
     with TestClient(create_app(Settings(database_url=url, redis_url=None))) as c:
         yield c
 

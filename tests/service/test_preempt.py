@@ -16,10 +16,10 @@ import pytest
 from fastapi.testclient import TestClient
 
 from service.api.app import create_app
-from service.db import migrate
 from service.db.engine import make_engine, make_sessionmaker
 from service.db.models import Run
 from service.settings import Settings
+from tests.databases import migrated_sqlite
 from tests.service import toy_agent
 from tests.service.test_api import wait_run
 
@@ -29,8 +29,7 @@ API = "/api/v1"
 
 @pytest.fixture
 def url(tmp_path: Path) -> str:
-    url = f"sqlite:///{tmp_path / 'beamtune.db'}"
-    migrate.upgrade(url)
+    url = migrated_sqlite(tmp_path / 'beamtune.db')
     return url
 
 

@@ -14,10 +14,10 @@ from fastapi.testclient import TestClient
 from sqlalchemy import select
 
 from service.api.app import create_app
-from service.db import migrate
 from service.db.engine import make_engine, make_sessionmaker
 from service.db.models import Episode, Run, RunStatus
 from service.settings import Settings
+from tests.databases import migrated_sqlite
 from tests.service import toy_agent
 from tests.service.test_api import wait_run
 
@@ -27,8 +27,7 @@ API = "/api/v1"
 
 @pytest.fixture
 def sqlite_url(tmp_path: Path) -> str:
-    url = f"sqlite:///{tmp_path / 'beamtune.db'}"
-    migrate.upgrade(url)
+    url = migrated_sqlite(tmp_path / 'beamtune.db')
     return url
 
 

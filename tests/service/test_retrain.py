@@ -18,7 +18,6 @@ from sqlalchemy.orm import Session, sessionmaker
 from agents.registry import load_agent
 from machine_interface.config import get_machine_config
 from service.api.app import create_app
-from service.db import migrate
 from service.db.engine import make_engine, make_sessionmaker
 from service.db.models import Policy, Run, RunStatus, Schedule
 from service.jobs import execute_run
@@ -29,6 +28,7 @@ from service.runs import RunSpecError, create_run
 from service.scheduler import Scheduler, initial_due
 from service.settings import Settings
 from service.store import activate_policy, active_policy
+from tests.databases import migrated_sqlite
 from tests.service import toy_agent
 
 toy_agent.register()
@@ -39,8 +39,7 @@ PROBES = np.random.default_rng(3).uniform(0, 1, size=(8, 4)).astype(np.float32)
 
 @pytest.fixture
 def db(tmp_path: Path) -> str:
-    url = f"sqlite:///{tmp_path / 'beamtune.db'}"
-    migrate.upgrade(url)
+    url = migrated_sqlite(tmp_path / 'beamtune.db')
     return url
 
 

@@ -21,13 +21,12 @@ from service.api.app import create_app
 from service.db import migrate
 from service.db.engine import make_engine, make_sessionmaker
 from service.settings import AuthSettings, Settings
+from tests.databases import migrated_sqlite
 
 
 @pytest.fixture
 def sqlite_url(tmp_path: Path) -> str:
-    url = f"sqlite:///{tmp_path / 'beamtune.db'}"
-    migrate.upgrade(url)
-    return url
+    return migrated_sqlite(tmp_path / "beamtune.db")
 
 
 @pytest.fixture
@@ -59,8 +58,11 @@ def serve_api(workdir: Path, keys: dict[str, str], database_url: str | None = No
     `keys` maps a key name to its role; yields the base URL and each name's token. `database_url`
     serves another (migrated) database instead, `env` adds BEAMTUNE_ settings.
     """
-    url = database_url or f"sqlite:///{workdir / 'beamtune.db'}"
-    migrate.upgrade(url)
+    if database_url is None:
+        url = migrated_sqlite(workdir / "beamtune.db")
+    else:
+        url = database_url
+        migrate.upgrade(url)
     engine = make_engine(url)
     with make_sessionmaker(engine)() as session:
         tokens = {name: auth.create_key(session, name, role)[1] for name, role in keys.items()}

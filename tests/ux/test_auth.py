@@ -16,6 +16,7 @@ from service.api.app import create_app
 from service.db.engine import make_engine, make_sessionmaker
 from service.db.models import ApiKey, AuditEvent
 from service.settings import AuthSettings, Settings
+from tests.databases import migrated_sqlite
 
 API = "/api/v1"
 
@@ -113,11 +114,9 @@ def test_key_revoked_over_the_api_stops_working_at_once(tmp_path) -> None:
     from fastapi.testclient import TestClient
 
     from service.api.app import create_app
-    from service.db import migrate
     from service.settings import Settings
 
-    url = f"sqlite:///{tmp_path / 'k.db'}"
-    migrate.upgrade(url)
+    url = migrated_sqlite(tmp_path / 'k.db')
     settings = Settings(database_url=url)
     with TestClient(create_app(settings)) as client:
         from service import auth as auth_module

@@ -20,9 +20,9 @@ import typer
 
 from beamtune_cli import app
 from machine_interface.config import default_machines
-from service.db import migrate
 from service.db.engine import make_engine, make_sessionmaker
 from service.db.models import AuditEvent, Episode, MachineLease, Policy, Run
+from tests.databases import migrated_sqlite
 from tests.ux.conftest import ROOT, serve_api
 
 API = "/api/v1"
@@ -279,8 +279,7 @@ def _first_line(proc: subprocess.Popen[str], needle: str, timeout: float = 60) -
 
 
 def test_serve_worker_and_scheduler_say_when_ready(tmp_path: Path) -> None:
-    url = f"sqlite:///{tmp_path / 'ready.db'}"
-    migrate.upgrade(url)
+    url = migrated_sqlite(tmp_path / 'ready.db')
     env = {k: v for k, v in os.environ.items() if not k.startswith("BEAMTUNE_")}
     env.update(PYTHONPATH=str(ROOT), BEAMTUNE_DATABASE_URL=url, BEAMTUNE_QUEUE_PREFIX=f"ready-{os.getpid()}")
     port = _free_port()

@@ -10,13 +10,14 @@ from __future__ import annotations
 import os
 import tempfile
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 import schemathesis
 from hypothesis import HealthCheck, settings
 from schemathesis.checks import content_type_conformance, not_a_server_error, response_schema_conformance
 
-from service.db import migrate
+from tests.databases import migrated_sqlite
 from tests.ux.conftest import serve_api
 
 EXAMPLES = int(os.environ.get("BEAMTUNE_FUZZ_EXAMPLES", "8"))
@@ -34,8 +35,7 @@ def _openapi() -> dict:
     from service.settings import Settings
 
     with tempfile.TemporaryDirectory() as tmp:
-        url = f"sqlite:///{tmp}/schema.db"
-        migrate.upgrade(url)
+        url = migrated_sqlite(Path(tmp) / "schema.db")
         document: dict = create_app(Settings(database_url=url)).openapi()
     return document
 

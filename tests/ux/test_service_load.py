@@ -9,9 +9,9 @@ import sys
 from pathlib import Path
 
 from service import auth
-from service.db import migrate
 from service.db.engine import make_engine, make_sessionmaker
 from service.db.models import Run
+from tests.databases import migrated_sqlite
 from tests.ux.conftest import ROOT
 from tests.ux.test_cli_client import _first_line, _free_port
 
@@ -24,8 +24,7 @@ def _load(*args: str) -> dict:
 
 
 def test_two_uvicorn_workers_and_the_load_generator(tmp_path: Path) -> None:
-    url = f"sqlite:///{tmp_path / 'load.db'}"
-    migrate.upgrade(url)
+    url = migrated_sqlite(tmp_path / 'load.db')
     with make_sessionmaker(make_engine(url))() as session:
         run = Run(kind="train", machine="fermi-sim", algorithm="naf2", budget=10, status="running",
                   progress={"steps": 3})

@@ -14,6 +14,7 @@ a random and on a chronological split; `FermiTwin` is the backend that replays t
 
 from __future__ import annotations
 
+import functools
 import json
 import time
 from collections.abc import Sequence
@@ -91,20 +92,29 @@ def twin_intensity(
 # positive definite by construction, so q = (s-c)^T A (s-c) = |L^T (s-c)|^2. With the pedestal
 # (17 parameters for n = 4) the model is I = p + amp * exp(-(q/2)^beta), the physics peer of
 # `bench model` and the prior of the physics-residual dynamics model; without it, the twin's.
+@functools.cache
+def _tril_and_diagonal(n: int) -> tuple[tuple[NDArray[np.intp], ...], tuple[NDArray[np.intp], ...]]:
+    """The index arrays of L's lower triangle and diagonal, made once per n: a least-squares fit
+    unpacks theta ~10^5 times, and np.tril_indices alone was a fifth of a fit's time."""
+    return np.tril_indices(n), np.diag_indices(n)
+
+
 def _unpack(theta: FloatArray, n: int) -> tuple[float, float, FloatArray, NDArray[np.float64]]:
     amp, beta = float(theta[0]), float(np.exp(theta[1]))
     center = theta[2 : 2 + n]
+    tril, diagonal = _tril_and_diagonal(n)
     lower = np.zeros((n, n))
-    lower[np.tril_indices(n)] = theta[2 + n : 2 + n + n * (n + 1) // 2]
-    lower[np.diag_indices(n)] = np.exp(lower[np.diag_indices(n)])  # positive diagonal: A positive definite
+    lower[tril] = theta[2 + n : 2 + n + n * (n + 1) // 2]
+    lower[diagonal] = np.exp(lower[diagonal])  # positive diagonal: A positive definite
     return amp, beta, center, lower @ lower.T
 
 
 def _pack(amp: float, beta: float, center: FloatArray, matrix: NDArray[np.float64]) -> FloatArray:
     n = len(center)
+    tril, diagonal = _tril_and_diagonal(n)
     lower = np.linalg.cholesky(matrix + 1e-12 * np.eye(n))
-    lower[np.diag_indices(n)] = np.log(lower[np.diag_indices(n)])
-    return np.concatenate([[amp, np.log(beta)], center, lower[np.tril_indices(n)]])
+    lower[diagonal] = np.log(lower[diagonal])
+    return np.concatenate([[amp, np.log(beta)], center, lower[tril]])
 
 
 def ridge_size(n: int, pedestal: bool) -> int:

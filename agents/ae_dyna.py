@@ -70,9 +70,10 @@ class AEDynaConfig(BaseModel):
     uncertainty: UncertaintyMode = "episode"
     validation_starts: int = Field(25, ge=1, le=10_000, description="synthetic validation episodes per member")
     terminate_above: float | None = Field(-0.05, description="reward ending an episode (I > 0.95); None: never")
-    # On by default (issue 13): on the FERMI twin (30 % stale read-backs, July 2020's stale reset read-backs)
-    # the read-back is the previous command in a third of the transitions, which a dynamics model learns as
-    # "the action did nothing". Noise-free and without lag the command and the read-back agree.
+    # On by default (benchmarks/decisions/014-confirmation-per-episode-and-tracking.md): on the FERMI twin (30 %
+    # stale read-backs, July 2020's stale reset read-backs) the read-back is the previous command in a third of the
+    # transitions, which a dynamics model learns as "the action did nothing". Noise-free and without lag the command
+    # and the read-back agree.
     track_commands: bool = Field(
         True,
         description="learn from and act on the commanded states clip(command + a) instead of the read-backs: "
@@ -83,15 +84,16 @@ class AEDynaConfig(BaseModel):
         1e-3, gt=0, le=1, description="a read-back within this (max over axes) of the tracked command, or of the one "
         "before, confirms it; otherwise the command is resynced to the read-back (when the env does not say)",
     )
-    # On by default for both variants (issue 13, benchmarks/README.md "the final approach"). AE-DYNA-SAC, twin
-    # seeds 0-9: the verifications' confirmed success from 0.94 to 0.97 (mean over the checkpoints at 200-300
-    # real steps), seeds solved within 300 from 5 to 7 of 10 (held-out 10-14: 0 to 3 of 5). ME-TRPO, twin seeds
-    # 0-9 within 450: solved 9 to 10 of 10, median 300 to 100 real steps, confirmed success 0.985 to 0.997 (mean
-    # over the checkpoints at 250-450).
+    # On by default for both variants (AE-DYNA-SAC: benchmarks/decisions/021-refit-grid-and-aedyna-final-approach.md;
+    # ME-TRPO: benchmarks/decisions/022-readback-anchor-and-metrpo-final-approach.md). AE-DYNA-SAC, twin seeds 0-9:
+    # the verifications' confirmed success from 0.94 to 0.97 (mean over the checkpoints at 200-300 real steps),
+    # seeds solved within 300 from 5 to 7 of 10 (held-out 10-14: 0 to 3 of 5). ME-TRPO, twin seeds 0-9 within 450:
+    # solved 9 to 10 of 10, median 300 to 100 real steps, confirmed success 0.985 to 0.997 (mean over the
+    # checkpoints at 250-450).
     aim_above: float | None = Field(-0.05, ge=-1e6, le=1e6, description=AIM_DESCRIPTION)
     ensemble: EnsembleConfig = Field(default_factory=EnsembleConfig)
 
-    # The model both variants use by default (issue 15, benchmarks/README.md "The centre kept in the box"):
+    # The model both variants use by default (benchmarks/decisions/018-ridge-centre-in-box-default.md):
     # the physics-residual ensemble with the ridge's centre kept in the box. On the twin AE-DYNA-SAC solved
     # 3 of 10 seeds within 300 real steps against 1 of 10 with the MLP ensemble; on the noise-free simulator
     # AE-DYNA-SAC's median fell from 150 to 100 steps and ME-TRPO's from 150 to 100 (twin: 450 both).
@@ -112,7 +114,7 @@ class AEDynaConfig(BaseModel):
 class AEDynaSACConfig(AEDynaConfig):
     """AE-DYNA-SAC: SB3 SAC on the model, reset after each refit.
 
-    Tuned on the simulator (benchmarks/README.md, "Tuning AE-DYNA-SAC"): one SAC update per
+    Tuned on the simulator (benchmarks/decisions/006-ae-dyna-sac-tuning.md): one SAC update per
     synthetic sample works better than more samples per update, so one synthetic env; 1500-step
     epochs (paper: 2500), at most 6 per fit; gamma 0.95 for 10-step episodes.
     Synthetic episodes do not end at the threshold (`terminate_above` None): SAC then learns to

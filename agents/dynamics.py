@@ -23,7 +23,7 @@ small anchored network residual. At every fit the ridge is refitted to the data 
 (SciPy least squares, machine_interface.fermi_twin.fit_landscape) and each member's ridge
 parameters are anchored at that fit plus its own fixed draw of `ridge_prior_scale` standard
 errors: a 17-parameter ridge extrapolates to the peak where ~750 points leave a network
-guessing (benchmarks/README.md, "A model that beats the physics fit").
+guessing (benchmarks/decisions/017-physics-residual-model.md).
 """
 
 from __future__ import annotations
@@ -86,8 +86,8 @@ class EnsembleConfig(BaseModel):
     )
     ridge_center_in_box: bool = Field(
         False, description="physics-residual: keep the ridge's centre inside the observation box in the fit "
-        "(an early fit, before the data reaches the peak, can put it far outside: benchmarks/README.md, "
-        "\"The physics-residual model in the loop\")"
+        "(an early fit, before the data reaches the peak, can put it far outside: "
+        "benchmarks/decisions/018-ridge-centre-in-box-default.md)"
     )
     ridge_members: Literal["anchored", "bootstrap"] = Field(
         "anchored", description="physics-residual: each member's ridge anchored at the one fit plus its draw of "

@@ -46,7 +46,8 @@ class NAFConfig(BaseModel):
     """NAF hyper-parameters; every one can be overridden (CLI `--param KEY=VALUE`, API params).
 
     The paper gives the algorithm, not these numbers; the defaults are the values tuned on the
-    simulated FERMI (benchmarks/README.md, "Sample efficiency (issue 3)", has each measurement).
+    simulated FERMI (each measurement: benchmarks/decisions/002-naf2-first-tuning-round.md and
+    benchmarks/decisions/003-naf2-second-tuning-round.md).
     Measured on 2 seeds x 800 steps unless noted (median steps to a 100 % verification):
     - observations mapped to [-1, 1] (built in): never solved -> ~60 % success at 600 steps;
     - gamma 0.9 (10-step episodes): 0.99 made V ~ -13 and still falling at 600 steps, never solved;
@@ -60,10 +61,11 @@ class NAFConfig(BaseModel):
     - exploration sigma 0.5 of the half action range (the issue's prototype finding; 0.3 and 0.7 constant
       were worse), starting at 0.8 and falling linearly to 0.5 over the first 500 steps (second round);
     - learning rate 3e-3 was worse than 1e-3; polyak 0.99 was much worse than 0.995 (nothing solved).
-    Full 5-seed result (noise-free, budget 1500, 1 thread): median 550 steps (550, 500, 900, 550, 400),
-    final success 1.00 (min 0.90), final length 4.57 (the issue's targets are 600 and 4.6):
-    benchmarks/results/sample_efficiency_naf2_final_1thread.json (first round: 650, 4.88; exploration
-    change alone: 500, 4.64). Under noise 0.03 and lag 0.3 use track_commands=True, reward_power=1.0.
+    Full 5-seed result with these defaults (noise-free, budget 1500, 1 thread): median 550 steps (550, 500,
+    900, 550, 400), final success 1.00 (min 0.90), final length 4.57 (targets 600 and 4.6):
+    benchmarks/results/archive/sample_efficiency_naf2_final_1thread.json (first round: 650, 4.88; exploration
+    change alone: 500, 4.64); not today's figures: NAF2's defaults changed since (decision 003 names the pages).
+    Under noise 0.03 and lag 0.3 use track_commands=True, reward_power=1.0.
     """
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
@@ -95,7 +97,8 @@ class NAFConfig(BaseModel):
     # Exploration, in units of the half action range. Larger early: 0.8 falling linearly to 0.5 over
     # the first 500 real steps (then constant 0.5) took the 5-seed median from 650 to 500 steps at
     # budget 800 (seeds 0-4: 500, 350, 500, -, 450; constant 0.5: 450, 400, 650, 700, 800); starting at
-    # 1.0 (650) or decaying over 800 steps (450, but episodes of 5.4) was worse. benchmarks/README.md.
+    # 1.0 (650) or decaying over 800 steps (450, but episodes of 5.4) was worse
+    # (benchmarks/decisions/003-naf2-second-tuning-round.md).
     noise_sigma: float = Field(0.8, ge=0, le=100, description="Gaussian exploration noise (initial for decays)")
     noise_final: float = Field(0.5, ge=0, le=100, description="noise at the end of a decay")
     noise_schedule: Literal["constant", "linear", "episode"] = Field(
@@ -163,23 +166,23 @@ class NAF2Config(NAFConfig):
     reward transform mattered far more in every measurement.
     """
 
-    # On by default for NAF2 (issue 13, benchmarks/README.md "A read-back one write behind"): since the safety layer
+    # On by default for NAF2 (benchmarks/decisions/023-naf2-tracked-commands-default.md): since the safety layer
     # lets a ramp go on through a burst of stale read-backs, the read-back is the previous command far more often
     # while the machine has moved on. On the twin, seeds 0-4 at 1000 real steps, the final true success fell to
     # 0.02-0.77 (median 0.15) learning from the read-backs; from the tracked commands it is 0.29-1.00 over seeds
     # 0-9 (median 0.975; 2 of 10 solved). Noise-free (command and read-back agree) it is a different seeded run
     # of the same thing: median 650 against 550 real steps on seeds 0-4, seed 2 unsolved within 1000 either way.
     track_commands: bool = Field(True, description=NAFConfig.model_fields["track_commands"].description)
-    # On by default for NAF2 (issue 13, benchmarks/README.md "NAF2 learns from the confirmation's estimate"): on the
-    # twin, seeds 0-9 at 1000 real steps, 5 of 10 solved against 2 (measured final success 0.94 against 0.89, length
-    # 4.79 against 5.29; seed 2 falls from 0.99 to 0.17 true), held-out seeds 10-14 2 of 5 against 1 (true median 1.00
-    # against 0.80); noise 0.03 + lag 0.3 5 of 5 solved, median 950, against 4 of 5, 900. Readings that are exact
-    # (the noise-free simulator) are their own estimate: the same run either way.
+    # On by default for NAF2 (benchmarks/decisions/024-naf2-reward-from-estimate.md): on the twin, seeds 0-9 at
+    # 1000 real steps, 5 of 10 solved against 2 (measured final success 0.94 against 0.89, length 4.79 against 5.29;
+    # seed 2 falls from 0.99 to 0.17 true), held-out seeds 10-14 2 of 5 against 1 (true median 1.00 against 0.80);
+    # noise 0.03 + lag 0.3 5 of 5 solved, median 950, against 4 of 5, 900. Readings that are exact (the noise-free
+    # simulator) are their own estimate: the same run either way.
     reward_from_estimate: bool = Field(True, description=NAFConfig.model_fields["reward_from_estimate"].description)
-    # On by default for NAF2 (issue 13, benchmarks/README.md "NAF2's final approach on a ridge fitted to its buffer"):
-    # on the twin at 1000 real steps, 13 of 20 seeds (0-19) solved against 9 of 20, and 17 of 25 (0-24), median 700
-    # on seeds 0-4, 5-9 and 10-14, 450 on 20-24 (2 of 5 on 15-19); on seeds 0-9 final confirmed success 0.98 against
-    # 0.94, length 4.08 against 4.79. Noise-free: median 400 on seeds 0-4 and 5-9, all solved, length 4.11 and 4.25
+    # On by default for NAF2 (benchmarks/decisions/026-naf2-ridge-final-approach.md): on the twin at 1000 real
+    # steps, 13 of 20 seeds (0-19) solved against 9 of 20, and 17 of 25 (0-24), median 700 on seeds 0-4, 5-9 and
+    # 10-14, 450 on 20-24 (2 of 5 on 15-19); on seeds 0-9 final confirmed success 0.98 against 0.94, length 4.08
+    # against 4.79. Noise-free: median 400 on seeds 0-4 and 5-9, all solved, length 4.11 and 4.25
     # (against 650 with seed 2 unsolved, 4.56); noise 0.03 + lag 0.3: median 600 against 950. Training is the same
     # run either way (exploration acts on mu).
     aim_above: float | None = Field(-0.05, ge=-1e6, le=1e6, description=AIM_DESCRIPTION)
@@ -187,8 +190,9 @@ class NAF2Config(NAFConfig):
     smoothing_clip: float = Field(0.5, ge=0, le=100, description="the smoothing noise is clipped to +-this")
     # The min of the twins is pessimistic by about the spread of their errors, and on FERMI the reading noise
     # grows with the intensity (shot noise is relative): the min then undervalues the top against the slope below.
-    # Measured (issue 13, benchmarks/README.md "Held-out seeds 15-19"): the mean solves 5 of 10 twin seeds like the
-    # min, with final true success 0.965 against 0.98 (seeds 1-3 fall to 0.25-0.32). The paper's min stays.
+    # Measured (benchmarks/decisions/025-naf2-three-changes-rejected-and-failure-counts.md): the mean solves 5 of 10
+    # twin seeds like the min, with final true success 0.965 against 0.98 (seeds 1-3 fall to 0.25-0.32). The paper's
+    # min stays.
     twin_target: Literal["min", "mean"] = Field(
         "min", description="the TD target's value of the next state: min over the twins (clipped double Q) or mean"
     )

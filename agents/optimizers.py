@@ -172,7 +172,8 @@ def correct_with_policy(
 
 
 # The "correct now" method when no trained policy exists: the one that met the twin's and the
-# noisy simulator's targets (benchmarks/README.md, "Confirmed success").
+# noisy simulator's targets under the confirmed success (benchmarks/decisions/011-confirmed-success-rule.md,
+# benchmarks/decisions/012-peak-model-default-optimiser.md).
 DEFAULT_METHOD = "peak-model"
 CORRECTION_METHODS: tuple[str, ...] = (*OPTIMIZERS, "xopt-bo")
 

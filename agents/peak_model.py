@@ -3,9 +3,10 @@
 Why: near the top of FERMI one reading carries 3-8 % noise, as much as the success band
 is wide. SciPy's COBYLA and Nelder-Mead build their next move from a few single readings,
 shrink their trust region on noise and stall a little below the threshold (measured on
-the simulator with noise 0.03: 0.5-0.65 true success; benchmarks/README.md). The FEL
-intensity over the alignment is a (super-)Gaussian ridge (DESIGN.md: the 2020 data, the
-simulator's two Gaussian spots), so log I is close to a quadratic near the top: a weighted
+the simulator with noise 0.03: 0.5-0.65 true success;
+benchmarks/decisions/012-peak-model-default-optimiser.md). The FEL intensity over the
+alignment is a (super-)Gaussian ridge (DESIGN.md: the 2020 data, the simulator's two
+Gaussian spots), so log I is close to a quadratic near the top: a weighted
 least-squares fit of log I over *all* readings seen (numpy's lstsq) averages the noise
 instead of following it, and its vertex is the peak, not the threshold.
 

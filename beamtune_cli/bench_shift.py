@@ -1,4 +1,5 @@
-"""`beamtune bench shift`: a simulated shift through the service's own parts, four strategies (issue 16)."""
+"""`beamtune bench shift`: a simulated shift through the service's own parts, four strategies
+(benchmarks/shift.py; benchmarks/decisions/036-shift-bench-first-run.md)."""
 
 from __future__ import annotations
 

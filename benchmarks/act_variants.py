@@ -1,4 +1,5 @@
-"""Act-time settings compared on one training (issue 13): train once, verify every checkpoint per variant.
+"""Act-time settings compared on one training: train once, verify every checkpoint per variant
+(benchmarks/decisions/021-refit-grid-and-aedyna-final-approach.md, 022-readback-anchor-and-metrpo-final-approach.md).
 
 Why: some settings act only when the trained agent acts (AE-DYNA's `aim_above`, the final approach to
 the model's top) and change nothing in training. Training is then the same for every variant, so one

@@ -1,5 +1,5 @@
-"""How long a CLI command takes from the shell, as an operator waits for it (issue 17: <= 0.5 s for
-`--help` and the client commands, <= 2 s for `beamtune plot`).
+"""How long a CLI command takes from the shell, as an operator waits for it (the targets: <= 0.5 s for
+`--help` and the client commands, <= 2 s for `beamtune plot`; benchmarks/decisions/034-cli-startup.md).
 
     python -m benchmarks.cli_startup --json benchmarks/results/cli_startup.json
 

@@ -1,4 +1,6 @@
-"""How well does the agents' model fit real FERMI data? (issues 4 and 15, `beamtune bench model`)
+"""How well does the agents' model fit real FERMI data? (`beamtune bench model`; the decisions:
+benchmarks/decisions/007-real-data-model-mlp-ensemble.md, 017-physics-residual-model.md,
+019-bench-model-scores-the-agents-model.md)
 
 Fit on the first 80 % of a replay buffer in time order, test on the last 20 % (the
 machine drifts, so a chronological split is the honest one). `ensemble` is the model
@@ -158,7 +160,7 @@ def run(data_path: str | Path, seed: int = 0, train_fraction: float = 0.8, membe
     for key in ("ensemble", "mlp_ensemble"):
         result[f"{key}_vs_physics"] = result[key]["reward_rmse"] / result["physics"]["reward_rmse"]
     # Like for like: the peer predicts at the commanded state, the ensemble at its own predicted next
-    # state; these compare both at one kind of state (benchmarks/README.md, "A model that beats the physics fit").
+    # state; these compare both at one kind of state (benchmarks/decisions/017-physics-residual-model.md).
     physics = result["physics"]
     result["ensemble_vs_physics_like_for_like"] = {
         "at_commanded_state": result["ensemble"]["reward_rmse_at_target_state"] / physics["reward_rmse"]
@@ -181,7 +183,7 @@ def run(data_path: str | Path, seed: int = 0, train_fraction: float = 0.8, membe
 # a larger sigma_eps (in standardised units) both regularises harder and widens the interval;
 # 10 hidden units (paper: 15-25) extrapolate better to the later, closer-to-the-peak test data,
 # and a patience of 40 epochs lets them finish: reward RMSE over seeds 0-3 0.148-0.162
-# (20 units, patience 20: 0.163-0.170; benchmarks/README.md, "Real data").
+# (20 units, patience 20: 0.163-0.170; benchmarks/decisions/007-real-data-model-mlp-ensemble.md).
 DEFAULT_REAL_DATA: dict[str, Any] = {
     "sigma_eps": 0.5, "learning_rate": 3e-3, "max_epochs": 500, "hidden_units": 10, "patience": 40,
 }

@@ -1,4 +1,5 @@
-"""Benchmark: what confirmation costs a trained policy on the noise-free simulator (issue 12).
+"""Benchmark: what confirmation costs a trained policy on the noise-free simulator
+(benchmarks/decisions/012-peak-model-default-optimiser.md).
 
 Reproduce: `python -m benchmarks.policy_readings --json benchmarks/results/policy_readings.json`
 Trains the demo's NAF2 (`make_agent("naf2", seed=1)`, 800 real steps under the verification

@@ -1,4 +1,4 @@
-"""Sample-efficiency benchmark (issue 3): real steps to a 100 % verification, on the simulated FERMI.
+"""Sample-efficiency benchmark: real steps to a 100 % verification, on the simulated FERMI.
 
 Every algorithm runs under exactly the same protocol (agents/evaluation.py):
 - a training env (uniformly random starts, max 10 steps) and a separate verification env;
@@ -301,7 +301,8 @@ def seed_aggregates(per_seed: Sequence[dict[str, Any]]) -> dict[str, Any]:
         "median_final_measured_success_rate": statistics.median(r["final_measured_success_rate"] for r in per_seed),
         "median_final_mean_episode_length": statistics.median(r["final_mean_episode_length"] for r in per_seed),
         "median_train_wall_s": statistics.median(r["train_wall_s"] for r in per_seed),
-        # machine time: rows recorded before issue 13 have none
+        # machine time: rows recorded before the bench counted it have none
+        # (benchmarks/decisions/014-confirmation-per-episode-and-tracking.md)
         "median_train_machine_time": _median_or_none([_total(r, "train") for r in per_seed]),
         "median_verify_machine_time": _median_or_none([_total(r, "verify") for r in per_seed]),
         "median_final_machine_time": _median_or_none([r.get("final_median_machine_time") for r in per_seed]),

@@ -1,4 +1,5 @@
-"""Service benchmark (issues 5 and 17): the replay store and the API on PostgreSQL.
+"""Service benchmark: the replay store and the API on PostgreSQL (benchmarks/decisions/008-service-storage-issue5.md,
+029-api-quiet-machine-and-uvloop.md to 033-polled-answers-shared.md).
 
 - online: one INSERT + COMMIT per transition, as the recorder writes them (target >= 1000/s);
   also the recorder's whole per-step path on fermi-sim (cancel check, row, episode update, commit,

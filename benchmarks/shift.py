@@ -1,4 +1,5 @@
-"""A simulated shift through the service's own parts (issue 16): `beamtune bench shift`.
+"""A simulated shift through the service's own parts: `beamtune bench shift`
+(benchmarks/decisions/036-shift-bench-first-run.md).
 
 One shift per strategy, each on its own embedded store (SQLite in a temporary directory) and its
 own simulated machine (the twin or the simulator, drifting on its clock), with the same seeded

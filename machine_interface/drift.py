@@ -36,7 +36,7 @@ the clock and the drift with it (as it always restarted the per-write drift); a 
 reseed restarts only the noise (machine_interface.shared): its clock, drift seed and landscape stay.
 
 Regimes (`REGIMES`), derived from the 2020 buffers by `benchmarks/drift_regimes.py` (figures in
-benchmarks/README.md, "Drift on a clock"):
+benchmarks/decisions/035-drift-regimes.md):
 
 - ``day``: the mild drift within a day. Fitting the twin on each chronological half of the
   2020-07-20 buffers (one session, 957 transitions, no timestamps: >= 15 min of machine time),

@@ -393,8 +393,9 @@ class SafeMachine:
         elif self._previous_command is not None and self._agrees(raw, self._previous_command):
             # A read-back one write behind (FERMI's stale read-backs: the previous command) still places the
             # machine at the command before: the next write may go one step from there. Anchored only on
-            # agreeing read-backs, a burst of them held every write of the burst at the last one that agreed
-            # (the FERMI twin: 30 % stale, in bursts of ~4 writes; measured in benchmarks/README.md).
+            # agreeing read-backs, a burst of them would hold every write of the burst at the last one that
+            # agreed (the FERMI twin: 30 % stale, in bursts of ~4 writes: benchmarks/decisions/009-fermi-twin.md;
+            # the anchor: benchmarks/decisions/022-readback-anchor-and-metrpo-final-approach.md).
             self._fresh = raw
         return raw
 

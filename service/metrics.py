@@ -103,7 +103,7 @@ class LatencyMiddleware:
 
     A plain ASGI middleware rather than `@app.middleware("http")` (Starlette's BaseHTTPMiddleware): that
     one runs every request through an extra task and memory streams, which cost ~10 % of a simple GET's
-    CPU in the bench service profile (benchmarks/README.md)."""
+    CPU in the bench service profile (benchmarks/decisions/030-api-first-cuts-under-load.md)."""
 
     def __init__(self, app: Any, latency: Histogram) -> None:
         self.app, self.latency = app, latency

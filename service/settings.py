@@ -33,9 +33,9 @@ class Settings(BaseSettings):
     # True: each transition's commit waits for the disk flush (PostgreSQL synchronous_commit=on);
     # False: the commit is visible and atomic at once, the flush follows within ~0.6 s (server crash window).
     durable_commits: bool = True
-    # Bounds on what one request may cost (issue 11): uploads in bytes and in decoded numbers (checked
-    # before anything is decoded in full: a small file must not expand to gigabytes), JSON bodies in bytes,
-    # live event streams per API key and in all (each costs a database read per tick).
+    # Bounds on what one request may cost (tests/service/test_bounds.py): uploads in bytes and in decoded
+    # numbers (checked before anything is decoded in full: a small file must not expand to gigabytes), JSON
+    # bodies in bytes, live event streams per API key and in all (each costs a database read per tick).
     max_upload_bytes: int = Field(64 * 1024 * 1024, ge=1)  # a dataset file, as uploaded
     max_upload_values: int = Field(10_000_000, ge=1)  # numbers in a dataset once decoded (8 bytes each)
     max_json_bytes: int = Field(1024 * 1024, ge=1)  # a JSON request body

@@ -127,9 +127,10 @@ async def _shared_look_up(state: AppState, token: str, digest: str,
     """One keys-table read per key at a time: requests that find the key's cache entry expired while a
     read of it is on its way wait for that read instead of starting their own. Without this, every
     request of a busy key in the round trip after its entry expired (each KEY_CACHE_S) took a thread
-    for the same read: in the issue 17 (b) profile such reads held ~30 % of the API's busy thread time
-    and queued the routes' own work behind them. A read started before the key was revoked may still
-    admit its waiters: they arrived within the KEY_CACHE_S that a revocation takes anyway."""
+    for the same read: profiled under the API bench's open-loop load (b), such reads held ~30 % of the API's
+    busy thread time and queued the routes' own work behind them
+    (benchmarks/decisions/032-event-streams-share-reads.md). A read started before the key was revoked may
+    still admit its waiters: they arrived within the KEY_CACHE_S that a revocation takes anyway."""
     loop = asyncio.get_running_loop()
     task = state.key_lookups.get(digest)
     if task is None or task.done() or task.get_loop() is not loop:

@@ -3,11 +3,12 @@ requests of one API process for up to `Settings.poll_cache_s`.
 
 Twenty screens polling one run ask the same question twenty times a second; one database read (and
 one serialisation) answers all of them within that window, on the event loop, without a thread-pool
-hop: in the issue 17 profile the two routes' ORM reads, serialisation and thread hand-offs were most
-of the API's CPU at 200 req/s (benchmarks/README.md, "API under a control room's load"). An answer
-is at most `poll_cache_s` old (default 0.25 s, below the page's 1 s poll); this process's own writes to
-a run or a machine (cancel, resume, a correction it waited for, a fault) drop the entry at once, so a
-caller that changed something and asks again sees the change. 0 turns the sharing off.
+hop: profiled under the API bench's load, the two routes' ORM reads, serialisation and thread hand-offs
+were most of the API's CPU at 200 req/s (benchmarks/decisions/030-api-first-cuts-under-load.md; the
+sharing's figures: benchmarks/decisions/033-polled-answers-shared.md). An answer is at most
+`poll_cache_s` old (default 0.25 s, below the page's 1 s poll); this process's own writes to a run or a
+machine (cancel, resume, a correction it waited for, a fault) drop the entry at once, so a caller that
+changed something and asks again sees the change. 0 turns the sharing off.
 """
 
 from __future__ import annotations

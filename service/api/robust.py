@@ -1,4 +1,5 @@
-"""Fixes from fuzzing the API with schemathesis (tests/ux/test_fuzz.py) and from issue 11's hostile tests.
+"""Fixes from fuzzing the API with schemathesis (tests/ux/test_fuzz.py) and from the bounded-input tests
+(tests/service/test_bounds.py).
 
 - Integers beyond 64 bits in a path or query (`offset=10**30`) made the database driver raise
   OverflowError -> 500; they are a 422 now, naming the problem. (Ids and offsets are bounded to the

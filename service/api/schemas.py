@@ -66,8 +66,7 @@ class RunCreate(BaseModel):
 
 # A policy is verified on 10-step episodes (agents.evaluation); past them it can wander near the top
 # without confirming (bench shift: 100-step corrections that never confirmed), so "correct now" hands
-# over to the default optimiser after as many steps (benchmarks/README.md, "The verification that
-# stops and the hand-over")
+# over to the default optimiser after as many steps (benchmarks/decisions/037-shift-early-stop-and-hand-over.md)
 HAND_OVER_AFTER = 10
 
 

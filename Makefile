@@ -1,10 +1,11 @@
 # The two commands of the README: `make demo` (the main job, embedded, no servers) and
 # `make test` (lint, types and the whole suite). Both (re)create .venv and install first.
+# `make check` is the quick loop for edits: lint, types and the suite less its `slow` tier.
 PY ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
 
-.PHONY: install demo test lint lock bench-corrections coi-venv
+.PHONY: install demo test check lint lock bench-corrections coi-venv
 
 $(BIN)/python:
 	$(PY) -m venv $(VENV)
@@ -20,8 +21,13 @@ lint: install
 	$(BIN)/mypy
 
 # The suite includes the cernml-coi bridge check, which runs in its own small venv (see below).
+# Tests run in one process per core (pytest-xdist); the slowest 25 are listed at the end.
+PYTEST := $(BIN)/python -m pytest -q -n auto --durations=25
 test: lint coi-venv
-	$(BIN)/python -m pytest -q
+	$(PYTEST)
+
+check: lint coi-venv
+	$(PYTEST) -m "not slow"
 
 lock: install
 	$(BIN)/python -m pip freeze --exclude-editable --exclude beamtune | sort > constraints.txt

@@ -177,9 +177,11 @@ class UntouchableMachine:
         pass
 
 
-def _tiny_sac(epoch_steps: int, max_epochs: int, model_epochs: int) -> AEDynaSAC:
-    """A seeded AE-DYNA-SAC small enough for offline training in seconds."""
-    config = {**TINY, "epoch_steps": epoch_steps, "max_epochs": max_epochs, "ensemble": {"max_epochs": model_epochs}}
+def _tiny_sac(epoch_steps: int, max_epochs: int, model_epochs: int, model: str = "physics-residual") -> AEDynaSAC:
+    """A seeded AE-DYNA-SAC small enough for offline training in seconds. `model="ensemble"` (the MLP
+    ensemble) where the test is not about the model: the ridge fits of the default take most of the time."""
+    ensemble = {"model": model, "max_epochs": model_epochs}
+    config = {**TINY, "epoch_steps": epoch_steps, "max_epochs": max_epochs, "ensemble": ensemble}
     return AEDynaSAC(AEDynaSACConfig.model_validate(config), seed=0)
 
 
@@ -191,7 +193,8 @@ def test_offline_training_on_a_shared_buffer_never_touches_a_machine() -> None:
     )
     agent = METRPO(
         METRPOConfig.model_validate(
-            {"epoch_steps": 512, "n_envs": 8, "n_steps": 64, "max_epochs": 1, "ensemble": {"max_epochs": 40}}
+            {"epoch_steps": 512, "n_envs": 8, "n_steps": 64, "max_epochs": 1,
+             "ensemble": {"model": "ensemble", "max_epochs": 40}}
         ),
         seed=0,
     )
@@ -201,7 +204,7 @@ def test_offline_training_on_a_shared_buffer_never_touches_a_machine() -> None:
     assert action.shape == (5, 4) and np.all(np.abs(action) <= 1 / 12 + 1e-6)
     assert agent.model is not None and agent.model.fitted and agent.controller is not None
     # without any spaces at all, read off the data
-    agent2 = _tiny_sac(epoch_steps=200, max_epochs=1, model_epochs=40)
+    agent2 = _tiny_sac(epoch_steps=200, max_epochs=1, model_epochs=40, model="ensemble")
     agent2.learn_offline(data, budget=200)
     assert agent2.action_space is not None and np.allclose(agent2.action_space.high, np.abs(data.actions).max(0))
 
@@ -277,7 +280,7 @@ def test_training_and_a_reloaded_controller_leave_no_sb3_folders(tmp_path: Path,
     """SB3's default logger makes an empty /tmp/SB3-<time> folder per `learn` (one per controller epoch)."""
     monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
     monkeypatch.delenv("SB3_LOGDIR", raising=False)
-    agent = _tiny_sac(epoch_steps=100, max_epochs=2, model_epochs=20)
+    agent = _tiny_sac(epoch_steps=100, max_epochs=2, model_epochs=20, model="ensemble")
     data = load_fermi_pickle(BUFFER).slice(0, 60)
     agent.learn_offline(data, budget=200)
     restored = AEDynaSAC.load(agent.save())
@@ -324,7 +327,7 @@ def test_refits_follow_real_steps_when_frozen_readings_are_not_learned_from(tmp_
                    max_episode_steps=10)
     agent = AEDynaSAC(AEDynaSACConfig.model_validate(
         {**TINY, "initial_steps": 20, "batch_steps": 10, "epoch_steps": 100, "max_epochs": 1,
-         "learning_starts": 50, "ensemble": {"max_epochs": 5}}), seed=0)
+         "learning_starts": 50, "ensemble": {"model": "ensemble", "max_epochs": 5}}), seed=0)
     fitted_at: list[tuple[int, int]] = []
     frozen = unlearnable = 0
 

@@ -34,6 +34,12 @@ OFFLINE: dict[str, tuple[dict[str, Any], int, int]] = {  # params, transitions, 
     "me-trpo": ({"net_arch": [32, 32], "n_envs": 8, "ensemble": {"max_epochs": 100}}, 300, 15000),
 }
 
+# The MLP ensemble for the model-based agents where a test is about data, counters or saving rather than
+# what the model learns: the default model's ridge fits took most of those tests' time.
+MLP_MODEL: dict[str, dict[str, Any]] = {
+    name: {"ensemble": {"model": "ensemble", "max_epochs": 100}} for name in ("ae-dyna-sac", "me-trpo")
+}
+
 
 def random_walk(n: int, seed: int, lag: float = 0.0, noise: float = 0.0) -> Transitions:
     """`n` transitions of uniformly random actions on the simulated FERMI, with the commanded settings."""
@@ -95,7 +101,8 @@ def test_offline_training_improves_verification_over_the_untrained_agent(name: s
     assert after.success_rate > before.success_rate, (before.summary(), after.summary())
     assert final(after) > final(before) + 0.3, (final(before), final(after))
     # the callback stops it: one report, then no more updates (a cheap model and short epochs suffice here)
-    quick = {"epoch_steps": 64, "ensemble": {"max_epochs": 5}} if name in ("ae-dyna-sac", "me-trpo") else {}
+    quick = ({"epoch_steps": 64, "ensemble": {"model": "ensemble", "max_epochs": 5}}
+             if name in ("ae-dyna-sac", "me-trpo") else {})
     stopped = _fresh(name, {**params, **quick})
     calls: list[int] = []
     stopped.learn_offline(data, budget, lambda _a, p: calls.append(p.steps) or False)
@@ -109,7 +116,7 @@ def test_add_transitions_save_and_load_keep_the_data_and_the_policy(name: str) -
     data = random_walk(40, seed=1, lag=0.5)
     assert data.command is not None and not np.allclose(data.command, data.obs)  # stale read-backs happened
     for track in (False, True):
-        params = {**OFFLINE[name][0], "track_commands": track}
+        params = {**OFFLINE[name][0], **MLP_MODEL.get(name, {}), "track_commands": track}
         agent = _fresh(name, params)
         agent.add_transitions(data)
         agent.learn_offline(Transitions.empty(4, 4), 100)  # on what it holds
@@ -140,7 +147,8 @@ def held_states(agent: Agent[Any]) -> np.ndarray:
 def test_model_based_agents_learn_online_from_stored_data_without_a_second_random_walk(name: str) -> None:
     """Data the agent already holds counts toward its random walk: with enough of it, the model is fitted
     before the first real step, and the agent acts with its controller from the start."""
-    params = {**OFFLINE[name][0], "initial_steps": 30, "batch_steps": 10, "max_epochs": 1, "epoch_steps": 256}
+    params = {**OFFLINE[name][0], **MLP_MODEL[name], "initial_steps": 30, "batch_steps": 10, "max_epochs": 1,
+              "epoch_steps": 256}
     agent = _fresh(name, params)
     agent.add_transitions(random_walk(30, seed=2))
     fits_at_first_step: list[int] = []
@@ -195,7 +203,7 @@ def test_frozen_readings_are_recognised_and_not_learned_from(name: str) -> None:
     env.reset(seed=1)
     marks: list[bool] = []
     agent = make_agent(name, {"track_commands": True, "initial_steps": 40, "batch_steps": 40, "epoch_steps": 64,
-                              "max_epochs": 1, "ensemble": {"max_epochs": 5}} if name != "naf2"
+                              "max_epochs": 1, "ensemble": {"model": "ensemble", "max_epochs": 5}} if name != "naf2"
                        else {"track_commands": True, "warmup_steps": 60}, seed=0)
     agent.learn(env, 60, lambda _a, p: marks.append(bool(p.last_info.get("frozen"))) or True)
     frozen = sum(marks)
@@ -214,7 +222,7 @@ def test_the_tracked_command_survives_a_burst_of_stale_read_backs(name: str) -> 
     """Under a burst of stale read-backs (lag 0.9 here), the policy acts on the command the env really
     sent, from the reset on (its read-back may be stale too), never on the read-back."""
     env = make_fermi_sim_env(max_episode_steps=20, lag=0.9, seed=3)
-    agent = make_agent(name, {"track_commands": True}, seed=0)
+    agent = make_agent(name, {"track_commands": True, **MLP_MODEL.get(name, {})}, seed=0)
     agent.setup(env.observation_space, env.action_space)
     if isinstance(agent, AEDyna):  # a controller to act with (any, untrained: only the input matters)
         agent.add_transitions(random_walk(30, seed=1, lag=0.9))

@@ -33,12 +33,14 @@ from tests.service.test_workers import Stack
 from tests.test_agent_contract import held_states, random_walk
 
 MACHINE = "sim-lag"  # stale read-backs (lag 0.3) and a settle time, so a kill lands mid-run
+# The MLP ensemble for the model-based agents: this test is about the store and the commanded settings, and
+# the default model's ridge fits would take most of its time (its own tests: tests/test_physics_residual.py).
 SMALL: dict[str, dict[str, Any]] = {
     "naf2": {"hidden_sizes": [32, 32], "gradient_steps": 2, "batch_size": 32, "warmup_steps": 20},
     "ae-dyna-sac": {"net_arch": [32, 32], "initial_steps": 30, "batch_steps": 20, "epoch_steps": 300, "max_epochs": 1,
-                    "learning_starts": 100, "ensemble": {"max_epochs": 30}},
+                    "learning_starts": 100, "ensemble": {"model": "ensemble", "max_epochs": 30}},
     "me-trpo": {"net_arch": [32, 32], "n_envs": 4, "n_steps": 64, "initial_steps": 30, "batch_steps": 20,
-                "epoch_steps": 256, "max_epochs": 1, "ensemble": {"max_epochs": 30}},
+                "epoch_steps": 256, "max_epochs": 1, "ensemble": {"model": "ensemble", "max_epochs": 30}},
 }
 OFFLINE_BUDGET = {"naf2": 200, "ae-dyna-sac": 600, "me-trpo": 512}  # updates
 BUDGET, CHECKPOINT_EVERY = 90, 30

@@ -1,6 +1,7 @@
 """Soak: 3 real `rq` workers, 2 machines that each keep one state (the TANGO device server and the
 caproto IOC), 40 mixed runs, and for ~2 minutes random worker pauses (SIGSTOP past the lease)
-and kills (SIGKILL, then a fresh worker). Judged on the write log the *machine side* keeps, not on
+and kills (SIGKILL, then a fresh worker); that is CI's length (BEAMTUNE_SOAK_S=110), a local run
+soaks 12 runs for 20 s unless told otherwise. Judged on the write log the *machine side* keeps, not on
 the writers' own audit rows: no interleaved writers, every write inside the limits and the step,
 nothing left queued or running, every learnable step stored once, and the audit log the machine's.
 
@@ -32,7 +33,10 @@ from tests.service.test_workers import Stack
 REF = 131072.0
 LIMITS = [[REF - 2500, REF + 2500]] * 4
 MAX_STEP = 500.0
-SOAK_S = 110.0
+# The chaos period and the work done in it: short by default (a quick local run), the full two minutes
+# of 40 runs in CI (.ci/run sets BEAMTUNE_SOAK_S=110).
+SOAK_S = float(os.environ.get("BEAMTUNE_SOAK_S", "20"))
+SOAK_RUNS = min(40, max(12, round(40 * SOAK_S / 110)))
 
 
 def _machine_log(path: Path) -> list[tuple[int, float]]:
@@ -67,7 +71,7 @@ def test_soak_one_writer_per_machine_through_pauses_and_kills(
     kills = pauses = 0
     try:
         runs: list[int] = []
-        for i in range(40):
+        for i in range(SOAK_RUNS):
             machine = ("soak-tango", "soak-epics")[i % 2]
             if rng.random() < 0.5:
                 body = {"kind": "train", "machine": machine, "algorithm": "quadfit", "budget": rng.randint(40, 80),

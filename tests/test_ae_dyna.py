@@ -149,7 +149,7 @@ TINY = {
 def test_short_seeded_run_improves_over_the_untrained_controller() -> None:
     env = make_fermi_sim_env(max_episode_steps=10, seed=3)
     eval_env = make_fermi_sim_env(max_episode_steps=10, seed=4)
-    agent = AEDynaSAC(AEDynaSACConfig.model_validate({**TINY, "epoch_steps": 1500}), seed=0)
+    agent = AEDynaSAC(AEDynaSACConfig.model_validate(TINY), seed=0)
     before = evaluate(agent, eval_env, n_episodes=20)
     seen: list[int] = []
     agent.learn(env, budget=70, callback=lambda a, p: seen.append(p.steps) or True)

@@ -16,18 +16,26 @@ install: $(BIN)/python
 demo: install
 	$(BIN)/beamtune demo
 
+LINTED := machine_interface agents service benchmarks beamtune_cli tests
 lint: install
-	$(BIN)/ruff check machine_interface agents service benchmarks beamtune_cli tests
+	$(BIN)/ruff check $(LINTED)
 	$(BIN)/mypy
 
 # The suite includes the cernml-coi bridge check, which runs in its own small venv (see below).
-# Tests run in one process per core (pytest-xdist); the slowest 25 are listed at the end.
+# Tests run in one process per core (pytest-xdist); the slowest 25 are listed at the end. mypy runs
+# beside them (a cold mypy is a minute of one core), and its report follows theirs; either failing fails.
 PYTEST := $(BIN)/python -m pytest -q -n auto --durations=25
-test: lint coi-venv
-	$(PYTEST)
+define TYPES_BESIDE_TESTS
+$(BIN)/ruff check $(LINTED)
+$(BIN)/mypy > $(VENV)/mypy.log 2>&1 & types=$$!; $(PYTEST) $(1); tests=$$?; wait $$types; typed=$$?; \
+	cat $(VENV)/mypy.log; exit $$(( tests != 0 || typed != 0 ))
+endef
 
-check: lint coi-venv
-	$(PYTEST) -m "not slow"
+test: install coi-venv
+	$(call TYPES_BESIDE_TESTS,)
+
+check: install coi-venv
+	$(call TYPES_BESIDE_TESTS,-m "not slow")
 
 lock: install
 	$(BIN)/python -m pip freeze --exclude-editable --exclude beamtune | sort > constraints.txt

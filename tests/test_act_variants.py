@@ -26,6 +26,7 @@ def test_training_saves_a_checkpoint_where_the_bench_verifies(checkpoints: Path)
     assert sorted(p.name for p in checkpoints.iterdir()) == ["naf_s0_10.zip", "naf_s0_20.zip", "naf_s0_30.zip"]
 
 
+@pytest.mark.slow
 def test_every_checkpoint_extends_the_bench_curve_without_changing_it(checkpoints: Path) -> None:
     bench = act_variants.verify("naf", "sim", 0, checkpoints, {}, eval_every=10)
     full = act_variants.verify("naf", "sim", 0, checkpoints, {}, eval_every=10, every_checkpoint=True)

@@ -146,6 +146,7 @@ TINY = {
 }
 
 
+@pytest.mark.slow
 def test_short_seeded_run_improves_over_the_untrained_controller() -> None:
     env = make_fermi_sim_env(max_episode_steps=10, seed=3)
     eval_env = make_fermi_sim_env(max_episode_steps=10, seed=4)
@@ -209,6 +210,7 @@ def test_offline_training_on_a_shared_buffer_never_touches_a_machine() -> None:
     assert agent2.action_space is not None and np.allclose(agent2.action_space.high, np.abs(data.actions).max(0))
 
 
+@pytest.mark.slow
 def test_save_load_round_trip() -> None:
     agent = _tiny_sac(epoch_steps=200, max_epochs=1, model_epochs=40)
     data = load_fermi_pickle(BUFFER).slice(0, 100)
@@ -255,6 +257,7 @@ def test_both_variants_model_the_reward_with_the_ridge_by_default_and_a_partial_
     assert isinstance(agent.model.reward_net, RidgeResidual)
 
 
+@pytest.mark.slow
 def test_recency_weighting_follows_the_newer_landscape() -> None:
     """The same states twice: first with reward sin(6 s), later shifted by +0.5 (the machine drifted). Every
     row alike, the fit lands between the two; with a half-life of a tenth of the rows, near the newer one."""
@@ -288,6 +291,7 @@ def test_training_and_a_reloaded_controller_leave_no_sb3_folders(tmp_path: Path,
     assert not list(tmp_path.glob("SB3-*"))
 
 
+@pytest.mark.slow
 def test_the_final_approach_steps_to_the_models_top_only_where_the_model_rates_it_above_the_bar() -> None:
     """`aim_above`: within one step of the top the agent steps onto the model's top (the twin's confirmation
     needs the top, not the threshold); far from it, or with the option off, the policy's own step."""

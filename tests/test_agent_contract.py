@@ -79,6 +79,7 @@ def test_the_registry_builds_every_algorithm_from_its_typed_config() -> None:
             cls(config=config_class("naf" if name != "naf" else "me-trpo")(), seed=0)  # type: ignore[arg-type]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", BUILT_IN)
 def test_offline_training_improves_verification_over_the_untrained_agent(name: str) -> None:
     """learn_offline(data, budget, callback) on a random walk: no env is touched, and the trained agent
@@ -160,6 +161,7 @@ def test_model_based_agents_learn_online_from_stored_data_without_a_second_rando
 
 
 # -- under the real machine's conditions (issue 13) ----------------------------------------------
+@pytest.mark.slow
 @pytest.mark.parametrize("name", BUILT_IN)
 def test_training_on_the_noisy_lagging_simulator_improves_the_confirmed_success(name: str) -> None:
     """Trained on a random walk of the simulator with FERMI's noise (3 %) and lag (30 % stale

@@ -19,6 +19,8 @@ from service.db.engine import make_engine, make_sessionmaker
 from service.db.models import AuditEvent, Run, RunStatus, Schedule, TransitionRow
 from tests.service import toy_agent
 
+pytestmark = pytest.mark.slow  # servers, workers or a whole shift: `make check` leaves it out
+
 toy_agent.register()
 
 SHORT = shift.ShiftConfig(env="sim", regime="none", hours=0.2, seed=3, algorithm="quadfit", initial_budget=40,

@@ -24,6 +24,7 @@ def beamtune(*args: str, env: dict | None = None) -> subprocess.CompletedProcess
     )
 
 
+@pytest.mark.slow
 def test_correct_local_beside_a_service_is_a_run_with_the_lock_and_token(tmp_path):
     """With a service database, `--local` is a run of it: same lock, fencing token and audit as any run."""
     from sqlalchemy import func, select
@@ -71,6 +72,7 @@ def inject_fault_setting(engine: Any) -> list[float]:
     return list(row[-1].new_raw)
 
 
+@pytest.mark.slow
 def test_correct_local_json():
     out = beamtune("correct", "fermi-sim", "--local", "--optimizer", "cobyla", "--seed", "1", "--detune", "1",
                    "--json")

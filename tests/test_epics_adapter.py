@@ -36,6 +36,7 @@ def config(ioc: EpicsIOC, **extra: object) -> EpicsConfig:
     return EpicsConfig.model_validate(ioc.machine_entry(**extra))
 
 
+@pytest.mark.slow
 def test_correct_cli_on_epics_as_on_the_simulator(ioc: EpicsIOC, tmp_path: Path) -> None:
     machine = open_machine(config(ioc))
     machine.move_to(REFERENCE + OFFSET)
@@ -87,6 +88,7 @@ def test_beam_loss_pauses_resumes_and_stale_readbacks_are_counted(ioc: EpicsIOC)
     control.close()
 
 
+@pytest.mark.slow
 def test_cancel_restores_and_an_ioc_restart_reconnects(ioc: EpicsIOC) -> None:
     env = make_env(config(ioc, reconnect_attempts=8))
     env.machine.move_to(REFERENCE + OFFSET)

@@ -97,6 +97,7 @@ def beamtune(*args: str) -> subprocess.CompletedProcess[str]:
     )
 
 
+@pytest.mark.slow
 def test_twin_fit_command_and_a_machines_entry_pointing_at_its_file(tmp_path: Path) -> None:
     _, (obs, actions, next_obs, intensity) = synthetic(seed=1, n=300)
     buffer = tmp_path / "lab_day.pkl"

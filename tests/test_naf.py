@@ -99,6 +99,7 @@ def test_smoothing_noise_is_clipped_and_only_in_naf2() -> None:
     assert torch.equal(naf._replayed_actions(actions), actions)
 
 
+@pytest.mark.slow
 def test_short_training_improves_success() -> None:
     eval_env = make_sim_env(0.0, 0.0, seed=1)
     agent = NAF2(NAF2Config(), seed=0)
@@ -176,6 +177,7 @@ def test_pretrain_on_recorded_buffer_then_continue_online(fermi_training_buffer:
         NAF2().pretrain(data, 1)
 
 
+@pytest.mark.slow
 def test_benchmark_harness_json(tmp_path: Path) -> None:
     from beamtune_cli.app import app
 
@@ -212,6 +214,7 @@ def test_benchmark_harness_json(tmp_path: Path) -> None:
     assert bad.exit_code == 2 and "nope" in bad.output
 
 
+@pytest.mark.slow
 def test_benchmark_is_reproducible() -> None:
     a = run_benchmark("naf", [1], budget=30, eval_every=15, params=FAST, threads=1)
     b = run_benchmark("naf", [1], budget=30, eval_every=15, params=FAST, threads=1)

@@ -21,6 +21,7 @@ def test_observation_noise_is_added_and_seeded() -> None:
     assert np.abs(noisy_a - clean).max() < 0.5
 
 
+@pytest.mark.slow
 def test_pendulum_benchmark_record(tmp_path: Path) -> None:
     torch.set_num_threads(1)
     params = {"hidden_sizes": [16], "warmup_steps": 20}
@@ -38,6 +39,7 @@ def test_pendulum_benchmark_record(tmp_path: Path) -> None:
     assert json.loads(out.read_text())["per_seed"][0]["learning_curve"][-1][0] == 40
 
 
+@pytest.mark.slow
 def test_pendulum_runs_ae_dyna_with_its_own_settings_and_rejects_unknown_algorithms() -> None:
     torch.set_num_threads(1)
     params = {"initial_steps": 30, "batch_steps": 30, "epoch_steps": 200, "max_epochs": 1, "learning_starts": 50,

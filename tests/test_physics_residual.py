@@ -55,6 +55,7 @@ def test_physics_fit_recovers_known_parameters_with_pedestal() -> None:
     assert np.sqrt(np.mean((ridge_intensity(probe, theta) - ridge_intensity(probe, truth)) ** 2)) < 0.01
 
 
+@pytest.mark.slow
 def test_the_centre_can_be_kept_in_the_box_where_data_that_missed_the_peak_puts_it_outside() -> None:
     truth = known_ridge()
     box = (np.zeros(4), np.ones(4))
@@ -74,6 +75,7 @@ def test_the_centre_can_be_kept_in_the_box_where_data_that_missed_the_peak_puts_
     np.testing.assert_allclose(ridge_intensity(states, kept), ridge_intensity(states, free), atol=5e-3)
 
 
+@pytest.mark.slow
 def test_the_model_keeps_its_prior_centre_in_the_observation_box_when_told() -> None:
     model = residual_model(ridge_center_in_box=True, heteroscedastic=False)  # one fit, not three
     rng = np.random.default_rng(0)  # the corner of the test above: far from the peak

@@ -282,6 +282,7 @@ def test_limits_hold_under_a_hostile_agent_through_the_api(stack: dict[str, Any]
 
 
 # -- paused runs, aborts, learnable steps ------------------------------------------------------
+@pytest.mark.slow
 def test_beam_loss_pauses_the_run_visibly_and_paused_steps_are_not_learned(stack: dict[str, Any]) -> None:
     run_id = start(stack, kind="train", machine="sim-beamloss", algorithm="quadfit", budget=30, seed=0,
                    verify_episodes=0)
@@ -336,6 +337,7 @@ def test_cancel_restores_the_start_setting(stack: dict[str, Any], tango: TangoSe
 
 
 # -- stale read-backs are counted in the run's metrics ------------------------------------------
+@pytest.mark.slow
 def test_stale_readbacks_reported_in_the_metrics(stack: dict[str, Any], tango: TangoServer) -> None:
     tango.proxy("tt1").write_attribute("tip", REF + 900)  # off the optimum: the correction has to move
     tango.proxy("tt1").InjectStale(3)

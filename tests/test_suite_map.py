@@ -24,6 +24,7 @@ def collected(request: pytest.FixtureRequest) -> Iterator[set[str]]:
     yield set(config.stash[COLLECTED]) if whole and COLLECTED in config.stash else set(collected_ids())
 
 
+@pytest.mark.slow
 def test_every_reference_test_is_proved_by_tests_that_exist_now(collected: set[str]) -> None:
     tests: dict[str, list[str]] = load_map()["tests"]  # type: ignore[assignment]
     unmapped = [old for old, new in tests.items() if not new]

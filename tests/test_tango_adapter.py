@@ -31,6 +31,7 @@ def config(server: TangoServer, **extra: object) -> TangoConfig:
     return TangoConfig.model_validate(server.machine_entry(**extra))
 
 
+@pytest.mark.slow
 def test_correct_cli_on_tango_as_on_the_simulator(server: TangoServer, tmp_path: Path) -> None:
     machine = open_machine(config(server))
     machine.move_to(REFERENCE + OFFSET)
@@ -157,6 +158,7 @@ def test_server_restart_mid_run_reconnects(server: TangoServer) -> None:
     np.testing.assert_allclose(server.setpoints(), start)
 
 
+@pytest.mark.slow
 def test_server_gone_fails_cleanly_naming_the_device(server: TangoServer) -> None:
     machine = open_machine(config(server, reconnect_attempts=1))
     machine.move_to(REFERENCE)

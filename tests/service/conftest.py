@@ -7,12 +7,14 @@ database so parallel work on the same server does not collide. Redis tests use D
 from __future__ import annotations
 
 import os
+import time
 from collections.abc import Iterator
 from pathlib import Path
 
 import psycopg
 import pytest
 from sqlalchemy import Engine, text
+from sqlalchemy.exc import OperationalError
 
 from service.db import migrate
 from service.db.engine import make_engine
@@ -41,14 +43,23 @@ def pg_url() -> Iterator[str]:
 
 
 def _truncate(engine: Engine) -> None:
+    """Empty every table. An embedded job or sampler of the previous test may still be committing its last
+    row: PostgreSQL then picks the TRUNCATE as a deadlock's victim, and it is tried again."""
     tables = ["audit_events", "transitions", "episodes", "runs", "policies", "datasets", "schedules", "machines",
               "machine_leases", "machine_states", "api_keys"]
-    with engine.begin() as conn:
-        if engine.dialect.name == "postgresql":
-            conn.execute(text(f"TRUNCATE {', '.join(tables)} RESTART IDENTITY CASCADE"))
-        else:
-            for table in tables:
-                conn.execute(text(f"DELETE FROM {table}"))
+    for attempt in range(5):
+        try:
+            with engine.begin() as conn:
+                if engine.dialect.name == "postgresql":
+                    conn.execute(text(f"TRUNCATE {', '.join(tables)} RESTART IDENTITY CASCADE"))
+                else:
+                    for table in tables:
+                        conn.execute(text(f"DELETE FROM {table}"))
+            return
+        except OperationalError as exc:
+            if "deadlock detected" not in str(exc) or attempt == 4:
+                raise
+            time.sleep(0.2)
 
 
 @pytest.fixture(params=["sqlite", "postgresql"])

@@ -32,6 +32,8 @@ from tests.service.conftest import _truncate
 from tests.service.test_workers import Stack
 from tests.test_agent_contract import held_states, random_walk
 
+pytestmark = pytest.mark.slow  # servers, workers or a whole shift: `make check` leaves it out
+
 MACHINE = "sim-lag"  # stale read-backs (lag 0.3) and a settle time, so a kill lands mid-run
 # The MLP ensemble for the model-based agents: this test is about the store and the commanded settings, and
 # the default model's ridge fits would take most of its time (its own tests: tests/test_physics_residual.py).

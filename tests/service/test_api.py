@@ -45,6 +45,7 @@ def test_refuses_database_behind(tmp_path: Path) -> None:
         create_app(Settings(database_url=f"sqlite:///{tmp_path / 'new.db'}"))
 
 
+@pytest.mark.slow
 def test_train_verify_promote_correct_embedded(client: TestClient) -> None:
     health = client.get("/health").json()
     assert health["database"]["ok"] and health["redis"]["mode"] == "embedded"

@@ -26,6 +26,8 @@ from tests.control_systems import free_port
 from tests.service.conftest import _truncate
 from tests.service.test_workers import Stack
 
+pytestmark = pytest.mark.slow  # servers, workers or a whole shift: `make check` leaves it out
+
 
 def _clean(pg_url: str) -> None:
     engine = make_engine(pg_url)

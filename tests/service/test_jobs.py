@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import pytest
 from sqlalchemy import func, insert, select
 
 from service.db.engine import make_engine, make_sessionmaker
@@ -21,6 +22,7 @@ def _run(sessions, **values) -> int:  # type: ignore[no-untyped-def]
         return run.id
 
 
+@pytest.mark.slow
 def test_train_verify_correct_in_process(db_url: str) -> None:
     sessions = make_sessionmaker(make_engine(db_url))
     train = _run(sessions, kind="train", algorithm="quadfit", budget=100, options={"seed": 0, "checkpoint_every": 40})

@@ -97,6 +97,7 @@ def test_one_sampler_for_every_viewer_and_a_run_feeds_its_own_readings(client: T
     assert back["machine_reads"] > reads
 
 
+@pytest.mark.slow
 def test_a_run_between_slow_steps_makes_the_view_stale(client: TestClient) -> None:
     r = client.post(f"{API}/runs", json={"kind": "train", "machine": "fermi-sim", "algorithm": "quadfit",
                                           "budget": 50, "seed": 0, "verify_episodes": 0,

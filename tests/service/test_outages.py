@@ -35,7 +35,8 @@ from service.settings import AuthSettings, Settings
 from tests.service.conftest import PG_ADMIN, _pg_url
 from tests.service.test_workers import Stack, _free_port
 
-pytestmark = pytest.mark.skipif(shutil.which("redis-server") is None, reason="needs the redis-server binary")
+pytestmark = [pytest.mark.slow,
+              pytest.mark.skipif(shutil.which("redis-server") is None, reason="needs the redis-server binary")]
 
 
 def _until(condition: Callable[[], Any], timeout: float, what: str) -> Any:

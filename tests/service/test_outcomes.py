@@ -34,6 +34,7 @@ def _train(client: TestClient, **body: object) -> dict[str, object]:
     return wait_run(client, r.json()["id"])
 
 
+@pytest.mark.slow
 def test_outcomes_say_what_happened(client: TestClient) -> None:
     unverified = _train(client, budget=60, verify_episodes=0)
     assert unverified["status"] == "succeeded"

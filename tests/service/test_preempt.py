@@ -67,6 +67,7 @@ def _train_and_preempt(client: TestClient, budget: int = 300, max_steps: int = 6
 
 
 
+@pytest.mark.slow
 def test_a_correction_preempts_a_training_which_resumes_without_learning_from_it(client: TestClient) -> None:
     train, correction_id = _train_and_preempt(client, max_steps=40)
     correction = client.get(f"{API}/runs/{correction_id}").json()

@@ -59,6 +59,7 @@ def _promote(client: TestClient, policy: int, **extra: Any) -> Any:
     return client.post(f"{API}/machines/fermi-sim/active-policy", json={"policy": policy, **extra})
 
 
+@pytest.mark.slow
 def test_only_a_verified_policy_is_promoted_without_force(client: TestClient) -> None:
     policy = _policy(client)
     assert policy["verification"] == {"verified": False, "confirmed": 0, "episodes": 0, "needed": 20,

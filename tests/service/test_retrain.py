@@ -220,6 +220,7 @@ def _drive(scheduler: Scheduler, now: dt.datetime) -> dict[str, Any]:
     raise AssertionError("the pipeline did not decide")
 
 
+@pytest.mark.slow
 def test_schedule_warm_starts_and_promotes_only_a_policy_shown_better(db_url: str) -> None:
     db = db_url
     scheduler, sessions = _scheduler(db)
@@ -267,6 +268,7 @@ def test_data_policy_without_an_active_policy_starts_from_the_data(db: str) -> N
         assert train.options["warm_start"] == "data" and "no active policy" in train.options["warm_start_fallback"]
 
 
+@pytest.mark.slow
 def test_corrections_that_get_longer_trigger_a_retrain(db_url: str) -> None:
     scheduler, sessions = _scheduler(db_url)
     schedule = _schedule(sessions, trigger={"corrections": 3, "median_machine_time_above": 20})

@@ -30,6 +30,8 @@ from tests.control_systems import EPICS_ENV, EpicsIOC, TangoServer, toml_file
 from tests.service.conftest import _truncate
 from tests.service.test_workers import Stack
 
+pytestmark = pytest.mark.slow  # servers, workers or a whole shift: `make check` leaves it out
+
 REF = 131072.0
 LIMITS = [[REF - 2500, REF + 2500]] * 4
 MAX_STEP = 500.0

@@ -14,6 +14,7 @@ import time
 from pathlib import Path
 
 import httpx
+import pytest
 
 from service.db.engine import make_engine, make_sessionmaker
 from service.db.models import Run, utcnow
@@ -91,6 +92,7 @@ async def _streams(base: str, tokens: dict[str, str], run_id: int) -> dict[str, 
     return seen
 
 
+@pytest.mark.slow
 def test_many_streams_leave_the_api_responsive_and_the_cap_answers_429(db_url: str, tmp_path: Path) -> None:
     run_id = _running_run(db_url)
     keys = {f"viewer{i}": "viewer" for i in range(KEYS)} | {"extra": "viewer"}

@@ -36,6 +36,8 @@ from tests.service import toy_agent
 from tests.service.conftest import REDIS_URL
 from tests.service.test_store import FERMI
 
+pytestmark = pytest.mark.slow  # servers, workers or a whole shift: `make check` leaves it out
+
 toy_agent.register()
 ROOT = Path(__file__).resolve().parents[2]
 API = "/api/v1"

@@ -24,7 +24,8 @@ import pytest
 from tests.ux.conftest import serve_api
 
 CHROMIUM = shutil.which("chromium") or ("/usr/bin/chromium" if Path("/usr/bin/chromium").exists() else None)
-pytestmark = pytest.mark.skipif(CHROMIUM is None, reason="no Chromium found (apt-get install chromium)")
+pytestmark = [pytest.mark.slow,
+              pytest.mark.skipif(CHROMIUM is None, reason="no Chromium found (apt-get install chromium)")]
 GREEN, AMBER = "rgb(21, 127, 59)", "rgb(181, 71, 8)"  # style.css .tone-good, .tone-warn
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
         "--disable-component-update", "--disable-sync", "--no-first-run"]

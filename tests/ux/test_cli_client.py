@@ -64,6 +64,7 @@ def test_every_option_and_argument_has_help() -> None:
     assert not missing, missing
 
 
+@pytest.mark.slow
 def test_401_names_the_env_var_and_api_key_works(server: Any) -> None:
     base, tokens, _ = server
     out = beamtune("runs", "--url", base)
@@ -171,6 +172,7 @@ def test_promote_refuses_an_unverified_policy_in_one_line_unless_forced(server: 
     assert operator.returncode == 2 and operator.stderr.count("\n") == 1 and "403" in operator.stderr
 
 
+@pytest.mark.slow
 def test_did_you_mean_for_params_and_machines(server: Any) -> None:
     base, tokens, _ = server
     key = ["--url", base, "--api-key", tokens["operator"]]
@@ -278,6 +280,7 @@ def _first_line(proc: subprocess.Popen[str], needle: str, timeout: float = 60) -
     raise AssertionError(f"no line with {needle!r}")
 
 
+@pytest.mark.slow
 def test_serve_worker_and_scheduler_say_when_ready(tmp_path: Path) -> None:
     url = migrated_sqlite(tmp_path / 'ready.db')
     env = {k: v for k, v in os.environ.items() if not k.startswith("BEAMTUNE_")}

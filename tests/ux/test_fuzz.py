@@ -43,6 +43,7 @@ def _openapi() -> dict:
 schema = schemathesis.openapi.from_dict(_openapi())
 
 
+@pytest.mark.slow
 @schema.parametrize()
 @settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=list(HealthCheck), derandomize=True)
 def test_api_fuzz(case: schemathesis.Case, live: tuple[str, str]) -> None:

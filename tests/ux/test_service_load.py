@@ -8,12 +8,16 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 from service import auth
 from service.db.engine import make_engine, make_sessionmaker
 from service.db.models import Run
 from tests.databases import migrated_sqlite
 from tests.ux.conftest import ROOT
 from tests.ux.test_cli_client import _first_line, _free_port
+
+pytestmark = pytest.mark.slow  # servers, workers or a whole shift: `make check` leaves it out
 
 
 def _load(*args: str) -> dict:

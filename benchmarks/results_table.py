@@ -194,11 +194,11 @@ LEARNING: tuple[LearningRow, ...] = (
     LearningRow("S19", "oracle (perfect aim)", SE_TWIN, (Source(_I13 + "oracle_twin_readback_anchor.json"),),
                 note="`TwinPeakOracle`: perfect aim, 5 noise seeds; the ceiling of the 50 / 50 rule"),
     LearningRow("S20", "NAF", SE_SIM, (Source("sample_efficiency_naf_final_1thread.json"),),
-                note="issue 3 (before the confirmed success; noise-free, one exact reading decides); not re-run"),
+                note="first round (before the confirmed success; noise-free, one exact reading decides); not re-run"),
     LearningRow("S21", "SB3 TD3", SE_SIM, (Source("sample_efficiency_sb3.json", run="sb3-td3"),),
-                note="issue 3 baseline, budget 3000 (reference: 2700-5400)"),
+                note="first-round baseline, budget 3000 (reference: 2700-5400)"),
     LearningRow("S22", "SB3 SAC", SE_SIM, (Source("sample_efficiency_sb3.json", run="sb3-sac"),),
-                note="issue 3 baseline, budget 3000 (reference: 6800-9500)"),
+                note="first-round baseline, budget 3000 (reference: 6800-9500)"),
 )
 
 
@@ -210,7 +210,7 @@ class CorrectionRow:
     env: str
     method: str
     files: tuple[str, ...]
-    target: bool = False  # judged against the issue-12 targets of its machine
+    target: bool = False  # judged against the correction targets of its machine
 
 
 TWIN_CORR = ("corrections_twin.json", "corrections_twin_seed1.json", "corrections_twin_seed2.json")
@@ -231,7 +231,7 @@ CORRECTIONS: tuple[CorrectionRow, ...] = (
     CorrectionRow("C12", SE_SIM, "time-optimal", ("corrections.json",)),
     CorrectionRow("C13", SE_SIM, "straight-line", ("corrections.json",)),
 )
-# Issue 12's targets: twin true >= 0.95, false successes <= 2 %, median machine time <= 40, compute <= 1 s per
+# The correction targets: twin true >= 0.95, false successes <= 2 %, median machine time <= 40, compute <= 1 s per
 # write; the noisy simulator: true >= 0.95.
 CORRECTION_TARGETS = {"twin": (0.95, 0.02, 40.0, 1.0), SE_NOISY: (0.95, None, None, None)}
 
@@ -257,7 +257,7 @@ STORE_ONLY: tuple[ShiftRow, ...] = tuple(
              (f"{_AA}{regime}_seed{seed}_warm_budget1.json", f"{_AA}{regime}_seed{seed}_cold_rerun_23dec.json"))
     for i, (regime, seed) in enumerate((("day", 0), ("day", 1), ("day", 2), ("month", 0), ("month", 1)))
 )
-SHIFT_WALL_S = 900.0  # issue 16: each strategy within 15 minutes for one seed on 2 cores
+SHIFT_WALL_S = 900.0  # each strategy within 15 minutes for one seed on 2 cores
 
 SERVICE_TARGETS = {"online_per_s": "online", "online_async_flush_per_s": "async flush", "bulk_per_s": "bulk",
                    "load_100k_s": "load", "api_req_per_s_2_workers": "(a)", "open_loop_p99_ms": "(b)"}
@@ -281,8 +281,8 @@ MODEL_FIT: tuple[ModelRow, ...] = (
     *(ModelRow(f"M{s + 1}", "training", s, f"issue15/bench_model_training_seed{s}.json") for s in range(4)),
     *(ModelRow(f"M{s + 5}", "verification", s, f"issue15/bench_model_verification_seed{s}.json") for s in range(2)),
 )
-MODEL_TARGET_RATIO = 0.95  # issue 15: the agents' model's reward RMSE <= 0.95 of the physics peer's
-MODEL_TARGET_COVERAGE = (0.85, 0.99)  # issue 4: 95 % interval coverage in this band
+MODEL_TARGET_RATIO = 0.95  # the agents' model's reward RMSE <= 0.95 of the physics peer's
+MODEL_TARGET_COVERAGE = (0.85, 0.99)  # 95 % interval coverage in this band
 
 
 def current_files() -> list[str]:

@@ -1,4 +1,4 @@
-"""AE-DYNA: the anchored ensemble, the synthetic env and both agents (issue 4)."""
+"""AE-DYNA: the anchored ensemble, the synthetic env and both agents."""
 
 from __future__ import annotations
 

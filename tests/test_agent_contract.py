@@ -160,7 +160,7 @@ def test_model_based_agents_learn_online_from_stored_data_without_a_second_rando
     assert agent.fits == 2 and agent.history[-1]["data"] == 40 and agent.steps == 10
 
 
-# -- under the real machine's conditions (issue 13) ----------------------------------------------
+# -- under the real machine's conditions ------------------------------------------------------
 @pytest.mark.slow
 @pytest.mark.parametrize("name", BUILT_IN)
 def test_training_on_the_noisy_lagging_simulator_improves_the_confirmed_success(name: str) -> None:

@@ -1,4 +1,4 @@
-"""`beamtune bench shift` (issue 16): a short shift on the simulator in seconds, with the tests' toy agent.
+"""`beamtune bench shift`: a short shift on the simulator in seconds, with the tests' toy agent.
 
 The shift runner trains and corrects nothing itself: the runs exist in the strategy's store, made by the
 service's creation paths (the API's "correct now", the scheduler), the schedule fired on the simulated

@@ -1,4 +1,4 @@
-"""Bounded input (issue 11, cases 6, 7, 8 and 10): what PostgreSQL refused with a 500, or a job failed on
+"""Bounded input: what PostgreSQL refused with a 500, or a job failed on
 later, or a small upload expanded into gigabytes, is a 4xx with a message at the API, the same on both
 backends, and nothing is stored.
 
@@ -67,7 +67,7 @@ def _id_routes(client: TestClient) -> list[tuple[str, str, str]]:
 def test_every_id_route_answers_422_beyond_int32_and_404_within(client: TestClient) -> None:
     routes = _id_routes(client)
     templates = {path for _, path, _ in routes}
-    # the routes of issue 11's list; a new id route is covered without being named here
+    # the routes listed here; a new id route is covered without being named here
     assert {f"{API}/runs/{{run_id}}", f"{API}/runs/{{run_id}}/events", f"{API}/policies/{{policy_id}}",
             f"{API}/datasets/{{dataset_id}}", f"{API}/schedules/{{schedule_id}}"} <= templates
     for method, path, name in routes:

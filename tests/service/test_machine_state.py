@@ -201,7 +201,7 @@ def test_a_look_draws_its_own_noise_and_leaves_a_seeded_run_as_it_was(db_url: st
 def test_concurrent_looks_do_not_queue_on_one_connection(db_url: str) -> None:
     """Looks of one process at once each get a connection of their own (service.machine_state.SqlStateStore.peek):
     before, one connection under a lock made concurrent state GETs wait for each other's round trip
-    (the issue 17 (b) profile had the API's threads waiting on that lock)."""
+    (the API bench's profile had the API's threads waiting on that lock)."""
     import threading
     import time
 

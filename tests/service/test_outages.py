@@ -1,4 +1,4 @@
-"""/health and /metrics through a Redis restart and a database outage (issue 11, case 4).
+"""/health and /metrics through a Redis restart and a database outage.
 
 Before: after a Redis restart (no persistence, so every key is gone) /health listed `workers: []`
 while the worker was alive and working, because an RQ worker never registers again; /metrics

@@ -1,4 +1,4 @@
-"""Re-training that keeps a drifting machine tuned (issue 16): warm starts from the store and the active
+"""Re-training that keeps a drifting machine tuned: warm starts from the store and the active
 policy, forgetting stale data, promotion by a paired comparison that noise cannot fake, and the trigger
 that re-trains when corrections get longer. In-process jobs; the scheduler's pipelines on SQLite and
 PostgreSQL (its row locks differ), the rest on SQLite."""

@@ -1,4 +1,4 @@
-"""The event streams of one run share its reads (service.api.run_feeds, issue 17 (b)).
+"""The event streams of one run share its reads (service.api.run_feeds).
 
 Before: each `GET /runs/{id}/events` stream read the run, its new points and its episodes on its own
 every tick, so N viewers of a training cost N reads of the same rows per tick. Here N streams of one

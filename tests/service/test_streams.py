@@ -1,4 +1,4 @@
-"""Live event streams against a real uvicorn server (issue 11, case 9): a stream holds no database
+"""Live event streams against a real uvicorn server: a stream holds no database
 connection or thread between its updates, and beyond a cap per API key (and one for the server)
 a new stream is refused with 429 and a message.
 

@@ -133,7 +133,7 @@ def test_key_revoked_over_the_api_stops_working_at_once(tmp_path) -> None:
 
 def test_concurrent_requests_of_one_key_share_one_keys_table_read(sqlite_url: str, keys: dict[str, str]) -> None:
     """Requests of a key that is not (or no longer) cached wait for one read of it, not one read each:
-    before, each took a thread for the same keys-table read (issue 17 (b) profile: ~30 % of the API's
+    before, each took a thread for the same keys-table read (the API bench's profile: ~30 % of the API's
     busy thread time at 200 req/s, as the 2 s cache entries of the bench's keys expired)."""
     import asyncio
     import time

@@ -35,8 +35,9 @@ def bench_shift(
     trigger_machine_time: float | None = typer.Option(
         None, "--trigger-machine-time", min=1.0, help="Writes + readings per correction."),
     cron: str = typer.Option("0 */8 * * *", "--cron", help="Re-training schedule (UTC of the simulated clock)."),
-    verify_episodes: int = typer.Option(25, "--verify-episodes", min=1,
-                                        help="Episodes of the pipeline's verifications (20 confirmed promote)."),
+    verify_episodes: int | None = typer.Option(
+        None, "--verify-episodes", min=1,
+        help="Episodes of the pipeline's verifications (default: a schedule's, 20; 20 confirmed promote)."),
     fault_every_min: float = typer.Option(30.0, "--fault-every-min", min=0.1,
                                           help="Mean simulated minutes between injector trips."),
     correct_max_steps: int = typer.Option(100, "--correct-max-steps", min=1, help="Budget of a correction."),
@@ -81,7 +82,8 @@ def bench_shift(
                                warm_budget=warm_budget, cold_budget=cold_budget,
                                stored_data_last=stored_data_last, trigger_corrections=trigger_corrections,
                                trigger_machine_time=trigger_machine_time, cron=cron,
-                               verify_episodes=verify_episodes, fault_every_s=fault_every_min * 60,
+                               verify_episodes=verify_episodes or shift.DEFAULT_VERIFY_EPISODES,
+                               fault_every_s=fault_every_min * 60,
                                correct_max_steps=correct_max_steps, hand_over_after=hand_over_after,
                                on_training=on_training, threads=threads)
     report = shift.run(config, names, workdir=workdir, log=console.log,

@@ -20,8 +20,6 @@ import typer
 from beamtune_cli.app import app
 from service.client import DEFAULT_URL, KEY_ENV_VAR, ApiError, Client, run_progress
 
-WARM_STARTS = ("none", "data", "data+policy")  # service.jobs.training.WARM_STARTS (not imported: no SQLAlchemy here)
-
 if TYPE_CHECKING:
     from rich.console import Console
 
@@ -97,7 +95,7 @@ def run_summary(run: dict[str, Any]) -> list[str]:
     """A run for a person: what, where, outcome, progress, times, policies and the error, one fact a line."""
     by = f" (by {run['created_by']})" if run.get("created_by") else ""
     lines = [f"run {run['id']}: {run['kind']} {run['algorithm']} on {run['machine']} — {run['status']}{by}"]
-    if run.get("outcome"):  # the server's words (service.run_summary.outcome): one way to say it
+    if run.get("outcome"):  # the server's words (service.runs.read.outcome): one way to say it
         lines.append(f"  outcome:  {run['outcome']}")
     if run.get("queued_behind"):
         lines.append(f"  waiting:  {run['queued_behind']['text']}")
@@ -134,9 +132,25 @@ def _show_run(run: dict[str, Any], as_json: bool) -> None:
         typer.echo(line)
 
 
-def _submit(url: str, key: str | None, body: dict[str, Any], wait: bool, as_json: bool) -> None:
+def _submit(url: str, key: str | None, fields: dict[str, Any], wait: bool, as_json: bool) -> None:
+    """POST /runs with the body the API takes (service.runs.requests.RunCreate), checked here first: a field
+    the kind does not take is one line and exit code 2 before anything is sent."""
+    from pydantic import ValidationError
+
+    from service.runs.requests import RunCreate, RunSpecError
+
+    try:
+        body = RunCreate.model_validate({k: v for k, v in fields.items() if v is not None})
+        body.request()
+    except ValidationError as exc:
+        error = exc.errors()[0]
+        typer.echo(f"beamtune: error: {'.'.join(map(str, error['loc']))}: {error['msg']}", err=True)
+        raise typer.Exit(2) from None
+    except RunSpecError as exc:
+        typer.echo(f"beamtune: error: {exc}", err=True)
+        raise typer.Exit(2) from None
     with _api(url, key) as client:
-        run = client.json("POST", "/runs", json={k: v for k, v in body.items() if v is not None})
+        run = client.json("POST", "/runs", json=body.model_dump(mode="json", exclude_unset=True))
         if wait:
             run = _follow(client, run) if not as_json else client.wait_run(run["id"])
     _show_run(run, as_json)
@@ -169,8 +183,12 @@ def train(
 ) -> None:
     """Start a training run (online on the machine, or offline on a dataset). It ends 'succeeded' when its
     closing verification reaches the target, 'not_reached' when it does not."""
-    if warm_start is not None and warm_start not in WARM_STARTS:
-        raise typer.BadParameter(f"'{warm_start}' is not one of {', '.join(WARM_STARTS)}", param_hint="--warm-start")
+    if warm_start is not None:
+        from service.runs.requests import WARM_STARTS
+
+        if warm_start not in WARM_STARTS:
+            raise typer.BadParameter(f"'{warm_start}' is not one of {', '.join(WARM_STARTS)}",
+                                     param_hint="--warm-start")
     _submit(url, api_key, {"kind": "train", "machine": machine, "algorithm": algorithm, "budget": budget,
                            "params": _params(param or []), "dataset": dataset, "seed": seed,
                            "verify_episodes": verify_episodes, "target_success_rate": target,

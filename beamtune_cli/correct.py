@@ -171,9 +171,11 @@ def _correct_as_a_run(settings: Settings, machine: str, optimizer: str, max_step
     from service.db.engine import make_sessionmaker
     from service.db.migrate import DatabaseBehind, check_current
     from service.db.models import Run, RunStatus
-    from service.jobs import engine_for, execute_run, reap_stale_runs
-    from service.run_summary import describe, queued_behind
-    from service.runs import RunSpecError, create_run
+    from service.runs.create import create_run
+    from service.runs.handlers import execute_run
+    from service.runs.lifecycle import engine_for, reap_stale_runs
+    from service.runs.read import describe, queued_behind
+    from service.runs.requests import CorrectRun, RunSpecError
 
     engine = engine_for(settings.database_url)
     try:
@@ -185,8 +187,8 @@ def _correct_as_a_run(settings: Settings, machine: str, optimizer: str, max_step
     reap_stale_runs(sessions, settings.stale_after_s)  # a dead service's runs must not hold the machine for ever
     with sessions() as session:
         try:
-            run = create_run(session, settings, kind="correct", machine=machine, algorithm=optimizer,
-                             budget=max_steps, seed=seed, created_by=f"cli --local ({getpass.getuser()})")
+            request = CorrectRun(machine=machine, algorithm=optimizer, budget=max_steps, seed=seed)
+            run = create_run(session, settings, request, created_by=f"cli --local ({getpass.getuser()})")
         except RunSpecError as exc:
             typer.echo(f"beamtune: error: {exc}", err=True)
             raise typer.Exit(2) from None

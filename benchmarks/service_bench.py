@@ -41,6 +41,7 @@ from service.auth import create_key
 from service.db import migrate
 from service.db.engine import make_engine, make_sessionmaker
 from service.db.models import Dataset, Run, RunStatus, TransitionRow, utcnow
+from service.runs.requests import RunCreate
 from service.store import Recorder, insert_transitions, load_transitions, pack
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -322,8 +323,8 @@ def bench_open_loop(url: str, redis_url: str, fixture: tuple[int, list[str], str
                               cwd=ROOT, stderr=subprocess.DEVNULL)
     base = f"http://127.0.0.1:{port}"
     try:
-        body = {"kind": "train", "machine": "fermi-sim", "algorithm": "naf2", "budget": 100_000, "seed": seed,
-                "verify_episodes": 0}
+        body = RunCreate(kind="train", machine="fermi-sim", algorithm="naf2", budget=100_000, seed=seed,
+                         verify_episodes=0).model_dump(mode="json", exclude_unset=True)
         run = httpx.post(f"{base}/api/v1/runs", json=body, headers={"X-API-Key": operator}, timeout=30).json()
         run_id = run["id"]
         deadline = time.monotonic() + 120

@@ -13,7 +13,7 @@ injector trips at the same simulated times and settings:
 
 Nothing here trains or corrects. Every correction is `POST /machines/{name}/correct` of the API
 (in-process, `fastapi.testclient`), every training and verification is a run made by
-`service.runs.create_run` (the API's, the scheduler's) and executed by `service.jobs.execute_run` in
+`service.runs.create.create_run` (the API's, the scheduler's) and executed by `service.runs.handlers.execute_run` in
 the embedded dispatcher's threads on the shared machine state, and the scheduler is the service's
 `Scheduler.tick(now)` with `now` on the simulated clock (the machine's `clock_s`: every write and
 reading advances it at FERMI's timing; idle time is `advance_clock`). The shift runner only moves the
@@ -51,6 +51,15 @@ from typing import Any
 
 import numpy as np
 
+from service.runs.requests import (
+    DEFAULT_BUDGET,
+    DEFAULT_VERIFY_EPISODES,
+    HAND_OVER_AFTER,
+    CorrectOptions,
+    train_options,
+    verify_options,
+)
+
 STRATEGIES = ("no-policy", "trained-once", "warm-retrain", "cold-retrain")
 ENVS = ("twin", "sim")
 REGIMES = ("none", "day", "month")
@@ -80,11 +89,11 @@ class ShiftConfig:
     trigger_corrections: int | None = None
     trigger_machine_time: float | None = None
     cron: str = "0 */8 * * *"  # the re-training schedule (UTC on the simulated clock)
-    verify_episodes: int = 25  # the pipeline's verification of candidate and incumbent (>= 20 to promote)
+    verify_episodes: int = DEFAULT_VERIFY_EPISODES  # the pipeline's verification of candidate and incumbent
     fault_every_s: float = 1800.0  # mean time between injector trips (exponential, seeded)
-    correct_max_steps: int = 100  # "correct now"'s budget (the API's default)
-    hand_over_after: int = 10  # a policy's correction hands over to the default optimiser after N steps (0: never;
-    # the API's default, service.api.schemas.HAND_OVER_AFTER)
+    correct_max_steps: int = DEFAULT_BUDGET["correct"]  # "correct now"'s budget (the API's default)
+    # a policy's correction hands over to the default optimiser after N steps (0: never; the API's default)
+    hand_over_after: int = HAND_OVER_AFTER
     tick_s: float = 300.0  # the scheduler's period on the simulated clock
     on_training: str = "preempt"  # preempt | queue (what a trip does to a training that holds the machine)
     threads: int = 1  # torch threads
@@ -120,21 +129,21 @@ def machines_toml(config: ShiftConfig) -> str:
     from machine_interface.fermi_sim import FermiSimOptions
     from machine_interface.fermi_twin import FermiTwinOptions
 
-    options: dict[str, Any] = {"seed": config.seed}
+    backend_options: dict[str, Any] = {"seed": config.seed}
     if config.env == "twin":
         backend, table, fields = "fermi_twin", "twin", FermiTwinOptions.model_fields
     elif config.env == "sim":
         backend, table, fields = "fermi_sim", "sim", FermiSimOptions.model_fields
         if config.sim_drift:
-            options["drift"] = config.sim_drift
+            backend_options["drift"] = config.sim_drift
     else:
         raise ValueError(f"unknown env '{config.env}'; choose one of {', '.join(ENVS)}")
     if "drift_regime" in fields:
-        options["drift_regime"] = config.regime
+        backend_options["drift_regime"] = config.regime
     elif config.regime != "none":
-        options.pop("drift_regime", None)  # a machine without a clock: the regime cannot apply (recorded)
+        backend_options.pop("drift_regime", None)  # a machine without a clock: the regime cannot apply (recorded)
     lines = ["[[machines]]", f'name = "{MACHINE}"', f'backend = "{backend}"', "", f"[machines.{table}]"]
-    lines += [f"{key} = {json.dumps(value)}" for key, value in options.items()]
+    lines += [f"{key} = {json.dumps(value)}" for key, value in backend_options.items()]
     return "\n".join(lines) + "\n"
 
 
@@ -178,9 +187,8 @@ class ShiftRunner:
 
         from service.api.app import create_app
         from service.db import migrate
-        from service.runs import known_machines
         from service.scheduler import Scheduler
-        from service.settings import AuthSettings, Settings
+        from service.settings import AuthSettings, Settings, known_machines
 
         self.workdir.mkdir(parents=True, exist_ok=True)
         url = f"sqlite:///{self.workdir / f'{self.strategy}.db'}"
@@ -306,14 +314,14 @@ class ShiftRunner:
 
         clock = None
         with self.sessions() as session:
-            rows = session.execute(select(Run.id, Run.kind, Run.status, Run.schedule_id, Run.options)
-                                   .where(Run.machine == MACHINE)).all()
-        for run_id, kind, status, schedule_id, options in rows:
+            runs = session.scalars(select(Run).where(Run.machine == MACHINE)).all()
+        for run in runs:
+            run_id, status = run.id, run.status
             seen = self.runs_seen.get(run_id)
             if seen is None and status != RunStatus.QUEUED:
                 clock = self.clock() if clock is None else clock
-                seen = self.runs_seen[run_id] = {"id": run_id, "kind": kind, "start_h": clock / 3600, "end_h": None,
-                                                 "schedule_id": schedule_id, "role": (options or {}).get("role")}
+                seen = self.runs_seen[run_id] = {"id": run_id, "kind": run.kind, "start_h": clock / 3600,
+                                                 "end_h": None, "schedule_id": run.schedule_id, "role": _role(run)}
             if seen is not None and seen["end_h"] is None and status in FINISHED_STATUSES:
                 clock = self.clock() if clock is None else clock
                 seen["end_h"], seen["status"] = clock / 3600, str(status)
@@ -389,7 +397,7 @@ class ShiftRunner:
                 correction = int(created["id"])
                 # The service's word, not ours: a training that ended between our look and the request
                 # is not pre-empted, and the correction is then an ordinary one.
-                preempts = (created.get("options") or {}).get("preempts")
+                preempts = CorrectOptions.model_validate(created.get("options") or {}).preempts
                 self._wait(holder.id, lambda r: r.status == RunStatus.PAUSED or r.status in FINISHED_STATUSES,
                            "pause for the correction")
                 trip = self._inject(fault)
@@ -532,17 +540,18 @@ class ShiftRunner:
                 schedule = names.get(run.schedule_id) if run.schedule_id is not None else None
                 row = {"id": run.id, "kind": run.kind, "schedule": schedule, "status": str(run.status),
                        "budget": run.budget, "real_steps": int(steps.get(run.id, 0)),
-                       "start_h": seen.get("start_h"), "end_h": seen.get("end_h"), "role": run.options.get("role"),
-                       "warm_start": run.options.get("warm_start"), "created_by": run.created_by,
+                       "start_h": seen.get("start_h"), "end_h": seen.get("end_h"), "role": _role(run),
+                       "warm_start": train_options(run).warm_start if run.kind == "train" else None,
+                       "created_by": run.created_by,
                        "preemptions": int((run.progress or {}).get("preemptions", 0)),
                        "stored_transitions": (run.progress or {}).get("stored_transitions")}
                 if run.kind == "train":
-                    row["fired_by"] = "trigger" if run.options.get("trigger") else "cron"
+                    row["fired_by"] = "trigger" if train_options(run).trigger is not None else "cron"
                     row["promotion"] = run.metrics.get("promotion")
                     row["policy_id"] = run.result_policy_id
                 else:
                     row.update(policy_id=run.policy_id, success_rate=run.metrics.get("success_rate"),
-                               pipeline_train_run=run.options.get("pipeline_train_run"))
+                               pipeline_train_run=_pipeline_train_run(run))
                 trainings.append(row)
         corrections = self.corrections
         retrain = [r for r in trainings if r["schedule"] == "retrain"]
@@ -722,3 +731,19 @@ def plot(report: dict[str, Any], path: Path) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def _pipeline_step(run: Any) -> Any:
+    return verify_options(run).pipeline if run.kind == "verify" else None
+
+
+def _role(run: Any) -> str | None:
+    """candidate / incumbent: a verification the re-training pipeline made."""
+    step = _pipeline_step(run)
+    return step.role if step is not None else None
+
+
+def _pipeline_train_run(run: Any) -> int | None:
+    step = _pipeline_step(run)
+    return step.train_run if step is not None else None
+

@@ -47,9 +47,9 @@ from machine_interface.config import AnyMachineConfig
 from machine_interface.protocol import ObjectiveReading
 from machine_interface.success import SuccessRule
 from service.db.models import ACTIVE_STATUSES, Run, TransitionRow
-from service.jobs import uses_machine
 from service.machine_state import read_machine
-from service.run_summary import describe, preempted_by, waiting
+from service.runs.lifecycle import uses_machine
+from service.runs.read import describe, preempted_by, waiting
 from service.store import unpack
 
 log = logging.getLogger("beamtune.live")

@@ -17,6 +17,8 @@ import io
 from collections.abc import Iterable
 from typing import TYPE_CHECKING, Any
 
+from service.runs.requests import VerifyOptions
+
 if TYPE_CHECKING:
     from matplotlib.axes import Axes
     from matplotlib.figure import Figure
@@ -113,7 +115,7 @@ def _intensity(fig: Figure, run: dict[str, Any], series: dict[str, Any]) -> Axes
 
 
 def run_figure(run: dict[str, Any], series: dict[str, Any]) -> Figure:
-    """The figure of `run` (a RunOut as JSON) from its series (service.series.run_series)."""
+    """The figure of `run` (a RunOut as JSON) from its series (service.runs.series.run_series)."""
     from matplotlib.figure import Figure
 
     title = f"run {run['id']}: {run['kind']} {run['algorithm']} on {run['machine']} ({run['status']})"
@@ -125,7 +127,8 @@ def run_figure(run: dict[str, Any], series: dict[str, Any]) -> Figure:
         top = _intensity(fig, run, series)
     words = success_words(series) if run["kind"] == "verify" else run.get("outcome")
     if run["kind"] == "verify" and words:  # while it runs too: the episodes ended so far
-        target = (run.get("metrics") or {}).get("target", run.get("options", {}).get("target_success_rate"))
+        target = (run.get("metrics") or {}).get("target", VerifyOptions.model_validate(
+            run.get("options") or {}).target_success_rate)
         words += f", target {float(target):.2f}" if target is not None else ""
     if words:
         title += f"\n{words}"

@@ -2,9 +2,9 @@
 
 The pipeline verifies the candidate and the incumbent on the same seeded starts (episode i of both
 starts from the same state). Single readings near the top carry 3-8 % noise against a success band
-~5 % wide, so "better or equal on one verification's success rate and mean length" (the rule
-before) promotes a policy over an identical one whenever noise favours it, which on a tie in
-success is about half the time. The comparison here is paired, per episode:
+~5 % wide, so "better or equal on one verification's success rate and mean length" would promote a
+policy over an identical one whenever noise favours it, which on a tie in success is about half the
+time (tests/service/test_retrain.py measures it). The comparison is paired, per episode:
 
 - **confirmed success** (the machine's success rule, what a real machine can see): an exact
   one-sided McNemar test on the discordant pairs (candidate succeeded where the incumbent did not,
@@ -27,13 +27,17 @@ from typing import Any
 import numpy as np
 from scipy.stats import binomtest, wilcoxon
 
-PROMOTION_ALPHA = 0.05
+from service.runs.requests import DEFAULT_PROMOTION_ALPHA
 
 
-def paired_comparison(candidate: dict[str, list[Any]], incumbent: dict[str, list[Any]],
-                      alpha: float = PROMOTION_ALPHA) -> dict[str, Any]:
+def paired_comparison(candidate: dict[str, list[Any]] | None, incumbent: dict[str, list[Any]] | None,
+                      alpha: float = DEFAULT_PROMOTION_ALPHA) -> dict[str, Any]:
     """Is the candidate better than the incumbent on the same starts? Inputs are verification runs'
-    `per_episode` (service.jobs.verify): `confirmed` and `machine_time` lists in start order."""
+    `per_episode` (service.runs.verification): `confirmed` and `machine_time` lists in start order; a
+    verification without them pairs nothing, and nothing unpaired is shown better."""
+    if candidate is None or incumbent is None:
+        return {"rule": "paired", "alpha": alpha, "pairs": 0, "better": False,
+                "why": "no per-episode outcomes to pair"}
     n = min(len(candidate["confirmed"]), len(incumbent["confirmed"]))
     if n == 0:
         return {"rule": "paired", "alpha": alpha, "pairs": 0, "better": False, "why": "no paired episodes"}

@@ -2,10 +2,10 @@
 
 `tick(now)` is everything the `beamtune scheduler` loop does once; the clock is an
 argument so tests (and `bench shift`, on a simulated clock) can move time. A due schedule
-enqueues a training run on the machine that starts as `options["warm_start"]` says (service.jobs
+enqueues a training run on the machine that starts as its `warm_start` option says (service.runs
 .training: 'none' from scratch, 'data' the machine's stored real transitions with fresh weights,
 the default, or 'data+policy' with the active policy's weights; `stored_data_last` keeps only the
-most recent stored transitions) and adds fresh ones. A schedule with `options["trigger"]` also
+most recent stored transitions) and adds fresh ones. A schedule with a `trigger` also
 fires when corrections get longer: the median machine time (writes + readings) of the machine's
 last `corrections` corrections since its last re-training is above `median_machine_time_above`.
 When a training succeeds, the new policy is verified; then, if it is verified by the rule of a
@@ -23,7 +23,7 @@ import contextlib
 import datetime as dt
 import threading
 from collections.abc import Callable
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from croniter import CroniterBadDateError, croniter
@@ -31,10 +31,20 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.db.models import FINISHED_STATUSES, Policy, Run, RunStatus, Schedule, utcnow
-from service.jobs import Dispatcher, reap_stale_runs, reconcile_queued
-from service.jobs.training import DEFAULT_WARM_START
-from service.promotion import PROMOTION_ALPHA, paired_comparison
-from service.runs import create_run
+from service.promotion import paired_comparison
+from service.runs.create import create_run
+from service.runs.dispatch import Dispatcher, reconcile_queued
+from service.runs.lifecycle import reap_stale_runs
+from service.runs.requests import (
+    DEFAULT_PROMOTION_ALPHA,
+    DEFAULT_VERIFY_EPISODES,
+    FiredTrigger,
+    PipelineStep,
+    TrainRun,
+    VerifyRun,
+    schedule_options,
+    verify_options,
+)
 from service.settings import Settings
 from service.store import activate_policy, active_policy, audit_event, verification
 
@@ -68,13 +78,6 @@ def _aware(value: dt.datetime | None) -> dt.datetime | None:
     return value.replace(tzinfo=dt.UTC) if value is not None and value.tzinfo is None else value
 
 
-def better_or_equal(new: dict[str, Any], old: dict[str, Any]) -> bool:
-    """The rule before the paired comparison, kept for verifications stored without per-episode outcomes."""
-    if new["success_rate"] != old["success_rate"]:
-        return bool(new["success_rate"] > old["success_rate"])
-    return bool(new["mean_episode_length"] <= old["mean_episode_length"])
-
-
 class Scheduler:
     def __init__(self, sessions: sessionmaker[Session], dispatcher: Dispatcher, settings: Settings) -> None:
         self.sessions, self.dispatcher, self.settings = sessions, dispatcher, settings
@@ -100,7 +103,7 @@ class Scheduler:
                 select(Schedule).where(Schedule.enabled.is_(True)).with_for_update(skip_locked=True)
             ).all()
             for schedule in triggered:
-                if schedule.id not in due_ids and schedule.options.get("trigger"):
+                if schedule.id not in due_ids and schedule_options(schedule).trigger is not None:
                     why = self._slower(session, schedule)
                     if why is not None:
                         fired.append(self._fire(session, schedule, now, trigger=why))
@@ -113,36 +116,36 @@ class Scheduler:
         return report
 
     def _fire(self, session: Session, schedule: Schedule, now: dt.datetime,
-              trigger: dict[str, Any] | None = None) -> Run:
+              trigger: FiredTrigger | None = None) -> Run:
         """The schedule's training run, started as its options say. A 'data+policy' warm start on a machine
         with no active policy of the schedule's algorithm (the first re-training) starts from the data."""
-        options = schedule.options
-        warm = options.get("warm_start", DEFAULT_WARM_START)
-        # the pipeline verifies the candidate beside the incumbent: no closing verification of its own
-        extra: dict[str, Any] = {"verify_episodes": 0}
+        options = schedule_options(schedule)
+        warm = options.warm_start
+        fallback: str | None = None
         if warm == "data+policy":
             current = active_policy(session, schedule.machine)
             if current is None or current.algorithm != schedule.algorithm:
-                extra["warm_start_fallback"] = ("no active policy" if current is None else
-                                                f"the active policy is {current.algorithm}") + ": started from the data"
+                fallback = ("no active policy" if current is None else
+                            f"the active policy is {current.algorithm}") + ": started from the data"
                 warm = "data"
-        if trigger is not None:
-            extra["trigger"] = trigger
-        run = create_run(
-            session, self.settings, kind="train", machine=schedule.machine, algorithm=schedule.algorithm,
-            budget=schedule.budget, params=schedule.params, schedule_id=schedule.id,
-            seed=options.get("seed"), created_by=f"schedule:{schedule.name}", extra_options=extra,
-            warm_start=warm, stored_data_last=options.get("stored_data_last") if warm != "none" else None,
-        )
+        # the pipeline verifies the candidate beside the incumbent: no closing verification of its own
+        request = TrainRun(machine=schedule.machine, algorithm=schedule.algorithm, budget=schedule.budget,
+                           params=schedule.params, seed=options.seed, verify_episodes=0, warm_start=warm,
+                           stored_data_last=options.stored_data_last if warm != "none" else None,
+                           trigger=trigger, warm_start_fallback=fallback)
+        run = create_run(session, self.settings, request, created_by=f"schedule:{schedule.name}",
+                         schedule_id=schedule.id)
         schedule.last_fired_at = now
         return run
 
-    def _slower(self, session: Session, schedule: Schedule) -> dict[str, Any] | None:
+    def _slower(self, session: Session, schedule: Schedule) -> FiredTrigger | None:
         """Why the schedule's corrections trigger a re-training now, or None. Counted by run order (not by
         time: a simulated shift's clock is not the rows' clock): corrections after the schedule's last
         training, and none while one of its pipelines is still going."""
-        trigger = schedule.options["trigger"]
-        k, above = int(trigger["corrections"]), float(trigger["median_machine_time_above"])
+        trigger = schedule_options(schedule).trigger
+        if trigger is None:
+            return None
+        k, above = trigger.corrections, trigger.median_machine_time_above
         last_train = session.scalar(select(Run).where(Run.schedule_id == schedule.id, Run.kind == "train")
                                     .order_by(Run.id.desc()).limit(1))
         if last_train is not None and (last_train.status not in FINISHED or (
@@ -158,8 +161,8 @@ class Scheduler:
         median = float(np.median(times))
         if median <= above:
             return None
-        return {"corrections": [r.id for r in recent], "median_machine_time": median,
-                "median_machine_time_above": above}
+        return FiredTrigger(corrections=[r.id for r in recent], median_machine_time=median,
+                            median_machine_time_above=above)
 
     def _advance(self, now: dt.datetime) -> tuple[list[int], list[int]]:
         verifying: list[int] = []
@@ -173,38 +176,34 @@ class Scheduler:
                 if "promotion" in train.metrics:
                     continue
                 schedule = session.get(Schedule, train.schedule_id)
-                episodes = int(schedule.options.get("verify_episodes", 20)) if schedule else 20
-                verifies = [
-                    r for r in session.scalars(
-                        select(Run).where(Run.kind == "verify", Run.schedule_id == train.schedule_id)
-                    ).all() if r.options.get("pipeline_train_run") == train.id
-                ]
-                if any(r.status not in FINISHED for r in verifies):
+                episodes = schedule_options(schedule).verify_episodes if schedule else DEFAULT_VERIFY_EPISODES
+                verifies = self._pipeline_verifications(session, train)
+                if any(r.status not in FINISHED for r in verifies.values()):
                     continue
-                roles = {r.options.get("role"): r for r in verifies}
+                roles = verifies
                 candidate = session.get_one(Policy, train.result_policy_id)
                 incumbent = active_policy(session, train.machine)
-                step: tuple[str, int, int, dict[str, Any]] | None = None
+                step: tuple[Literal["candidate", "incumbent"], int, int, int | None] | None = None
                 if "candidate" not in roles:
                     # stops once it can no longer reach the confirmed episodes that verify it: the verdict is
                     # known, the rest (and the incumbent's episodes) would only cost machine time
                     so_far = verification(session, candidate)
                     missing = so_far.needed - so_far.confirmed
-                    stop = {"stop_after_failures": episodes - missing + 1} if 0 < missing <= episodes else {}
+                    stop = episodes - missing + 1 if 0 < missing <= episodes else None
                     step = ("candidate", candidate.id, episodes, stop)
                 elif (incumbent is not None and incumbent.id != candidate.id and "incumbent" not in roles
                       and roles["candidate"].status in MEASURED and verification(session, candidate).verified):
                     # the incumbent on the same starts, only for a verified candidate (one that is not cannot
                     # be promoted whatever the incumbent does)
                     step = ("incumbent", incumbent.id, int(roles["candidate"].metrics.get("n_episodes", episodes)),
-                            {})
+                            None)
                 if step is not None:
-                    role, policy_id, budget, extra = step
-                    to_enqueue.append(create_run(
-                        session, self.settings, kind="verify", machine=train.machine, budget=budget,
-                        policy=policy_id, schedule_id=train.schedule_id, created_by=train.created_by,
-                        extra_options={"pipeline_train_run": train.id, "role": role, **extra},
-                    ))
+                    role, policy_id, budget, stop_after = step
+                    request = VerifyRun(machine=train.machine, budget=budget, policy=policy_id,
+                                        stop_after_failures=stop_after,
+                                        pipeline=PipelineStep(train_run=train.id, role=role))
+                    to_enqueue.append(create_run(session, self.settings, request, created_by=train.created_by,
+                                                 schedule_id=train.schedule_id))
                     verifying.append(train.id)
                     continue
                 train.metrics = {**train.metrics, "promotion": self._decide(session, train, verifies, now)}
@@ -215,8 +214,17 @@ class Scheduler:
                 self.dispatcher.enqueue(run)
         return verifying, decided
 
-    def _decide(self, session: Session, train: Run, verifies: list[Run], now: dt.datetime) -> dict[str, Any]:
-        by_role = {r.options.get("role"): r for r in verifies}
+    @staticmethod
+    def _pipeline_verifications(session: Session, train: Run) -> dict[str, Run]:
+        """The verifications the pipeline made for `train`, by role (candidate, incumbent)."""
+        found: dict[str, Run] = {}
+        for run in session.scalars(select(Run).where(Run.kind == "verify", Run.schedule_id == train.schedule_id)):
+            step = verify_options(run).pipeline
+            if step is not None and step.train_run == train.id:
+                found[step.role] = run
+        return found
+
+    def _decide(self, session: Session, train: Run, by_role: dict[str, Run], now: dt.datetime) -> dict[str, Any]:
         candidate = by_role.get("candidate")
         if candidate is None or candidate.status not in MEASURED:
             return {"promoted": False, "reason": "the new policy's verification did not complete",
@@ -232,12 +240,8 @@ class Scheduler:
         comparison: dict[str, Any] | None = None
         if old is not None:
             schedule = session.get(Schedule, train.schedule_id)
-            alpha = float(schedule.options.get("promotion_alpha", PROMOTION_ALPHA)) if schedule else PROMOTION_ALPHA
-            if "per_episode" in new and "per_episode" in old:
-                comparison = paired_comparison(new["per_episode"], old["per_episode"], alpha)
-            else:  # verifications stored before per-episode outcomes were kept
-                comparison = {"rule": "better_or_equal", "better": better_or_equal(new, old),
-                              "why": "no per-episode outcomes to pair"}
+            alpha = schedule_options(schedule).promotion_alpha if schedule else DEFAULT_PROMOTION_ALPHA
+            comparison = paired_comparison(new.get("per_episode"), old.get("per_episode"), alpha)
         promote = checked.verified and (comparison is None or bool(comparison["better"]))
         if promote:
             activate_policy(session, policy)

@@ -7,6 +7,7 @@ hosts; they share nothing but these settings, the database and Redis.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 from pydantic import Field
 from pydantic_settings import BaseSettings, SettingsConfigDict
@@ -60,3 +61,10 @@ class Settings(BaseSettings):
 def get_settings() -> Settings:
     """Fresh settings from the current environment (cheap; tests change the environment)."""
     return Settings()
+
+
+def known_machines(settings: Settings) -> dict[str, Any]:
+    """The machines these settings serve: the built-in ones, or those of the machines file."""
+    from machine_interface.config import load_machines
+
+    return dict(load_machines(settings.machines))

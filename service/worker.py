@@ -27,8 +27,8 @@ from rq.worker import SimpleWorker
 
 from service.db.engine import make_sessionmaker
 from service.db.migrate import check_current
-from service.jobs import engine_for, reap_stale_runs
 from service.locks import redis_client
+from service.runs.lifecycle import engine_for, reap_stale_runs
 from service.settings import Settings
 
 QUEUE_KINDS = ("machine", "offline")

@@ -70,7 +70,7 @@ def test_a_short_shift_runs_through_the_service_and_repeats_with_its_seed(tmp_pa
         # a re-training starts from the store and the active policy's weights (the policy pinned when it fired)
         assert all(r.options["warm_start"] == "data+policy" and r.options["warm_start_policy"] for r in trains[1:])
         verifies = [r for r in runs if r.kind == "verify"]
-        assert {r.options["pipeline_train_run"] for r in verifies} == {r.id for r in trains}
+        assert {r.options["pipeline"]["train_run"] for r in verifies} == {r.id for r in trains}
         retrain = session.scalars(select(Schedule).where(Schedule.name == "retrain")).one()
         assert retrain.options["warm_start"] == "data+policy"
         fired = retrain.last_fired_at.replace(tzinfo=dt.UTC)

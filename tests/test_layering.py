@@ -137,4 +137,4 @@ def test_the_cycle_finder_finds_cycles(graph: dict[str, set[str]], expected: lis
 def test_the_graph_sees_function_level_and_package_imports() -> None:
     graph = import_graph()
     assert "benchmarks.corrections" in graph["beamtune_cli.bench"]  # a function-level import
-    assert "service.jobs.handlers" in graph["service.jobs"]  # a re-export through __init__
+    assert "service.store.policies" in graph["service.store"]  # a re-export through __init__

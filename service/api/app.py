@@ -21,11 +21,11 @@ from service.api.polled_views import PolledViews
 from service.api.routers import audit, datasets, health, keys, live, machines, policies, runs, schedules
 from service.db.engine import make_sessionmaker
 from service.db.migrate import check_current
-from service.jobs import engine_for, make_dispatcher, reap_stale_runs, reconcile_queued
 from service.live_machines import MachineSampler, RedisShare, Samplers
 from service.locks import redis_client
-from service.runs import known_machines
-from service.settings import Settings, get_settings
+from service.runs.dispatch import make_dispatcher, reconcile_queued
+from service.runs.lifecycle import engine_for, reap_stale_runs
+from service.settings import Settings, get_settings, known_machines
 
 API_PREFIX = "/api/v1"
 log = logging.getLogger("beamtune.api")

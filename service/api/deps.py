@@ -18,8 +18,8 @@ from service import auth
 from service.api.polled_views import PolledViews
 from service.api.run_feeds import RunFeeds
 from service.api.streams import StreamSlots
-from service.jobs import Dispatcher
 from service.live_machines import Samplers
+from service.runs.dispatch import Dispatcher
 from service.settings import Settings
 
 

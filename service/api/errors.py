@@ -9,7 +9,9 @@ from sqlalchemy.exc import IntegrityError
 from agents.data import BufferTooLarge, InvalidBufferError, UnsafePickleError
 from machine_interface.errors import ConfigError
 from machine_interface.suggest import unknown_name
-from service.runs import QueueUnavailable, RunSpecError, known_machines
+from service.runs.create import QueueUnavailable
+from service.runs.requests import RunSpecError
+from service.settings import known_machines
 
 
 class UnknownMachine(HTTPException):

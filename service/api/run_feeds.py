@@ -38,10 +38,10 @@ import anyio
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
-from service import series
-from service.api.run_view import run_out
 from service.db.models import FINISHED_STATUSES, Episode, Run
-from service.series import EPISODE_COLUMNS
+from service.runs import series
+from service.runs.series import EPISODE_COLUMNS
+from service.runs.view import run_out
 
 
 def sse(event: str, data: Any) -> str:

@@ -9,10 +9,20 @@ from fastapi import Query
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from service.db.models import RunStatus
+from service.runs.requests import (
+    DEFAULT_BUDGET,
+    DEFAULT_PROMOTION_ALPHA,
+    DEFAULT_VERIFY_EPISODES,
+    DEFAULT_WARM_START,
+    HAND_OVER_AFTER,
+    Count,
+    DbId,
+    Seed,
+    WarmStart,
+)
+from service.runs.view import RunOut
 
 T = TypeVar("T")
-RunKind = Literal["train", "verify", "correct"]
-WarmStart = Literal["none", "data", "data+policy"]  # service.jobs.training.WARM_STARTS
 
 
 class Page(BaseModel, Generic[T]):
@@ -22,52 +32,15 @@ class Page(BaseModel, Generic[T]):
     offset: int
 
 
-# Bounds of the database's columns, the same on every backend: on PostgreSQL a value outside an
-# INTEGER (int4) column's range makes the query fail (NumericValueOutOfRange, a 500); SQLite took it.
-# Every id a request carries (path, query or body) is a `DbId`; service/db/models.py keys runs,
-# policies, datasets and schedules with Integer. Episode, transition and audit ids are BIGINT,
-# but no route takes one.
-INT32_MAX = 2**31 - 1
+# Every id a request carries (path, query or body) is a `DbId` (service.runs.requests: the bounds of the
+# database's INTEGER columns; a larger value made PostgreSQL fail with a 500). Episode, transition and
+# audit ids are BIGINT, but no route takes one.
 INT64_MAX = 2**63 - 1
-DbId = Annotated[int, Field(ge=1, le=INT32_MAX, description="an id (1 to 2**31-1)")]
 # OFFSET is a bigint on PostgreSQL and a 64-bit integer on SQLite (beyond it, the driver's OverflowError).
 Offset = Annotated[int, Query(ge=0, le=INT64_MAX, description="rows to skip")]
 Limit = Annotated[int, Query(ge=1, le=1000)]
-# numpy's legacy seeding (SB3, gymnasium spaces) takes 0 .. 2**32-1; a larger or negative seed failed in the job.
-Seed = Annotated[int, Field(ge=0, le=2**32 - 1, description="random seed, 0 to 2**32-1")]
-# Counts stored in INTEGER columns (budget) or fed to range() by the jobs.
-Count = Annotated[int, Field(ge=1, le=10_000_000)]
 
 
-class RunCreate(BaseModel):
-    model_config = ConfigDict(extra="forbid")
-
-    kind: RunKind
-    machine: str = Field(min_length=1)
-    algorithm: str | None = Field(None, description="agent (train), or optimiser / 'policy' (correct)")
-    budget: Count | None = Field(None, description="steps (train, correct) or episodes (verify)")
-    params: dict[str, Any] = Field(default_factory=dict, description="the algorithm's config")
-    dataset: DbId | None = Field(None, description="dataset id: train offline on it")
-    policy: DbId | None = Field(None, description="policy id for verify / correct; default the active one")
-    seed: Seed | None = None
-    checkpoint_every: Count | None = None
-    verify_episodes: int | None = Field(
-        None, ge=0, le=1000, description="train: episodes of the closing verification on the machine (default 20; "
-                                         "0: none, the run succeeds by using its budget)")
-    target_success_rate: float | None = Field(
-        None, ge=0, le=1, description="train / verify: the success rate that makes the run 'succeeded' "
-                                      "(default 1.0); below it the run ends 'not_reached'")
-    warm_start: WarmStart | None = Field(
-        None, description="train: 'none' from scratch; 'data' fresh weights on the machine's stored transitions; "
-                          "'data+policy' the machine's active policy fine-tuned on them")
-    stored_data_last: Count | None = Field(
-        None, description="train from stored data: only the most recent N stored transitions (forget older ones)")
-
-
-# A policy is verified on 10-step episodes (agents.evaluation); past them it can wander near the top
-# without confirming (bench shift: 100-step corrections that never confirmed), so "correct now" hands
-# over to the default optimiser after as many steps (benchmarks/decisions/037-shift-early-stop-and-hand-over.md)
-HAND_OVER_AFTER = 10
 
 
 class CorrectRequest(BaseModel):
@@ -75,57 +48,12 @@ class CorrectRequest(BaseModel):
 
     policy: DbId | None = Field(None, description="policy id; default: the optimiser, or the active policy")
     optimizer: str | None = Field(None, description="cobyla, nelder-mead, powell")
-    max_steps: int = Field(100, ge=1, le=10_000)
+    max_steps: int = Field(DEFAULT_BUDGET["correct"], ge=1, le=10_000)
     seed: Seed | None = None
     hand_over_after: int = Field(
         HAND_OVER_AFTER, ge=0, le=10_000,
         description="a policy's correction: if the policy has not confirmed a success after this many steps, the "
                     "default optimiser goes on from there for the rest of max_steps; 0: the policy for all of them")
-
-
-class QueuedBehind(BaseModel):
-    """The run a queued machine run waits for (it holds the machine, or is queued before it)."""
-
-    id: int
-    kind: str
-    algorithm: str
-    status: RunStatus
-    progress: str = Field(description="how far it is, in words")
-    text: str = Field(description="'queued behind run 12 (train naf2, running, 40/500 steps)'")
-
-
-class RunOut(BaseModel):
-    model_config = ConfigDict(from_attributes=True)
-
-    id: int
-    kind: str
-    machine: str
-    algorithm: str
-    budget: int
-    params: dict[str, Any]
-    options: dict[str, Any]
-    dataset_id: int | None
-    policy_id: int | None
-    schedule_id: int | None
-    status: RunStatus
-    cancel_requested: bool
-    progress: dict[str, Any]
-    metrics: dict[str, Any]
-    error: str | None
-    worker: str | None
-    attempts: int
-    created_by: str | None
-    result_policy_id: int | None
-    created_at: dt.datetime
-    started_at: dt.datetime | None
-    finished_at: dt.datetime | None
-    heartbeat_at: dt.datetime | None
-    queued_behind: QueuedBehind | None = Field(None, description="queued machine runs: the run they wait for")
-    outcome: str | None = Field(None, description="a finished run's result in words: 'solved at N steps', "
-                                                  "'budget used, best verification x', 'verification success x "
-                                                  "of target y', 'reached the target (confirmed ...)', ...")
-    outcome_tone: Literal["good", "warn", "bad", "neutral"] | None = Field(
-        None, description="good: did what was asked; warn: missed its target; bad: failed; neutral: neither")
 
 
 class CorrectionOut(BaseModel):
@@ -237,15 +165,18 @@ class ScheduleCreate(BaseModel):
     algorithm: str
     budget: Count
     params: dict[str, Any] = Field(default_factory=dict)
-    verify_episodes: int = Field(20, ge=1, le=1000, description="episodes of the pipeline's verification; fewer "
-                                                                 "than 20 confirmed ones never promote")
-    warm_start: WarmStart = Field("data", description="how each re-training starts: 'none' (from scratch), 'data' "
-                                  "(stored transitions, fresh weights) or 'data+policy' (and the active policy's "
-                                  "weights)")
+    verify_episodes: int = Field(DEFAULT_VERIFY_EPISODES, ge=1, le=1000,
+                                 description="episodes of the pipeline's verification; fewer than 20 confirmed "
+                                             "ones never promote")
+    warm_start: WarmStart = Field(
+        DEFAULT_WARM_START, description="how each re-training starts: 'none' (from scratch), 'data' (stored "
+                                        "transitions, fresh weights) or 'data+policy' (and the active policy's "
+                                        "weights)")
     stored_data_last: Count | None = Field(None, description="re-train on only the most recent N stored transitions")
     promotion_alpha: float = Field(
-        0.05, gt=0, le=0.5, description="significance of the paired test that must show the new policy better "
-                                        "than the active one on the same starts (service.promotion)")
+        DEFAULT_PROMOTION_ALPHA, gt=0, le=0.5,
+        description="significance of the paired test that must show the new policy better than the active one on "
+                    "the same starts (service.promotion)")
     seed: Seed | None = Field(None, description="seed of each re-training run (its agent, its random starts)")
     trigger_corrections: int | None = Field(
         None, ge=1, le=1000, description="also re-train when the median machine time of the machine's last N "

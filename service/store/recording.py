@@ -49,7 +49,7 @@ class Recorder(gym.Wrapper[Obs, Obs, Obs, Obs]):
         super().__init__(env)
         self.sessions, self.run_id, self.machine_name = sessions, run_id, machine
         self.on_step = on_step
-        # After a recorded step: True when the run paused there for a pre-empting run (service.jobs.lifecycle).
+        # After a recorded step: True when the run paused there for a pre-empting run (service.runs.preemption).
         # The step returns truncated: its episode ends, and the next starts from wherever the machine is.
         self.after_step: Callable[[], bool] | None = None
         engine: Engine = sessions.kw["bind"]

@@ -24,7 +24,7 @@ from sqlalchemy import func, select
 from agents.registry import load_agent
 from service.db.engine import make_engine, make_sessionmaker
 from service.db.models import AuditEvent, Policy
-from service.jobs import RQDispatcher
+from service.runs.dispatch import RQDispatcher
 from service.scheduler import Scheduler
 from service.store import load_transitions, to_npz
 from tests.control_systems import toml_file

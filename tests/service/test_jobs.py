@@ -7,7 +7,8 @@ from sqlalchemy import func, insert, select
 
 from service.db.engine import make_engine, make_sessionmaker
 from service.db.models import AuditEvent, Policy, Run, TransitionRow
-from service.jobs import execute_run, reap_stale_runs
+from service.runs.handlers import execute_run
+from service.runs.lifecycle import reap_stale_runs
 from service.store import activate_policy
 from tests.service import toy_agent
 

@@ -20,11 +20,12 @@ from machine_interface.config import get_machine_config
 from service.api.app import create_app
 from service.db.engine import make_engine, make_sessionmaker
 from service.db.models import Policy, Run, RunStatus, Schedule
-from service.jobs import execute_run
-from service.jobs import training as training_module
 from service.machine_state import FaultRequest, inject_fault
 from service.promotion import paired_comparison
-from service.runs import RunSpecError, create_run
+from service.runs import training as training_module
+from service.runs.create import create_run
+from service.runs.handlers import execute_run
+from service.runs.requests import CorrectRun, RunCreate, RunSpecError, TrainRun, run_request
 from service.scheduler import Scheduler, initial_due
 from service.settings import Settings
 from service.store import activate_policy, active_policy
@@ -82,9 +83,12 @@ def test_a_clearly_better_policy_is_better() -> None:
 
 def test_noise_alone_does_not_promote() -> None:
     """Two identical policies on a noisy machine: each episode's success and machine time are noise around
-    the same values. The rule may promote at most alpha of the time; the old rule (better_or_equal on
-    the success rate, then the mean length) promoted about half the time."""
-    from service.scheduler import better_or_equal
+    the same values. The rule may promote at most alpha of the time; comparing one verification's
+    success rate, then its mean length (`better_or_equal`, no pairing) promotes about half the time."""
+    def better_or_equal(new: dict[str, Any], old: dict[str, Any]) -> bool:
+        if new["success_rate"] != old["success_rate"]:
+            return bool(new["success_rate"] > old["success_rate"])
+        return bool(new["mean_episode_length"] <= old["mean_episode_length"])
 
     rng = np.random.default_rng(0)
     promoted = old_rule = 0
@@ -106,8 +110,8 @@ def _train(sessions: sessionmaker[Session], db: str, *, budget: int, params: dic
            seed: int = 0, algorithm: str = "quadfit", **kw: Any) -> Run:
     settings = Settings(database_url=db, redis_url=None)
     with sessions() as s:
-        run = create_run(s, settings, kind="train", machine=MACHINE, algorithm=algorithm, budget=budget,
-                         params=params or {}, seed=seed, verify_episodes=0, **kw)
+        run = create_run(s, settings, TrainRun(machine=MACHINE, algorithm=algorithm, budget=budget,
+                                               params=params or {}, seed=seed, verify_episodes=0, **kw))
         s.commit()
         run_id = run.id
     assert execute_run(run_id, db, settings) == "succeeded"
@@ -126,10 +130,13 @@ def test_warm_start_options_are_checked(db: str) -> None:
             ({"warm_start": "none", "stored_data_last": 10}, "stored_data_last", "only a training from stored data"),
         ]:
             with pytest.raises(RunSpecError, match=re.escape(words)) as info:
-                create_run(s, settings, kind="train", machine=MACHINE, algorithm="quadfit", **kwargs)
+                body = {"kind": "train", "machine": MACHINE, "algorithm": "quadfit", **kwargs}
+                create_run(s, settings, run_request(body))
             assert info.value.loc == ("body", field)
         with pytest.raises(RunSpecError, match="only a training"):
-            create_run(s, settings, kind="correct", machine=MACHINE, warm_start="data")
+            RunCreate(kind="correct", machine=MACHINE, warm_start="data").request()
+        with pytest.raises(RunSpecError, match="either a policy or an optimiser"):
+            create_run(s, settings, CorrectRun(machine=MACHINE, algorithm="cobyla", policy=1))
     app = create_app(Settings(database_url=db, redis_url=None))
     with TestClient(app) as client:
         bad = client.post(f"{API}/runs", json={"kind": "train", "machine": MACHINE, "algorithm": "quadfit",
@@ -303,11 +310,7 @@ def test_cli_train_sends_the_warm_start_and_refuses_an_unknown_one(monkeypatch: 
     from typer.testing import CliRunner
 
     from beamtune_cli.app import app
-    from beamtune_cli.client_commands import WARM_STARTS
     from service.client import Client
-    from service.jobs.training import WARM_STARTS as JOB_WARM_STARTS
-
-    assert WARM_STARTS == JOB_WARM_STARTS  # the CLI keeps its own copy (it must not import SQLAlchemy)
     sent: list[dict[str, Any]] = []
 
     def fake(self: Client, method: str, path: str, **kwargs: Any) -> Any:

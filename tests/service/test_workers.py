@@ -29,7 +29,7 @@ from sqlalchemy import select, update
 
 from service.db.engine import make_engine, make_sessionmaker
 from service.db.models import AuditEvent, Episode, Policy, Schedule
-from service.jobs import RQDispatcher
+from service.runs.dispatch import RQDispatcher
 from service.scheduler import Scheduler
 from service.settings import Settings
 from tests.service import toy_agent

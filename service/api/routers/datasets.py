@@ -10,7 +10,8 @@ from fastapi.responses import Response
 from service.api.deps import PrincipalDep, SessionDep, StateDep
 from service.api.errors import not_found
 from service.api.schemas import DatasetOut, DbId
-from service.runs import RunSpecError, known_machines
+from service.runs.requests import RunSpecError
+from service.settings import known_machines
 from service.store import (
     DatasetInUse,
     create_dataset,

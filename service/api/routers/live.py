@@ -14,16 +14,16 @@ from fastapi.responses import Response, StreamingResponse
 from pydantic import BaseModel, Field
 from sqlalchemy.orm import Session, sessionmaker
 
-from service import series
 from service.api.deps import AppState, PrincipalDep, SessionDep, StateDep
 from service.api.errors import not_found
-from service.api.run_view import run_out
 from service.api.schemas import DbId
 from service.api.streams import SlotStream
 from service.db.models import FINISHED_STATUSES, Run
 from service.machine_state import make_looking_env
 from service.plots import run_figure_png
-from service.runs import known_machines
+from service.runs import series
+from service.runs.view import run_out
+from service.settings import known_machines
 from service.store import active_policy
 
 router = APIRouter(tags=["live"])

@@ -12,7 +12,7 @@ from sqlalchemy.orm import Session
 
 from service.api.deps import AppState, PrincipalDep, SessionDep, StateDep
 from service.api.errors import not_found
-from service.api.run_view import policies_out, run_out
+from service.api.policy_view import policies_out
 from service.api.schemas import (
     CorrectionOut,
     CorrectRequest,
@@ -24,10 +24,14 @@ from service.api.schemas import (
     PromoteRequest,
 )
 from service.db.models import ACTIVE_STATUSES, FINISHED_STATUSES, Policy, Run, RunStatus
-from service.jobs import correction_summary, uses_machine
 from service.machine_state import FaultRequest, NotSimulated, inject_fault, read_machine
-from service.run_summary import busy_detail, describe, waiting
-from service.runs import create_run, known_machines, machine_busy, submit
+from service.runs.correction import correction_summary
+from service.runs.create import create_run, machine_busy, submit
+from service.runs.lifecycle import uses_machine
+from service.runs.read import busy_detail, describe, waiting
+from service.runs.requests import CorrectRun, preempted_run
+from service.runs.view import run_out
+from service.settings import known_machines
 from service.store import activate_policy, active_policy, audit_event, verification
 
 router = APIRouter(prefix="/machines", tags=["machines"])
@@ -117,18 +121,17 @@ def correct_now(
     if "hand_over_after" in body.model_fields_set and body.hand_over_after and algorithm != "policy":
         raise HTTPException(422, detail="hand_over_after applies to a policy's correction; this one uses "
                                         f"{algorithm or 'the default optimiser (the machine has no active policy)'}")
-    options: dict[str, int] = {"hand_over_after": body.hand_over_after} if algorithm == "policy" else {}
     busy = machine_busy(session, name) if preempt or not queue else None
+    preempts: int | None = None
     if busy is not None and preempt:
-        options["preempts"] = preemptable(session, name, busy).id
+        preempts = preemptable(session, name, busy).id
     elif busy is not None and not queue:
         hint = "ask again with queue=true to run the correction after it" + (
             ", or with preempt=true to pause the training for it" if busy.kind == "train" else "")
         raise HTTPException(409, detail=busy_detail(session, name, busy, hint))
-    run = create_run(
-        session, state.settings, kind="correct", machine=name, algorithm=algorithm, budget=body.max_steps,
-        policy=body.policy, seed=body.seed, created_by=principal.name, extra_options=options,
-    )
+    request = CorrectRun(machine=name, algorithm=algorithm, budget=body.max_steps, policy=body.policy, seed=body.seed,
+                         hand_over_after=body.hand_over_after if algorithm == "policy" else None, preempts=preempts)
+    run = create_run(session, state.settings, request, created_by=principal.name)
     submit(session, state.dispatcher, run)
     deadline = time.monotonic() + wait
     while wait and time.monotonic() < deadline:
@@ -140,8 +143,8 @@ def correct_now(
     run = session.get_one(Run, run.id)
     done = run.status in FINISHED
     state.views.forget(("machine", name))  # this caller asks again next: it sees what the correction did
-    if "preempts" in options:
-        state.views.forget(("run", options["preempts"]))
+    if preempts is not None:
+        state.views.forget(("run", preempts))
     if done:
         response.status_code = 200
     summary = correction_summary(run.metrics) if run.status in (RunStatus.SUCCEEDED, RunStatus.NOT_REACHED) else {}
@@ -153,7 +156,7 @@ def preemptable(session: Session, name: str, busy: Run) -> Run:
     pre-empting it; anything else answers 409 (a verification or correction is short and must not be skewed)."""
     active = session.scalars(select(Run).where(Run.machine == name, Run.kind == "correct",
                                                Run.status.in_(ACTIVE_STATUSES))).all()
-    other = next((r for r in active if r.options.get("preempts") == busy.id), None)
+    other = next((r for r in active if preempted_run(r) == busy.id), None)
     if other is not None:
         raise HTTPException(409, detail=f"run {other.id} pre-empts run {busy.id} already; ask with queue=true to "
                                         "run after it")

@@ -9,7 +9,7 @@ from fastapi.responses import Response
 
 from service.api.deps import SessionDep
 from service.api.errors import not_found
-from service.api.run_view import policies_out
+from service.api.policy_view import policies_out
 from service.api.schemas import DbId, Limit, Offset, Page, PolicyOut
 from service.store import get_policy, list_policies
 

@@ -11,20 +11,11 @@ from sqlalchemy import func, select, update
 
 from service.api.deps import AppState, PrincipalDep, SessionDep, StateDep
 from service.api.errors import not_found
-from service.api.run_view import run_out
-from service.api.schemas import (
-    DbId,
-    EpisodeOut,
-    Limit,
-    Offset,
-    Page,
-    RunCreate,
-    RunKind,
-    RunOut,
-    TransitionOut,
-)
+from service.api.schemas import DbId, EpisodeOut, Limit, Offset, Page, TransitionOut
 from service.db.models import ACTIVE_STATUSES, Episode, Run, RunStatus, TransitionRow
-from service.runs import create_run, submit
+from service.runs.create import create_run, submit
+from service.runs.requests import RunCreate, RunKind
+from service.runs.view import RunOut, run_out
 from service.store import load_transitions, to_csv, unpack
 
 router = APIRouter(prefix="/runs", tags=["runs"])
@@ -40,13 +31,7 @@ def _get(session: Any, run_id: int) -> Run:
 
 @router.post("", status_code=202)
 def create(body: RunCreate, state: StateDep, session: SessionDep, principal: PrincipalDep) -> RunOut:
-    run = create_run(
-        session, state.settings, kind=body.kind, machine=body.machine, algorithm=body.algorithm, budget=body.budget,
-        params=body.params, dataset=body.dataset, policy=body.policy, seed=body.seed,
-        checkpoint_every=body.checkpoint_every, verify_episodes=body.verify_episodes,
-        target_success_rate=body.target_success_rate, created_by=principal.name, warm_start=body.warm_start,
-        stored_data_last=body.stored_data_last,
-    )
+    run = create_run(session, state.settings, body.request(), created_by=principal.name)
     submit(session, state.dispatcher, run)
     return run_out(session, run)
 

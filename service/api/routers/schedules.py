@@ -10,8 +10,10 @@ from service.api.deps import PrincipalDep, SessionDep, StateDep
 from service.api.errors import not_found
 from service.api.schemas import DbId, ScheduleCreate, ScheduleOut
 from service.db.models import Run, Schedule
-from service.runs import RunSpecError, known_machines, validate_params
+from service.runs.create import validate_params
+from service.runs.requests import RunSpecError, ScheduleOptions, TriggerRule
 from service.scheduler import cron_problem, initial_due
+from service.settings import known_machines
 from service.store import audit_event
 
 router = APIRouter(prefix="/schedules", tags=["schedules"])
@@ -27,17 +29,13 @@ def create(body: ScheduleCreate, state: StateDep, session: SessionDep, principal
     params = validate_params(body.algorithm, body.params)
     if session.scalar(select(Schedule.id).where(Schedule.name == body.name)) is not None:
         raise HTTPException(409, detail=f"a schedule named '{body.name}' exists already")
-    options: dict[str, object] = {"verify_episodes": body.verify_episodes, "warm_start": body.warm_start,
-                                  "promotion_alpha": body.promotion_alpha}
-    if body.stored_data_last is not None:
-        if body.warm_start == "none":
-            raise RunSpecError(("body", "stored_data_last"), "warm_start 'none' uses no stored data")
-        options["stored_data_last"] = body.stored_data_last
-    if body.seed is not None:
-        options["seed"] = body.seed
-    if body.trigger_corrections is not None:
-        options["trigger"] = {"corrections": body.trigger_corrections,
-                              "median_machine_time_above": body.trigger_machine_time}
+    if body.stored_data_last is not None and body.warm_start == "none":
+        raise RunSpecError(("body", "stored_data_last"), "warm_start 'none' uses no stored data")
+    trigger = None if body.trigger_corrections is None or body.trigger_machine_time is None else TriggerRule(
+        corrections=body.trigger_corrections, median_machine_time_above=body.trigger_machine_time)
+    options = ScheduleOptions(verify_episodes=body.verify_episodes, warm_start=body.warm_start,
+                              promotion_alpha=body.promotion_alpha, stored_data_last=body.stored_data_last,
+                              seed=body.seed, trigger=trigger).stored()
     schedule = Schedule(
         name=body.name, machine=body.machine, cron=body.cron, algorithm=body.algorithm, budget=body.budget,
         params=params, options=options, enabled=body.enabled, next_due_at=initial_due(body.cron),

@@ -1,11 +1,11 @@
 """One run lifecycle for every kind: claim, heartbeat, machine lock and fencing token, checkpoint, finish.
 
-`service.jobs.handlers.execute_run(run_id)` is what RQ calls on a worker and what embedded
+`service.runs.handlers.execute_run(run_id)` is what RQ calls on a worker and what embedded
 mode calls in a thread of the API process: the same code either way. The lifecycle is given
 the function that picks a run's handler, so it imports no handler. A job claims its run, keeps a
 heartbeat (and its progress) in the run row, holds the machine lock and the machine's
 fencing token while it drives a machine (every write is checked against the token, see
-service.fencing), and hands the run to its kind's handler (service.jobs.handlers), which
+service.fencing), and hands the run to its kind's handler (service.runs.handlers), which
 records every real transition through the replay store and checkpoints the agent. The run
 ends as succeeded (it did what it was asked), not_reached (a clean run that missed its
 target), failed (with the reason) or cancelled. A run that lost its lease or was fenced out
@@ -20,7 +20,6 @@ import logging
 import os
 import socket
 import threading
-import time
 import traceback
 from collections.abc import Callable
 from typing import Any, ClassVar, Protocol
@@ -34,7 +33,6 @@ from machine_interface.errors import FencedOut
 from service.db.engine import make_engine, make_sessionmaker
 from service.db.models import (
     ACTIVE_STATUSES,
-    FINISHED_STATUSES,
     LIVE_STATUSES,
     Run,
     RunStatus,
@@ -44,6 +42,7 @@ from service.db.models import (
 from service.fencing import LeaseLost, SqlWriteGuard, claim_machine
 from service.locks import LocalMachineLock, MachineLock, RedisMachineLock, redis_client
 from service.machine_state import make_shared_env
+from service.runs.requests import preempted_run
 from service.settings import Settings
 from service.store import Recorder, RunCancelled, save_policy
 
@@ -184,8 +183,17 @@ class RunJob:
         self.recorders: list[Recorder] = []
         self.guards: list[SqlWriteGuard] = []
         self.token: int | None = None  # the machine's fencing token while this job holds it
+        self._lent_lock: MachineLock | None = None  # the lock while a pre-empting correction has the machine
 
     # state helpers
+    @property
+    def progress(self) -> dict[str, Any]:
+        return self.heartbeat.progress
+
+    @property
+    def lease_lost(self) -> bool:
+        return self.heartbeat.lost
+
     def run(self) -> Run:
         with self.sessions() as session:
             return session.get_one(Run, self.run_id)
@@ -263,7 +271,7 @@ class RunJob:
                 handler = handler_for(run, self)
                 self.set_progress(handler=handler.name)
                 metrics = handler.handle(self, run)
-                status = RunStatus.CANCELLED if self.cancel_requested() else outcome(run, metrics)
+                status = RunStatus.CANCELLED if self.cancel_requested() else final_status(run, metrics)
                 self.set_progress(phase="done")
             self.check_lease()
             self.finish(status, metrics=metrics)
@@ -309,7 +317,7 @@ class RunJob:
 
         A pre-empting correction goes first: the lock alone decides, which the training holds until it
         pauses (runs queued between them wait for the training, which waits for the correction)."""
-        if run.options.get("preempts") is not None:
+        if preempted_run(run) is not None:
             return True
         with self.sessions() as session:
             earlier = session.scalars(
@@ -335,64 +343,33 @@ class RunJob:
         env.machine.state_listeners.append(self._on_safety_state)
         recorder = Recorder(env, self.sessions, run.id, run.machine, on_step=self._on_machine_step,
                             durable=self.settings.durable_commits)
-        if run.kind == "train":  # only a training lets a correction pre-empt it (a verification would be skewed)
-            recorder.after_step = lambda: self._yield_if_preempted(run)
         self.recorders.append(recorder)
         return recorder
 
-    # pre-emption: a correction asked for the machine now (POST /machines/{name}/correct?preempt=true)
-    def _preemptor(self, run: Run) -> int | None:
-        """A correction that pre-empts this training and is claimed by a worker, waiting for the machine.
-
-        One still queued (no worker free: with one worker, the training's own) is not waited for: the
-        training would wait for ever for a correction that cannot start."""
-        with self.sessions() as session:
-            waiting = session.scalars(select(Run).where(
-                Run.machine == run.machine, Run.kind == "correct", Run.id > run.id, Run.status.in_(LIVE))).all()
-            return next((r.id for r in waiting if r.options.get("preempts") == run.id), None)
-
-    def _yield_if_preempted(self, run: Run) -> bool:
-        """After a recorded step: hand the machine to a pre-empting correction, wait for its end, take the
-        machine back (the lock, a new fencing token, the setting it left) and say that the episode ends here."""
-        if self.heartbeat.progress.get("phase") == "verifying" or self.heartbeat.lost:
-            return False
-        preemptor = self._preemptor(run)
-        if preemptor is None:
-            return False
-        lock = self.heartbeat.lock
-        log.info("pausing for run %s, which pre-empts this training", preemptor)
-        self.set_progress(phase="paused", paused_reason=f"pre-empted by run {preemptor} (correction)",
-                          preempted_by=preemptor)
-        self._set_status(RunStatus.PAUSED, RunStatus.RUNNING)
-        self.heartbeat.lock = None  # not renewed while the correction holds the machine
+    # lending the machine (service.runs.preemption): give it up whole, then take it back
+    def release_machine(self) -> None:
+        """Stop renewing and release the machine lock; the fencing token stays until another run claims it."""
+        lock, self.heartbeat.lock = self.heartbeat.lock, None
         if lock is not None:
             lock.release()
-        while True:
-            # a cancel first, even if the correction has just ended: the training ends without taking the machine
-            # back, so it never writes over the correction's result (the machine is the correction's, not ours)
-            if self.cancel_requested():
-                for recorder in self.recorders:
-                    recorder.machine.abort(f"cancelled while run {preemptor} held the machine", on_abort="hold")
-                log.info("cancelled while paused for run %s", preemptor)
-                raise RunCancelled()
-            with self.sessions() as session:
-                status = session.scalar(select(Run.status).where(Run.id == preemptor))
-            if status is None or status in FINISHED_STATUSES:
-                break
-            time.sleep(0.1)
+        self._lent_lock = lock
+
+    def take_machine_back(self, run: Run) -> None:
+        """The lock again (even if cancelled meanwhile: the run may still restore), a new fencing token for
+        every guard, and the setting the machine was left at as this run's own."""
+        lock, self._lent_lock = self._lent_lock, None
         if lock is not None:
-            lock.acquire(lambda: False, lambda: self._my_turn(run))  # taken back even if cancelled: it may restore
+            lock.acquire(lambda: False, lambda: self._my_turn(run))
             self.heartbeat.lock = lock
         self.token = self._claim_token(run)
         for guard in self.guards:
             guard.token = self.token
         for recorder in self.recorders:
-            recorder.machine.adopt_current()  # where the correction left the machine
-        preemptions = int(self.heartbeat.progress.get("preemptions", 0)) + 1
-        self.set_progress(phase="running", paused_reason=None, preempted_by=None, preemptions=preemptions)
-        self._set_status(RunStatus.RUNNING, RunStatus.PAUSED)
-        log.info("resumed after run %s", preemptor)
-        return True
+            recorder.machine.adopt_current()
+
+    def set_status(self, status: RunStatus, where: RunStatus) -> None:
+        """`status` if the row is at `where` now, with the latest progress (the page shows a pause at once)."""
+        self._set_status(status, where)
 
     def _set_status(self, status: RunStatus, where: RunStatus) -> None:
         with self.sessions() as session:
@@ -440,7 +417,7 @@ class RunJob:
             return policy.id
 
 
-def outcome(run: Run, metrics: dict[str, Any]) -> RunStatus:
+def final_status(run: Run, metrics: dict[str, Any]) -> RunStatus:
     """Did a clean run do what it was asked? A correction: reach the target (confirmed); a
     verification: meet its target success rate; a training: pass its closing verification
     (without one, use its whole budget)."""

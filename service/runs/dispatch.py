@@ -1,20 +1,17 @@
-"""Dispatch: how a committed run reaches a worker (RQ on Redis, or a thread in embedded mode), and the
-reconciler that re-enqueues runs the queue lost."""
+"""Dispatch: how a committed run reaches a worker (RQ on Redis; without Redis, service.runs.embedded runs
+it in a thread of this process), and the reconciler that re-enqueues runs the queue lost."""
 
 from __future__ import annotations
 
 import datetime as dt
-import threading
-from collections.abc import Callable
 from typing import Protocol
 
 from sqlalchemy import select, update
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.db.models import Run, RunStatus, utcnow
-from service.jobs.handlers import execute_run
-from service.jobs.lifecycle import uses_machine
 from service.locks import redis_client
+from service.runs.lifecycle import uses_machine
 from service.settings import Settings
 
 
@@ -51,6 +48,9 @@ def reconcile_queued(sessions: sessionmaker[Session], dispatcher: Dispatcher, ol
     return report
 
 
+EXECUTE_RUN = "service.runs.handlers.execute_run"  # what a worker imports by name; nothing else travels
+
+
 class RQDispatcher:
     """Workers elsewhere: Redis carries only the run id, on the machine or the offline queue."""
 
@@ -69,7 +69,7 @@ class RQDispatcher:
     def enqueue(self, run: Run) -> None:
         queue = self.settings.machine_queue if uses_machine(run) else self.settings.offline_queue
         self.queues[queue].enqueue(
-            "service.jobs.execute_run", run.id, job_id=self.job_id(run),
+            EXECUTE_RUN, run.id, job_id=self.job_id(run),
             job_timeout=-1, result_ttl=3600, failure_ttl=86400,
         )
 
@@ -93,28 +93,10 @@ class RQDispatcher:
         return "pending"
 
 
-class EmbeddedDispatcher:
-    """No Redis: the same job code in a thread of this process (a laptop, the demo)."""
-
-    def __init__(self, settings: Settings, on_done: Callable[[int, str], None] | None = None) -> None:
-        self.settings = settings
-        self.threads: list[threading.Thread] = []
-        self.on_done = on_done
-
-    def enqueue(self, run: Run) -> None:
-        def target() -> None:
-            status = execute_run(run.id, self.settings.database_url, self.settings)
-            if self.on_done:
-                self.on_done(run.id, status)
-
-        thread = threading.Thread(target=target, name=f"run-{run.id}", daemon=True)
-        self.threads = [t for t in self.threads if t.is_alive()] + [thread]
-        thread.start()
-
-    def job_state(self, run: Run) -> str | None:
-        alive = any(t.name == f"run-{run.id}" and t.is_alive() for t in self.threads)
-        return "pending" if alive else None
-
-
 def make_dispatcher(settings: Settings) -> Dispatcher:
-    return RQDispatcher(settings) if settings.redis_url else EmbeddedDispatcher(settings)
+    """RQ when Redis is configured, else the embedded threads."""
+    if settings.redis_url:
+        return RQDispatcher(settings)
+    from service.runs.embedded import EmbeddedDispatcher
+
+    return EmbeddedDispatcher(settings)

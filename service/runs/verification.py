@@ -9,11 +9,11 @@ from agents.evaluation import FINAL_SEED, EvaluationResult, evaluate
 from agents.registry import load_agent
 from service.db.models import Policy as PolicyRow
 from service.db.models import Run
-from service.jobs.training import DEFAULT_TARGET_SUCCESS_RATE
+from service.runs.requests import verify_options
 from service.store import active_policy, get_policy
 
 if TYPE_CHECKING:
-    from service.jobs.lifecycle import RunJob
+    from service.runs.lifecycle import RunJob
 
 
 def policy_for(job: RunJob, run: Run) -> tuple[PolicyRow, Agent[Any]]:
@@ -31,20 +31,22 @@ class Verify:
     def handle(self, job: RunJob, run: Run) -> dict[str, Any]:
         row, agent = policy_for(job, run)
         env = job.machine_env(run)
-        episodes = int(run.budget or 20)
+        episodes = run.budget
+        options = verify_options(run)
         # the scheduler's pipeline: a candidate that can no longer be verified stops (service.scheduler)
-        stop_after = run.options.get("stop_after_failures")
+        stop_after = options.stop_after_failures
         job.set_progress(policy_id=row.id, episodes=episodes)
         try:
             with env.machine.run():
-                result = evaluate(agent, env, n_episodes=episodes, seed=int(run.options.get("seed", FINAL_SEED)),
-                                  stop_after_failures=int(stop_after) if stop_after is not None else None)
+                result = evaluate(agent, env, n_episodes=episodes,
+                                  seed=options.seed if options.seed is not None else FINAL_SEED,
+                                  stop_after_failures=stop_after)
             safety = job.safety_report(env)
         finally:
             env.machine.close()
         summary: dict[str, Any] = dict(result.summary())
         summary.update(policy_id=row.id, n_episodes=len(result.episodes),
-                       target=float(run.options.get("target_success_rate", DEFAULT_TARGET_SUCCESS_RATE)))
+                       target=options.target_success_rate)
         if len(result.episodes) < episodes:
             summary["stopped_early"] = f"after {len(result.episodes)} of {episodes} episodes: {stop_after} without " \
                                        "a confirmed success, too many to be verified"

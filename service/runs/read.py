@@ -12,7 +12,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from service.db.models import ACTIVE_STATUSES, MachineLease, Run, RunStatus
-from service.jobs import uses_machine
+from service.runs.lifecycle import uses_machine
 
 
 def progress_text(run: Run) -> str:
@@ -68,7 +68,7 @@ def describe(session: Session, run: Run) -> str:
 def queued_behind(session: Session, run: Run) -> Run | None:
     """The run a waiting machine run is behind: the one holding the machine, else the earliest waiting before it.
 
-    Machine runs go in creation order (service.jobs.lifecycle: `_my_turn`); offline training waits for
+    Machine runs go in creation order (service.runs.lifecycle: `_my_turn`); offline training waits for
     no machine, and a run that is not waiting waits for nothing."""
     if not waiting(session, run):
         return None
@@ -98,8 +98,9 @@ def _rate(value: Any) -> str:
 def outcome(run: Run) -> tuple[str, Tone] | None:
     """A finished run's result in words that mean what they say, and its tone (the page's colour).
 
-    `succeeded` alone said the same for a training that only used its budget, a verification at 90 %
-    and a confirmed correction; these words say which. None while the run is not finished."""
+    The status (`succeeded`, service.runs.lifecycle.final_status) is the same for a training that only used
+    its budget, a verification at 90 % and a confirmed correction; these words say which. None while the
+    run is not finished."""
     m = run.metrics or {}
     if run.status == RunStatus.FAILED:
         return f"failed: {(run.error or 'no reason recorded').splitlines()[0]}", "bad"

@@ -1,15 +1,15 @@
 """The training handlers: online, offline, resume and scheduled re-training.
 
 Each builds or restores its agent and its data, then trains through the agent contract
-(agents.base.Agent) only; the lifecycle (service.jobs.lifecycle) claims, locks, beats and
+(agents.base.Agent) only; the lifecycle (service.runs.lifecycle) claims, locks, beats and
 finishes around it. Online kinds end with a closing verification on the machine, which
 decides succeeded / not_reached; offline training touches no machine at all.
 
-A re-training starts one of three ways (the run option `warm_start`, a schedule's
-`options["warm_start"]`):
+A training from the store starts one of three ways (its `warm_start` option, for a schedule's
+re-training the schedule's):
 - ``none``: from scratch, fresh weights and no stored data (what a cold re-train costs);
-- ``data``: fresh weights on the machine's stored real transitions, then fresh steps (the
-  scheduler's behaviour before `warm_start` existed, and still its default);
+- ``data``: fresh weights on the machine's stored real transitions, then fresh steps (a
+  schedule's default);
 - ``data+policy``: the weights of the machine's active policy (pinned when the run is created,
   `warm_start_policy`), fine-tuned on the stored transitions and fresh steps. The policy's own
   data is replaced by the store's selection (`Agent.clear_transitions`), so nothing is learned
@@ -33,14 +33,12 @@ from machine_interface.config import open_machine
 from machine_interface.env import MachineEnv
 from service.db.models import Policy as PolicyRow
 from service.db.models import Run, TransitionRow
+from service.runs.preemption import allow_preemption
+from service.runs.requests import TrainOptions, train_options
 from service.store import Recorder, latest_checkpoint, load_transitions
 
 if TYPE_CHECKING:
-    from service.jobs.lifecycle import RunJob
-
-DEFAULT_CHECKPOINT_EVERY = 100  # real steps (offline: updates) between stored checkpoints of a training run
-DEFAULT_TRAIN_VERIFY_EPISODES = 20  # a training ends with this verification on the machine (0: none)
-DEFAULT_TARGET_SUCCESS_RATE = 1.0  # the paper's rule: every verification episode succeeds
+    from service.runs.lifecycle import RunJob
 
 
 class TrainingCallback:
@@ -49,7 +47,7 @@ class TrainingCallback:
     def __init__(self, job: RunJob, run: Run, agent: Agent[Any], steps_done: int, episodes_done: int) -> None:
         self.job, self.run, self.agent = job, run, agent
         self.steps_done, self.episodes_done = steps_done, episodes_done
-        self.every = int(run.options.get("checkpoint_every", DEFAULT_CHECKPOINT_EVERY))
+        self.every = train_options(run).checkpoint_every
         self.last = steps_done
 
     def __call__(self, agent: Policy, progress: Progress) -> bool:
@@ -64,16 +62,18 @@ class TrainingCallback:
 
 
 def new_agent(run: Run) -> Agent[Any]:
-    return make_agent(run.algorithm, run.params, seed=run.options.get("seed"))
+    return make_agent(run.algorithm, run.params, seed=train_options(run).seed)
 
 
 def train_on_machine(job: RunJob, run: Run, agent: Agent[Any], env: Recorder, steps_done: int) -> dict[str, Any]:
     """Online training for the rest of the budget, then the closing verification, then the final policy.
 
-    Failure or cancel inside the run applies the machine's on_abort (default: back to the start)."""
+    Failure or cancel inside the run applies the machine's on_abort (default: back to the start). A
+    correction may pre-empt it between two steps (service.runs.preemption)."""
     job.agent, job.steps_offset = agent, steps_done
-    verify_episodes = int(run.options.get("verify_episodes", DEFAULT_TRAIN_VERIFY_EPISODES))
-    target = float(run.options.get("target_success_rate", DEFAULT_TARGET_SUCCESS_RATE))
+    options = train_options(run)
+    verify_episodes, target = options.verify_episodes, options.target_success_rate
+    allow_preemption(job, run, env)
     remaining = max(0, run.budget - steps_done)
     episodes_done = int(run.progress.get("episodes", 0)) if steps_done else 0
     callback = TrainingCallback(job, run, agent, steps_done, episodes_done)
@@ -104,14 +104,10 @@ def train_on_machine(job: RunJob, run: Run, agent: Agent[Any], env: Recorder, st
     return metrics
 
 
-WARM_STARTS = ("none", "data", "data+policy")
-DEFAULT_WARM_START = "data"  # a schedule's re-training as it always was: stored data, fresh weights
-
-
 def stored_machine_data(job: RunJob, run: Run, until_id: int | None, after_id: int | None = None) -> Transitions:
     """The machine's real, learnable transitions recorded before this run (ids up to `until_id`, after
     `after_id`), only the last `stored_data_last` of them when the run says so."""
-    last = run.options.get("stored_data_last")
+    last = train_options(run).stored_data_last
     if last is not None:
         with job.sessions() as session:
             query = (select(TransitionRow.id).where(TransitionRow.machine == run.machine,
@@ -139,13 +135,14 @@ def last_transition_id(job: RunJob, run_id: int | None = None) -> int | None:
 def warm_started_agent(job: RunJob, run: Run, env: Recorder, until: int) -> Agent[Any]:
     """The agent a re-training from the store starts with (module docstring), its data added; what it
     started from goes to the run's progress."""
-    warm = run.options.get("warm_start", DEFAULT_WARM_START)
+    options: TrainOptions = train_options(run)
+    warm = options.warm_start
     if warm == "none":
         agent = new_agent(run)
         agent.setup(env.observation_space, env.action_space)
         job.set_progress(warm_start="none", stored_transitions=0, stored_until_id=until)
         return agent
-    policy_id = run.options.get("warm_start_policy") if warm == "data+policy" else None
+    policy_id = options.warm_start_policy if warm == "data+policy" else None
     after: int | None = None
     kept_own_data = False
     if policy_id is not None:
@@ -183,13 +180,13 @@ class TrainOnline:
         return train_on_machine(job, run, agent, env, steps_done=0)
 
 
-class ScheduledRetrain:
-    """A re-training from the store (`use_stored_data`, a schedule's): the agent `warm_started_agent`
+class TrainFromStore:
+    """A training from the store (a `warm_start`, as a schedule's re-training has): the agent `warm_started_agent`
     gives (fresh or the pinned policy's weights, on the machine's stored transitions), then fresh
     steps. The stored data's extent is kept in the run's progress, so a resume starts from exactly
     the same data."""
 
-    name: ClassVar[str] = "scheduled-retrain"
+    name: ClassVar[str] = "train-from-store"
 
     def handle(self, job: RunJob, run: Run) -> dict[str, Any]:
         env = job.machine_env(run)
@@ -211,7 +208,7 @@ class Resume:
         if checkpoint is not None:
             agent, since = load_agent(run.algorithm, checkpoint.weights), checkpoint.steps
             agent.setup(env.observation_space, env.action_space)
-        elif run.options.get("use_stored_data"):
+        elif train_options(run).from_store:
             until = run.progress.get("stored_until_id")
             agent = warm_started_agent(job, run, env, int(until) if until is not None else last_transition_id(job) or 0)
             since = 0

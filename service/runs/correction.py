@@ -5,10 +5,11 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any, ClassVar
 
 from service.db.models import Run
-from service.jobs.verify import policy_for
+from service.runs.requests import correct_options
+from service.runs.verification import policy_for
 
 if TYPE_CHECKING:
-    from service.jobs.lifecycle import RunJob
+    from service.runs.lifecycle import RunJob
 
 
 class Correct:
@@ -18,8 +19,9 @@ class Correct:
         from agents.optimizers import correct, correct_with_policy, correct_with_policy_then_optimizer
 
         env = job.machine_env(run)
-        max_steps = int(run.budget or 100)
-        seed = run.options.get("seed")
+        max_steps = run.budget
+        options = correct_options(run)
+        seed = options.seed
         try:
             # From where the machine is (a simulated one too: its one shared state, service.machine_state):
             # nothing is written before the first step. Both run inside `env.machine.run()`
@@ -27,7 +29,7 @@ class Correct:
             # `success` in the metrics is a *confirmed* success (machine_interface.success).
             if run.algorithm == "policy":
                 _, agent = policy_for(job, run)
-                hand_over_after = int(run.options.get("hand_over_after") or 0)  # 0 or absent: the policy only
+                hand_over_after = options.hand_over_after or 0  # 0 or absent: the policy only
                 result = correct_with_policy_then_optimizer(
                     env, agent, max_steps=max_steps, hand_over_after=hand_over_after, seed=seed,
                 ) if hand_over_after else correct_with_policy(env, agent, max_steps=max_steps)

@@ -6,11 +6,12 @@ from __future__ import annotations
 import logging
 
 from service.db.models import Run
-from service.jobs.correct import Correct
-from service.jobs.lifecycle import Handler, RunJob, engine_for, worker_name
-from service.jobs.training import Resume, ScheduledRetrain, TrainOffline, TrainOnline
-from service.jobs.verify import Verify
 from service.logs import job_context
+from service.runs.correction import Correct
+from service.runs.lifecycle import Handler, RunJob, engine_for, worker_name
+from service.runs.requests import train_options
+from service.runs.training import Resume, TrainFromStore, TrainOffline, TrainOnline
+from service.runs.verification import Verify
 from service.settings import Settings, get_settings
 from service.store import latest_checkpoint
 
@@ -18,8 +19,8 @@ log = logging.getLogger("beamtune.jobs")
 
 
 def handler_for(run: Run, job: RunJob) -> Handler:
-    """verify, correct; a training on a dataset, one that ran before (a checkpoint or recorded steps), a
-    schedule's (`use_stored_data`), or a fresh one."""
+    """verify, correct; a training on a dataset, one that ran before (a checkpoint or recorded steps), one
+    from the machine's store (a `warm_start`, as a schedule's), or a fresh one."""
     if run.kind == "verify":
         return Verify()
     if run.kind == "correct":
@@ -32,8 +33,8 @@ def handler_for(run: Run, job: RunJob) -> Handler:
         has_checkpoint = latest_checkpoint(session, run.id) is not None
     if has_checkpoint or job.recorded_steps() > 0:
         return Resume()
-    if run.options.get("use_stored_data"):
-        return ScheduledRetrain()
+    if train_options(run).from_store:
+        return TrainFromStore()
     return TrainOnline()
 
 

@@ -23,7 +23,7 @@ from __future__ import annotations
 import contextlib
 import time
 from abc import ABC, abstractmethod
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Annotated, Any, ClassVar, Generic, Protocol, Self, TypeVar, cast, runtime_checkable
 
@@ -32,6 +32,7 @@ import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
 from pydantic import BaseModel, Field
+from pydantic_core import InitErrorDetails, PydanticCustomError, ValidationError
 
 from agents.data import Transitions, commanded_setting
 
@@ -41,6 +42,35 @@ LayerWidth = Annotated[int, Field(ge=1, le=4096, description="units of a hidden 
 MAX_LAYERS = 4
 MAX_STEPS = 10_000_000  # the API's largest budget
 MAX_BUFFER = 1_000_000  # transitions a replay buffer preallocates
+
+
+@dataclass(frozen=True)
+class RemovedOption:
+    """A config key taken out of the code because its experiment was rejected: `kept` is the value it held by
+    default, the behaviour the code still has; `decision` is the page that keeps its figures."""
+
+    kept: Any
+    decision: str
+
+
+def without_removed_options(title: str, data: Any, removed: Mapping[str, RemovedOption]) -> Any:
+    """`data` (a config's input) less the removed keys that hold their kept value, so that stored policies and run
+    params written with such a key still load; a removed key with any other value asks for a behaviour the code no
+    longer has, and is refused with its name (pydantic's ValidationError, the key as its loc)."""
+    if not isinstance(data, dict) or not data.keys() & removed.keys():
+        return data
+    errors = [
+        InitErrorDetails(
+            type=PydanticCustomError("removed_option", f"'{key}' was removed after its experiment was rejected "
+                                     f"({option.decision}); only its kept value {option.kept!r} is accepted"),
+            loc=(key,), input=data[key],
+        )
+        for key, option in removed.items()
+        if key in data and not (type(data[key]) is type(option.kept) and data[key] == option.kept)
+    ]
+    if errors:
+        raise ValidationError.from_exception_data(title, errors)
+    return {key: value for key, value in data.items() if key not in removed}
 
 
 @dataclass

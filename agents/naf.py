@@ -28,11 +28,22 @@ import numpy as np
 import torch
 from gymnasium import spaces
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 from torch import nn
 
 from agents.aim import AIM_DESCRIPTION, aimed_actions
-from agents.base import MAX_BUFFER, MAX_LAYERS, MAX_STEPS, Agent, Callback, CommandTracker, LayerWidth, Progress
+from agents.base import (
+    MAX_BUFFER,
+    MAX_LAYERS,
+    MAX_STEPS,
+    Agent,
+    Callback,
+    CommandTracker,
+    LayerWidth,
+    Progress,
+    RemovedOption,
+    without_removed_options,
+)
 from agents.data import Transitions
 from machine_interface.fermi_twin import fit_landscape, ridge_intensity, ridge_size
 
@@ -40,6 +51,18 @@ CHECKPOINT_FORMAT = 1
 # The final approach's ridge is fitted to the newest rows only: the fit costs ~1 s per 1000 rows (2 cores),
 # and a long-lived buffer holds an older machine than the one being corrected.
 AIM_FIT_ROWS = 2000
+
+# Options whose experiments were measured and rejected (the figures stay on the decision pages): a stored policy or
+# run's params may carry one at the value the code keeps, anything else is refused (agents.base.RemovedOption).
+NAF_REMOVED_OPTIONS: dict[str, RemovedOption] = {
+    "n_step": RemovedOption(1, "benchmarks/decisions/003-naf2-second-tuning-round.md"),
+    "mu_head": RemovedOption("tanh", "benchmarks/decisions/002-naf2-first-tuning-round.md"),
+    "bootstrap_terminal": RemovedOption(False, "benchmarks/decisions/016-naf2-on-twin-before-the-anchor.md"),
+}
+NAF2_REMOVED_OPTIONS: dict[str, RemovedOption] = {
+    **NAF_REMOVED_OPTIONS,
+    "twin_target": RemovedOption("min", "benchmarks/decisions/025-naf2-three-changes-rejected-and-failure-counts.md"),
+}
 
 
 class NAFConfig(BaseModel):
@@ -80,9 +103,6 @@ class NAFConfig(BaseModel):
     warmup_steps: int = Field(50, ge=0, le=MAX_STEPS,
                               description="real steps with uniformly random actions before learning")
     buffer_size: int = Field(100_000, ge=1, le=MAX_BUFFER)
-    n_step: int = Field(
-        1, ge=1, le=10, description="n-step TD targets: sum of n transformed rewards, then gamma^n V_targ (1: plain)"
-    )
     # Recent-biased replay: half of each minibatch from the last 200 transitions (the rest uniform).
     # With the exploration above, 5 seeds x 800 steps: 550, 500, -, 550, 400 steps and episodes of 4.57
     # (uniform replay: 500, 350, 500, -, 450 and 4.64): the fresh data sharpens the policy where it acts now.
@@ -106,10 +126,8 @@ class NAFConfig(BaseModel):
         "episode: noise_sigma / (episode + 1), floored at noise_final"
     )
     noise_decay_steps: int = Field(500, ge=1, le=MAX_STEPS)
-    # Parameterisation of mu (units of the half action range): tanh squashes into [-mu_scale, mu_scale]
-    # and the action is clipped to the box when acting; 'linear' leaves mu unbounded.
-    mu_head: Literal["tanh", "linear"] = "tanh"
-    mu_scale: float = Field(1.5, gt=0, le=100, description="mu = mu_scale * tanh(.) for mu_head='tanh'")
+    # mu = mu_scale tanh(.), in units of the half action range; the action is clipped to the box when acting.
+    mu_scale: float = Field(1.5, gt=0, le=100, description="mu = mu_scale * tanh(.)")
     log_diag_clamp: float = Field(5.0, gt=0, le=50, description="bound on log of L's diagonal, for stability")
     grad_clip: float | None = Field(None, gt=0, le=1e6, description="max gradient norm; None: no clipping")
     # Stale read-backs (FERMI: ~30 % of steps): the env applies an action to the last *commanded*
@@ -122,12 +140,6 @@ class NAFConfig(BaseModel):
         False,
         description="learn from and act on the tracked commanded setting instead of the read-back "
         "(predict carries it as the SB3 recurrent state)",
-    )
-    # With intensity noise an episode also ends on a noisy reading above the threshold while the true
-    # intensity is below it, so "terminate as soon as possible" rewards hovering just under the
-    # threshold. Bootstrapping through termination learns the value of staying on, which the peak maximises.
-    bootstrap_terminal: bool = Field(
-        False, description="bootstrap from V(s') on terminated transitions too (learn as if the episode went on)"
     )
     # A reading above the threshold is followed by the success rule's confirmation readings at the same
     # setting (the env's info["estimate"]: the mean of their fresh shots, the triggering reading left out,
@@ -149,6 +161,13 @@ class NAFConfig(BaseModel):
     # fitted to the replay buffer's (setting, intensity) rows; it needs the env's reward -(1 - I).
     # Training is unchanged: exploration acts on mu.
     aim_above: float | None = Field(None, ge=-1e6, le=1e6, description=AIM_DESCRIPTION)
+
+    removed_options: ClassVar[dict[str, RemovedOption]] = NAF_REMOVED_OPTIONS
+
+    @model_validator(mode="before")
+    @classmethod
+    def _drop_removed_options(cls, data: Any) -> Any:
+        return without_removed_options(cls.__name__, data, cls.removed_options)
 
     def noise_at(self, steps: int, episodes: int) -> float:
         if self.noise_schedule == "constant":
@@ -188,14 +207,7 @@ class NAF2Config(NAFConfig):
     aim_above: float | None = Field(-0.05, ge=-1e6, le=1e6, description=AIM_DESCRIPTION)
     smoothing_sigma: float = Field(0.2, ge=0, le=100, description="smoothing noise std, units of the half action range")
     smoothing_clip: float = Field(0.5, ge=0, le=100, description="the smoothing noise is clipped to +-this")
-    # The min of the twins is pessimistic by about the spread of their errors, and on FERMI the reading noise
-    # grows with the intensity (shot noise is relative): the min then undervalues the top against the slope below.
-    # Measured (benchmarks/decisions/025-naf2-three-changes-rejected-and-failure-counts.md): the mean solves 5 of 10
-    # twin seeds like the min, with final true success 0.965 against 0.98 (seeds 1-3 fall to 0.25-0.32). The paper's
-    # min stays.
-    twin_target: Literal["min", "mean"] = Field(
-        "min", description="the TD target's value of the next state: min over the twins (clipped double Q) or mean"
-    )
+    removed_options: ClassVar[dict[str, RemovedOption]] = NAF2_REMOVED_OPTIONS
 
 
 class EnsembleLinear(nn.Module):
@@ -243,7 +255,6 @@ class NAFNetwork(nn.Module):
         self.heads = EnsembleLinear(members, width, 1 + act_dim + self.n_entries)  # V | mu | L entries
         self.members = members
         self.act_dim = act_dim
-        self.mu_kind = config.mu_head
         self.mu_scale = config.mu_scale
         self.log_diag_clamp = config.log_diag_clamp
         self.rows, self.cols = torch.tril_indices(act_dim, act_dim)
@@ -257,8 +268,7 @@ class NAFNetwork(nn.Module):
         out = self.heads(self.body(obs))
         n = self.act_dim
         v = out[..., 0]
-        raw_mu = out[..., 1 : 1 + n]
-        mu = self.mu_scale * torch.tanh(raw_mu) if self.mu_kind == "tanh" else raw_mu
+        mu = self.mu_scale * torch.tanh(out[..., 1 : 1 + n])
         entries = out[..., 1 + n :]
         # exponentiate the diagonal entries so that P = L L^T is positive definite
         log_diag = entries[..., self.diag].clamp(-self.log_diag_clamp, self.log_diag_clamp)
@@ -289,8 +299,6 @@ class _ReplayBuffer:
         self.rewards = torch.zeros(size)
         self.next_obs = torch.zeros(size, obs_dim)
         self.terminated = torch.zeros(size)
-        self.horizon = torch.ones(size)  # steps the row spans (n-step targets); 1: a plain transition
-        self.returns = torch.zeros(size)  # for horizon > 1: the discounted sum of transformed rewards
         self.count = 0  # transitions ever added
         self.pos = 0
 
@@ -298,8 +306,7 @@ class _ReplayBuffer:
         return min(self.count, self.size)
 
     def add(
-        self, obs: NDArray[Any], action: NDArray[Any], reward: float, next_obs: NDArray[Any], terminated: bool,
-        horizon: int = 1, returns: float = 0.0,
+        self, obs: NDArray[Any], action: NDArray[Any], reward: float, next_obs: NDArray[Any], terminated: bool
     ) -> None:
         i = self.pos
         self.obs[i] = torch.as_tensor(obs, dtype=torch.float32)
@@ -307,8 +314,6 @@ class _ReplayBuffer:
         self.rewards[i] = float(reward)
         self.next_obs[i] = torch.as_tensor(next_obs, dtype=torch.float32)
         self.terminated[i] = float(terminated)
-        self.horizon[i] = float(horizon)
-        self.returns[i] = float(returns)
         self.pos = (self.pos + 1) % self.size
         self.count += 1
 
@@ -323,8 +328,7 @@ class _ReplayBuffer:
         else:
             rows = rng.integers(0, n, size=batch_size)
         idx = torch.as_tensor(rows)
-        return (self.obs[idx], self.actions[idx], self.rewards[idx], self.next_obs[idx], self.terminated[idx],
-                self.horizon[idx], self.returns[idx])
+        return self.obs[idx], self.actions[idx], self.rewards[idx], self.next_obs[idx], self.terminated[idx]
 
     def state(self) -> dict[str, Any]:
         n = len(self)
@@ -332,14 +336,12 @@ class _ReplayBuffer:
             "size": self.size, "count": self.count, "pos": self.pos, "obs": self.obs[:n].clone(),
             "actions": self.actions[:n].clone(), "rewards": self.rewards[:n].clone(),
             "next_obs": self.next_obs[:n].clone(), "terminated": self.terminated[:n].clone(),
-            "horizon": self.horizon[:n].clone(), "returns": self.returns[:n].clone(),
         }
 
     def restore(self, state: dict[str, Any]) -> None:
         n = state["obs"].shape[0]
-        for name in ("obs", "actions", "rewards", "next_obs", "terminated", "horizon", "returns"):
-            if name in state:  # checkpoints from before n-step targets have no horizon/returns: plain rows
-                getattr(self, name)[:n] = state[name]
+        for name in ("obs", "actions", "rewards", "next_obs", "terminated"):
+            getattr(self, name)[:n] = state[name]
         self.count, self.pos = int(state["count"]), int(state["pos"])
 
 
@@ -462,7 +464,6 @@ class NAF(CommandTracker, Agent[NAFConfig]):
         if self._ridge is None or self._ridge[0] != buffer.count:
             rows = min(len(buffer), AIM_FIT_ROWS)
             newest = torch.as_tensor((buffer.pos - rows + np.arange(rows)) % buffer.size)  # oldest first
-            newest = newest[buffer.horizon[newest] == 1]
             states = buffer.next_obs[newest].double().numpy()
             intensity = 1.0 + buffer.rewards[newest].double().numpy()
             theta = None
@@ -481,31 +482,17 @@ class NAF(CommandTracker, Agent[NAFConfig]):
             rewards = torch.sign(rewards) * rewards.abs().pow(self.config.reward_power)
         return rewards
 
-    def _td_target(
-        self, rewards: torch.Tensor, next_obs: torch.Tensor, terminated: torch.Tensor,
-        horizon: torch.Tensor | None = None, returns: torch.Tensor | None = None,
-    ) -> torch.Tensor:
-        """r + gamma (1 - terminated) min_i V_targ,i(s'): the min is over the twins (a no-op for NAF).
-        Rows spanning `horizon` > 1 steps use their discounted transformed return and gamma^horizon."""
+    def _td_target(self, rewards: torch.Tensor, next_obs: torch.Tensor, terminated: torch.Tensor) -> torch.Tensor:
+        """r + gamma (1 - terminated) min_i V_targ,i(s'): the min is over the twins (a no-op for NAF)."""
         _, target, _ = self._nets()
         with torch.no_grad():
-            next_v = self._combine_twins(target(next_obs)[0])
+            next_v = target(next_obs)[0].min(dim=0).values  # clipped double Q
             rewards = self.transform_reward(rewards)
-            if self.config.bootstrap_terminal:
-                terminated = torch.zeros_like(terminated)
-            if horizon is None or returns is None or bool((horizon == 1).all()):
-                return self.config.reward_scale * rewards + self.config.gamma * (1.0 - terminated) * next_v
-            rewards = torch.where(horizon > 1, returns, rewards)
-            discount = torch.pow(torch.as_tensor(self.config.gamma), horizon)
-            return self.config.reward_scale * rewards + discount * (1.0 - terminated) * next_v
+            return self.config.reward_scale * rewards + self.config.gamma * (1.0 - terminated) * next_v
 
     def _replayed_actions(self, actions: torch.Tensor) -> torch.Tensor:
         """NAF: the actions as stored. NAF2 overrides this with target smoothing."""
         return actions
-
-    def _combine_twins(self, values: torch.Tensor) -> torch.Tensor:
-        """The target value from the members' (members, batch) values: the min (clipped double Q)."""
-        return values.min(dim=0).values
 
     def update(self) -> dict[str, float]:
         """One gradient step of every network on one minibatch, then the Polyak update of the targets."""
@@ -513,10 +500,8 @@ class NAF(CommandTracker, Agent[NAFConfig]):
         network, _, optimizer = self._nets()
         c = self.config
         recent = round(c.recent_fraction * c.batch_size)
-        obs, actions, rewards, next_obs, terminated, horizon, returns = buffer.sample(
-            c.batch_size, self.rng, recent, c.recent_window
-        )
-        target = self._td_target(rewards, next_obs, terminated, horizon, returns)
+        obs, actions, rewards, next_obs, terminated = buffer.sample(c.batch_size, self.rng, recent, c.recent_window)
+        target = self._td_target(rewards, next_obs, terminated)
         q, _ = network.q_value(obs, self._replayed_actions(actions))
         loss = (q - target).pow(2).mean(dim=-1).sum()  # each twin regresses to the same target
         optimizer.zero_grad()
@@ -528,19 +513,6 @@ class NAF(CommandTracker, Agent[NAFConfig]):
             torch._foreach_lerp_(self._target_params, self._params, 1.0 - self.config.polyak)
         self.updates += 1
         return {"loss": float(loss.detach()) / network.members, "target_mean": float(target.mean())}
-
-    def _flush(
-        self, pending: list[tuple[NDArray[Any], NDArray[Any], float]], next_state: NDArray[Any], terminated: bool,
-        only_first: bool = False,
-    ) -> None:
-        """Store pending rows as n-step rows ending in `next_state` (all, or only the oldest); remove them."""
-        buffer, _ = self._require_setup()
-        gamma = self.config.gamma
-        for _ in range(1 if only_first else len(pending)):
-            rewards = self.transform_reward(torch.tensor([r for _, _, r in pending], dtype=torch.float32))
-            ret = float(sum(gamma**k * float(rw) for k, rw in enumerate(rewards)))
-            s0, a0, r0 = pending.pop(0)
-            buffer.add(s0, a0, r0, next_state, terminated, horizon=len(rewards), returns=ret)
 
     def clear_transitions(self) -> None:
         """An empty replay buffer of the same size; networks, targets and optimiser stay."""
@@ -602,7 +574,6 @@ class NAF(CommandTracker, Agent[NAFConfig]):
         else:
             obs, info = env.reset()
         track = self.config.track_commands
-        pending: list[tuple[NDArray[Any], NDArray[Any], float]] = []  # this episode's rows not yet stored (n-step)
         state = self._start_state(obs, info)  # what the agent acts on and learns from
         start_steps = self.steps
         metrics: dict[str, float] = {}
@@ -627,16 +598,8 @@ class NAF(CommandTracker, Agent[NAFConfig]):
                 next_state = self.resync(state, self.next_command(state, sent), next_obs)
             else:
                 next_state = np.asarray(next_obs, dtype=np.float64)
-            if not info.get("learnable", True):  # the safety layer paused this step (beam off): not trusted
-                self._flush(pending, state, False)  # the chain of n-step rows ends before it
-            elif self.config.n_step == 1:
+            if info.get("learnable", True):  # False: the safety layer paused this step (beam off), not trusted
                 buffer.add(state, action, float(reward), next_state, bool(terminated))
-            else:
-                pending.append((state, action, float(reward)))
-                if terminated or truncated:
-                    self._flush(pending, next_state, bool(terminated))
-                elif len(pending) == self.config.n_step:
-                    self._flush(pending, next_state, False, only_first=True)
             self.steps += 1
             tick = time.perf_counter()
             if self.steps >= self.config.warmup_steps and len(buffer) >= 1:
@@ -734,7 +697,3 @@ class NAF2(NAF):
         noise = noise.clamp(-config.smoothing_clip, config.smoothing_clip)
         return (actions + noise).clamp(-1.0, 1.0)
 
-    def _combine_twins(self, values: torch.Tensor) -> torch.Tensor:
-        config = self.config
-        assert isinstance(config, NAF2Config)
-        return values.mean(dim=0) if config.twin_target == "mean" else super()._combine_twins(values)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import json
 from pathlib import Path
 from typing import Any
@@ -50,7 +51,7 @@ def test_p_is_positive_definite_and_shapes() -> None:
 
 def test_maximum_of_q_is_at_mu() -> None:
     torch.manual_seed(1)
-    net = NAFNetwork(4, 4, NAFConfig(mu_head="linear"), members=1)
+    net = NAFNetwork(4, 4, NAFConfig(), members=1)
     obs = torch.rand(32, 4)
     v, mu, _ = net(obs)
     q_at_mu, v_again = net.q_value(obs, mu[0])
@@ -71,13 +72,12 @@ def test_twin_target_takes_the_min() -> None:
     terminated = (torch.arange(16) % 4 == 0).float()
     y = agent._td_target(rewards, next_obs, terminated)
     v_each = target(next_obs)[0]
-    assert torch.all(v_each[1] < v_each[0])
-    expected = rewards + 0.9 * (1 - terminated) * torch.minimum(v_each[0], v_each[1])
-    assert torch.allclose(y, expected)
+    assert v_each.shape == (2, 16) and torch.all(v_each[1] < v_each[0])
+    assert torch.allclose(y, rewards + 0.9 * (1 - terminated) * torch.minimum(v_each[0], v_each[1]))
     assert torch.allclose(y[terminated == 1], rewards[terminated == 1]), "no bootstrap past termination"
-    agent.config = NAF2Config(gamma=0.9, reward_power=1.0, twin_target="mean")
-    y_mean = agent._td_target(rewards, next_obs, terminated)
-    assert torch.allclose(y_mean, rewards + 0.9 * (1 - terminated) * (v_each[0] + v_each[1]) / 2)
+    # the twins' mean in the target was measured and rejected (decision 025): the option is gone
+    with pytest.raises(ValidationError, match="'twin_target' was removed"):
+        NAF2Config(gamma=0.9, reward_power=1.0, twin_target="mean")
 
 
 def test_reward_power_sharpens_rewards_near_zero() -> None:
@@ -293,32 +293,34 @@ def test_recent_fraction_draws_that_share_from_the_newest_transitions() -> None:
         NAF2Config(recent_fraction=1.5)
 
 
-def test_n_step_rows_sum_the_transformed_rewards_within_an_episode() -> None:
-    agent = make_agent("naf2", FAST | {"n_step": 3, "reward_power": 0.5}, seed=0)
-    ends: list[int] = []
-    agent.learn(make_sim_env(0.0, 0.0, seed=0), 60, lambda _a, p: ends.append(p.episodes) or True)
-    assert isinstance(agent, NAF) and agent.buffer is not None
-    n = len(agent.buffer)
-    horizon = agent.buffer.horizon[:n].numpy().astype(int)
-    raw = agent.buffer.rewards[:n].numpy().astype(np.float64)
-    gamma = agent.config.gamma
-    assert set(horizon) <= {1, 2, 3} and (horizon == 3).sum() > n // 2
-    transformed = np.sign(raw) * np.abs(raw) ** 0.5
-    for i in range(n):  # rows are stored in time order, and a row never reaches past its episode
-        want = sum(gamma**k * transformed[i + k] for k in range(horizon[i]))
-        assert agent.buffer.returns[i].item() == pytest.approx(want, rel=1e-5)
-        if horizon[i] == 3 and i + 3 < n:  # ends in s_{i+3}: the start of row i+3, or the episode's last state
-            ends_there = agent.buffer.obs[i + 3] if horizon[i + 2] >= 2 else agent.buffer.next_obs[i + 2]
-            np.testing.assert_array_equal(agent.buffer.next_obs[i].numpy(), ends_there.numpy())
-    # the TD target uses gamma^horizon: a 3-step row is bootstrapped with gamma^3
-    agent.buffer.count, agent.buffer.pos = n, n
-    rows = agent.buffer.sample(n, np.random.default_rng(0))
-    target = agent._td_target(*[rows[k] for k in (2, 3, 4, 5, 6)])
-    with torch.no_grad():
-        next_v = agent._nets()[1](rows[3])[0].min(dim=0).values
-    h, ret, term = rows[5], rows[6], rows[4]
-    expected = torch.where(h > 1, ret, agent.transform_reward(rows[2])) + gamma**h * (1 - term) * next_v
-    torch.testing.assert_close(target, expected)
+def test_removed_options_load_at_their_kept_value_and_are_refused_otherwise() -> None:
+    """n_step, mu_head, bootstrap_terminal (both) and twin_target (NAF2) were measured, rejected and removed: run
+    params and checkpoints that carry one at the value the code kept still load, any other value is refused."""
+    kept = {"n_step": 1, "mu_head": "tanh", "bootstrap_terminal": False}
+    assert make_agent("naf", kept).config == NAFConfig()
+    assert make_agent("naf2", kept | {"twin_target": "min"}).config == NAF2Config()
+    agent = make_agent("naf2", FAST, seed=3)
+    agent.learn(make_sim_env(0.0, 0.0, seed=3), budget=20)
+
+    def with_config(extra: dict[str, Any]) -> bytes:  # the checkpoint as written while the options existed
+        state = torch.load(io.BytesIO(agent.save()), weights_only=True)
+        state["config"] = json.dumps(json.loads(state["config"]) | extra)
+        out = io.BytesIO()
+        torch.save(state, out)
+        return out.getvalue()
+
+    restored = load_agent("naf2", with_config(kept | {"twin_target": "min"}))
+    obs = np.random.default_rng(0).uniform(0, 1, size=(20, 4)).astype(np.float32)
+    assert restored.config == agent.config
+    np.testing.assert_array_equal(restored.predict(obs)[0], agent.predict(obs)[0])
+    for key, other in (("n_step", 3), ("mu_head", "linear"), ("bootstrap_terminal", True), ("twin_target", "mean")):
+        with pytest.raises(ValidationError, match=f"'{key}' was removed") as refused:
+            make_agent("naf2", {key: other})
+        assert [e["loc"] for e in refused.value.errors()] == [(key,)]
+        with pytest.raises(ValueError, match=f"'{key}' was removed"):
+            load_agent("naf2", with_config({key: other}))
+    with pytest.raises(ValidationError, match="twin_target"):
+        make_agent("naf", {"twin_target": "min"})  # NAF never had twins
 
 
 def test_reward_from_estimate_learns_the_confirmation_estimate_not_the_triggering_reading() -> None:

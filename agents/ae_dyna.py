@@ -41,8 +41,18 @@ from stable_baselines3 import SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.logger import Logger
 
-from agents.aim import AIM_DESCRIPTION, aimed_actions
-from agents.base import MAX_BUFFER, MAX_LAYERS, MAX_STEPS, Agent, Callback, CommandTracker, LayerWidth, Progress
+from agents.aim import FinalApproachConfig, aimed_actions
+from agents.base import (
+    MAX_BUFFER,
+    MAX_LAYERS,
+    MAX_STEPS,
+    Agent,
+    Callback,
+    CommandTracker,
+    CommandTrackingConfig,
+    LayerWidth,
+    Progress,
+)
 from agents.data import Transitions, commanded_setting
 from agents.dynamics import AnchoredEnsemble, EnsembleConfig, FloatArray
 from agents.model_env import ModelVecEnv, UncertaintyMode, evaluate_on_members, unit_to_action
@@ -55,8 +65,9 @@ def quiet(controller: BaseAlgorithm) -> BaseAlgorithm:
     return controller
 
 
-class AEDynaConfig(BaseModel):
-    """What both variants share: data acquisition, the synthetic env and the validation rule."""
+class AEDynaConfig(CommandTrackingConfig, FinalApproachConfig):
+    """What both variants share: data acquisition, the synthetic env, the validation rule, the tracked commands
+    and the final approach (both on, as measured: agents.base.CommandTrackingConfig, agents.aim.FinalApproachConfig)."""
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
@@ -70,45 +81,7 @@ class AEDynaConfig(BaseModel):
     uncertainty: UncertaintyMode = "episode"
     validation_starts: int = Field(25, ge=1, le=10_000, description="synthetic validation episodes per member")
     terminate_above: float | None = Field(-0.05, description="reward ending an episode (I > 0.95); None: never")
-    # On by default (benchmarks/decisions/014-confirmation-per-episode-and-tracking.md): on the FERMI twin (30 %
-    # stale read-backs, July 2020's stale reset read-backs) the read-back is the previous command in a third of the
-    # transitions, which a dynamics model learns as "the action did nothing". Noise-free and without lag the command
-    # and the read-back agree.
-    track_commands: bool = Field(
-        True,
-        description="learn from and act on the commanded states clip(command + a) instead of the read-backs: "
-        "right for envs whose action is a change of the last command (FERMI), whose read-backs can be stale "
-        "(predict carries the command as the SB3 recurrent state)",
-    )
-    command_tolerance: float = Field(
-        1e-3, gt=0, le=1, description="a read-back within this (max over axes) of the tracked command, or of the one "
-        "before, confirms it; otherwise the command is resynced to the read-back (when the env does not say)",
-    )
-    # On by default for both variants (AE-DYNA-SAC: benchmarks/decisions/021-refit-grid-and-aedyna-final-approach.md;
-    # ME-TRPO: benchmarks/decisions/022-readback-anchor-and-metrpo-final-approach.md). AE-DYNA-SAC, twin seeds 0-9:
-    # the verifications' confirmed success from 0.94 to 0.97 (mean over the checkpoints at 200-300 real steps),
-    # seeds solved within 300 from 5 to 7 of 10 (held-out 10-14: 0 to 3 of 5). ME-TRPO, twin seeds 0-9 within 450:
-    # solved 9 to 10 of 10, median 300 to 100 real steps, confirmed success 0.985 to 0.997 (mean over the
-    # checkpoints at 250-450).
-    aim_above: float | None = Field(-0.05, ge=-1e6, le=1e6, description=AIM_DESCRIPTION)
     ensemble: EnsembleConfig = Field(default_factory=EnsembleConfig)
-
-    # The model both variants use by default (benchmarks/decisions/018-ridge-centre-in-box-default.md):
-    # the physics-residual ensemble with the ridge's centre kept in the box. On the twin AE-DYNA-SAC solved
-    # 3 of 10 seeds within 300 real steps against 1 of 10 with the MLP ensemble; on the noise-free simulator
-    # AE-DYNA-SAC's median fell from 150 to 100 steps and ME-TRPO's from 150 to 100 (twin: 450 both).
-    # A partial `ensemble` (e.g. {"max_epochs": 30}) is laid over these, so overriding one setting does not
-    # silently switch the model back to the EnsembleConfig defaults (the MLP ensemble, {"model": "ensemble"}).
-    default_ensemble: ClassVar[dict[str, Any]] = {"model": "physics-residual", "ridge_center_in_box": True}
-
-    @model_validator(mode="before")
-    @classmethod
-    def _ensemble_over_defaults(cls, data: Any) -> Any:
-        if isinstance(data, dict) and cls.default_ensemble:
-            given = data.get("ensemble", {})
-            if isinstance(given, dict):
-                data = {**data, "ensemble": {**cls.default_ensemble, **given}}
-        return data
 
 
 class AEDynaSACConfig(AEDynaConfig):

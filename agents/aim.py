@@ -10,10 +10,11 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from functools import cache
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field
 from scipy.stats import qmc
 
 FloatArray = NDArray[np.float64]
@@ -22,6 +23,23 @@ AIM_POINTS = 512  # search points per round
 AIM_ROUNDS = 3  # rounds, each in a box a quarter as wide around the best so far
 AIM_DESCRIPTION = ("the final approach: when the model's best setting within one step is rated at least this "
                    "reward (-0.05: I >= 0.95), step there instead of where the policy points; None: the policy alone")
+
+AimAbove = Annotated[float | None, Field(ge=-1e6, le=1e6, description=AIM_DESCRIPTION)]
+
+
+class FinalApproachConfig(BaseModel):
+    """`aim_above`, declared once for every agent that takes the final approach.
+
+    On where it was measured: AE-DYNA-SAC, twin seeds 0-9, confirmed success 0.94 -> 0.97 and 5 -> 7 of 10 solved
+    within 300 real steps (benchmarks/decisions/021-refit-grid-and-aedyna-final-approach.md); ME-TRPO, twin seeds
+    0-9 within 450, 9 -> 10 of 10 solved, median 300 -> 100 real steps
+    (benchmarks/decisions/022-readback-anchor-and-metrpo-final-approach.md); NAF2, twin seeds 0-19 at 1000 real
+    steps, 9 -> 13 of 20 solved, noise-free median 650 -> 400 (benchmarks/decisions/026-naf2-ridge-final-approach.md).
+    Plain NAF, never measured with it, acts on its policy alone (agents.naf.NAFConfig)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    aim_above: AimAbove = -0.05
 
 
 @cache

@@ -31,7 +31,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
 from pydantic_core import InitErrorDetails, PydanticCustomError, ValidationError
 
 from agents.data import Transitions, commanded_setting
@@ -183,6 +183,32 @@ class CommandTracker:
             return command.copy(), command.copy(), True
         previous = state[0]
         return previous, np.asarray(command, dtype=np.float64).reshape(np.shape(previous)), True
+
+
+TrackCommands = Annotated[bool, Field(
+    description="learn from and act on the commanded settings clip(command + a) instead of the read-backs: right "
+    "for envs whose action is a change of the last command (FERMI) and whose read-backs can be stale (predict "
+    "carries the command as the SB3 recurrent state)")]
+CommandTolerance = Annotated[float, Field(
+    gt=0, le=1, description="a read-back within this (max over axes) of the tracked command, or of the one before, "
+    "confirms it; otherwise the command is resynced to the read-back (when the env does not say what it sent)")]
+
+
+class CommandTrackingConfig(BaseModel):
+    """The options of `CommandTracker`, declared once for every agent that has them.
+
+    `track_commands` is on where it was measured: on the FERMI twin (30 % stale read-backs, July 2020's stale
+    reset read-backs) the read-back is the previous command in a third of the transitions, which a learner takes
+    as "the action did nothing". AE-DYNA's dynamics model: benchmarks/decisions/014-confirmation-per-episode-and-
+    tracking.md. NAF2, twin seeds 0-4 at 1000 real steps: final true success 0.02-0.77 (median 0.15) from the
+    read-backs, 0.29-1.00 over seeds 0-9 (median 0.975) from the tracked commands
+    (benchmarks/decisions/023-naf2-tracked-commands-default.md). Noise-free and without lag command and read-back
+    agree. Plain NAF, never measured with it, keeps it off (agents.naf.NAFConfig)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    track_commands: TrackCommands = True
+    command_tolerance: CommandTolerance = 1e-3
 
 
 ConfigT = TypeVar("ConfigT", bound=BaseModel)

@@ -17,7 +17,7 @@ Reward model (`reward_input`): "joint" is one network (s, a) -> (ds, r) per memb
 "next_state" adds a reward network on the (predicted) next state, r = g_j(s + ds_j),
 because at FERMI the reward depends only on where the machine lands.
 
-Reward model (`model`): "ensemble" is the above; "physics-residual" makes each member's reward
+Reward model (`model`): "ensemble" is the above; "physics-residual" (the default) makes each member's reward
 net a super-Gaussian ridge with pedestal, r = p + amp exp(-(|L^T(s' - c)|^2 / 2)^beta), plus a
 small anchored network residual. At every fit the ridge is refitted to the data passed in
 (SciPy least squares, machine_interface.fermi_twin.fit_landscape) and each member's ridge
@@ -47,7 +47,15 @@ FloatArray = NDArray[np.float64]
 
 
 class EnsembleConfig(BaseModel):
-    """Paper defaults: 3 members, two tanh layers of 15-25 units, patience ~20, 20 % validation."""
+    """The dynamics model of AE-DYNA-SAC and ME-TRPO. The networks have the paper's sizes: 3 members, two tanh
+    layers of 15-25 units, patience ~20, 20 % validation.
+
+    The reward model is the physics-residual ensemble with the ridge's centre kept in the box
+    (benchmarks/decisions/018-ridge-centre-in-box-default.md): on the twin AE-DYNA-SAC solved 3 of 10 seeds within
+    300 real steps against 1 of 10 with the paper's MLP ensemble (`model="ensemble"`); on the noise-free simulator
+    AE-DYNA-SAC's median fell from 150 to 100 steps and ME-TRPO's from 150 to 100 (twin: 450 both). The MLP
+    ensemble stays for envs with no ridge (the pendulum) and for tests that are not about the model.
+    """
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
@@ -68,7 +76,8 @@ class EnsembleConfig(BaseModel):
         0.0, ge=0, le=1e6, description="a member also stops once its validation MSE is below this"
     )
     model: Literal["ensemble", "physics-residual"] = Field(
-        "ensemble", description="reward net: the MLP ensemble, or a refitted ridge per member plus a small residual net"
+        "physics-residual",
+        description="reward net: the MLP ensemble, or a refitted ridge per member plus a small residual net",
     )
     residual_units: int = Field(8, ge=0, le=512, description="physics-residual: residual net width (0: ridge only)")
     residual_prior_std: float = Field(0.1, gt=0, le=10, description="physics-residual: the residual net's prior std")
@@ -85,7 +94,7 @@ class EnsembleConfig(BaseModel):
         "weights the fit and sets each prediction's interval"
     )
     ridge_center_in_box: bool = Field(
-        False, description="physics-residual: keep the ridge's centre inside the observation box in the fit "
+        True, description="physics-residual: keep the ridge's centre inside the observation box in the fit "
         "(an early fit, before the data reaches the peak, can put it far outside: "
         "benchmarks/decisions/018-ridge-centre-in-box-default.md)"
     )

@@ -21,7 +21,7 @@ import io
 import json
 import time
 from collections.abc import Callable
-from typing import Any, ClassVar, Literal, Self, cast
+from typing import Annotated, Any, ClassVar, Literal, Self, cast
 
 import gymnasium as gym
 import numpy as np
@@ -31,7 +31,7 @@ from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 from torch import nn
 
-from agents.aim import AIM_DESCRIPTION, aimed_actions
+from agents.aim import AimAbove, FinalApproachConfig, aimed_actions
 from agents.base import (
     MAX_BUFFER,
     MAX_LAYERS,
@@ -39,9 +39,11 @@ from agents.base import (
     Agent,
     Callback,
     CommandTracker,
+    CommandTrackingConfig,
     LayerWidth,
     Progress,
     RemovedOption,
+    TrackCommands,
     without_removed_options,
 )
 from agents.data import Transitions
@@ -64,9 +66,13 @@ NAF2_REMOVED_OPTIONS: dict[str, RemovedOption] = {
     "twin_target": RemovedOption("min", "benchmarks/decisions/025-naf2-three-changes-rejected-and-failure-counts.md"),
 }
 
+RewardFromEstimate = Annotated[bool, Field(
+    description="learn from the confirmation's estimate of the intensity where the env confirmed a reading "
+    "(reward - intensity + estimate), instead of the single reading that triggered it")]
 
-class NAFConfig(BaseModel):
-    """NAF hyper-parameters; every one can be overridden (CLI `--param KEY=VALUE`, API params).
+
+class NAFBaseConfig(CommandTrackingConfig, FinalApproachConfig):
+    """What NAF and NAF2 share; every value can be overridden (CLI `--param KEY=VALUE`, API params).
 
     The paper gives the algorithm, not these numbers; the defaults are the values tuned on the
     simulated FERMI (each measurement: benchmarks/decisions/002-naf2-first-tuning-round.md and
@@ -78,17 +84,17 @@ class NAFConfig(BaseModel):
     - mu = 1.5 tanh(.), clipped to the box when acting: tanh with scale 1 under-steps (the best action
       far from the optimum is on the box edge); scale 1.5 solved in 525, 2.0 in 675; an unbounded
       linear mu did not solve in 800 (it converged to a fixed point short of the threshold);
-    - reward_power 0.5 (learn from -sqrt(1 - I)): the trained policy used to settle at I ~ 0.9, just
-      under the 0.95 threshold, because -(1 - I) barely differs there; the square root sharpens it:
+    - reward_power 0.5 (learn from -sqrt(1 - I)): -(1 - I) barely differs just under the 0.95 threshold,
+      where a policy learning from it settles at I ~ 0.9; the square root sharpens the differences there:
       525 -> 425 steps; 0.3 gave shorter episodes but solved later; log(I) was much worse;
-    - exploration sigma 0.5 of the half action range (the issue's prototype finding; 0.3 and 0.7 constant
-      were worse), starting at 0.8 and falling linearly to 0.5 over the first 500 steps (second round);
+    - exploration sigma 0.5 of the half action range (0.3 and 0.7 constant were worse), starting at 0.8
+      and falling linearly to 0.5 over the first 500 steps;
     - learning rate 3e-3 was worse than 1e-3; polyak 0.99 was much worse than 0.995 (nothing solved).
-    Full 5-seed result with these defaults (noise-free, budget 1500, 1 thread): median 550 steps (550, 500,
+    With these values NAF2 (noise-free, 5 seeds, budget 1500, 1 thread) solved in a median 550 steps (550, 500,
     900, 550, 400), final success 1.00 (min 0.90), final length 4.57 (targets 600 and 4.6):
-    benchmarks/results/archive/sample_efficiency_naf2_final_1thread.json (first round: 650, 4.88; exploration
-    change alone: 500, 4.64); not today's figures: NAF2's defaults changed since (decision 003 names the pages).
-    Under noise 0.03 and lag 0.3 use track_commands=True, reward_power=1.0.
+    benchmarks/results/archive/sample_efficiency_naf2_final_1thread.json. That run learnt from read-backs and
+    single readings with the policy alone; NAF2's defaults add the tracked commands, the confirmation's estimate
+    and the final approach (NAF2Config), and its figures are benchmarks/README.md's rows S6-S7.
     """
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
@@ -130,37 +136,20 @@ class NAFConfig(BaseModel):
     mu_scale: float = Field(1.5, gt=0, le=100, description="mu = mu_scale * tanh(.)")
     log_diag_clamp: float = Field(5.0, gt=0, le=50, description="bound on log of L's diagonal, for stability")
     grad_clip: float | None = Field(None, gt=0, le=1e6, description="max gradient norm; None: no clipping")
-    # Stale read-backs (FERMI: ~30 % of steps): the env applies an action to the last *commanded*
-    # setting, while the observation is the read-back, which is then the previous command. With
-    # `track_commands` the agent keeps the command itself (command_0 = the reset observation,
-    # command_{t+1} = clip(command_t + a_t) to the observation box) and learns from and acts on it.
-    # A fresh read-back equals the command, a stale one the command before; a read-back that is
-    # neither (the reset read-back was itself stale, or a write was changed) resyncs the command to it.
-    track_commands: bool = Field(
-        False,
-        description="learn from and act on the tracked commanded setting instead of the read-back "
-        "(predict carries it as the SB3 recurrent state)",
-    )
     # A reading above the threshold is followed by the success rule's confirmation readings at the same
     # setting (the env's info["estimate"]: the mean of their fresh shots, the triggering reading left out,
     # so not biased by having been selected). Near the top, where one reading's noise (~8 % on the twin)
     # is as wide as the success band, that estimate ranks settings far better than the single reading.
-    # Off for plain NAF (never measured there). On for NAF2 since the read-back anchor (NAF2Config below); before
-    # the anchor, learning from read-backs, it was not robust on the twin (seed 10: 0.05 against 0.84 true).
-    reward_from_estimate: bool = Field(
-        False, description="learn from the confirmation's estimate of the intensity where the env confirmed a "
-        "reading (reward - intensity + estimate), instead of the single reading that triggered it",
-    )
-    command_tolerance: float = Field(
-        1e-3, gt=0, le=1, description="a read-back within this (max over axes) of the tracked command, or of the one "
-        "before, confirms it; otherwise the command is resynced to the read-back",
-    )
-    # The policy lands near the top but often not on it, where the confirmed success needs the top (the
-    # twin: 48 of 72 missed final checks crossed the threshold unconfirmed). With `aim_above` the
-    # deterministic policy takes the final approach of AE-DYNA (agents.aim) on a ridge with pedestal
-    # fitted to the replay buffer's (setting, intensity) rows; it needs the env's reward -(1 - I).
-    # Training is unchanged: exploration acts on mu.
-    aim_above: float | None = Field(None, ge=-1e6, le=1e6, description=AIM_DESCRIPTION)
+    # Measured on NAF2 (benchmarks/decisions/024-naf2-reward-from-estimate.md): on the twin, seeds 0-9 at
+    # 1000 real steps, 5 of 10 solved against 2 (measured final success 0.94 against 0.89, length 4.79 against 5.29;
+    # seed 2 falls from 0.99 to 0.17 true), held-out seeds 10-14 2 of 5 against 1 (true median 1.00 against 0.80);
+    # noise 0.03 + lag 0.3 5 of 5 solved, median 950, against 4 of 5, 900. It needs commanded settings to learn
+    # from: with read-backs it was not robust on the twin (benchmarks/decisions/016-naf2-on-twin-before-the-anchor.md,
+    # seed 10: 0.05 against 0.84 true). Readings that are exact (the noise-free simulator) are their own estimate.
+    reward_from_estimate: RewardFromEstimate = True
+    # The final approach (`aim_above`, agents.aim) rates settings with a ridge with pedestal fitted to the replay
+    # buffer's (setting, intensity) rows; it needs the env's reward -(1 - I). Training is unchanged: exploration
+    # acts on mu.
 
     removed_options: ClassVar[dict[str, RemovedOption]] = NAF_REMOVED_OPTIONS
 
@@ -178,33 +167,27 @@ class NAFConfig(BaseModel):
         return max(self.noise_final, self.noise_sigma / (episodes + 1))
 
 
-class NAF2Config(NAFConfig):
+class NAFConfig(NAFBaseConfig):
+    """Plain NAF: one network, the baseline of the paper.
+
+    The tracked commands, the confirmation's estimate and the final approach were measured with NAF2 only
+    (benchmarks/decisions/023, 024 and 026); plain NAF keeps the settings it was measured with: it learns
+    from the read-backs and single readings and acts on mu alone. Under noise 0.03 and lag 0.3 use
+    track_commands=True, reward_power=1.0 (benchmarks/decisions/004-naf2-noise-and-lag-issue3.md).
+    """
+
+    track_commands: TrackCommands = False
+    reward_from_estimate: RewardFromEstimate = False
+    aim_above: AimAbove = None
+
+
+class NAF2Config(NAFBaseConfig):
     """NAF2 adds the twin network (always on) and target smoothing on the replayed actions.
 
     Smoothing (TD3's usual 0.2 / 0.5 of the action range) was not tuned: exploration, mu and the
     reward transform mattered far more in every measurement.
     """
 
-    # On by default for NAF2 (benchmarks/decisions/023-naf2-tracked-commands-default.md): since the safety layer
-    # lets a ramp go on through a burst of stale read-backs, the read-back is the previous command far more often
-    # while the machine has moved on. On the twin, seeds 0-4 at 1000 real steps, the final true success fell to
-    # 0.02-0.77 (median 0.15) learning from the read-backs; from the tracked commands it is 0.29-1.00 over seeds
-    # 0-9 (median 0.975; 2 of 10 solved). Noise-free (command and read-back agree) it is a different seeded run
-    # of the same thing: median 650 against 550 real steps on seeds 0-4, seed 2 unsolved within 1000 either way.
-    track_commands: bool = Field(True, description=NAFConfig.model_fields["track_commands"].description)
-    # On by default for NAF2 (benchmarks/decisions/024-naf2-reward-from-estimate.md): on the twin, seeds 0-9 at
-    # 1000 real steps, 5 of 10 solved against 2 (measured final success 0.94 against 0.89, length 4.79 against 5.29;
-    # seed 2 falls from 0.99 to 0.17 true), held-out seeds 10-14 2 of 5 against 1 (true median 1.00 against 0.80);
-    # noise 0.03 + lag 0.3 5 of 5 solved, median 950, against 4 of 5, 900. Readings that are exact (the noise-free
-    # simulator) are their own estimate: the same run either way.
-    reward_from_estimate: bool = Field(True, description=NAFConfig.model_fields["reward_from_estimate"].description)
-    # On by default for NAF2 (benchmarks/decisions/026-naf2-ridge-final-approach.md): on the twin at 1000 real
-    # steps, 13 of 20 seeds (0-19) solved against 9 of 20, and 17 of 25 (0-24), median 700 on seeds 0-4, 5-9 and
-    # 10-14, 450 on 20-24 (2 of 5 on 15-19); on seeds 0-9 final confirmed success 0.98 against 0.94, length 4.08
-    # against 4.79. Noise-free: median 400 on seeds 0-4 and 5-9, all solved, length 4.11 and 4.25
-    # (against 650 with seed 2 unsolved, 4.56); noise 0.03 + lag 0.3: median 600 against 950. Training is the same
-    # run either way (exploration acts on mu).
-    aim_above: float | None = Field(-0.05, ge=-1e6, le=1e6, description=AIM_DESCRIPTION)
     smoothing_sigma: float = Field(0.2, ge=0, le=100, description="smoothing noise std, units of the half action range")
     smoothing_clip: float = Field(0.5, ge=0, le=100, description="the smoothing noise is clipped to +-this")
     removed_options: ClassVar[dict[str, RemovedOption]] = NAF2_REMOVED_OPTIONS
@@ -231,7 +214,7 @@ class NAFNetwork(nn.Module):
     """
 
     def __init__(
-        self, obs_dim: int, act_dim: int, config: NAFConfig, members: int = 1,
+        self, obs_dim: int, act_dim: int, config: NAFBaseConfig, members: int = 1,
         obs_low: NDArray[Any] | None = None, obs_high: NDArray[Any] | None = None,
     ) -> None:
         super().__init__()
@@ -345,7 +328,7 @@ class _ReplayBuffer:
         self.count, self.pos = int(state["count"]), int(state["pos"])
 
 
-class NAF(CommandTracker, Agent[NAFConfig]):
+class NAF(CommandTracker, Agent[NAFBaseConfig]):
     """Single-network NAF (Gu et al. 2016) behind the SB3-style agent interface."""
 
     algorithm: ClassVar[str] = "naf"
@@ -353,7 +336,7 @@ class NAF(CommandTracker, Agent[NAFConfig]):
     twin: ClassVar[bool] = False
     offline_report_every: ClassVar[int] = 50  # gradient steps between offline progress callbacks
 
-    def __init__(self, config: NAFConfig | None = None, seed: int | None = None) -> None:
+    def __init__(self, config: NAFBaseConfig | None = None, seed: int | None = None) -> None:
         super().__init__(config, seed)
         self.torch_gen = torch.Generator().manual_seed(seed if seed is not None else int(self.rng.integers(2**31)))
         self.obs_dim: int | None = None
@@ -662,7 +645,8 @@ class NAF(CommandTracker, Agent[NAFConfig]):
             raise ValueError(f"not a {cls.algorithm} checkpoint (unknown format)")
         if state["algorithm"] != cls.algorithm:
             raise ValueError(f"checkpoint is for '{state['algorithm']}', not '{cls.algorithm}'")
-        agent = cls(config=cast(NAFConfig, cls.config_class.model_validate_json(state["config"])), seed=state["seed"])
+        config = cast(NAFBaseConfig, cls.config_class.model_validate_json(state["config"]))
+        agent = cls(config=config, seed=state["seed"])
         agent.steps, agent.episodes, agent.updates = (int(x) for x in state["counters"])
         agent.compute_seconds = float(state.get("compute_seconds", 0.0))
         agent._seeded_env = True

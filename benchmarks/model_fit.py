@@ -33,7 +33,6 @@ from typing import Any, Literal
 import numpy as np
 import torch
 
-from agents.ae_dyna import AEDynaConfig
 from agents.data import Transitions, commanded_setting, load_fermi_pickle
 from agents.dynamics import AnchoredEnsemble, EnsembleConfig
 from machine_interface.fermi_twin import fit_landscape, ridge_intensity, ridge_size
@@ -124,7 +123,7 @@ def evaluate_constant(train: Transitions, test: Transitions, state_target: State
 def run(data_path: str | Path, seed: int = 0, train_fraction: float = 0.8, members: int = 3,
         state_target: StateTarget = "commanded", ensemble: dict[str, Any] | None = None,
         physics_restarts: int = 8, model: dict[str, Any] | None = None) -> dict[str, Any]:
-    """`ensemble` is the model AE-DYNA-SAC and ME-TRPO fit by default (`AEDynaConfig.default_ensemble`,
+    """`ensemble` is the model AE-DYNA-SAC and ME-TRPO fit by default (`EnsembleConfig`'s defaults,
     or `model`'s keys), so the bench scores the model the agents use; `mlp_ensemble` is the MLP ensemble,
     with its joint-reward and single-network variants. `ensemble` overrides apply to every ensemble."""
     torch.set_num_threads(1)
@@ -136,7 +135,7 @@ def run(data_path: str | Path, seed: int = 0, train_fraction: float = 0.8, membe
     cut = round(train_fraction * len(data))
     train, test = data.slice(0, cut), data.slice(cut, None)
     shared = {**DEFAULT_REAL_DATA, **(ensemble or {}), "n_members": members}
-    config = EnsembleConfig.model_validate({**shared, **AEDynaConfig.default_ensemble, **(model or {})})
+    config = EnsembleConfig.model_validate({**shared, **(model or {})})
     mlp = EnsembleConfig.model_validate({**shared, "model": "ensemble"})
     result: dict[str, Any] = {
         "data": str(data_path),

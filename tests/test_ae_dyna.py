@@ -43,7 +43,8 @@ def _toy(n: int, seed: int = 0) -> tuple[np.ndarray, ...]:
 
 
 def _toy_model(sigma_eps: float = 0.05, seed: int = 0, **kw: object) -> AnchoredEnsemble:
-    config = EnsembleConfig(n_members=5, sigma_eps=sigma_eps, max_epochs=150, learning_rate=3e-3, **kw)
+    config = EnsembleConfig(model="ensemble", n_members=5, sigma_eps=sigma_eps, max_epochs=150, learning_rate=3e-3,
+                            **kw)
     bounds = (-0.1 * np.ones(1), 0.1 * np.ones(1))
     return AnchoredEnsemble(1, 1, config, seed=seed, obs_bounds=UNIT, action_bounds=bounds)
 
@@ -90,7 +91,7 @@ def _fermi_model(n: int = 80) -> tuple[AnchoredEnsemble, np.ndarray]:
     model = AnchoredEnsemble(
         4,
         4,
-        EnsembleConfig(max_epochs=30),
+        EnsembleConfig(model="ensemble", max_epochs=30),
         seed=0,
         obs_bounds=(np.zeros(4), np.ones(4)),
         action_bounds=(-np.ones(4) / 12, np.ones(4) / 12),
@@ -248,6 +249,8 @@ def test_both_variants_model_the_reward_with_the_ridge_by_default_and_a_partial_
         assert (config.ensemble.model, config.ensemble.ridge_center_in_box) == ("physics-residual", True)
     tuned = AEDynaSACConfig.model_validate({"ensemble": {"max_epochs": 30}}).ensemble
     assert (tuned.model, tuned.ridge_center_in_box, tuned.max_epochs) == ("physics-residual", True, 30)
+    built = AEDynaSACConfig(ensemble=EnsembleConfig(max_epochs=30)).ensemble  # the defaults are EnsembleConfig's own
+    assert (built.model, built.ridge_center_in_box) == ("physics-residual", True)
     saved = AEDynaSACConfig.model_validate({"ensemble": {"model": "ensemble"}})
     assert AEDynaSACConfig.model_validate(saved.model_dump()).ensemble.model == "ensemble"  # a saved choice stays
     agent = make_agent("ae-dyna-sac", {}, seed=0)

@@ -105,9 +105,10 @@ def test_torch_ridge_is_the_numpy_ridge() -> None:
     np.testing.assert_allclose(got, want, rtol=1e-9, atol=1e-12)
 
 
-def test_default_model_is_the_mlp_ensemble_and_physics_residual_needs_next_state() -> None:
-    model = AnchoredEnsemble(4, 4, EnsembleConfig(), seed=0, obs_bounds=UNIT, action_bounds=STEP)
-    assert EnsembleConfig().model == "ensemble" and isinstance(model.reward_net, BatchedMLP)
+def test_the_default_model_is_the_ridge_the_mlp_ensemble_is_chosen_and_physics_residual_needs_next_state() -> None:
+    model = AnchoredEnsemble(4, 4, EnsembleConfig(model="ensemble"), seed=0, obs_bounds=UNIT, action_bounds=STEP)
+    assert (EnsembleConfig().model, EnsembleConfig().ridge_center_in_box) == ("physics-residual", True)
+    assert isinstance(model.reward_net, BatchedMLP)
     assert isinstance(residual_model().reward_net, RidgeResidual)
     with pytest.raises(ValueError, match="next_state"):
         EnsembleConfig(model="physics-residual", reward_input="joint")
@@ -247,7 +248,7 @@ def test_bench_model_scores_the_agents_model_beside_the_physics_peer(tmp_path: P
     assert physics["reward_rmse"] < 0.04  # the peer is the true model class: near the 0.02 noise
     assert 0.8 <= physics["coverage_95"] <= 1.0
     # The headline model is the one the agents fit by default, not the MLP ensemble beside it.
-    assert report["ensemble_config"]["model"] == AEDynaConfig.default_ensemble["model"] == "physics-residual"
+    assert report["ensemble_config"]["model"] == AEDynaConfig().ensemble.model == "physics-residual"
     assert report["ensemble_config"]["ridge_center_in_box"] is True
     assert report["mlp_ensemble_config"]["model"] == "ensemble"
     assert report["reward_rmse"] == report["ensemble"]["reward_rmse"]

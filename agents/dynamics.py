@@ -247,7 +247,7 @@ class RidgeResidual(nn.Module):
 
     def _load_from_state_dict(self, state_dict: dict[str, Any], prefix: str, *args: Any, **kwargs: Any) -> None:
         start = state_dict.get(prefix + "start_theta")
-        if start is not None and start.dim() == 1:  # saved before members had their own starts
+        if start is not None and start.dim() == 1:  # a stored model whose members share one start
             state_dict[prefix + "start_theta"] = start.expand(self.n_members, -1).clone()
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 

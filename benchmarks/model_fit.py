@@ -166,7 +166,7 @@ def run(data_path: str | Path, seed: int = 0, train_fraction: float = 0.8, membe
         if state_target == "commanded" else None,
         "at_predicted_state": result["ensemble"]["reward_rmse"] / physics["reward_rmse_at_predicted_state"],
     }
-    if config.model == "physics-residual":  # the name earlier reports used for this model
+    if config.model == "physics-residual":  # also under the key the recorded reports use
         result["physics_residual"] = result["ensemble"]
         result["physics_residual_config"] = result["ensemble_config"]
         result["physics_residual_vs_physics"] = result["ensemble_vs_physics"]

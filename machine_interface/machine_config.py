@@ -21,7 +21,7 @@ class MachineConfigBase(BaseModel):
     """Keys every backend shares: the window, the limits, the episode, the safety layer and the success rule.
 
     The safety layer's settings are one table, `[machines.safety]` (a `SafetyPolicy`); keys of it given
-    at the top of a machine's entry (the older form) are moved into it. A backend's own defaults for
+    at the top of a machine's entry (a flat form machines files may use) are moved into it. A backend's own defaults for
     them (`SAFETY_DEFAULTS`, e.g. a simulator's stale read-back that no re-read can fix) apply where the
     file is silent."""
 

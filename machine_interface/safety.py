@@ -590,7 +590,7 @@ class SafeMachine:
             final = self.read_objective()
         final_value = float(final.estimate if isinstance(final, Confirmation) else final.value)
         best, best_setting = final_value, None
-        # Exact readings (or the rule off, today's single-reading rule): the best single reading is the
+        # Exact readings (or the rule off: success judged on single readings): the best single reading is the
         # best setting. Noisy ones: the best judged on confirmed readings, the best single one only if
         # nothing was ever confirmed.
         single = self.policy.success.mode == "off" or self.policy.success.noise == 0

@@ -222,7 +222,7 @@ def test_a_model_saved_before_members_had_their_own_starts_loads() -> None:
     model.fit(*transitions(known_ridge(), n=60))
     state = model.state_dict()
     reward = dict(state["reward"])  # type: ignore[call-overload]
-    reward["start_theta"] = reward["start_theta"][0].clone()  # the old (size,) buffer
+    reward["start_theta"] = reward["start_theta"][0].clone()  # one (size,) start for all members
     other = residual_model(seed=9)
     other.load_state_dict({**state, "reward": reward})
     assert isinstance(other.reward_net, RidgeResidual)
@@ -264,7 +264,7 @@ def test_bench_model_scores_the_agents_model_beside_the_physics_peer(tmp_path: P
     assert len(ensemble["member_reward_rmse"]) == 3 and ensemble["epistemic_reward_std"] > 0
     assert ensemble["reward_rmse_at_target_state"] < 0.05  # the reward head alone at the commanded state
     assert "_predicted_next_obs" not in ensemble
-    assert report["physics_residual"] is ensemble  # the earlier reports' name for this model
+    assert report["physics_residual"] is ensemble  # the key the recorded reports use
     out = CliRunner().invoke(app, ["bench", "model", "--data", str(path), "--max-epochs", "10",
                                    "--json", str(tmp_path / "r.json")])
     assert out.exit_code == 0, out.output

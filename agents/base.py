@@ -23,7 +23,7 @@ from __future__ import annotations
 import contextlib
 import time
 from abc import ABC, abstractmethod
-from collections.abc import Iterator
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Annotated, Any, ClassVar, Generic, Protocol, Self, TypeVar, cast, runtime_checkable
 
@@ -31,7 +31,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
-from pydantic import BaseModel, Field
+from pydantic import BaseModel, ConfigDict, Field
+from pydantic_core import InitErrorDetails, PydanticCustomError, ValidationError
 
 from agents.data import Transitions, commanded_setting
 
@@ -41,6 +42,35 @@ LayerWidth = Annotated[int, Field(ge=1, le=4096, description="units of a hidden 
 MAX_LAYERS = 4
 MAX_STEPS = 10_000_000  # the API's largest budget
 MAX_BUFFER = 1_000_000  # transitions a replay buffer preallocates
+
+
+@dataclass(frozen=True)
+class RemovedOption:
+    """A config key taken out of the code because its experiment was rejected: `kept` is the value it held by
+    default, the behaviour the code still has; `decision` is the page that keeps its figures."""
+
+    kept: Any
+    decision: str
+
+
+def without_removed_options(title: str, data: Any, removed: Mapping[str, RemovedOption]) -> Any:
+    """`data` (a config's input) less the removed keys that hold their kept value, so that stored policies and run
+    params written with such a key still load; a removed key with any other value asks for a behaviour the code no
+    longer has, and is refused with its name (pydantic's ValidationError, the key as its loc)."""
+    if not isinstance(data, dict) or not data.keys() & removed.keys():
+        return data
+    errors = [
+        InitErrorDetails(
+            type=PydanticCustomError("removed_option", f"'{key}' was removed after its experiment was rejected "
+                                     f"({option.decision}); only its kept value {option.kept!r} is accepted"),
+            loc=(key,), input=data[key],
+        )
+        for key, option in removed.items()
+        if key in data and not (type(data[key]) is type(option.kept) and data[key] == option.kept)
+    ]
+    if errors:
+        raise ValidationError.from_exception_data(title, errors)
+    return {key: value for key, value in data.items() if key not in removed}
 
 
 @dataclass
@@ -153,6 +183,32 @@ class CommandTracker:
             return command.copy(), command.copy(), True
         previous = state[0]
         return previous, np.asarray(command, dtype=np.float64).reshape(np.shape(previous)), True
+
+
+TrackCommands = Annotated[bool, Field(
+    description="learn from and act on the commanded settings clip(command + a) instead of the read-backs: right "
+    "for envs whose action is a change of the last command (FERMI) and whose read-backs can be stale (predict "
+    "carries the command as the SB3 recurrent state)")]
+CommandTolerance = Annotated[float, Field(
+    gt=0, le=1, description="a read-back within this (max over axes) of the tracked command, or of the one before, "
+    "confirms it; otherwise the command is resynced to the read-back (when the env does not say what it sent)")]
+
+
+class CommandTrackingConfig(BaseModel):
+    """The options of `CommandTracker`, declared once for every agent that has them.
+
+    `track_commands` is on where it was measured: on the FERMI twin (30 % stale read-backs, July 2020's stale
+    reset read-backs) the read-back is the previous command in a third of the transitions, which a learner takes
+    as "the action did nothing". AE-DYNA's dynamics model: benchmarks/decisions/014-confirmation-per-episode-and-
+    tracking.md. NAF2, twin seeds 0-4 at 1000 real steps: final true success 0.02-0.77 (median 0.15) from the
+    read-backs, 0.29-1.00 over seeds 0-9 (median 0.975) from the tracked commands
+    (benchmarks/decisions/023-naf2-tracked-commands-default.md). Noise-free and without lag command and read-back
+    agree. Plain NAF, never measured with it, keeps it off (agents.naf.NAFConfig)."""
+
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    track_commands: TrackCommands = True
+    command_tolerance: CommandTolerance = 1e-3
 
 
 ConfigT = TypeVar("ConfigT", bound=BaseModel)

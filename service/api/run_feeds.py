@@ -1,9 +1,9 @@
 """A run's live feed: one database read per tick for all the event streams of that run in this process.
 
-Each `GET /runs/{id}/events` stream used to read the run, its new points and its episodes on a
-session of its own every tick: 20 viewers of one training made 40 reads a second (4 queries each)
-of the same rows, and serialised the same `run` event 40 times. Now the streams of one run (and
-one interval) in an API process share a `RunFeed`:
+A stream reading the run, its new points and its episodes on a session of its own every tick made,
+with 20 viewers of one training, 40 reads a second (4 queries each) of the same rows, and serialised
+the same `run` event 40 times (benchmarks/decisions/032-event-streams-share-reads.md). So the streams
+of one run (and one interval) in an API process share a `RunFeed`:
 - the feed has no task or thread of its own: when a stream's tick is due and the feed's newest
   read is older than the interval, that stream reads for all (the others that are due wait for the
   same read); a stream that joins in between is answered from the newest read;
@@ -16,8 +16,8 @@ one interval) in an API process share a `RunFeed`:
 Each stream keeps its own place (points sent, episodes seen), so its events are what one stream
 reading alone sent: `run` every tick, `points` when there are new ones (a newcomer gets all of
 them), `episodes` when their count, longest length, last id or number ended changed (a newcomer gets the
-table), `end` when the run ended or is gone. (The number ended is new: before, the table was not
-sent again when the last episode ended, so a stream's last table showed it unfinished.)
+table), `end` when the run ended or is gone. (The number ended counts: without it the table was not
+sent again when the last episode ended, and a stream's last table showed it unfinished.)
 
 Not skipped: a tick whose rows did not change still costs its read (three SELECTs): the run row
 has no stamp that moves with the writes (its heartbeat and progress are written by a thread of

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import getpass
 import json
+import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -166,14 +167,16 @@ def _correct_as_a_run(settings: Settings, machine: str, optimizer: str, max_step
     the service's own job code, so it takes the machine's lock and fencing token like any other run."""
     import numpy as np
     from rich.table import Table
+    from sqlalchemy import update
 
     from agents.correction import CorrectionResult
     from service.db.engine import make_sessionmaker
     from service.db.migrate import DatabaseBehind, check_current
-    from service.db.models import Run, RunStatus
+    from service.db.models import Run, RunStatus, utcnow
     from service.runs.create import create_run
-    from service.runs.handlers import execute_run
-    from service.runs.lifecycle import engine_for, reap_stale_runs
+    from service.runs.handlers import hand_on, run_claimed
+    from service.runs.lifecycle import engine_for, reap_stale_runs, worker_name
+    from service.runs.line import claim_turn
     from service.runs.read import describe, queued_behind
     from service.runs.requests import CorrectRun, RunSpecError
 
@@ -187,7 +190,8 @@ def _correct_as_a_run(settings: Settings, machine: str, optimizer: str, max_step
     reap_stale_runs(sessions, settings.stale_after_s)  # a dead service's runs must not hold the machine for ever
     with sessions() as session:
         try:
-            request = CorrectRun(machine=machine, algorithm=optimizer, budget=max_steps, seed=seed)
+            me = worker_name()
+            request = CorrectRun(machine=machine, algorithm=optimizer, budget=max_steps, seed=seed, run_by=me)
             run = create_run(session, settings, request, created_by=f"cli --local ({getpass.getuser()})")
         except RunSpecError as exc:
             typer.echo(f"beamtune: error: {exc}", err=True)
@@ -198,7 +202,20 @@ def _correct_as_a_run(settings: Settings, machine: str, optimizer: str, max_step
         behind = f"queued behind {describe(session, ahead)}" if ahead is not None else None
     if behind is not None and not as_json:
         console().print(f"waiting for the machine: {behind}")  # the API's words (queued_behind.text)
-    status = execute_run(run_id, settings=settings)
+    # in the machine's line like any run (service.runs.line), claimed by this process only when its turn comes
+    while (claim := claim_turn(engine, run_id, me, only=True)) is None:
+        with sessions() as session:
+            # alive: the reaper leaves a waiting run whose process still beats
+            waited = session.execute(update(Run).where(Run.id == run_id, Run.status == RunStatus.QUEUED)
+                                     .values(heartbeat_at=utcnow())).rowcount  # type: ignore[attr-defined]
+            session.commit()
+            if not waited:
+                row = session.get_one(Run, run_id)
+                typer.echo(f"beamtune: error: run {run_id} is {row.status} before its turn came", err=True)
+                raise typer.Exit(2)
+        time.sleep(0.2)
+    status = run_claimed(claim, engine, settings)
+    hand_on(engine, settings, machine, None)
     with sessions() as session:
         row = session.get_one(Run, run_id)
         metrics, error = dict(row.metrics), row.error

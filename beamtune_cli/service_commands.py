@@ -192,7 +192,7 @@ def scheduler(
 ) -> None:
     """Fire due cron schedules and drive their train -> verify -> promote pipelines; fail dead runs."""
     from service.db.engine import make_sessionmaker
-    from service.runs.dispatch import make_dispatcher
+    from service.runs.reconcile import make_dispatcher
     from service.scheduler import Scheduler, run_forever
     from service.settings import get_settings
 

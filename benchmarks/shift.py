@@ -22,7 +22,7 @@ clock while nothing runs, injects the trips (`service.machine_state.inject_fault
 
 An injector trip that lands on a training (`--on-training preempt`, the default, what an operator
 wants): the runner asks "correct now" with `preempt=true`; the training pauses after its current step
-(`RunJob._yield_if_preempted`), the trip's setting is applied while it is paused, the correction
+(`service.runs.preemption.Preemption`), the trip's setting is applied while it is paused, the correction
 runs, the training takes the machine back where the correction left it and goes on. The runner holds
 the embedded machine lock's line between the training's pause and the correction's start, so that
 the setting lands before the correction's first reading (not under either run's feet). The step at

@@ -48,7 +48,7 @@ from machine_interface.protocol import ObjectiveReading
 from machine_interface.success import SuccessRule
 from service.db.models import ACTIVE_STATUSES, Run, TransitionRow
 from service.machine_state import read_machine
-from service.runs.lifecycle import uses_machine
+from service.runs.line import uses_machine
 from service.runs.read import describe, preempted_by, waiting
 from service.store import unpack
 

@@ -1,11 +1,11 @@
-"""One job drives a machine at a time: a leased lock, taken in the order the runs were created.
+"""One job drives a machine at a time: a leased lock.
 
 With Redis (workers on any host) the lock is a key with a lease (PX) that the job's
-heartbeat renews; a job whose worker dies loses the lock when the lease runs out. The
-order comes from SQL: a job may take the lock only when no earlier machine run of the
-same machine is still queued or running (`my_turn`), so machine jobs run in creation
-order whichever worker picked them up. Without Redis (embedded mode) the same contract
-holds inside one process.
+heartbeat renews; a job whose worker dies loses the lock when the lease runs out. Which
+run takes it next is not the lock's business: the machine's line in SQL decides which run
+is claimed (service.runs.line), and the claimed run waits here only for the holder to let
+go (a pre-empted training at its next step, a dead worker's lease). Without Redis
+(embedded mode) the same contract holds inside one process.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import redis
 
 
 class MachineLock(Protocol):
-    def acquire(self, should_stop: Callable[[], bool], my_turn: Callable[[], bool]) -> None: ...
+    def acquire(self, should_stop: Callable[[], bool]) -> None: ...
     def renew(self) -> bool: ...
     def release(self) -> None: ...
 
@@ -31,11 +31,11 @@ class RedisMachineLock:
         self.lock = client.lock(f"{prefix}:machine-lock:{machine}", timeout=lease_s, thread_local=False)
         self.held = False
 
-    def acquire(self, should_stop: Callable[[], bool], my_turn: Callable[[], bool], poll_s: float = 0.05) -> None:
+    def acquire(self, should_stop: Callable[[], bool], poll_s: float = 0.05) -> None:
         while True:
             if should_stop():
                 raise InterruptedError("stopped while waiting for the machine")
-            if my_turn() and self.lock.acquire(blocking=False):
+            if self.lock.acquire(blocking=False):
                 self.held = True
                 return
             time.sleep(poll_s)
@@ -71,14 +71,14 @@ def _line(machine: str) -> _LocalLine:
 
 
 class LocalMachineLock:
-    """The embedded-mode lock: threads of one process, same first-come-first-served order."""
+    """The embedded-mode lock: threads of one process."""
 
     def __init__(self, machine: str, run_id: int) -> None:
         self.line, self.run_id = _line(machine), run_id
 
-    def acquire(self, should_stop: Callable[[], bool], my_turn: Callable[[], bool]) -> None:
+    def acquire(self, should_stop: Callable[[], bool]) -> None:
         with self.line.condition:
-            while not (self.line.holder is None and my_turn()):
+            while self.line.holder is not None:
                 if should_stop():
                     raise InterruptedError("stopped while waiting for the machine")
                 self.line.condition.wait(0.05)

@@ -33,8 +33,9 @@ from sqlalchemy.orm import Session, sessionmaker
 from service.db.models import FINISHED_STATUSES, Policy, Run, RunStatus, Schedule, utcnow
 from service.promotion import paired_comparison
 from service.runs.create import create_run
-from service.runs.dispatch import Dispatcher, reconcile_queued
+from service.runs.dispatch import Dispatcher
 from service.runs.lifecycle import reap_stale_runs
+from service.runs.reconcile import reconcile_queued
 from service.runs.requests import (
     DEFAULT_PROMOTION_ALPHA,
     DEFAULT_VERIFY_EPISODES,

@@ -42,6 +42,7 @@ class Settings(BaseSettings):
     max_json_bytes: int = Field(1024 * 1024, ge=1)  # a JSON request body
     max_streams_per_key: int = Field(10, ge=1)  # open GET /runs/{id}/events streams per API key
     max_streams: int = Field(100, ge=1)  # open event streams in this API process
+    operator_streams: int = Field(10, ge=0)  # of those, kept for operators and admins (viewers get the rest)
     # The live machines view (service.live_machines): one sample per machine every live_period_s while watched.
     live_period_s: float = Field(1.0, gt=0, le=60)
     # GET /runs/{id} and GET /machines/{name}/state answers shared by one API process's requests for this

@@ -33,6 +33,11 @@ from service.settings import Settings
 
 QUEUE_KINDS = ("machine", "offline")
 REGISTRATION_CHECK_S = 1.0
+
+
+def state_name(state: Any) -> str:
+    """RQ's WorkerStatus as its value ("idle", "busy"): str() of the enum gives "WorkerStatus.IDLE"."""
+    return str(getattr(state, "value", state))
 REDIS_DOWN = (redis.exceptions.ConnectionError, redis.exceptions.TimeoutError)
 
 
@@ -63,7 +68,7 @@ class BeamtuneWorker(SimpleWorker):
         self.birth_date = self.birth_date or now()
         self.last_heartbeat = now()
         with self.connection.pipeline() as pipe:
-            pipe.hset(self.key, mapping={**self.serialize(), "state": str(self.get_state())})
+            pipe.hset(self.key, mapping={**self.serialize(), "state": state_name(self.get_state())})
             worker_registration.register(self, pipe)
             pipe.expire(self.key, self.worker_ttl + 60)
             pipe.execute()
@@ -74,7 +79,10 @@ class BeamtuneWorker(SimpleWorker):
     def _keep_registered(self) -> None:
         while not self._registration_stop.wait(REGISTRATION_CHECK_S):
             try:
-                self.ensure_registered()
+                if not self.ensure_registered():
+                    # RQ beats only between jobs (a SimpleWorker runs its job in the loop): this thread beats
+                    # during them too, so `/health` tells a busy worker from a killed one
+                    self.connection.hset(self.key, "last_heartbeat", utcformat(now()))
             except REDIS_DOWN:
                 pass  # Redis is down: try again next period
             except Exception:  # never let the check end the thread: it is what /health relies on

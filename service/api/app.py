@@ -23,8 +23,8 @@ from service.db.engine import make_sessionmaker
 from service.db.migrate import check_current
 from service.live_machines import MachineSampler, RedisShare, Samplers
 from service.locks import redis_client
-from service.runs.dispatch import make_dispatcher, reconcile_queued
 from service.runs.lifecycle import engine_for, reap_stale_runs
+from service.runs.reconcile import make_dispatcher, reconcile_queued
 from service.settings import Settings, get_settings, known_machines
 
 API_PREFIX = "/api/v1"

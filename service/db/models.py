@@ -121,6 +121,7 @@ Index(
 
 class Run(Base):
     __tablename__ = "runs"
+    __table_args__ = (Index("ix_runs_machine_line", "machine", "status", "queued_at"),)
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     kind: Mapped[str] = mapped_column(String(16))  # train | verify | correct
@@ -142,6 +143,8 @@ class Run(Base):
     attempts: Mapped[int] = mapped_column(Integer, default=0)
     result_policy_id: Mapped[int | None] = mapped_column(ForeignKey("policies.id"))
     created_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    # a machine's runs take it in the order they were queued (service.runs.line): created, or resumed (0008)
+    queued_at: Mapped[dt.datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     started_at: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True))
     finished_at: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True))
     heartbeat_at: Mapped[dt.datetime | None] = mapped_column(DateTime(timezone=True))

@@ -23,7 +23,7 @@ from machine_interface.suggest import config_error, unknown_name
 from service.db.models import ACTIVE_STATUSES, Dataset, Run, RunStatus, utcnow
 from service.db.models import Policy as PolicyRow
 from service.runs.dispatch import Dispatcher
-from service.runs.lifecycle import uses_machine
+from service.runs.line import uses_machine
 from service.runs.requests import (
     DEFAULT_BUDGET,
     CorrectRun,
@@ -193,7 +193,7 @@ def submit(session: Session, dispatcher: Dispatcher, run: Run) -> Run:
     Either both happen or the run ends `failed` at once with the reason (and the caller answers
     503): a queued row that no worker will ever see would block its machine for ever. A
     process that dies between the commit and the enqueue leaves a queued run that the
-    reconciler (`service.runs.dispatch.reconcile_queued`) enqueues again."""
+    reconciler (`service.runs.reconcile.reconcile_queued`) enqueues again."""
     session.commit()
     try:
         dispatcher.enqueue(run)

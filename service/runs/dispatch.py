@@ -1,17 +1,14 @@
-"""Dispatch: how a committed run reaches a worker (RQ on Redis; without Redis, service.runs.embedded runs
-it in a thread of this process), and the reconciler that re-enqueues runs the queue lost."""
+"""Dispatch: how a run's ticket reaches a worker (RQ on Redis; without Redis, service.runs.embedded runs
+it in a thread of this process). What the ticket makes a worker do is decided in SQL (service.runs.line);
+service.runs.reconcile hands out the tickets the queue lost."""
 
 from __future__ import annotations
 
-import datetime as dt
 from typing import Protocol
 
-from sqlalchemy import select, update
-from sqlalchemy.orm import Session, sessionmaker
-
-from service.db.models import Run, RunStatus, utcnow
+from service.db.models import Run, utcnow
 from service.locks import redis_client
-from service.runs.lifecycle import uses_machine
+from service.runs.line import uses_machine
 from service.settings import Settings
 
 
@@ -21,31 +18,6 @@ class Dispatcher(Protocol):
     def job_state(self, run: Run) -> str | None:
         """What the queue knows of the run's job: None (nothing: lost), "pending" or "failed: why"."""
         ...
-
-
-def reconcile_queued(sessions: sessionmaker[Session], dispatcher: Dispatcher, older_than_s: float = 5.0,
-                     now: dt.datetime | None = None) -> dict[str, list[int]]:
-    """Queued runs the queue does not know (an API that died between commit and enqueue, a Redis
-    restart without persistence) are enqueued again; runs whose job failed before it could claim
-    them are failed with the queue's reason. Nothing stays queued that no worker will run."""
-    now = now or utcnow()
-    cutoff = now - dt.timedelta(seconds=older_than_s)
-    report: dict[str, list[int]] = {"requeued": [], "failed": []}
-    with sessions() as session:
-        stranded = session.scalars(
-            select(Run).where(Run.status == RunStatus.QUEUED, Run.created_at < cutoff).order_by(Run.id)
-        ).all()
-        for run in stranded:
-            state = dispatcher.job_state(run)
-            if state is None:
-                dispatcher.enqueue(run)
-                report["requeued"].append(run.id)
-            elif state.startswith("failed"):
-                session.execute(update(Run).where(Run.id == run.id, Run.status == RunStatus.QUEUED).values(
-                    status=RunStatus.FAILED, finished_at=now, error=f"the worker could not start the job ({state})"))
-                report["failed"].append(run.id)
-        session.commit()
-    return report
 
 
 EXECUTE_RUN = "service.runs.handlers.execute_run"  # what a worker imports by name; nothing else travels
@@ -82,6 +54,8 @@ class RQDispatcher:
         except NoSuchJobError:
             return None
         status = job.get_status(refresh=False)
+        if status == JobStatus.FINISHED:
+            return None  # the ticket was used: whatever it could do is done
         if status == JobStatus.QUEUED and job.get_position() is None:
             return None  # taken off the queue by a worker that died before it could start it
         if status == JobStatus.STARTED and job.started_at is not None and (
@@ -91,12 +65,3 @@ class RQDispatcher:
             info = (job.latest_result().exc_string if job.latest_result() else None) or str(status)  # type: ignore[union-attr]
             return f"failed: {info.strip().splitlines()[-1]}"
         return "pending"
-
-
-def make_dispatcher(settings: Settings) -> Dispatcher:
-    """RQ when Redis is configured, else the embedded threads."""
-    if settings.redis_url:
-        return RQDispatcher(settings)
-    from service.runs.embedded import EmbeddedDispatcher
-
-    return EmbeddedDispatcher(settings)

@@ -20,11 +20,13 @@ import logging
 import os
 import socket
 import threading
+import time
 import traceback
 from collections.abc import Callable
 from typing import Any, ClassVar, Protocol
 
 from sqlalchemy import Engine, func, or_, select, update
+from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session, sessionmaker
 
 from agents.base import Agent
@@ -32,7 +34,6 @@ from machine_interface.config import AnyMachineConfig, get_machine_config
 from machine_interface.errors import FencedOut
 from service.db.engine import make_engine, make_sessionmaker
 from service.db.models import (
-    ACTIVE_STATUSES,
     LIVE_STATUSES,
     Run,
     RunStatus,
@@ -42,7 +43,7 @@ from service.db.models import (
 from service.fencing import LeaseLost, SqlWriteGuard, claim_machine
 from service.locks import LocalMachineLock, MachineLock, RedisMachineLock, redis_client
 from service.machine_state import make_shared_env
-from service.runs.requests import preempted_run
+from service.runs.line import Claim, run_by, uses_machine
 from service.settings import Settings
 from service.store import Recorder, RunCancelled, save_policy
 
@@ -63,11 +64,6 @@ def engine_for(url: str) -> Engine:
 
 def worker_name() -> str:
     return f"{socket.gethostname()}:{os.getpid()}:{threading.current_thread().name}"
-
-
-def uses_machine(run: Run) -> bool:
-    """Offline training (on a dataset) is the only kind that leaves the machine alone."""
-    return not (run.kind == "train" and run.dataset_id is not None)
 
 
 # -- liveness ----------------------------------------------------------------------------------
@@ -133,10 +129,31 @@ class Heartbeat:
                 traceback.print_exc()
 
 
+FINISH_RETRY_S = 120.0  # how long a job waits for the database to take its run's end
+
+# when a reap of each database last failed (monotonic): the database was away, and so were the beats
+_reap_failed_at: dict[str, float] = {}
+
+
 def reap_stale_runs(sessions: sessionmaker[Session], stale_after_s: float, now: dt.datetime | None = None) -> list[int]:
-    """Mark running runs whose heartbeat stopped as failed: their worker died (kill -9, host loss)."""
-    now = now or utcnow()
+    """Mark running runs whose heartbeat stopped as failed: their worker died (kill -9, host loss).
+
+    For `stale_after_s` after a reap in this process found the database away, a missed beat proves nothing
+    (no worker could write one): runs are reaped again once the living have had that long to beat."""
+    bind = sessions.kw.get("bind")
+    database = str(bind.url) if bind is not None else ""
+    try:
+        return _reap(sessions, stale_after_s, now or utcnow(), _reap_failed_at.get(database))
+    except DBAPIError:
+        _reap_failed_at[database] = time.monotonic()
+        raise
+
+
+def _reap(sessions: sessionmaker[Session], stale_after_s: float, now: dt.datetime, failed_at: float | None
+          ) -> list[int]:
     cutoff = now - dt.timedelta(seconds=stale_after_s)
+    if failed_at is not None and time.monotonic() - failed_at < stale_after_s:
+        cutoff = dt.datetime.min.replace(tzinfo=dt.UTC)  # nothing is stale yet
     with sessions() as session:
         # FOR NO KEY UPDATE (key_share): a frozen worker's uncommitted audit or transition row holds a
         # foreign-key lock (FOR KEY SHARE) on its run row, which FOR UPDATE would skip while it sleeps.
@@ -154,8 +171,18 @@ def reap_stale_runs(sessions: sessionmaker[Session], stale_after_s: float, now: 
                 f"worker {run.worker} stopped sending heartbeats (last at {last}); presumed dead. "
                 "Recorded transitions and checkpoints are kept; POST /runs/{id}/resume continues a training."
             )
+        # a run its own process waits to claim (`correct --local`) keeps its place only while that process lives
+        waiting = session.scalars(select(Run).where(
+            Run.status == RunStatus.QUEUED, Run.kind == "correct",
+            or_(Run.heartbeat_at < cutoff, (Run.heartbeat_at.is_(None)) & (Run.queued_at < cutoff)),
+        ).with_for_update(skip_locked=True, key_share=True)).all()
+        abandoned = [run for run in waiting if run_by(run) is not None]
+        for run in abandoned:
+            run.status, run.finished_at = RunStatus.FAILED, now
+            run.error = (f"{run_by(run)}, which was to run it, stopped waiting for its turn (no sign of it since "
+                         f"{(run.heartbeat_at or run.queued_at).isoformat()}); nothing was written")
         session.commit()
-        return [run.id for run in stale]
+        return [run.id for run in [*stale, *abandoned]]
 
 
 # -- the job -----------------------------------------------------------------------------------
@@ -219,25 +246,30 @@ class RunJob:
             return int(session.scalar(select(func.count()).where(TransitionRow.run_id == (run_id or self.run_id)))
                        or 0)
 
-    def claim(self) -> bool:
-        me = worker_name()
-        with self.sessions() as session:
-            result = session.execute(
-                update(Run).where(Run.id == self.run_id, Run.status == RunStatus.QUEUED).values(
-                    status=RunStatus.RUNNING, worker=me, started_at=utcnow(), heartbeat_at=utcnow(),
-                    attempts=Run.attempts + 1, error=None, finished_at=None,
-                )
-            )
-            session.commit()
-            if not result.rowcount:  # type: ignore[attr-defined]
-                return False
-            attempt = session.scalar(select(Run.attempts).where(Run.id == self.run_id))
-        self.heartbeat.claim = (me, int(attempt or 0))
-        return True
+    def adopt(self, claim: Claim) -> None:
+        """This job's claim of the run (service.runs.line.claim_turn made it): what its beats and its end
+        must still match, so a reaped attempt never writes over a later one."""
+        self.heartbeat.claim = (claim.worker, claim.attempt)
 
     def finish(self, status: RunStatus, error: str | None = None, **values: Any) -> None:
-        """End this job's claim of the run. A fenced-out job whose run was already reaped adds its
-        reason to the reaper's; it never overwrites a later attempt's state."""
+        """End this job's claim of the run, waiting out a database that does not answer (up to
+        FINISH_RETRY_S): the run's end is written by the job that knows it, not guessed later by the reaper."""
+        delay, deadline = 0.5, time.monotonic() + FINISH_RETRY_S
+        while True:
+            try:
+                self._finish(status, error, **values)
+                return
+            except DBAPIError as exc:
+                if time.monotonic() + delay > deadline:
+                    raise
+                log.warning("run %s: could not write its end (%s): the database is away; again in %.1f s",
+                            self.run_id, type(exc).__name__, delay)
+                time.sleep(delay)
+                delay = min(2 * delay, 5.0)
+
+    def _finish(self, status: RunStatus, error: str | None = None, **values: Any) -> None:
+        """A fenced-out job whose run was already reaped adds its reason to the reaper's; it never
+        overwrites a later attempt's state."""
         worker, attempt = self.heartbeat.claim or (None, None)
         mine = (Run.worker == worker, Run.attempts == attempt)
         with self.sessions() as session:
@@ -253,18 +285,19 @@ class RunJob:
                     reaped.error = f"{reaped.error or ''} The job woke up after it was reaped: {error}".strip()
             session.commit()
 
-    def execute(self, handler_for: HandlerChooser) -> str:
-        """Claim, take the machine, let the handler `handler_for` picks do the work, finish."""
-        if not self.claim():
-            return self.run().status  # cancelled while queued, or another worker has it
+    def execute(self, claim: Claim, handler_for: HandlerChooser) -> str:
+        """Take the machine the claim gave this run, let the handler `handler_for` picks do the work, finish."""
+        self.adopt(claim)
         run = self.run()
         lock: MachineLock | None = None
         try:
             with self.heartbeat:
                 if uses_machine(run):
                     lock = self._machine_lock(run)
+                    # the line gave this run the machine: the lock is free, or a pre-empted training's until its
+                    # next step, or a stale holder's until its lease runs out
                     self.set_progress(phase="waiting for the machine")
-                    lock.acquire(self.cancel_requested, lambda: self._my_turn(run))
+                    lock.acquire(self.cancel_requested)
                     self.heartbeat.lock = lock
                     self.token = self._claim_token(run)
                 self.set_progress(phase="running")
@@ -280,13 +313,13 @@ class RunJob:
             self.finish(RunStatus.FAILED, error=f"{type(exc).__name__}: {exc}")
             return RunStatus.FAILED
         except (RunCancelled, InterruptedError):
-            self.checkpoint(run, "checkpoint")
-            self.finish(RunStatus.CANCELLED, error=None)
+            self._last_checkpoint(run)
+            self.finish(RunStatus.CANCELLED, error=None, metrics=self._stopped_metrics())
             return RunStatus.CANCELLED
         except Exception as exc:
             traceback.print_exc()
-            self.checkpoint(run, "checkpoint")
-            self.finish(RunStatus.FAILED, error=f"{type(exc).__name__}: {exc}")
+            self._last_checkpoint(run)
+            self.finish(RunStatus.FAILED, error=f"{type(exc).__name__}: {exc}", metrics=self._stopped_metrics())
             return RunStatus.FAILED
         finally:
             for recorder in self.recorders:
@@ -311,19 +344,6 @@ class RunJob:
             client = redis_client(self.settings.redis_url)
             return RedisMachineLock(client, self.settings.queue_prefix, run.machine, run.id, self.settings.lock_lease_s)
         return LocalMachineLock(run.machine, run.id)
-
-    def _my_turn(self, run: Run) -> bool:
-        """No earlier machine run of this machine is still queued or running (creation order, across workers).
-
-        A pre-empting correction goes first: the lock alone decides, which the training holds until it
-        pauses (runs queued between them wait for the training, which waits for the correction)."""
-        if preempted_run(run) is not None:
-            return True
-        with self.sessions() as session:
-            earlier = session.scalars(
-                select(Run).where(Run.machine == run.machine, Run.id < run.id, Run.status.in_(ACTIVE_STATUSES))
-            ).all()
-        return not any(uses_machine(other) for other in earlier)
 
     # machine access
     def machine_config(self, run: Run) -> AnyMachineConfig:
@@ -359,7 +379,7 @@ class RunJob:
         every guard, and the setting the machine was left at as this run's own."""
         lock, self._lent_lock = self._lent_lock, None
         if lock is not None:
-            lock.acquire(lambda: False, lambda: self._my_turn(run))
+            lock.acquire(lambda: False)  # the paused run kept its place: nothing else was claimed
             self.heartbeat.lock = lock
         self.token = self._claim_token(run)
         for guard in self.guards:
@@ -398,6 +418,24 @@ class RunJob:
         self.set_progress(intensity=float(info["intensity"]), machine_steps=self.machine_steps)
         if self.heartbeat.lost:
             raise LeaseLost(f"run stopped before its next write: {self.heartbeat.lost_reason}")
+
+    def _stopped_metrics(self) -> dict[str, Any]:
+        """What a run that stopped early left on the machine: its safety layer's report (where the abort's
+        restore went, `run.restored_to`, or why it failed, `run.restore_error`), beside the metrics so far."""
+        metrics: dict[str, Any] = {}
+        with contextlib.suppress(Exception):  # a report is for the operator; it never hides the run's end
+            metrics = dict(self.run().metrics or {})
+        if self.recorders:
+            with contextlib.suppress(Exception):
+                metrics["safety"] = self.recorders[-1].machine.report()
+        return metrics
+
+    def _last_checkpoint(self, run: Run) -> None:
+        """The weights of a run that stops early, if the database takes them: its end is written either way."""
+        try:
+            self.checkpoint(run, "checkpoint")
+        except DBAPIError as exc:
+            log.warning("run %s: its last checkpoint was not stored (%s)", self.run_id, type(exc).__name__)
 
     def checkpoint(self, run: Run, kind: str, metrics: dict[str, Any] | None = None) -> int | None:
         """Store the agent's weights as a policy of the run (`checkpoint` or `final`); its id."""

@@ -8,11 +8,10 @@ from __future__ import annotations
 import datetime as dt
 from typing import Any, Literal
 
-from sqlalchemy import select
 from sqlalchemy.orm import Session
 
 from service.db.models import ACTIVE_STATUSES, MachineLease, Run, RunStatus
-from service.runs.lifecycle import uses_machine
+from service.runs.line import machine_line, uses_machine
 
 
 def progress_text(run: Run) -> str:
@@ -66,18 +65,17 @@ def describe(session: Session, run: Run) -> str:
 
 
 def queued_behind(session: Session, run: Run) -> Run | None:
-    """The run a waiting machine run is behind: the one holding the machine, else the earliest waiting before it.
-
-    Machine runs go in creation order (service.runs.lifecycle: `_my_turn`); offline training waits for
-    no machine, and a run that is not waiting waits for nothing."""
+    """The run a waiting machine run is behind: the one holding the machine, else the one before it in the
+    machine's line (service.runs.line); offline training waits for no machine, and a run that is not
+    waiting waits for nothing."""
     if not waiting(session, run):
         return None
-    earlier = [r for r in session.scalars(
-        select(Run).where(Run.machine == run.machine, Run.id < run.id, Run.status.in_(ACTIVE_STATUSES))
-        .order_by(Run.id)).all() if uses_machine(r)]
-    holding = [r for r in earlier if not waiting(session, r)]
-    ahead = holding or earlier
-    return ahead[0] if ahead else None
+    line = machine_line(session, run.machine)
+    holding = [r for r in line if r.id != run.id and not waiting(session, r)]
+    if holding:
+        return holding[0]
+    position = next((i for i, r in enumerate(line) if r.id == run.id), None)
+    return line[position - 1] if position else None
 
 
 def busy_detail(session: Session, machine: str, busy: Run, hint: str | None = None) -> str:

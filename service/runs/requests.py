@@ -118,6 +118,7 @@ class CorrectOptions(_Options):
     seed: Seed | None = None
     hand_over_after: int | None = Field(None, ge=0)  # a policy's correction: the optimiser after N steps (0: never)
     preempts: int | None = None  # the training this correction pauses
+    run_by: str | None = None  # the process that runs it itself (`beamtune correct --local`); None: a worker
 
 
 class _Stored(Protocol):
@@ -227,9 +228,11 @@ class CorrectRun(_Request):
     policy: DbId | None = None
     hand_over_after: int | None = Field(None, ge=0, le=10_000)
     preempts: int | None = None
+    run_by: str | None = None
 
     def options(self) -> CorrectOptions:
-        return CorrectOptions(seed=self.seed, hand_over_after=self.hand_over_after, preempts=self.preempts)
+        return CorrectOptions(seed=self.seed, hand_over_after=self.hand_over_after, preempts=self.preempts,
+                              run_by=self.run_by)
 
 
 RunRequest = Annotated[TrainRun | VerifyRun | CorrectRun, Field(discriminator="kind")]

@@ -175,7 +175,8 @@ def test_a_job_taken_by_a_worker_that_died_before_claiming_is_reconciled(pg_clea
     it): the queue no longer holds the job, no worker runs it; the reconciler enqueues it again.
     The dead worker is played by hand (popping the job id as its BLPOP would): the window is
     milliseconds wide and cannot be hit on purpose otherwise."""
-    from service.runs.dispatch import RQDispatcher, reconcile_queued
+    from service.runs.dispatch import RQDispatcher
+    from service.runs.reconcile import reconcile_queued
     from service.settings import Settings
     from tests.service.conftest import REDIS_URL
 

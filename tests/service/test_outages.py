@@ -12,10 +12,12 @@ connections (ALLOW_CONNECTIONS false, its sessions terminated), then takes them 
 
 from __future__ import annotations
 
+import datetime as dt
 import os
 import shutil
 import signal
 import subprocess
+import threading
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -26,6 +28,8 @@ import psycopg
 import pytest
 import redis
 from fastapi.testclient import TestClient
+from sqlalchemy import update
+from sqlalchemy.exc import DBAPIError
 
 from service import auth
 from service.api.app import create_app
@@ -116,9 +120,17 @@ def test_health_and_metrics_through_a_redis_restart(pg_clean: str, own_redis: Ow
         assert listed == [worker] and time.monotonic() - start < 5
         health = stack.http.get("/health").json()
         assert health["status"] == "ok" and health["redis"]["ok"] is True, health
+        assert [w["state"] for w in health["workers"]] == ["busy"], health  # not "WorkerStatus.BUSY"
         assert stack.workers[0].poll() is None, "the worker process died in the outage"
         assert _up(httpx.get(f"{stack.url}/metrics", timeout=10).text, "redis") == 1
-        stack.post(f"/runs/{run_id}/cancel")
+        # a killed worker is listed as lost once it has not beaten for a staleness period, not as busy
+        stack.workers[0].send_signal(signal.SIGKILL)
+        stack.workers[0].wait(10)
+        health = _until(lambda: (h := stack.http.get("/health").json())["lost_workers"] and h, 30,
+                        "the killed worker listed as lost")
+        assert health["workers"] == [] and health["status"] == "degraded", health
+        assert [w["name"] for w in health["lost_workers"]] == [worker]
+        assert health["lost_workers"][0]["state"].startswith("lost: no heartbeat since "), health
     finally:
         stack.close()
 
@@ -174,3 +186,69 @@ def test_health_and_metrics_through_a_database_outage(own_database: tuple[str, s
         metrics = client.get("/metrics", headers=key)
         assert metrics.status_code == 200 and _up(metrics.text, "database") == 1
         assert client.get("/api/v1/runs", headers=key).status_code == 200
+
+
+def _running_run(url: str, heartbeat_age_s: float) -> int:
+    from service.db.models import Run, RunStatus, utcnow
+
+    engine = make_engine(url)
+    with make_sessionmaker(engine)() as session:
+        run = Run(kind="train", machine="fermi-sim", algorithm="quadfit", status=RunStatus.RUNNING, worker="w",
+                  attempts=1, started_at=utcnow(), heartbeat_at=utcnow() - dt.timedelta(seconds=heartbeat_age_s))
+        session.add(run)
+        session.commit()
+        run_id = int(run.id)
+    engine.dispose()
+    return run_id
+
+
+def test_runs_are_not_reaped_for_beats_missed_while_the_database_was_away(own_database: tuple[str, str]) -> None:
+    """After an outage every heartbeat is old: its workers could not write one. The reaper failed their
+    runs as "stopped sending heartbeats" while the workers lived; now it waits a staleness period first."""
+    from service.db.models import Run
+    from service.runs.lifecycle import reap_stale_runs
+
+    name, url = own_database
+    stale_s = 1.0
+    run_id = _running_run(url, heartbeat_age_s=0)
+    engine = make_engine(url)
+    sessions = make_sessionmaker(engine)
+    _database_down(name, True)
+    try:
+        with pytest.raises(DBAPIError):
+            reap_stale_runs(sessions, stale_s)
+    finally:
+        _database_down(name, False)
+    with sessions() as session:  # the beats missed during the outage
+        session.execute(update(Run).where(Run.id == run_id).values(heartbeat_at=Run.heartbeat_at - dt.timedelta(
+            seconds=10)))
+        session.commit()
+    assert reap_stale_runs(sessions, stale_s) == []  # the living have not had a period to beat yet
+    time.sleep(stale_s + 0.2)
+    assert reap_stale_runs(sessions, stale_s) == [run_id]  # no beat since: presumed dead
+    engine.dispose()
+
+
+def test_a_job_writes_its_own_end_once_the_database_is_back(own_database: tuple[str, str]) -> None:
+    """A run that ended while the database was away was left `running` for the reaper to fail with the
+    wrong reason; the job now waits for the database to take its end."""
+    from service.db.models import Run, RunStatus
+    from service.runs.lifecycle import RunJob
+    from service.runs.line import Claim
+
+    name, url = own_database
+    run_id = _running_run(url, heartbeat_age_s=0)
+    engine = make_engine(url)
+    job = RunJob(run_id, engine, Settings(database_url=url, redis_url=None))
+    job.adopt(Claim(run_id, "w", 1))
+    _database_down(name, True)
+    back = threading.Timer(1.5, _database_down, args=(name, False))
+    back.start()
+    try:
+        job.finish(RunStatus.SUCCEEDED, metrics={"steps": 3})
+    finally:
+        back.join()
+    with make_sessionmaker(engine)() as session:
+        run = session.get_one(Run, run_id)
+        assert (run.status, run.metrics, run.error) == (RunStatus.SUCCEEDED, {"steps": 3}, None)
+    engine.dispose()

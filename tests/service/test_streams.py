@@ -97,7 +97,8 @@ def test_many_streams_leave_the_api_responsive_and_the_cap_answers_429(db_url: s
     run_id = _running_run(db_url)
     keys = {f"viewer{i}": "viewer" for i in range(KEYS)} | {"extra": "viewer"}
     env = {"BEAMTUNE_MAX_STREAMS_PER_KEY": str(PER_KEY), "BEAMTUNE_MAX_STREAMS": str(TOTAL),
-           "BEAMTUNE_STALE_AFTER_S": "3600"}
+           "BEAMTUNE_OPERATOR_STREAMS": "0", "BEAMTUNE_STALE_AFTER_S": "3600"}  # the caps, all slots viewers'
+
     with serve_api(tmp_path, keys, database_url=db_url, env=env) as (base, tokens):
         seen = asyncio.run(_streams(base, tokens, run_id))
     status, detail = seen["per_key"]  # type: ignore[misc]
@@ -106,3 +107,24 @@ def test_many_streams_leave_the_api_responsive_and_the_cap_answers_429(db_url: s
     assert status == 429 and f"BEAMTUNE_MAX_STREAMS={TOTAL}" in detail, detail
     assert seen["latency"] < 1.0, f"/health and GET /runs/{{id}} took {seen['latency']:.2f} s with {TOTAL} streams"
     assert seen["reopened"] == 200
+
+
+def test_viewers_cannot_take_the_slots_kept_for_operators() -> None:
+    """100 viewer streams used to lock an operator out of the live view: the cap was one for all roles."""
+    from fastapi import HTTPException
+
+    from service.api.streams import StreamSlots
+
+    slots = StreamSlots()
+    for i in range(9):
+        slots.take(f"viewer-{i}", per_key=10, total=10, reserve=1, viewer=True)
+    with pytest.raises(HTTPException) as refused:
+        slots.take("viewer-9", per_key=10, total=10, reserve=1, viewer=True)
+    assert refused.value.status_code == 429 and "BEAMTUNE_OPERATOR_STREAMS=1" in refused.value.detail
+    slots.take("operator", per_key=10, total=10, reserve=1)  # the kept slot
+    with pytest.raises(HTTPException) as full:
+        slots.take("admin", per_key=10, total=10, reserve=1)
+    assert "BEAMTUNE_MAX_STREAMS=10" in full.value.detail
+    slots.give_back("viewer-0", viewer=True)
+    slots.take("viewer-9", per_key=10, total=10, reserve=1, viewer=True)
+    assert slots.viewers == 9 and slots.total == 10

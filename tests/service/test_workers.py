@@ -210,6 +210,8 @@ def test_machine_jobs_never_interleave_and_busy_correct_is_409(stack: Stack) -> 
     stack.wait(first, until=("running",))
     r = stack.post("/machines/fermi-sim/correct", json={"max_steps": 5})  # busy: 409 unless queue=true
     assert r.status_code == 409 and f"busy: run {first} (train quadfit, " in r.json()["detail"], r.text
+    # the second waits in the machine's line, not in a worker: no worker holds a run it cannot start
+    assert stack.run(second)["status"] == "queued" and stack.run(second)["worker"] is None
     assert stack.wait(first)["status"] == "succeeded"
     assert stack.wait(second)["status"] == "succeeded"
     sessions = make_sessionmaker(make_engine(stack.settings.database_url))
@@ -219,7 +221,6 @@ def test_machine_jobs_never_interleave_and_busy_correct_is_409(stack: Stack) -> 
         ).all()
     switches = sum(1 for a, b in itertools.pairwise(order) if a != b)
     assert switches == 1 and order[0] == first, "writes of the two machine jobs interleaved (or ran out of order)"
-    assert stack.run(first)["worker"] != stack.run(second)["worker"]  # both workers were busy, one waited
 
 
 def test_a_correction_preempts_a_training_across_workers(stack: Stack) -> None:
@@ -271,6 +272,10 @@ def test_cancel_kill_and_resume(stack: Stack) -> None:
     assert stack.post(f"/runs/{run_id}/cancel").status_code == 202
     cancelled = stack.wait(run_id, timeout=15)
     assert cancelled["status"] == "cancelled"
+    # where the cancel left the machine: on_abort's restore took it back to the run's start
+    machine_run = cancelled["metrics"]["safety"]["run"]
+    assert machine_run["aborted_with"] == "restore_start" and machine_run["restore_error"] is None, machine_run
+    assert machine_run["restored_to"] == machine_run["start_setting"], machine_run
     kept = stack.transitions(run_id)
     time.sleep(0.5)
     assert stack.transitions(run_id) == kept

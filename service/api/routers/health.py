@@ -1,15 +1,23 @@
-"""GET /health: database, Redis and workers, for operators and load balancers."""
+"""GET /health: database, Redis, workers and the machines' lines, for operators and load balancers.
+
+"degraded" when a part does not answer, when no worker is alive, or when a machine has runs in line and
+no progress for longer than a lock lease (service.runs.line.stalled_machines): each says why."""
 
 from __future__ import annotations
 
+import datetime as dt
 from typing import Any
 
 from fastapi import APIRouter
 from sqlalchemy import text
 
 from service.api.deps import StateDep
+from service.db.engine import make_sessionmaker
 from service.db.migrate import current_revision
+from service.db.models import utcnow
 from service.locks import redis_client
+from service.runs.line import stalled_machines
+from service.worker import state_name
 
 router = APIRouter(tags=["health"])
 
@@ -22,6 +30,15 @@ def health(state: StateDep) -> dict[str, Any]:
             connection.execute(text("SELECT 1"))
         revision = current_revision(state.engine)
         report["database"] = {"ok": True, "dialect": state.engine.dialect.name, "revision": revision}
+        with make_sessionmaker(state.engine)() as session:
+            stalls = stalled_machines(session, state.settings.lock_lease_s)
+        report["stalled"] = [
+            {"machine": s.machine, "queued": s.queued, "since": s.since.isoformat(), "holder": s.holder,
+             "detail": f"{s.queued} run(s) in line and no progress for {s.seconds:.0f} s"
+                       + (f" (run {s.holder} holds the machine)" if s.holder is not None else "")}
+            for s in stalls]
+        if stalls:
+            report["status"] = "degraded"
     except Exception as exc:
         report["database"] = {"ok": False, "error": str(exc).splitlines()[0]}
         report["status"] = "degraded"
@@ -38,15 +55,24 @@ def health(state: StateDep) -> dict[str, Any]:
             client.ping()
             queues = {state.settings.machine_queue, state.settings.offline_queue}
             # after a Redis restart, workers register again within seconds (service.worker.BeamtuneWorker)
-            workers = [
-                {"name": w.name, "queues": w.queue_names(), "state": str(w.get_state())}
-                for w in Worker.all(connection=client)
-                if queues & set(w.queue_names())
-            ]
+            # a worker beats every second, busy or not (service.worker); one silent for longer than a run's
+            # staleness limit was killed: it is listed apart, not as busy
+            now, lost_after = utcnow(), dt.timedelta(seconds=state.settings.stale_after_s)
+            workers, lost = [], []
+            for w in Worker.all(connection=client):
+                if not queues & set(w.queue_names()):
+                    continue
+                entry = {"name": w.name, "queues": w.queue_names(), "state": state_name(w.get_state())}
+                beat = None if w.last_heartbeat is None else w.last_heartbeat.replace(tzinfo=dt.UTC)
+                if beat is not None and now - beat > lost_after:
+                    lost.append({**entry, "state": f"lost: no heartbeat since {beat.isoformat()}"})
+                else:
+                    workers.append(entry)
         finally:
             client.close()
         report["redis"] = {"ok": True, "mode": "rq"}
         report["workers"] = workers
+        report["lost_workers"] = lost
         if not workers:
             report["status"] = "degraded"
     except Exception as exc:

@@ -77,17 +77,21 @@ async def run_events(
 ) -> StreamingResponse:
     """Server-sent events for a run's live view; the stream ends with `end` when the run does.
 
-    At most BEAMTUNE_MAX_STREAMS_PER_KEY streams per API key and BEAMTUNE_MAX_STREAMS in all (429 beyond)."""
+    At most BEAMTUNE_MAX_STREAMS_PER_KEY streams per API key and BEAMTUNE_MAX_STREAMS in all, of which
+    viewers may take all but BEAMTUNE_OPERATOR_STREAMS (429 beyond)."""
     settings = state.settings
-    state.streams.take(principal.name, settings.max_streams_per_key, settings.max_streams)
+    viewer = principal.role == "viewer"
+    state.streams.take(principal.name, settings.max_streams_per_key, settings.max_streams,
+                       reserve=settings.operator_streams, viewer=viewer)
     try:
         if not await state.streams.read(lambda: _exists(state.sessions, run_id)):
             raise not_found("run", run_id)
     except BaseException:
-        state.streams.give_back(principal.name)
+        state.streams.give_back(principal.name, viewer)
         raise
-    return SlotStream(event_stream(state, run_id, interval), release=lambda: state.streams.give_back(principal.name),
-                      media_type="text/event-stream", headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
+    return SlotStream(event_stream(state, run_id, interval),
+                      release=lambda: state.streams.give_back(principal.name, viewer), media_type="text/event-stream",
+                      headers={"Cache-Control": "no-cache", "X-Accel-Buffering": "no"})
 
 
 class Advice(BaseModel):

@@ -27,7 +27,7 @@ from service.db.models import ACTIVE_STATUSES, FINISHED_STATUSES, Policy, Run, R
 from service.machine_state import FaultRequest, NotSimulated, inject_fault, read_machine
 from service.runs.correction import correction_summary
 from service.runs.create import create_run, machine_busy, submit
-from service.runs.lifecycle import uses_machine
+from service.runs.line import uses_machine
 from service.runs.read import busy_detail, describe, waiting
 from service.runs.requests import CorrectRun, preempted_run
 from service.runs.view import run_out
@@ -73,8 +73,9 @@ async def machine_state(name: str, state: StateDep) -> Response:
     `poll_cache_s` share one look (service.api.polled_views): a real machine is read once, not per screen."""
     body = state.views.get(("machine", name))
     if body is None:
+        read_at = time.monotonic()
         body = await run_in_threadpool(_machine_state_json, state, name)
-        state.views.put(("machine", name), body)
+        state.views.put(("machine", name), body, read_at)
     return Response(body, media_type="application/json")
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from typing import Annotated, Any
 
 from fastapi import APIRouter, HTTPException, Query, Response
@@ -12,7 +13,7 @@ from sqlalchemy import func, select, update
 from service.api.deps import AppState, PrincipalDep, SessionDep, StateDep
 from service.api.errors import not_found
 from service.api.schemas import DbId, EpisodeOut, Limit, Offset, Page, TransitionOut
-from service.db.models import ACTIVE_STATUSES, Episode, Run, RunStatus, TransitionRow
+from service.db.models import ACTIVE_STATUSES, Episode, Run, RunStatus, TransitionRow, utcnow
 from service.runs.create import create_run, submit
 from service.runs.requests import RunCreate, RunKind
 from service.runs.view import RunOut, run_out
@@ -63,8 +64,9 @@ async def get_run(run_id: DbId, state: StateDep) -> Response:
     else one primary-key read on a short-lived session in the thread pool."""
     body = state.views.get(("run", run_id))
     if body is None:
+        read_at = time.monotonic()
         body = await run_in_threadpool(_run_json, state, run_id)
-        state.views.put(("run", run_id), body)
+        state.views.put(("run", run_id), body, read_at)
     return Response(body, media_type="application/json")
 
 
@@ -117,16 +119,17 @@ def transitions(
 @router.post("/{run_id}/cancel", status_code=202)
 def cancel(run_id: DbId, state: StateDep, session: SessionDep, _: PrincipalDep) -> RunOut:
     """Queued: cancelled at once. Running: the job stops before its next machine step."""
-    state.views.forget(("run", run_id))
     run = _get(session, run_id)
     if run.status not in ACTIVE_STATUSES:
         raise HTTPException(409, detail=f"run {run_id} is {run.status}; only queued or running runs can be cancelled")
     session.execute(update(Run).where(Run.id == run_id).values(cancel_requested=True))
     session.execute(update(Run).where(Run.id == run_id, Run.status == RunStatus.QUEUED)
-                    .values(status=RunStatus.CANCELLED))
+                    .values(status=RunStatus.CANCELLED, finished_at=utcnow()))
     session.commit()
+    # after the commit: a poller that read the row before it must not put the old answer back
+    state.views.forget(("run", run_id))
     session.refresh(run)
-    return RunOut.model_validate(run)
+    return run_out(session, run)
 
 
 @router.post("/{run_id}/resume", status_code=202)
@@ -137,6 +140,9 @@ def resume(run_id: DbId, state: StateDep, session: SessionDep, _: PrincipalDep) 
         raise HTTPException(409, detail=f"only failed or cancelled training runs resume; run {run_id} is a "
                                         f"{run.status} {run.kind} run")
     run.status, run.cancel_requested, run.error, run.finished_at = RunStatus.QUEUED, False, None, None
-    state.views.forget(("run", run_id))
-    submit(session, state.dispatcher, run)
+    run.queued_at = utcnow()  # the end of its machine's line: behind what was asked for while it was stopped
+    try:
+        submit(session, state.dispatcher, run)
+    finally:
+        state.views.forget(("run", run_id))  # after the commit (submit's, queued or failed), as for a cancel
     return run_out(session, run)

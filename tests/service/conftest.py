@@ -91,3 +91,18 @@ def _auth_off_for_service_tests() -> Iterator[None]:
     with pytest.MonkeyPatch.context() as mp:
         mp.setenv("BEAMTUNE_AUTH_DISABLED", "1")
         yield
+
+
+@pytest.fixture(params=["sqlite", "postgresql"])
+def database_at_0006(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
+    """An empty database for a migration test to take to revision 0006 and on (its own, on PostgreSQL)."""
+    if request.param == "sqlite":
+        yield f"sqlite:///{tmp_path / 'old.db'}"
+        return
+    name = f"beamtune_migrate_{os.getpid()}"
+    with psycopg.connect(PG_ADMIN, autocommit=True) as conn:
+        conn.execute(f"DROP DATABASE IF EXISTS {name} WITH (FORCE)")
+        conn.execute(f"CREATE DATABASE {name}")
+    yield _pg_url(name)
+    with psycopg.connect(PG_ADMIN, autocommit=True) as conn:
+        conn.execute(f"DROP DATABASE IF EXISTS {name} WITH (FORCE)")

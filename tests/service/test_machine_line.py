@@ -13,6 +13,7 @@ from typing import Any
 
 import pytest
 import redis
+import sqlalchemy as sa
 from fastapi.testclient import TestClient
 from sqlalchemy import Engine, select, update
 
@@ -243,3 +244,34 @@ def test_a_resumed_training_no_longer_deadlocks_the_machine(pg_url: str, tmp_pat
     started = {run: dt.datetime.fromisoformat(done[run]["started_at"]) for run in done}
     ended = {run: dt.datetime.fromisoformat(done[run]["finished_at"]) for run in done}
     assert ended[b] <= started[c] and ended[c] <= started[a], (started, ended)
+
+
+def test_the_migration_gives_stored_runs_their_created_time_as_queued_time_and_back(database_at_0006: str) -> None:
+    from alembic import command
+
+    from service.db import migrate
+
+    url = database_at_0006
+    migrate.upgrade(url, "0007")
+    engine = make_engine(url)
+    runs = sa.table("runs", sa.column("id", sa.Integer), sa.column("kind", sa.String),
+                    sa.column("machine", sa.String), sa.column("algorithm", sa.String),
+                    sa.column("status", sa.String), sa.column("options", sa.JSON), sa.column("budget", sa.Integer),
+                    sa.column("params", sa.JSON), sa.column("progress", sa.JSON), sa.column("metrics", sa.JSON),
+                    sa.column("attempts", sa.Integer), sa.column("cancel_requested", sa.Boolean),
+                    sa.column("created_at", sa.DateTime(timezone=True)))
+    created = [T0 + dt.timedelta(seconds=s) for s in (5, 1)]
+    with engine.begin() as conn:
+        for when in created:
+            conn.execute(runs.insert().values(kind="correct", machine="fermi-sim", algorithm="x", status="queued",
+                                              options={}, budget=1, params={}, progress={}, metrics={}, attempts=0,
+                                              cancel_requested=False, created_at=when))
+    migrate.upgrade(url, "0008")
+    with make_sessionmaker(engine)() as session:
+        queued = session.scalars(select(Run.queued_at).order_by(Run.id)).all()
+        assert [q.replace(tzinfo=dt.UTC) for q in queued] == created
+        assert [r.id for r in machine_line(session, "fermi-sim")] == [2, 1]  # the line goes by that time
+    command.downgrade(migrate.alembic_config(url), "0007")
+    with engine.connect() as conn:
+        assert "queued_at" not in [c["name"] for c in sa.inspect(conn).get_columns("runs")]
+    engine.dispose()

@@ -7,13 +7,10 @@ migration 0007 turns the old free-form options into the typed shape on SQLite an
 from __future__ import annotations
 
 import datetime as dt
-import os
 import re
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
-import psycopg
 import pytest
 import sqlalchemy as sa
 
@@ -32,7 +29,6 @@ from service.runs.requests import (
     verify_options,
 )
 from service.settings import Settings
-from tests.service.conftest import PG_ADMIN, _pg_url
 
 REPO = Path(__file__).resolve().parents[2]
 PARSER = REPO / "service" / "runs" / "requests.py"
@@ -132,20 +128,6 @@ OLD_OPTIONS: list[tuple[str, dict[str, Any], dict[str, Any]]] = [
     ("correct", {"hand_over_after": 10, "preempts": 2, "seed": 0, "checkpoint_every": 100},
      {"hand_over_after": 10, "preempts": 2, "seed": 0}),
 ]
-
-
-@pytest.fixture(params=["sqlite", "postgresql"])
-def database_at_0006(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator[str]:
-    if request.param == "sqlite":
-        yield f"sqlite:///{tmp_path / 'old.db'}"
-        return
-    name = f"beamtune_migrate_{os.getpid()}"
-    with psycopg.connect(PG_ADMIN, autocommit=True) as conn:
-        conn.execute(f"DROP DATABASE IF EXISTS {name} WITH (FORCE)")
-        conn.execute(f"CREATE DATABASE {name}")
-    yield _pg_url(name)
-    with psycopg.connect(PG_ADMIN, autocommit=True) as conn:
-        conn.execute(f"DROP DATABASE IF EXISTS {name} WITH (FORCE)")
 
 
 def test_the_migration_types_the_stored_options_and_back(database_at_0006: str) -> None:

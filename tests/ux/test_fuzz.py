@@ -2,7 +2,9 @@
 no 500s, every response conforms to the documented schema and content type.
 
 Bounded (a few examples per operation) so it fits the suite; embedded mode on SQLite. Random
-strings almost never name a real machine, so the fuzzer does not start machine jobs.
+strings almost never name a real machine, so the fuzzer does not start machine jobs. The long run
+(`python -m benchmarks.api_fuzz`) calls this file again and again with an operator key and fresh seeds
+(BEAMTUNE_FUZZ_ROLE, BEAMTUNE_FUZZ_RANDOM).
 """
 
 from __future__ import annotations
@@ -21,11 +23,13 @@ from tests.databases import migrated_sqlite
 from tests.ux.conftest import serve_api
 
 EXAMPLES = int(os.environ.get("BEAMTUNE_FUZZ_EXAMPLES", "8"))
+ROLE = os.environ.get("BEAMTUNE_FUZZ_ROLE", "admin")
+RANDOM = os.environ.get("BEAMTUNE_FUZZ_RANDOM") == "1"  # the seed from --hypothesis-seed, not derandomized
 
 
 @pytest.fixture(scope="module")
 def live(tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, str]]:
-    with serve_api(tmp_path_factory.mktemp("fuzz"), {"fuzzer-7f3a9c": "admin"}) as (base, tokens):
+    with serve_api(tmp_path_factory.mktemp("fuzz"), {"fuzzer-7f3a9c": ROLE}) as (base, tokens):
         yield base, tokens["fuzzer-7f3a9c"]
 
 
@@ -45,7 +49,7 @@ schema = schemathesis.openapi.from_dict(_openapi())
 
 @pytest.mark.slow
 @schema.parametrize()
-@settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=list(HealthCheck), derandomize=True)
+@settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=list(HealthCheck), derandomize=not RANDOM)
 def test_api_fuzz(case: schemathesis.Case, live: tuple[str, str]) -> None:
     base, token = live
     if case.path.endswith("/events"):

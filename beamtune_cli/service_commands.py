@@ -192,8 +192,9 @@ def scheduler(
 ) -> None:
     """Fire due cron schedules and drive their train -> verify -> promote pipelines; fail dead runs."""
     from service.db.engine import make_sessionmaker
+    from service.locks import redis_client
     from service.runs.dispatch import make_dispatcher
-    from service.scheduler import Scheduler, run_forever
+    from service.scheduler import Scheduler, SchedulerHeartbeat, run_forever
     from service.settings import get_settings
 
     settings = get_settings()
@@ -204,9 +205,11 @@ def scheduler(
         return
     _ready(f"scheduler ready: a tick every {interval:g} s; database {engine.url.render_as_string(hide_password=True)}; "
            f"{_jobs_line(settings)}")
+    heartbeat = None if settings.redis_url is None else SchedulerHeartbeat(
+        redis_client(settings.redis_url, socket_timeout=2, socket_connect_timeout=2), settings.queue_prefix)
     stop = threading.Event()
     try:
-        run_forever(sched, interval, stop)
+        run_forever(sched, interval, stop, heartbeat=heartbeat)
     except KeyboardInterrupt:
         stop.set()
 

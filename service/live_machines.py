@@ -47,6 +47,7 @@ from machine_interface.config import AnyMachineConfig
 from machine_interface.protocol import ObjectiveReading
 from machine_interface.success import SuccessRule
 from service.db.models import ACTIVE_STATUSES, Run, TransitionRow
+from service.loops import TickGuard
 from service.machine_state import read_machine
 from service.runs.lifecycle import uses_machine
 from service.runs.read import describe, preempted_by, waiting
@@ -126,10 +127,13 @@ class MachineSampler:
 
     # -- sampling --------------------------------------------------------------------------------
     def _loop(self) -> None:
+        # a tick's own failures are kept for the view; anything else it raises is logged and backed off, so
+        # the sampler goes on (service.loops)
+        guard = TickGuard(f"live view of {self.config.name}", log)
         try:
             while True:
-                self.tick()
-                if self._stop.wait(self.period_s) or time.monotonic() - self._looked > self.idle_stop_s:
+                guard.run(self.tick)
+                if self._stop.wait(guard.delay(self.period_s)) or time.monotonic() - self._looked > self.idle_stop_s:
                     return
         finally:
             if self.share is not None and self.leading:

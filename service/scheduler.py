@@ -15,22 +15,36 @@ comparison on those starts shows it better at the schedule's `promotion_alpha` (
 margin noise cannot fake). The new policy's verification stops as soon as it can no longer be
 verified, and then the active one is not verified at all: on a real machine the verifications are
 most of a re-training's machine time (`bench shift`). Promotions are audited.
+
+A schedule whose machine is not in the machines file (removed since the schedule was made) is skipped:
+it does not fire, its next due time moves on, and the other schedules fire as usual; the problem is
+logged once when it appears (and when it clears), and shown where an operator looks
+(`schedule_problems`: `GET /schedules` and `/health`). `run_forever` survives every error of a tick
+(service.loops) and, with Redis, leaves a heartbeat that `/health` reads (`SchedulerHeartbeat`).
 """
 
 from __future__ import annotations
 
 import contextlib
 import datetime as dt
+import json
+import logging
+import os
+import socket
 import threading
-from collections.abc import Callable
+import time
+from collections.abc import Callable, Iterable
 from typing import Any, Literal
 
 import numpy as np
+import redis
 from croniter import CroniterBadDateError, croniter
 from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
+from machine_interface.errors import ConfigError
 from service.db.models import FINISHED_STATUSES, Policy, Run, RunStatus, Schedule, utcnow
+from service.loops import TickGuard, one_line, run_every
 from service.promotion import paired_comparison
 from service.runs.create import create_run
 from service.runs.dispatch import Dispatcher, reconcile_queued
@@ -40,16 +54,18 @@ from service.runs.requests import (
     DEFAULT_VERIFY_EPISODES,
     FiredTrigger,
     PipelineStep,
+    RunSpecError,
     TrainRun,
     VerifyRun,
     schedule_options,
     verify_options,
 )
-from service.settings import Settings
+from service.settings import Settings, known_machines
 from service.store import activate_policy, active_policy, audit_event, verification
 
 FINISHED = FINISHED_STATUSES
 MEASURED = (RunStatus.SUCCEEDED, RunStatus.NOT_REACHED)  # a verification that ran to its end, whatever its rate
+log = logging.getLogger("beamtune.scheduler")
 
 
 def next_due(cron: str, after: dt.datetime) -> dt.datetime:
@@ -78,42 +94,79 @@ def _aware(value: dt.datetime | None) -> dt.datetime | None:
     return value.replace(tzinfo=dt.UTC) if value is not None and value.tzinfo is None else value
 
 
+def schedule_problems(settings: Settings, schedules: Iterable[Schedule]) -> dict[int, str]:
+    """Why each of `schedules` that cannot fire is skipped, by id: its machine is not in the machines file
+    (or the file cannot be read). Computed from the machines file on every read, so an edit of the file
+    shows at once, with nothing stored."""
+    try:
+        machines = known_machines(settings)
+    except ConfigError as exc:
+        return {s.id: f"the machines file cannot be read ({exc}); the schedule is skipped" for s in schedules}
+    return {s.id: f"machine '{s.machine}' is not in the machines file; the schedule is skipped"
+            for s in schedules if s.machine not in machines}
+
+
 class Scheduler:
     def __init__(self, sessions: sessionmaker[Session], dispatcher: Dispatcher, settings: Settings) -> None:
         self.sessions, self.dispatcher, self.settings = sessions, dispatcher, settings
+        self.skipped: dict[int, str] = {}  # schedule id -> why it was skipped, as last logged
+        self.refused: dict[int, str] = {}  # schedule id -> why its last firing was refused, until one is not
+        self.stalled: dict[int, str] = {}  # training run id -> why its pipeline cannot take its next step
 
     def tick(self, now: dt.datetime | None = None) -> dict[str, list[int]]:
-        now = now or utcnow()
+        now = _aware(now) or utcnow()
         # liveness is judged on the wall clock, whatever clock decides which schedules are due
         report = {"reaped": reap_stale_runs(self.sessions, self.settings.stale_after_s), "fired": [],
-                  "verifying": [], "decided": []}
+                  "verifying": [], "decided": [], "skipped": []}
         with contextlib.suppress(Exception):  # the queue may be down: the next tick (or the API) tries again
             report["requeued"] = reconcile_queued(self.sessions, self.dispatcher)["requeued"]
         with self.sessions() as session:
-            due = session.scalars(
-                select(Schedule).where(Schedule.enabled.is_(True), Schedule.next_due_at <= now)
+            enabled = session.scalars(
+                select(Schedule).where(Schedule.enabled.is_(True)).order_by(Schedule.id)
                 .with_for_update(skip_locked=True)
             ).all()
+            unfit = schedule_problems(self.settings, enabled)
+            problems = {s.id: self.refused[s.id] for s in enabled if s.id in self.refused} | unfit
             fired: list[Run] = []
-            for schedule in due:
-                fired.append(self._fire(session, schedule, now))
-                schedule.next_due_at = next_due(schedule.cron, now)
-            due_ids = {s.id for s in due}
-            triggered = session.scalars(
-                select(Schedule).where(Schedule.enabled.is_(True)).with_for_update(skip_locked=True)
-            ).all()
-            for schedule in triggered:
-                if schedule.id not in due_ids and schedule_options(schedule).trigger is not None:
-                    why = self._slower(session, schedule)
-                    if why is not None:
-                        fired.append(self._fire(session, schedule, now, trigger=why))
+            for schedule in enabled:
+                due_at = _aware(schedule.next_due_at)
+                due = due_at is not None and due_at <= now
+                if due:
+                    # skipped or fired, a due schedule's next due time moves on: a machine put back in the
+                    # file is not met with a burst of missed re-trainings
+                    schedule.next_due_at = next_due(schedule.cron, now)
+                if schedule.id in unfit:
+                    continue
+                trigger = None if due else self._slower(session, schedule)
+                if not due and trigger is None:
+                    continue
+                try:
+                    fired.append(self._fire(session, schedule, now, trigger=trigger))
+                except RunSpecError as exc:  # its params no longer pass today's checks: the others still fire
+                    self.refused[schedule.id] = problems[schedule.id] = (
+                        f"its training run is refused ({exc}); the schedule is skipped")
+                else:
+                    self.refused.pop(schedule.id, None)
+                    problems.pop(schedule.id, None)
             session.commit()
+        report["skipped"] = sorted(problems)
+        self._report_skipped(problems, {s.id: s.name for s in enabled})
         for run in fired:
             report["fired"].append(run.id)
             with contextlib.suppress(Exception):  # committed as queued: the reconciler enqueues it later
                 self.dispatcher.enqueue(run)
         report["verifying"], report["decided"] = self._advance(now)
         return report
+
+    def _report_skipped(self, problems: dict[int, str], names: dict[int, str]) -> None:
+        """Log a skipped schedule when its problem appears or changes, and when it clears; not every tick."""
+        for schedule_id, problem in problems.items():
+            if self.skipped.get(schedule_id) != problem:
+                log.warning("schedule '%s' (id %d): %s", names.get(schedule_id, "?"), schedule_id, problem)
+        for schedule_id in self.skipped.keys() - problems.keys():
+            if schedule_id in names:  # still enabled: it fires again
+                log.warning("schedule '%s' (id %d) fires again", names[schedule_id], schedule_id)
+        self.skipped = dict(problems)
 
     def _fire(self, session: Session, schedule: Schedule, now: dt.datetime,
               trigger: FiredTrigger | None = None) -> Run:
@@ -202,8 +255,13 @@ class Scheduler:
                     request = VerifyRun(machine=train.machine, budget=budget, policy=policy_id,
                                         stop_after_failures=stop_after,
                                         pipeline=PipelineStep(train_run=train.id, role=role))
-                    to_enqueue.append(create_run(session, self.settings, request, created_by=train.created_by,
-                                                 schedule_id=train.schedule_id))
+                    try:
+                        to_enqueue.append(create_run(session, self.settings, request, created_by=train.created_by,
+                                                     schedule_id=train.schedule_id))
+                    except RunSpecError as exc:  # its machine left the machines file: the pipeline waits for it
+                        self._stall(train.id, f"its {role} verification is refused ({exc})")
+                        continue
+                    self.stalled.pop(train.id, None)
                     verifying.append(train.id)
                     continue
                 train.metrics = {**train.metrics, "promotion": self._decide(session, train, verifies, now)}
@@ -213,6 +271,12 @@ class Scheduler:
             with contextlib.suppress(Exception):  # as above: the reconciler enqueues it later
                 self.dispatcher.enqueue(run)
         return verifying, decided
+
+    def _stall(self, train_id: int, why: str) -> None:
+        """Log a pipeline that cannot go on once per reason, not every tick."""
+        if self.stalled.get(train_id) != why:
+            log.warning("the pipeline of training run %d waits: %s", train_id, why)
+        self.stalled[train_id] = why
 
     @staticmethod
     def _pipeline_verifications(session: Session, train: Run) -> dict[str, Run]:
@@ -262,11 +326,70 @@ class Scheduler:
         return decision
 
 
+HEARTBEAT_KEEP_S = 7 * 86400  # a scheduler that stopped is still reported, with when it last ticked
+
+
+def heartbeat_key(prefix: str) -> str:
+    return f"{prefix}:scheduler:heartbeat"
+
+
+class SchedulerHeartbeat:
+    """The scheduler's latest tick in Redis (when, how it went, when the next is due, what it skipped), so
+    `/health` can say whether a scheduler is alive: it is a process of its own, nothing else sees it."""
+
+    def __init__(self, client: redis.Redis, prefix: str) -> None:
+        self.client, self.key = client, heartbeat_key(prefix)
+        self.down = False  # Redis did not take the last beat (logged once, not every tick)
+
+    def beat(self, guard: TickGuard, interval_s: float, skipped: dict[int, str]) -> None:
+        value = {"at": time.time(), "host": socket.gethostname(), "pid": os.getpid(), "interval_s": interval_s,
+                 "next_tick_in_s": guard.delay(interval_s), "failures": guard.failures,
+                 "last_error": guard.last_error if guard.failures else None, "last_ok": guard.last_ok,
+                 "skipped": {str(k): why for k, why in sorted(skipped.items())}}
+        try:
+            self.client.set(self.key, json.dumps(value), ex=HEARTBEAT_KEEP_S)
+        except redis.RedisError as exc:
+            if not self.down:
+                log.warning("scheduler: heartbeat not written (%s); /health cannot see this scheduler meanwhile",
+                            one_line(exc))
+            self.down = True
+            return
+        self.down = False
+
+
+def scheduler_status(raw: bytes | str | None, now: float | None = None) -> dict[str, Any]:
+    """What `/health` says of the scheduler, from its heartbeat: alive while its next tick is not overdue
+    (its interval, or its back-off while ticks fail, plus a grace for a slow tick)."""
+    if raw is None:
+        return {"alive": False, "why": "no scheduler has ticked (start one: beamtune scheduler)"}
+    beat = json.loads(raw)
+    age = (time.time() if now is None else now) - float(beat["at"])
+    expected = float(beat["next_tick_in_s"])
+    alive = age <= expected + max(10.0, 2 * float(beat["interval_s"]))
+    out: dict[str, Any] = {"alive": alive, "last_tick_age_s": round(age, 1), "host": beat["host"],
+                           "pid": beat["pid"], "failures": beat["failures"], "last_error": beat["last_error"],
+                           "skipped": beat["skipped"]}
+    if not alive:
+        out["why"] = f"no tick for {age:.0f} s (the next was due {expected:g} s after the last)"
+    elif beat["failures"]:
+        out["why"] = f"its last {beat['failures']} ticks failed ({beat['last_error']})"
+    return out
+
+
 def run_forever(scheduler: Scheduler, interval_s: float, stop: threading.Event,
-                clock: Callable[[], dt.datetime] = utcnow) -> None:
-    while not stop.is_set():
-        scheduler.tick(clock())
-        stop.wait(interval_s)
+                clock: Callable[[], dt.datetime] = utcnow, heartbeat: SchedulerHeartbeat | None = None,
+                guard: TickGuard | None = None) -> None:
+    """Tick every `interval_s` until `stop` is set; a failing tick is logged and backed off (service.loops),
+    never the end of the loop, and each tick, good or not, is a heartbeat. The back-off stops at half a
+    machine lease: the tick reaps and re-enqueues what an outage stranded, soon after the outage ends."""
+    guard = guard or TickGuard("scheduler", log,
+                               max_backoff_s=max(interval_s, scheduler.settings.lock_lease_s / 2))
+
+    def beat(_: bool) -> None:
+        if heartbeat is not None:
+            heartbeat.beat(guard, interval_s, scheduler.skipped)
+
+    run_every(guard, lambda: scheduler.tick(clock()), interval_s, stop, after=beat)
 
 
 def initial_due(cron: str, now: dt.datetime | None = None) -> dt.datetime:

@@ -13,6 +13,7 @@ Redis calls of its work loop that would end the process on a connection error wa
 
 from __future__ import annotations
 
+import contextlib
 import os
 import socket
 import threading
@@ -28,6 +29,7 @@ from rq.worker import SimpleWorker
 from service.db.engine import make_sessionmaker
 from service.db.migrate import check_current
 from service.locks import redis_client
+from service.loops import TickGuard
 from service.runs.lifecycle import engine_for, reap_stale_runs
 from service.settings import Settings
 
@@ -72,13 +74,15 @@ class BeamtuneWorker(SimpleWorker):
         return True
 
     def _keep_registered(self) -> None:
-        while not self._registration_stop.wait(REGISTRATION_CHECK_S):
-            try:
-                self.ensure_registered()
-            except REDIS_DOWN:
-                pass  # Redis is down: try again next period
-            except Exception:  # never let the check end the thread: it is what /health relies on
-                self.log.exception("Worker %s: registration check failed", self.name)
+        # never let the check end the thread, it is what /health relies on: Redis down is tried again next
+        # period (to register again within a period of its return), anything else is logged and backed off
+        guard = TickGuard(f"Worker {self.name}: registration check", self.log)
+        while not self._registration_stop.wait(guard.delay(REGISTRATION_CHECK_S)):
+            guard.run(self._check_registration)
+
+    def _check_registration(self) -> None:
+        with contextlib.suppress(*REDIS_DOWN):  # Redis is down: tried again next period
+            self.ensure_registered()
 
     def bootstrap(self, *args: Any, **kwargs: Any) -> None:
         super().bootstrap(*args, **kwargs)

@@ -23,6 +23,7 @@ from service.db.engine import make_sessionmaker
 from service.db.migrate import check_current
 from service.live_machines import MachineSampler, RedisShare, Samplers
 from service.locks import redis_client
+from service.loops import TickGuard, run_every
 from service.runs.dispatch import make_dispatcher, reconcile_queued
 from service.runs.lifecycle import engine_for, reap_stale_runs
 from service.settings import Settings, get_settings, known_machines
@@ -47,16 +48,19 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                               period_s=settings.live_period_s, share=share)
 
     state.samplers = Samplers(sampler)
+    # the reaper re-enqueues what an outage stranded: back within half a machine lease of the outage's end
+    reaper_period = min(2.0, settings.stale_after_s / 2)
+    state.reaper = reaper_ticks = TickGuard("reaper", log, max_backoff_s=max(reaper_period, settings.lock_lease_s / 2))
     stop = threading.Event()
 
+    def reap() -> None:
+        reap_stale_runs(state.sessions, settings.stale_after_s)
+        reconcile_queued(state.sessions, state.dispatcher)
+
     def reaper() -> None:
-        period = min(2.0, settings.stale_after_s / 2)
-        while not stop.wait(period):
-            try:
-                reap_stale_runs(state.sessions, settings.stale_after_s)
-                reconcile_queued(state.sessions, state.dispatcher)
-            except Exception as exc:  # a database or Redis hiccup must not end the reaper
-                print(f"beamtune: reaper: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}")
+        # a database or Redis outage costs ticks, backed off, never the reaper (service.loops)
+        if not stop.wait(reaper_period):
+            run_every(reaper_ticks, reap, reaper_period, stop)
 
     @asynccontextmanager
     async def lifespan(_: FastAPI) -> AsyncIterator[None]:

@@ -19,6 +19,7 @@ from service.api.polled_views import PolledViews
 from service.api.run_feeds import RunFeeds
 from service.api.streams import StreamSlots
 from service.live_machines import Samplers
+from service.loops import TickGuard
 from service.runs.dispatch import Dispatcher
 from service.settings import Settings
 
@@ -38,6 +39,7 @@ class AppState:
     feeds: RunFeeds = field(default_factory=RunFeeds)  # the streams' shared reads, per run (service.api.run_feeds)
     samplers: Samplers | None = None  # the live machines view's one sampler per machine (service.live_machines)
     views: PolledViews = field(default_factory=lambda: PolledViews(0.0))  # the polled GETs' shared answers
+    reaper: TickGuard | None = None  # the background reaper's ticks, for /health (service.api.app)
 
 
 KEY_CACHE_S = 2.0

@@ -206,6 +206,8 @@ class ScheduleOut(BaseModel):
     last_fired_at: dt.datetime | None
     next_due_at: dt.datetime | None
     created_at: dt.datetime
+    problem: str | None = Field(None, description="why the scheduler skips it, if it does: "
+                                "\"machine 'x' is not in the machines file; the schedule is skipped\"")
 
 
 class MachineOut(BaseModel):

@@ -1,15 +1,19 @@
-"""GET /health: database, Redis and workers, for operators and load balancers."""
+"""GET /health: database, Redis, workers, this API's reaper, the scheduler (from its heartbeat in Redis)
+and the schedules it skips, for operators and load balancers. "degraded" when any of them needs an operator:
+enabled schedules with no live scheduler, or one whose ticks fail, are schedules that silently never fire."""
 
 from __future__ import annotations
 
 from typing import Any
 
 from fastapi import APIRouter
-from sqlalchemy import text
+from sqlalchemy import select, text
 
-from service.api.deps import StateDep
+from service.api.deps import AppState, StateDep
 from service.db.migrate import current_revision
+from service.db.models import Schedule
 from service.locks import redis_client
+from service.scheduler import heartbeat_key, schedule_problems, scheduler_status
 
 router = APIRouter(tags=["health"])
 
@@ -22,13 +26,24 @@ def health(state: StateDep) -> dict[str, Any]:
             connection.execute(text("SELECT 1"))
         revision = current_revision(state.engine)
         report["database"] = {"ok": True, "dialect": state.engine.dialect.name, "revision": revision}
+        enabled, skipped = _schedules(state)
+        report["schedules"] = {"enabled": enabled, "skipped": skipped}
+        if skipped:
+            report["status"] = "degraded"
     except Exception as exc:
         report["database"] = {"ok": False, "error": str(exc).splitlines()[0]}
         report["status"] = "degraded"
+        enabled = 0
+    if state.reaper is not None:
+        report["reaper"] = {"ok": state.reaper.failures == 0, "failures": state.reaper.failures,
+                            "last_error": state.reaper.last_error}
+        if state.reaper.failures:
+            report["status"] = "degraded"
     url = state.settings.redis_url
     if not url:
         report["redis"] = {"ok": True, "mode": "embedded"}
         report["workers"] = [{"name": "embedded", "queues": ["in-process"], "state": "ready"}]
+        report["scheduler"] = {"alive": None, "why": "a scheduler's heartbeat needs Redis (BEAMTUNE_REDIS_URL)"}
         return report
     try:
         from rq import Worker
@@ -36,6 +51,9 @@ def health(state: StateDep) -> dict[str, Any]:
         client = redis_client(url, socket_timeout=2, socket_connect_timeout=2)
         try:
             client.ping()
+            report["scheduler"] = scheduler_status(client.get(heartbeat_key(state.settings.queue_prefix)))
+            if enabled and (not report["scheduler"]["alive"] or report["scheduler"].get("failures")):
+                report["status"] = "degraded"  # schedules that no scheduler fires
             queues = {state.settings.machine_queue, state.settings.offline_queue}
             # after a Redis restart, workers register again within seconds (service.worker.BeamtuneWorker)
             workers = [
@@ -54,3 +72,12 @@ def health(state: StateDep) -> dict[str, Any]:
         report["workers"] = []
         report["status"] = "degraded"
     return report
+
+
+def _schedules(state: AppState) -> tuple[int, list[dict[str, Any]]]:
+    """How many schedules are enabled, and those of them the scheduler skips, with why."""
+    with state.sessions() as session:
+        enabled = session.scalars(select(Schedule).where(Schedule.enabled.is_(True)).order_by(Schedule.id)).all()
+    problems = schedule_problems(state.settings, enabled)
+    return len(enabled), [{"id": s.id, "name": s.name, "machine": s.machine, "problem": problems[s.id]}
+                          for s in enabled if s.id in problems]

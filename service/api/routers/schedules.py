@@ -12,7 +12,7 @@ from service.api.schemas import DbId, ScheduleCreate, ScheduleOut
 from service.db.models import Run, Schedule
 from service.runs.create import validate_params
 from service.runs.requests import RunSpecError, ScheduleOptions, TriggerRule
-from service.scheduler import cron_problem, initial_due
+from service.scheduler import cron_problem, initial_due, schedule_problems
 from service.settings import known_machines
 from service.store import audit_event
 
@@ -50,8 +50,10 @@ def create(body: ScheduleCreate, state: StateDep, session: SessionDep, principal
 
 
 @router.get("")
-def list_schedules(session: SessionDep) -> list[ScheduleOut]:
-    return [ScheduleOut.model_validate(s) for s in session.scalars(select(Schedule).order_by(Schedule.id)).all()]
+def list_schedules(state: StateDep, session: SessionDep) -> list[ScheduleOut]:
+    schedules = session.scalars(select(Schedule).order_by(Schedule.id)).all()
+    problems = schedule_problems(state.settings, schedules)
+    return [ScheduleOut.model_validate(s).model_copy(update={"problem": problems.get(s.id)}) for s in schedules]
 
 
 @router.delete("/{schedule_id}", status_code=204)

@@ -12,6 +12,9 @@ from __future__ import annotations
 
 import datetime as dt
 import logging
+import os
+import subprocess
+import sys
 import threading
 import time
 import uuid
@@ -33,6 +36,7 @@ from service.runs.requests import ScheduleOptions
 from service.scheduler import Scheduler, SchedulerHeartbeat, heartbeat_key, run_forever, scheduler_status
 from service.settings import Settings
 from tests.control_systems import toml_file
+from tests.databases import migrated_sqlite
 from tests.service.conftest import REDIS_URL
 from tests.service.test_outages import _database_down, own_database  # noqa: F401 (a fixture)
 
@@ -103,6 +107,7 @@ class _Loop:
         _until(lambda: self.guard.ticks >= start + n, f"{n} scheduler ticks")
 
 
+@pytest.mark.slow
 def test_the_scheduler_survives_a_database_outage_and_fires_after_it(
         own_database: tuple[str, str], prefix: str, caplog: pytest.LogCaptureFixture) -> None:  # noqa: F811
     name, url = own_database
@@ -181,6 +186,7 @@ def test_a_schedule_on_a_vanished_machine_is_skipped_and_reported(
     engine.dispose()
 
 
+@pytest.mark.slow
 def test_the_api_reaper_survives_a_database_outage(own_database: tuple[str, str]) -> None:  # noqa: F811
     name, url = own_database
     app = create_app(Settings(database_url=url, redis_url=None, stale_after_s=1.0))
@@ -211,6 +217,35 @@ def test_the_api_reaper_survives_a_database_outage(own_database: tuple[str, str]
         _until(lambda: reaper.failures == 0, "a good reaper tick")
         assert api.get("/health").json()["reaper"] == {"ok": True, "failures": 0, "last_error": reaper.last_error}
     engine.dispose()
+
+
+@pytest.mark.slow
+def test_beamtune_scheduler_keeps_running_past_a_schedule_whose_machine_left_the_file(tmp_path: Path) -> None:
+    """The process as deployed: it used to exit at every start (RunSpecError), so a restart policy crash-looped."""
+    url = migrated_sqlite(tmp_path / "beamtune.db")
+    sessions = make_sessionmaker(make_engine(url))
+    schedule = _add_schedule(sessions, "retired-line", "retired", utcnow() - HOUR)
+    machines = toml_file(tmp_path / "machines.toml", [{"name": "fermi-sim", "backend": "fermi_sim"}])
+    env = {k: v for k, v in os.environ.items() if not k.startswith("BEAMTUNE_")}
+    env.update(PYTHONPATH=str(Path(__file__).resolve().parents[2]), BEAMTUNE_DATABASE_URL=url,
+               BEAMTUNE_MACHINES=str(machines))
+    proc = subprocess.Popen([sys.executable, "-m", "beamtune_cli", "scheduler", "--interval", "0.2"], env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, cwd=tmp_path)
+    try:
+        def moved_on() -> bool:
+            with sessions() as session:
+                due_at = session.get_one(Schedule, schedule).next_due_at
+                return due_at is not None and due_at.replace(tzinfo=dt.UTC) > utcnow()
+
+        _until(moved_on, "the schedule skipped (its next due time moved on)", timeout=60)
+        time.sleep(1.0)  # a few more ticks at 0.2 s; the process must still be there after them
+        assert proc.poll() is None, proc.stderr.read() if proc.stderr else ""
+        assert _fired(sessions, schedule) == []
+    finally:
+        proc.terminate()
+        _, err = proc.communicate(timeout=20)
+    lines = [line for line in err.splitlines() if "not in the machines file" in line]
+    assert len(lines) == 1 and "schedule 'retired-line'" in lines[0], err
 
 
 def test_a_tick_guard_backs_off_doubling_to_its_cap_and_resets_after_a_good_tick(

@@ -47,7 +47,7 @@ from machine_interface.config import AnyMachineConfig
 from machine_interface.protocol import ObjectiveReading
 from machine_interface.success import SuccessRule
 from service.db.models import ACTIVE_STATUSES, Run, TransitionRow
-from service.loops import TickGuard
+from service.loops import TickGuard, one_line
 from service.machine_state import read_machine
 from service.runs.lifecycle import uses_machine
 from service.runs.read import describe, preempted_by, waiting
@@ -170,7 +170,8 @@ class MachineSampler:
         meta = meta or {}
         if not self.leading and meta.get("last_transition") is not None:
             self._last_transition = meta["last_transition"]  # a later lead goes on from there, no repeats
-        self._keep([sample for _, sample in entries], meta.get("holder"), meta.get("error"), meta.get("last_tick"))
+        self._keep([sample for _, sample in entries if sample is not None], meta.get("holder"), meta.get("error"),
+                   meta.get("last_tick"))
 
     def _sample(self) -> tuple[list[Sample], dict[str, Any] | None, str | None]:
         """The holder and the new samples: the run's transitions, or one read of the machine."""
@@ -304,16 +305,24 @@ class RedisShare:
         pipe.set(self.meta_key, json.dumps(meta), px=keep_ms)
         pipe.execute()
 
-    def fetch(self, after: str) -> tuple[list[tuple[str, Sample]], dict[str, Any] | None]:
-        """The stream's entries after id `after` (all kept ones from "0-0") and the latest tick's meta."""
+    def fetch(self, after: str) -> tuple[list[tuple[str, Sample | None]], dict[str, Any] | None]:
+        """The stream's entries after id `after` (all kept ones from "0-0") and the latest tick's meta. An entry
+        that is not a sample of this version (another version of the API wrote it during a rolling upgrade)
+        is None, logged: the view goes on past it rather than stop at it every tick."""
         pipe = self.client.pipeline()
         pipe.xrange(self.stream_key, min=f"({after}", max="+")
         pipe.get(self.meta_key)
         entries, meta = pipe.execute()
-        out = []
+        out: list[tuple[str, Sample | None]] = []
         for entry_id, fields in entries:
             key = entry_id.decode() if isinstance(entry_id, bytes) else str(entry_id)
-            out.append((key, Sample(**json.loads(fields[b"s"] if b"s" in fields else fields["s"]))))
+            try:
+                sample: Sample | None = Sample(**json.loads(fields[b"s"] if b"s" in fields else fields["s"]))
+            except (KeyError, TypeError, ValueError) as exc:
+                log.warning("live view: entry %s of %s is not a sample (%s); skipped", key, self.stream_key,
+                            one_line(exc))
+                sample = None
+            out.append((key, sample))
         return out, json.loads(meta) if meta else None
 
 

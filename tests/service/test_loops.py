@@ -27,9 +27,11 @@ import redis
 from fastapi.testclient import TestClient
 from sqlalchemy import select
 
+from machine_interface.config import get_machine_config
 from service.api.app import create_app
 from service.db.engine import make_engine, make_sessionmaker
 from service.db.models import Run, RunStatus, Schedule, utcnow
+from service.live_machines import MachineSampler, RedisShare
 from service.loops import TickGuard, run_every
 from service.runs.dispatch import RQDispatcher
 from service.runs.requests import ScheduleOptions
@@ -246,6 +248,30 @@ def test_beamtune_scheduler_keeps_running_past_a_schedule_whose_machine_left_the
         _, err = proc.communicate(timeout=20)
     lines = [line for line in err.splitlines() if "not in the machines file" in line]
     assert len(lines) == 1 and "schedule 'retired-line'" in lines[0], err
+
+
+def test_a_live_sampler_goes_on_past_a_stream_entry_it_cannot_read(
+        tmp_path: Path, prefix: str, caplog: pytest.LogCaptureFixture) -> None:
+    """An entry another version of the API wrote to the shared stream (a rolling upgrade): the sampler's
+    thread ended at it at every start, and the view never showed a reading."""
+    url = migrated_sqlite(tmp_path / "beamtune.db")
+    engine = make_engine(url)
+    client = redis.Redis.from_url(REDIS_URL)
+    share = RedisShare(client, prefix, "fermi-sim", lease_s=1.0)
+    client.xadd(share.stream_key, {"s": '{"time": 1.0, "reading": [0.5]}'})  # not a Sample of this version
+    sampler = MachineSampler(get_machine_config("fermi-sim"), engine, make_sessionmaker(engine), period_s=0.1,
+                             share=share)
+    try:
+        view = _until(lambda: (v := sampler.view())["latest"] is not None and v, "a reading in the view")
+        assert view["error"] is None and view["latest"]["source"] == "sampler"
+        sampler.view()
+        time.sleep(0.5)  # a few more ticks: the entry is passed once, not read again
+        assert sampler._thread is not None and sampler._thread.is_alive()
+        skipped = [r.getMessage() for r in caplog.records if "is not a sample" in r.getMessage()]
+        assert len(skipped) == 1 and "TypeError" in skipped[0], skipped
+    finally:
+        sampler.stop()
+        engine.dispose()
 
 
 def test_a_tick_guard_backs_off_doubling_to_its_cap_and_resets_after_a_good_tick(

@@ -362,13 +362,16 @@ def scheduler_status(raw: bytes | str | None, now: float | None = None) -> dict[
     (its interval, or its back-off while ticks fail, plus a grace for a slow tick)."""
     if raw is None:
         return {"alive": False, "why": "no scheduler has ticked (start one: beamtune scheduler)"}
-    beat = json.loads(raw)
-    age = (time.time() if now is None else now) - float(beat["at"])
-    expected = float(beat["next_tick_in_s"])
-    alive = age <= expected + max(10.0, 2 * float(beat["interval_s"]))
-    out: dict[str, Any] = {"alive": alive, "last_tick_age_s": round(age, 1), "host": beat["host"],
-                           "pid": beat["pid"], "failures": beat["failures"], "last_error": beat["last_error"],
-                           "skipped": beat["skipped"]}
+    try:
+        beat = json.loads(raw)
+        age = (time.time() if now is None else now) - float(beat["at"])
+        expected = float(beat["next_tick_in_s"])
+        alive = age <= expected + max(10.0, 2 * float(beat["interval_s"]))
+        out: dict[str, Any] = {"alive": alive, "last_tick_age_s": round(age, 1), "host": beat["host"],
+                               "pid": beat["pid"], "failures": beat["failures"], "last_error": beat["last_error"],
+                               "skipped": beat["skipped"]}
+    except (ValueError, KeyError, TypeError) as exc:  # another version's heartbeat: say so, not fail /health
+        return {"alive": False, "why": f"the scheduler's heartbeat cannot be read ({one_line(exc)})"}
     if not alive:
         out["why"] = f"no tick for {age:.0f} s (the next was due {expected:g} s after the last)"
     elif beat["failures"]:

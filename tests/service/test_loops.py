@@ -309,3 +309,15 @@ def test_a_tick_guard_backs_off_doubling_to_its_cap_and_resets_after_a_good_tick
     run_every(TickGuard("failing", logging.getLogger("beamtune.test"), first_backoff_s=0.01, max_backoff_s=0.01),
               failing, 0.0, stop, after=seen.append)
     assert seen == [False, False, False, False]
+
+
+def test_the_scheduler_heartbeat_is_alive_until_its_next_tick_is_overdue() -> None:
+    beat = ('{"at": 1000.0, "host": "h", "pid": 7, "interval_s": 5.0, "next_tick_in_s": 5.0, "failures": 0, '
+            '"last_error": null, "last_ok": 1000.0, "skipped": {}}')
+    assert scheduler_status(beat, now=1014.0)["alive"]  # its interval plus a grace of max(10 s, 2 intervals)
+    late = scheduler_status(beat, now=1016.0)
+    assert not late["alive"] and late["why"] == "no tick for 16 s (the next was due 5 s after the last)"
+    failing = scheduler_status(beat.replace('"failures": 0', '"failures": 3').replace(
+        '"last_error": null', '"last_error": "OperationalError: gone"'), now=1001.0)
+    assert failing["alive"] and failing["why"] == "its last 3 ticks failed (OperationalError: gone)"
+    assert not scheduler_status(None)["alive"] and not scheduler_status("{}")["alive"]

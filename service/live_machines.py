@@ -47,6 +47,7 @@ from machine_interface.config import AnyMachineConfig
 from machine_interface.protocol import ObjectiveReading
 from machine_interface.success import SuccessRule
 from service.db.models import ACTIVE_STATUSES, Run, TransitionRow
+from service.loops import TickGuard, one_line
 from service.machine_state import read_machine
 from service.runs.line import uses_machine
 from service.runs.read import describe, preempted_by, waiting
@@ -126,10 +127,13 @@ class MachineSampler:
 
     # -- sampling --------------------------------------------------------------------------------
     def _loop(self) -> None:
+        # a tick's own failures are kept for the view; anything else it raises is logged and backed off, so
+        # the sampler goes on (service.loops)
+        guard = TickGuard(f"live view of {self.config.name}", log)
         try:
             while True:
-                self.tick()
-                if self._stop.wait(self.period_s) or time.monotonic() - self._looked > self.idle_stop_s:
+                guard.run(self.tick)
+                if self._stop.wait(guard.delay(self.period_s)) or time.monotonic() - self._looked > self.idle_stop_s:
                     return
         finally:
             if self.share is not None and self.leading:
@@ -166,7 +170,8 @@ class MachineSampler:
         meta = meta or {}
         if not self.leading and meta.get("last_transition") is not None:
             self._last_transition = meta["last_transition"]  # a later lead goes on from there, no repeats
-        self._keep([sample for _, sample in entries], meta.get("holder"), meta.get("error"), meta.get("last_tick"))
+        self._keep([sample for _, sample in entries if sample is not None], meta.get("holder"), meta.get("error"),
+                   meta.get("last_tick"))
 
     def _sample(self) -> tuple[list[Sample], dict[str, Any] | None, str | None]:
         """The holder and the new samples: the run's transitions, or one read of the machine."""
@@ -300,16 +305,24 @@ class RedisShare:
         pipe.set(self.meta_key, json.dumps(meta), px=keep_ms)
         pipe.execute()
 
-    def fetch(self, after: str) -> tuple[list[tuple[str, Sample]], dict[str, Any] | None]:
-        """The stream's entries after id `after` (all kept ones from "0-0") and the latest tick's meta."""
+    def fetch(self, after: str) -> tuple[list[tuple[str, Sample | None]], dict[str, Any] | None]:
+        """The stream's entries after id `after` (all kept ones from "0-0") and the latest tick's meta. An entry
+        that is not a sample of this version (another version of the API wrote it during a rolling upgrade)
+        is None, logged: the view goes on past it rather than stop at it every tick."""
         pipe = self.client.pipeline()
         pipe.xrange(self.stream_key, min=f"({after}", max="+")
         pipe.get(self.meta_key)
         entries, meta = pipe.execute()
-        out = []
+        out: list[tuple[str, Sample | None]] = []
         for entry_id, fields in entries:
             key = entry_id.decode() if isinstance(entry_id, bytes) else str(entry_id)
-            out.append((key, Sample(**json.loads(fields[b"s"] if b"s" in fields else fields["s"]))))
+            try:
+                sample: Sample | None = Sample(**json.loads(fields[b"s"] if b"s" in fields else fields["s"]))
+            except (KeyError, TypeError, ValueError) as exc:
+                log.warning("live view: entry %s of %s is not a sample (%s); skipped", key, self.stream_key,
+                            one_line(exc))
+                sample = None
+            out.append((key, sample))
         return out, json.loads(meta) if meta else None
 
 

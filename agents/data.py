@@ -96,7 +96,7 @@ def restricted_loads(data: bytes) -> Any:
     except UnsafePickleError:
         raise
     except Exception as exc:  # truncated or corrupt files raise many different errors
-        raise InvalidBufferError(f"not a readable pickle: {exc}") from None
+        raise InvalidBufferError(f"not a readable pickle: {str(exc)[:200]}") from None
 
 
 @dataclass
@@ -190,10 +190,12 @@ def transitions_from_fermi_dict(buffer: Any, max_values: int | None = None) -> T
     if missing:
         raise InvalidBufferError(f"missing key(s) {', '.join(missing)}; a FERMI buffer has {', '.join(FERMI_KEYS)}")
     check_decoded_size({key: buffer[key] for key in FERMI_KEYS}, max_values)
-    try:
-        arrays = {key: np.asarray(buffer[key], dtype=np.float64) for key in FERMI_KEYS}
-    except (TypeError, ValueError, OverflowError) as exc:
-        raise InvalidBufferError(f"buffer values must be numeric arrays: {exc}") from None
+    arrays: dict[str, NDArray[np.float64]] = {}
+    for key in FERMI_KEYS:
+        try:
+            arrays[key] = np.asarray(buffer[key], dtype=np.float64)
+        except (TypeError, ValueError, OverflowError):  # numpy's message quotes the value: never pass it on
+            raise InvalidBufferError(f"'{key}' must be a numeric array; it holds {value_kind(buffer[key])}") from None
     for key in FERMI_KEYS:
         if not np.all(np.isfinite(arrays[key])):
             raise InvalidBufferError(f"'{key}' contains NaN or infinite values")
@@ -215,6 +217,16 @@ def transitions_from_fermi_dict(buffer: Any, max_values: int | None = None) -> T
         terminated=done,
         truncated=np.zeros(len(done), dtype=bool),
     )
+
+
+def value_kind(value: Any) -> str:
+    """What a value is in a few words (type, dtype, shape or length), never its content: a refusal that
+    quoted a 5 MB value made a 26 MB error."""
+    if isinstance(value, np.ndarray):
+        return f"an array of {value.dtype.str[:16]} with shape {value.shape[:8]}"
+    if isinstance(value, (str, bytes, bytearray, list, tuple, dict)):
+        return f"a {type(value).__name__} of length {len(value):,}"
+    return f"a {type(value).__name__}"
 
 
 def load_fermi_pickle(source: str | Path | bytes, max_values: int | None = None) -> Transitions:

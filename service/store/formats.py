@@ -11,8 +11,9 @@ import csv
 import io
 import math
 import zipfile
+from collections import Counter
 from collections.abc import Sequence
-from typing import Any
+from typing import IO, Any
 
 import numpy as np
 
@@ -68,50 +69,118 @@ def to_npz(data: Transitions) -> bytes:
     return out.getvalue()
 
 
-def _npz_values(content: bytes, keys: Sequence[str]) -> int:
-    """Numbers the members `keys` of an .npz hold, from their .npy headers alone (a few bytes of each
-    member are decompressed: a 584 KB file used to expand to 600 MB before anything was checked)."""
-    total = 0
+NPY_HEADER_LIMIT = 10_000  # bytes of .npy header read before its end is found (numpy's own default)
+
+
+def _npz_members(archive: zipfile.ZipFile) -> dict[str, zipfile.ZipInfo]:
+    """The archive's members by name, refused when a loader could take another member than the one checked:
+    duplicate names, or names that are not `<key>.npy` (numpy's loader maps `obs` and `obs.npy` to one key)."""
+    infos = archive.infolist()
+    names = [info.filename for info in infos]
+    duplicates = sorted(name for name, count in Counter(names).items() if count > 1)
+    if duplicates:
+        raise InvalidBufferError(f".npz has duplicate members: {_listed(duplicates)}")
+    odd = [name for name in names if not name.endswith(".npy") or "/" in name or name == ".npy"]
+    if odd:
+        raise InvalidBufferError(f".npz may hold only <key>.npy members; it also holds {_listed(odd)}")
+    return {name[:-4]: info for name, info in zip(names, infos, strict=True)}
+
+
+def _listed(names: Sequence[str], most: int = 5) -> str:
+    """A few names, each cut short: an error names what is wrong, it never repeats an upload."""
+    shown = ", ".join(repr(name[:64]) for name in names[:most])
+    return shown + (f" and {len(names) - most} more" if len(names) > most else "")
+
+
+def _npy_header(member: IO[bytes], key: str) -> tuple[tuple[int, ...], np.dtype[Any], bool]:
+    """Shape, dtype and order from a .npy header, or a refusal naming the member (plain numbers only)."""
+    try:
+        version = np.lib.format.read_magic(member)
+        if version == (1, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_1_0(member, max_header_size=NPY_HEADER_LIMIT)
+        elif version == (2, 0):
+            shape, fortran, dtype = np.lib.format.read_array_header_2_0(member, max_header_size=NPY_HEADER_LIMIT)
+        else:
+            raise InvalidBufferError(f"'{key}.npy': .npy format {version} is not a plain array")
+    except InvalidBufferError:
+        raise
+    except Exception:
+        raise InvalidBufferError(f"'{key}.npy' has no readable .npy header") from None
+    if dtype.kind not in "biuf" or dtype.shape != () or dtype.names is not None:
+        raise InvalidBufferError(f"'{key}.npy' holds {dtype.kind!r}-kind values ({dtype.str[:16]}); "
+                                 "only plain numbers are read")
+    return tuple(shape), dtype, bool(fortran)
+
+
+def _read_npz(content: bytes, max_values: int | None) -> dict[str, Any]:
+    """The arrays an .npz import needs, each read from the very member whose header and sizes were checked.
+
+    Before any data is decompressed: the names are unambiguous (`_npz_members`), every header is plain
+    numbers, the values of all members fit `max_values`, and each member's decompressed size as the zip
+    directory states it is exactly its header plus the data its shape needs (a member that says one shape
+    and holds more is refused). The zip reader never inflates past that stated size."""
     with zipfile.ZipFile(io.BytesIO(content)) as archive:
-        names = set(archive.namelist())
+        members = _npz_members(archive)
+        fermi = all(key in members for key in FERMI_KEYS)
+        keys: tuple[str, ...] = FERMI_KEYS if fermi else NPZ_KEYS
+        missing = [key for key in keys if key not in members]
+        if missing:
+            raise InvalidBufferError(f".npz lacks {', '.join(missing)}; expected {', '.join(NPZ_KEYS)}")
+        if not fermi and all(key in members for key in COMMAND_KEYS):
+            keys = keys + COMMAND_KEYS
+        headers: dict[str, tuple[tuple[int, ...], np.dtype[Any], bool, int]] = {}
+        total = 0
         for key in keys:
-            with archive.open(f"{key}.npy" if f"{key}.npy" in names else key) as member:
-                version = np.lib.format.read_magic(member)
-                if version == (1, 0):
-                    shape, _, dtype = np.lib.format.read_array_header_1_0(member)
-                elif version == (2, 0):
-                    shape, _, dtype = np.lib.format.read_array_header_2_0(member)
-                else:
-                    raise InvalidBufferError(f"'{key}': .npy format {version} is not a plain array")
-            total += math.prod(shape) * math.prod(dtype.shape)
-    return total
+            info = members[key]
+            with archive.open(info) as member:
+                shape, dtype, fortran = _npy_header(member, key)
+                header_bytes = member.tell()
+            values = math.prod(shape)
+            data_bytes = values * dtype.itemsize
+            if info.file_size != header_bytes + data_bytes:
+                raise InvalidBufferError(
+                    f"'{key}.npy' says shape {shape[:8]} of {dtype.str} ({data_bytes:,} bytes of data) but the "
+                    f"archive says it decompresses to {info.file_size:,} bytes with a {header_bytes}-byte header")
+            headers[key] = (shape, dtype, fortran, header_bytes)
+            total += values
+        if max_values is not None and total > max_values:
+            raise BufferTooLarge(f"the .npz would decode to {total:,} numbers, more than the {max_values:,} allowed")
+        arrays: dict[str, Any] = {}
+        for key in keys:
+            shape, dtype, fortran, header_bytes = headers[key]
+            data = _member_data(archive, members[key], header_bytes, key)
+            arrays[key] = np.frombuffer(data, dtype=dtype).reshape(shape, order="F" if fortran else "C")
+    return arrays
+
+
+def _member_data(archive: zipfile.ZipFile, info: zipfile.ZipInfo, header_bytes: int, key: str) -> bytearray:
+    """A member's data after its header, read in chunks into one writable buffer (np.load's arrays are
+    writable; one buffer, not a copy of a copy: peak memory is the data once)."""
+    data = bytearray(info.file_size - header_bytes)
+    view, done = memoryview(data), 0
+    with archive.open(info) as member:
+        member.seek(header_bytes)
+        while done < len(data):
+            chunk = member.read(min(1 << 20, len(data) - done))
+            if not chunk:
+                raise InvalidBufferError(f"'{key}.npy' ends early: {done:,} of {len(data):,} bytes")
+            view[done:done + len(chunk)] = chunk
+            done += len(chunk)
+    return data
 
 
 def from_npz(content: bytes, max_values: int | None = None) -> Transitions:
     """`.npz` with the `Transitions` field names (or the FERMI keys); never unpickles objects.
 
-    Only the members it needs are read, and with `max_values` only after their headers say they fit."""
+    Only the members it needs are read, by their exact names, and only after their headers and sizes
+    say they fit (`_read_npz`)."""
     try:
-        with np.load(io.BytesIO(content), allow_pickle=False) as archive:
-            names = set(archive.files)
-            fermi = all(key in names for key in FERMI_KEYS)
-            keys: tuple[str, ...] = FERMI_KEYS if fermi else NPZ_KEYS
-            missing = [key for key in keys if key not in names]
-            if missing:
-                raise InvalidBufferError(f".npz lacks {', '.join(missing)}; expected {', '.join(NPZ_KEYS)}")
-            if not fermi and all(key in names for key in COMMAND_KEYS):
-                keys = keys + COMMAND_KEYS
-            if max_values is not None and (total := _npz_values(content, keys)) > max_values:
-                raise BufferTooLarge(f"the .npz would decode to {total:,} numbers, more than the "
-                                     f"{max_values:,} allowed")
-            arrays = {key: archive[key] for key in keys}
+        arrays = _read_npz(content, max_values)
     except InvalidBufferError:
         raise
-    except ValueError as exc:
-        raise InvalidBufferError(f"not a plain-array .npz file: {exc}") from None
-    except Exception as exc:
-        raise InvalidBufferError(f"not a readable .npz file: {exc}") from None
-    if fermi:
+    except Exception as exc:  # a corrupt archive: zipfile and zlib raise many kinds; the kind, never the data
+        raise InvalidBufferError(f"not a readable .npz file ({type(exc).__name__})") from None
+    if all(key in arrays for key in FERMI_KEYS):
         return transitions_from_fermi_dict(arrays)
     return _validated(arrays)
 
@@ -175,8 +244,12 @@ def from_csv(content: bytes, max_values: int | None = None) -> Transitions:
         text = content.decode("utf-8")
     except UnicodeDecodeError:
         raise InvalidBufferError("CSV is not UTF-8 text") from None
-    reader = csv.reader(io.StringIO(text))
-    header = next(reader, None)
+    # newline="": the csv module itself splits \n, \r\n and a lone \r (old Mac files) and keeps a quoted newline
+    reader = csv.reader(io.StringIO(text, newline=""))
+    try:
+        header = next(reader, None)
+    except csv.Error as exc:
+        raise InvalidBufferError(f"CSV line {reader.line_num} is malformed: {exc}") from None
     if not header:
         raise InvalidBufferError("CSV is empty")
     obs_dim = sum(1 for h in header if h.startswith("obs_"))
@@ -187,19 +260,29 @@ def from_csv(content: bytes, max_values: int | None = None) -> Transitions:
         raise InvalidBufferError(f"CSV header must be {','.join(csv_header(4, 4))} (any obs/action width; "
                                  "optionally command_i and next_command_i after them)")
     width = len(expected)
-    most = text.count("\n") + 1  # at least as many lines as rows (a quoted value may hold a newline)
+    # at least as many lines as rows (a quoted value may hold a line break): \n, \r\n and lone \r each end one
+    most = text.count("\n") + text.count("\r") - text.count("\r\n") + (not text.endswith(("\n", "\r")))
     if max_values is not None and (most - 1) * width > max_values:
         raise BufferTooLarge(f"the CSV would decode to up to {(most - 1) * width:,} numbers, more than the "
                              f"{max_values:,} allowed")
     values = np.empty((most, width), dtype=np.float64)
     n = 0
-    for row in reader:
+    while True:
+        try:
+            row = next(reader, None)
+        except csv.Error as exc:  # an over-long field (csv.field_size_limit), a stray quote at the end
+            raise InvalidBufferError(f"CSV line {reader.line_num} is malformed: {exc}") from None
+        if row is None:
+            break
         if len(row) != width:
-            raise InvalidBufferError(f"CSV row {n + 1} has {len(row)} values; the header has {width}")
+            raise InvalidBufferError(f"CSV row {n + 1} (line {reader.line_num}) has {len(row)} values; "
+                                     f"the header has {width}")
         try:
             values[n] = [float(v) for v in row]
-        except ValueError as exc:
-            raise InvalidBufferError(f"CSV row {n + 1} has a non-numeric value: {exc}") from None
+        except ValueError:
+            column = next(i for i, v in enumerate(row) if not _is_float(v))
+            raise InvalidBufferError(f"CSV row {n + 1} (line {reader.line_num}) has a non-numeric value in "
+                                     f"column '{expected[column]}'") from None
         n += 1
     rows = values[:n]
     a, b, c = obs_dim, obs_dim + action_dim, obs_dim + action_dim + 1
@@ -213,3 +296,11 @@ def from_csv(content: bytes, max_values: int | None = None) -> Transitions:
         arrays["command"] = rows[:, start:start + obs_dim]
         arrays["next_command"] = rows[:, start + obs_dim:start + 2 * obs_dim]
     return _validated(arrays)
+
+
+def _is_float(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True

@@ -18,8 +18,11 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 
+from agents.data import InvalidBufferError
+from benchmarks.upload_bomb import npz_with_raw_member, pickle_with_big_value
 from service.api.app import create_app
 from service.settings import Settings
+from service.store import from_csv, from_npz
 from tests.service import toy_agent
 from tests.service.test_store import FERMI
 
@@ -337,3 +340,132 @@ def test_the_bounds_admit_every_default() -> None:
         cls = config_class(name)
         defaults = cls().model_dump()
         assert cls.model_validate(defaults).model_dump() == defaults, name
+
+
+# -- uploads whose refusal repeated the upload, or whose loader read another member than the one checked ----
+def test_npz_raw_member_named_like_a_key_is_refused_by_its_name(client: TestClient) -> None:
+    """Valid <key>.npy members plus a raw `obs`: the size check read `obs.npy`, numpy's loader took `obs`
+    (600 MiB of zeros from a 612 KB file) and the 422 repeated it."""
+    bomb = npz_with_raw_member(64 << 20)
+    assert len(bomb) < 200_000
+    r = client.post(f"{API}/datasets", files={"file": ("bomb.npz", bomb)})
+    assert r.status_code == 422 and len(r.content) < 4096, r.text[:300]
+    assert "'obs'" in r.json()["detail"] and "<key>.npy" in r.json()["detail"], r.text
+    assert client.get(f"{API}/datasets").json() == []
+
+
+def test_a_refused_pickle_names_its_key_and_never_repeats_the_value(client: TestClient) -> None:
+    """A 5 MB non-numeric value gave a 26 MB 422 (numpy's message quotes the value)."""
+    r = client.post(f"{API}/datasets", files={"file": ("big.pkl", pickle_with_big_value(5_000_000))})
+    assert r.status_code == 422 and len(r.content) < 4096, r.text[:300]
+    assert "'obs1'" in r.json()["detail"] and "bytes of length 5,000,000" in r.json()["detail"], r.text
+
+
+def test_field_errors_name_the_field_without_its_value(client: TestClient) -> None:
+    """FastAPI's 422 carries each refused value as `input`: a 500 KB `name` came back whole."""
+    r = client.post(f"{API}/datasets", files={"file": ("rows.csv", b"x")}, data={"name": "n" * 500_000})
+    assert r.status_code == 422 and len(r.content) < 4096, r.text[:300]
+    error = r.json()["detail"][0]
+    assert error["loc"] == ["body", "name"] and "input" not in error and "256" in error["msg"], error
+
+
+def _opened_members(monkeypatch: pytest.MonkeyPatch) -> list[str]:
+    """Every member name a zipfile.ZipFile opens from here on."""
+    opened: list[str] = []
+    real = zipfile.ZipFile.open
+
+    def spy(self: zipfile.ZipFile, name: Any, *args: Any, **kwargs: Any) -> Any:
+        opened.append(name.filename if isinstance(name, zipfile.ZipInfo) else name)
+        return real(self, name, *args, **kwargs)
+
+    monkeypatch.setattr(zipfile.ZipFile, "open", spy)
+    return opened
+
+
+def _npz(members: dict[str, bytes]) -> bytes:
+    out = io.BytesIO()
+    with zipfile.ZipFile(out, "w", zipfile.ZIP_DEFLATED) as archive:
+        for name, data in members.items():
+            archive.writestr(name, data)
+    return out.getvalue()
+
+
+def _npy(array: Any) -> bytes:
+    out = io.BytesIO()
+    np.lib.format.write_array(out, np.asarray(array))
+    return out.getvalue()
+
+
+VALID = {f"{key}.npy": _npy(np.zeros((1, 4) if key in ("obs", "actions", "next_obs") else (1,)))
+         for key in ("obs", "actions", "rewards", "next_obs", "terminated", "truncated")}
+
+
+def test_the_npz_loader_reads_only_members_it_checked(monkeypatch: pytest.MonkeyPatch) -> None:
+    valid, bomb = _npz(VALID), npz_with_raw_member(1 << 20)
+    opened = _opened_members(monkeypatch)
+    assert len(from_npz(valid, max_values=100)) == 1
+    assert set(opened) == set(VALID)  # each by its exact name
+    opened.clear()
+    with pytest.raises(InvalidBufferError, match="'obs'"):
+        from_npz(bomb, max_values=100)
+    assert opened == []  # refused from the directory: no member was opened, the raw `obs` least of all
+
+
+def test_an_npz_member_whose_header_lies_about_its_size_is_refused_unread(monkeypatch: pytest.MonkeyPatch) -> None:
+    head = io.BytesIO()
+    np.lib.format.write_array_header_1_0(head, {"descr": "<f8", "fortran_order": False, "shape": (1, 4)})
+    liar = head.getvalue() + bytes(8 << 20)  # says 4 numbers, holds 8 MB
+    reads: list[int] = []
+    real_read = zipfile.ZipExtFile.read
+
+    def counted(self: zipfile.ZipExtFile, n: int = -1) -> bytes:
+        data = real_read(self, n)
+        reads.append(len(data))
+        return data
+
+    monkeypatch.setattr(zipfile.ZipExtFile, "read", counted)
+    with pytest.raises(InvalidBufferError, match=r"'obs.npy' says shape \(1, 4\) of <f8 \(32 bytes of data\)"):
+        from_npz(_npz({**VALID, "obs.npy": liar}), max_values=100)
+    assert sum(reads) < 1 << 16  # headers only
+    with pytest.raises(InvalidBufferError, match=r"'obs\.npy' holds 'O'-kind values"):
+        from_npz(_npz({**VALID, "obs.npy": _npy(np.array([None] * 4, dtype=object))}), max_values=100)
+    with pytest.raises(InvalidBufferError, match=r"no readable \.npy header"):
+        from_npz(_npz({**VALID, "obs.npy": b"\x93NUMPY\x01\x00\xff\xff{'descr'"}), max_values=100)
+
+
+def test_an_npz_with_duplicate_members_is_refused() -> None:
+    out = io.BytesIO()
+    with zipfile.ZipFile(out, "w") as archive, pytest.warns(UserWarning, match="Duplicate name"):
+        for name, data in VALID.items():
+            archive.writestr(name, data)
+        archive.writestr("obs.npy", _npy(np.zeros((1000, 4))))
+    with pytest.raises(InvalidBufferError, match=r"duplicate members: 'obs\.npy'"):
+        from_npz(out.getvalue(), max_values=100)
+
+
+# -- CSV: lone \r line ends, and fields beyond the csv module's limit ---------------------------------------
+CSV_ROWS = "obs_0,action_0,reward,next_obs_0,terminated,truncated\n0.5,0.1,-0.2,0.6,0,0\n0.6,0.2,-0.1,0.7,1,0\n"
+
+
+def test_csv_with_lone_cr_line_ends_reads_as_with_lf() -> None:
+    lf = from_csv(CSV_ROWS.encode())
+    for ending in ("\r", "\r\n"):
+        other = from_csv(CSV_ROWS.replace("\n", ending).encode(), max_values=12)
+        assert len(other) == 2 and np.array_equal(other.obs, lf.obs) and np.array_equal(other.rewards, lf.rewards)
+
+
+def test_csv_with_an_over_long_field_is_refused_with_its_line() -> None:
+    long = CSV_ROWS + '"' + "1" * 200_000 + '",0,0,0,0,0\n'
+    with pytest.raises(InvalidBufferError, match="CSV line 4 is malformed: field larger than field limit"):
+        from_csv(long.encode())
+    with pytest.raises(InvalidBufferError, match=r"row 2 \(line 3\) has a non-numeric value in column 'reward'"):
+        from_csv(CSV_ROWS.replace("-0.1", "x" * 100_000).encode())
+
+
+def test_csv_line_ends_and_malformed_files_through_the_api(client: TestClient) -> None:
+    r = client.post(f"{API}/datasets", files={"file": ("cr.csv", CSV_ROWS.replace("\n", "\r").encode())})
+    assert r.status_code == 201 and r.json()["n_transitions"] == 2, r.text
+    long = CSV_ROWS + '"' + "1" * 200_000 + '",0,0,0,0,0\n'
+    r = client.post(f"{API}/datasets", files={"file": ("long.csv", long.encode())})
+    assert r.status_code == 422 and "line 4" in r.json()["detail"] and len(r.content) < 4096, r.text[:300]
+    assert [d["name"] for d in client.get(f"{API}/datasets").json()] == ["cr.csv"]

@@ -20,6 +20,7 @@ from sqlalchemy import func, select
 from sqlalchemy.exc import SQLAlchemyError
 from starlette.responses import Response
 
+from service.db.deadline import DatabaseNotAnswering
 from service.db.models import FINISHED_STATUSES, Run, RunStatus, TransitionRow
 
 
@@ -39,9 +40,12 @@ class ServiceCollector:
         up = GaugeMetricFamily("beamtune_up", "Whether the database and Redis answered this scrape (1) or not (0); "
                                "the metrics read from one that did not are left out", labels=["component"])
         sql: tuple[Metric, ...] = (runs, steps, corrections, intensity)
+        down = self.state.database_down()
         try:
+            if down is not None:  # a silent database: no read that would wait on it
+                raise DatabaseNotAnswering(down)
             queued = self._read_sql(runs, steps, corrections, intensity)
-        except SQLAlchemyError:  # an outage is reported, not raised: a 500 would hide every other metric
+        except (SQLAlchemyError, DatabaseNotAnswering):  # an outage is reported, not raised: a 500 would hide the rest
             up.add_metric(["database"], 0)
             sql, queued = (), None
         else:

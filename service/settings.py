@@ -47,6 +47,14 @@ class Settings(BaseSettings):
     # GET /runs/{id} and GET /machines/{name}/state answers shared by one API process's requests for this
     # long (service.api.polled_views); 0: every request reads anew.
     poll_cache_s: float = Field(0.25, ge=0, le=5)
+    # Database deadlines (PostgreSQL; service.db.engine, service.db.deadline): waits to connect and for a pooled
+    # connection, a statement timeout (0: none), and the API's client-side deadline: once the database has not
+    # answered for db_deadline_s, each unanswered request gets a 503 with the reason (0: off). It is below 2 s
+    # so that every route answers within 2 s whatever the database does.
+    db_connect_timeout_s: float = Field(2.0, gt=0)
+    db_pool_timeout_s: float = Field(5.0, gt=0)
+    db_statement_timeout_s: float = Field(60.0, ge=0)
+    db_deadline_s: float = Field(1.5, ge=0)
     auth: AuthSettings = Field(default_factory=AuthSettings)
 
     @property

@@ -19,7 +19,8 @@ from service.api import errors, robust, web
 from service.api.deps import AppState, current_principal
 from service.api.polled_views import PolledViews
 from service.api.routers import audit, datasets, health, keys, live, machines, policies, runs, schedules
-from service.db.engine import make_sessionmaker
+from service.db.deadline import DatabaseDeadline, DatabaseWatch
+from service.db.engine import make_engine, make_sessionmaker
 from service.db.migrate import check_current
 from service.live_machines import MachineSampler, RedisShare, Samplers
 from service.locks import redis_client
@@ -37,6 +38,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     check_current(engine)  # raises DatabaseBehind before anything listens
     state = AppState(settings=settings, engine=engine, sessions=make_sessionmaker(engine),
                      dispatcher=make_dispatcher(settings), views=PolledViews(settings.poll_cache_s))
+    if engine.dialect.name != "sqlite" and settings.db_deadline_s > 0:  # SQLite is a local file: it answers
+        probe = make_engine(settings.database_url, pool_size=1, max_overflow=0, pool_pre_ping=False)
+        state.db_watch = DatabaseWatch(engine, probe, settings.db_deadline_s)
     live_redis = redis_client(settings.redis_url, socket_timeout=2) if settings.redis_url else None
 
     def sampler(name: str) -> MachineSampler:
@@ -62,8 +66,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     async def lifespan(_: FastAPI) -> AsyncIterator[None]:
         thread = threading.Thread(target=reaper, name="reaper", daemon=True)
         thread.start()
+        if state.db_watch is not None:
+            state.db_watch.start()
         yield
         stop.set()
+        if state.db_watch is not None:
+            state.db_watch.stop()
         thread.join(timeout=5)
         if state.samplers is not None:
             state.samplers.stop()
@@ -74,6 +82,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.beamtune = state
     errors.install(app)
+    if state.db_watch is not None:  # innermost of the middlewares: the latency histogram sees its 503s
+        app.add_middleware(DatabaseDeadline, watch=state.db_watch, exempt=("/health", f"{API_PREFIX}/health"))
     if settings.auth.disabled:
         log.warning("authentication is DISABLED (BEAMTUNE_AUTH_DISABLED): every caller is an anonymous admin")
     protected = [Depends(current_principal)]  # every route but /health needs a key (roles: deps.required_role)

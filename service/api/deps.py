@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextvars
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -18,6 +19,7 @@ from service import auth
 from service.api.polled_views import PolledViews
 from service.api.run_feeds import RunFeeds
 from service.api.streams import StreamSlots
+from service.db.deadline import CURRENT, DatabaseNotAnswering, DatabaseWatch
 from service.live_machines import Samplers
 from service.runs.dispatch import Dispatcher
 from service.settings import Settings
@@ -38,6 +40,11 @@ class AppState:
     feeds: RunFeeds = field(default_factory=RunFeeds)  # the streams' shared reads, per run (service.api.run_feeds)
     samplers: Samplers | None = None  # the live machines view's one sampler per machine (service.live_machines)
     views: PolledViews = field(default_factory=lambda: PolledViews(0.0))  # the polled GETs' shared answers
+    db_watch: DatabaseWatch | None = None  # when the database last answered (service.db.deadline); None: SQLite
+
+    def database_down(self) -> str | None:
+        """Why the database counts as not answering now, or None (also when nothing watches it)."""
+        return None if self.db_watch is None else self.db_watch.down_reason()
 
 
 KEY_CACHE_S = 2.0
@@ -109,7 +116,12 @@ async def current_principal(request: Request) -> Principal:
                             headers=UNAUTHORIZED)
     digest = auth.hash_key(token)
     cached = state.key_cache.get(digest)
+    down = None if cached is not None and cached[1] > time.monotonic() else state.database_down()
     if cached is not None and cached[1] > time.monotonic():
+        principal = cached[0]
+    elif down is not None:  # no read that would wait on a silent database: as in _look_up_key's outage rule
+        if cached is None or cached[1] - KEY_CACHE_S + OUTAGE_KEY_S < time.monotonic():
+            raise DatabaseNotAnswering(down)
         principal = cached[0]
     else:
         principal = await _shared_look_up(state, token, digest, cached)
@@ -134,7 +146,9 @@ async def _shared_look_up(state: AppState, token: str, digest: str,
     loop = asyncio.get_running_loop()
     task = state.key_lookups.get(digest)
     if task is None or task.done() or task.get_loop() is not loop:
-        task = loop.create_task(run_in_threadpool(_look_up_key, state, token, digest, cached))
+        shared = contextvars.copy_context()  # the read is every waiter's: no one request's deadline ticket
+        shared.run(CURRENT.set, None)
+        task = loop.create_task(run_in_threadpool(_look_up_key, state, token, digest, cached), context=shared)
         state.key_lookups[digest] = task
 
         def forget(done: asyncio.Task[Principal]) -> None:

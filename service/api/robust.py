@@ -12,7 +12,8 @@
 - Request bodies are capped in bytes (JSON ones small, uploads at their setting): a 413 that names the
   setting, before the body is read (declared length) or as soon as it passes the cap (chunked).
 - A value the database still refuses (DataError: out of a column's range or length) is a 422, and an
-  unreachable database (OperationalError) a 503 with the reason, never a traceback.
+  unreachable database (OperationalError) a 503 with the reason, never a traceback; so are a pool with no
+  connection free in time and a database that does not answer at all (service.db.deadline).
 """
 
 from __future__ import annotations
@@ -25,7 +26,10 @@ from fastapi import FastAPI, Request
 from fastapi.openapi.utils import get_openapi
 from fastapi.responses import JSONResponse
 from sqlalchemy.exc import DataError, OperationalError
+from sqlalchemy.exc import TimeoutError as PoolTimeout
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from service.db.deadline import DatabaseNotAnswering, unavailable
 
 
 class NonFinite(ValueError):
@@ -170,6 +174,14 @@ def install(app: FastAPI, max_json_bytes: int, max_body_bytes: int) -> None:
         reason = str(exc.orig).strip().splitlines()[0] if exc.orig is not None else "unreachable"
         return JSONResponse(status_code=503, headers={"Retry-After": "5"},
                             content={"detail": f"the database is unavailable, try again shortly: {reason}"})
+
+    @app.exception_handler(DatabaseNotAnswering)
+    async def _not_answering(_: Request, exc: DatabaseNotAnswering) -> JSONResponse:
+        return unavailable(str(exc))
+
+    @app.exception_handler(PoolTimeout)
+    async def _pool(_: Request, exc: PoolTimeout) -> JSONResponse:
+        return unavailable("no database connection came free in time", "BEAMTUNE_DB_POOL_TIMEOUT_S")
 
     def openapi() -> dict[str, Any]:
         if app.openapi_schema is None:

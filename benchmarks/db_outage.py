@@ -159,7 +159,7 @@ class Served:
         try:
             if route == "POST /api/v1/datasets":
                 r = httpx.post(f"{self.base}/api/v1/datasets", headers=headers, timeout=timeout_s,
-                               files={"file": (f"outage-{next(self.uploads)}.csv", CSV)})
+                               files={"file": (self.upload_name(next(self.uploads)), CSV)})
             else:
                 r = httpx.get(f"{self.base}{route.split(' ', 1)[1]}", headers=headers, timeout=timeout_s)
         except httpx.TimeoutException:
@@ -167,6 +167,10 @@ class Served:
                     "said": f"no answer within {timeout_s:g} s"}
         answer_s = round(time.perf_counter() - t0, 3)
         return {"route": route, "status": r.status_code, "answer_s": answer_s, "said": said(route, r)}
+
+    def upload_name(self, n: int) -> str:
+        """The name of this server's n-th upload (unique per server: runs share the cluster's database)."""
+        return f"outage-{self.port}-{n}.csv"
 
     def close(self) -> None:
         self.proc.terminate()

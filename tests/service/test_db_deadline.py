@@ -178,7 +178,7 @@ def test_every_route_answers_while_the_databases_processes_are_stopped() -> None
         assert [after[route]["status"] for route in ROUTES] == [200, 200, 200, 201], after
         names = [d["name"] for d in httpx.get(f"{served.base}/api/v1/datasets", timeout=30,
                                               headers={"X-API-Key": served.key}).json()]
-        assert sorted(names) == ["outage-1.csv", "outage-4.csv"], names  # none of those answered 503 was written
+        assert sorted(names) == [served.upload_name(1), served.upload_name(4)], names  # no 503'd upload was written
     finally:
         if served is not None:
             served.close()

@@ -2,8 +2,8 @@
 
 It answers within the database deadline whatever the database does: while the watch says the database is
 silent (service.db.deadline) it is reported down without a read; otherwise its check and Redis's run in
-threads of their own (never queued behind requests stuck on the database), each waited for at most the
-deadline."""
+threads of their own (never queued behind requests stuck on the database), the database's waited for at
+most DATABASE_WAIT_S."""
 
 from __future__ import annotations
 
@@ -20,6 +20,7 @@ from service.locks import redis_client
 
 router = APIRouter(tags=["health"])
 CHECKS = ThreadPoolExecutor(max_workers=4, thread_name_prefix="health")  # its own threads, see above
+DATABASE_WAIT_S = 1.0  # at most the deadline: a load balancer's probe gets its answer well within 2 s
 REDIS_WAIT_S = 3.0  # Redis's own socket timeouts are 2 s
 
 
@@ -33,7 +34,7 @@ async def health(state: StateDep) -> dict[str, Any]:
     if down is not None:
         report["database"] = {"ok": False, "state": "down", "error": down}
     else:
-        wait_s = state.db_watch.deadline_s if state.db_watch is not None else None
+        wait_s = min(DATABASE_WAIT_S, state.db_watch.deadline_s) if state.db_watch is not None else None
         try:
             report["database"] = await asyncio.wait_for(loop.run_in_executor(CHECKS, _database, state), wait_s)
         except TimeoutError:

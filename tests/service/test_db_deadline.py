@@ -19,7 +19,7 @@ import httpx
 import pytest
 from sqlalchemy import create_engine, text
 
-from benchmarks.db_outage import ROUTES, PrivatePostgres, Served, ask_all, pg_bin
+from benchmarks.db_outage import ROUTES, PrivatePostgres, Served, ask_all
 from service.api.app import create_app
 from service.db.deadline import CURRENT, DatabaseDeadline, DatabaseNotAnswering, Ticket, install_refusals
 from service.db.engine import make_engine
@@ -147,8 +147,8 @@ def test_sqlite_is_not_watched(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(pg_bin("initdb") is None, reason="needs PostgreSQL's initdb and pg_ctl")
 def test_every_route_answers_while_the_databases_processes_are_stopped() -> None:
+    """Needs PostgreSQL's server binaries (initdb, pg_ctl), as the suite's PostgreSQL does."""
     pg = PrivatePostgres().start()
     served: Served | None = None
     try:

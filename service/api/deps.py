@@ -116,10 +116,10 @@ async def current_principal(request: Request) -> Principal:
                             headers=UNAUTHORIZED)
     digest = auth.hash_key(token)
     cached = state.key_cache.get(digest)
-    down = None if cached is not None and cached[1] > time.monotonic() else state.database_down()
     if cached is not None and cached[1] > time.monotonic():
         principal = cached[0]
-    elif down is not None:  # no read that would wait on a silent database: as in _look_up_key's outage rule
+    elif (down := state.database_down()) is not None:  # no read that would wait on a silent database,
+        # and the outage rule of _look_up_key: a key checked within OUTAGE_KEY_S still works
         if cached is None or cached[1] - KEY_CACHE_S + OUTAGE_KEY_S < time.monotonic():
             raise DatabaseNotAnswering(down)
         principal = cached[0]

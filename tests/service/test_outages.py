@@ -120,7 +120,8 @@ def test_health_and_metrics_through_a_redis_restart(pg_clean: str, own_redis: Ow
         assert listed == [worker] and time.monotonic() - start < 5
         health = stack.http.get("/health").json()
         assert health["status"] == "ok" and health["redis"]["ok"] is True, health
-        assert [w["state"] for w in health["workers"]] == ["busy"], health  # not "WorkerStatus.BUSY"
+        # RQ's own words ("busy", or "idle" once the training ended for the lost lease), not "WorkerStatus.IDLE"
+        assert [w["state"] in ("busy", "idle") for w in health["workers"]] == [True], health
         assert stack.workers[0].poll() is None, "the worker process died in the outage"
         assert _up(httpx.get(f"{stack.url}/metrics", timeout=10).text, "redis") == 1
         # a killed worker is listed as lost once it has not beaten for a staleness period, not as busy

@@ -21,6 +21,7 @@ from service.client import DEFAULT_URL, ApiError, correct_via_api
 if TYPE_CHECKING:
     from agents.correction import CorrectionResult
     from machine_interface.env import MachineEnv
+    from machine_interface.safety import SafeMachine
     from service.settings import Settings
 
 # agents.optimizers.OPTIMIZERS and DEFAULT_METHOD, spelt out so that help and validation need no numpy or
@@ -28,6 +29,7 @@ if TYPE_CHECKING:
 OPTIMIZER_NAMES: tuple[str, ...] = ("cobyla", "nelder-mead", "powell", "peak-model")
 DEFAULT_OPTIMIZER = "peak-model"
 BUSY_EXIT_CODE = 3
+ONLY_WRITER_FLAG = "--no-lock-i-am-the-only-writer"
 
 
 def result_json(result: CorrectionResult) -> dict[str, Any]:
@@ -81,6 +83,11 @@ def correct(
     url: str = typer.Option(DEFAULT_URL, "--url", envvar="BEAMTUNE_URL", help="Beamtune API base URL."),
     api_key: ApiKey = None,
     as_json: bool = typer.Option(False, "--json", help="Print the result as JSON."),
+    only_writer: bool = typer.Option(
+        False, ONLY_WRITER_FLAG, help="--local on a real machine with no service database configured: write "
+        "without the one-writer lock (refused otherwise). Every step's read-back must then be this process's own "
+        "command within the machine's read-back tolerance, or the correction stops where the machine is. "
+        "Ignored beside a service database: the correction takes the lock there."),
 ) -> None:
     """Correct a machine from its present setting: through the service, or in-process with --local."""
     if optimizer is not None and optimizer not in OPTIMIZER_NAMES:
@@ -102,6 +109,8 @@ def correct(
     from agents.correction import CorrectionStep
     from agents.optimizers import correct_with_optimizer
     from machine_interface.config import get_machine_config, make_env
+    from machine_interface.errors import MovedFromOutside
+    from service.machine_state import is_simulated
     from service.settings import get_settings
 
     config = get_machine_config(machine, machines_path(ctx))
@@ -114,7 +123,12 @@ def correct(
         _correct_as_a_run(settings.model_copy(update={"machines": machines_path(ctx) or settings.machines}),
                           machine, optimizer or DEFAULT_OPTIMIZER, max_steps, seed, as_json)
         return
+    if not is_simulated(config) and not only_writer:
+        typer.echo(unlocked_refusal(machine, config.backend), err=True)
+        raise typer.Exit(2)
     env = make_env(config)
+    if not is_simulated(config):
+        strict_readbacks(env.machine)
     try:
         if detune is not None:
             # An explicit fault, not part of the correction: the simulator starts at a seeded random setting.
@@ -126,8 +140,13 @@ def correct(
                 state = np.array2string(np.asarray(step.state), precision=3)
                 table.add_row(str(step.step), state, f"{step.intensity:.4f}")
 
-        result = correct_with_optimizer(env, optimizer or DEFAULT_OPTIMIZER, max_evals=max_steps, seed=seed,
-                                        on_step=show)
+        try:
+            result = correct_with_optimizer(env, optimizer or DEFAULT_OPTIMIZER, max_evals=max_steps, seed=seed,
+                                            on_step=show)
+        except MovedFromOutside as exc:
+            typer.echo(f"beamtune: error: {exc}; the correction stopped and left the machine where it is "
+                       f"({env.machine.writes} writes of its own)", err=True)
+            raise typer.Exit(2) from None
     finally:
         env.machine.close()
     if as_json:
@@ -137,6 +156,24 @@ def correct(
         print_result(result)
     if not result.success:
         raise typer.Exit(1)
+
+
+def unlocked_refusal(machine: str, backend: str) -> str:
+    """One line: why `--local` does not write a real machine without a service database, and the two ways on."""
+    return (f"beamtune: error: '{machine}' is a real machine ({backend}) and no service database is configured, so "
+            "--local would write it without the one-writer lock; set BEAMTUNE_DATABASE_URL to the service's "
+            f"database (the correction then takes the lock), or pass {ONLY_WRITER_FLAG} if nothing else writes it")
+
+
+def strict_readbacks(machine: SafeMachine) -> None:
+    """Without the lock the read-back check is the only guard against another writer: a read-back may differ from
+    this process's recent commands by the machine's read-back tolerance only, not by the tenth of a step the
+    safety layer allows a piezo still moving under the lock (machine_interface.safety: `moved_tolerance`)."""
+    import numpy as np
+
+    tolerance = machine.policy.readback_tolerance
+    fraction = min(max(tolerance / float(np.max(machine.max_step)), 1e-12), 1.0)  # times max_step: <= tolerance
+    machine.policy = machine.policy.model_copy(update={"moved_tolerance": fraction})
 
 
 def detune_simulator(env: MachineEnv, seed: int) -> None:

@@ -223,9 +223,13 @@ def toml_file(path: Path, entries: list[dict[str, Any]]) -> Path:
     return path
 
 
-def beamtune_cli(*args: str) -> subprocess.CompletedProcess[str]:
-    """The `beamtune` CLI in a subprocess of this checkout, as an operator would run it."""
+# No service database (a beamtune.db in the checkout would be one): `correct --local` then has no one-writer lock.
+NO_DATABASE = {"BEAMTUNE_DATABASE_URL": "sqlite:////nonexistent/beamtune.db"}
+
+
+def beamtune_cli(*args: str, env: dict[str, str] | None = None) -> subprocess.CompletedProcess[str]:
+    """The `beamtune` CLI in a subprocess of this checkout, as an operator would run it (`env` added)."""
     return subprocess.run(
-        [sys.executable, "-c", "from beamtune_cli import main; main()", *args],
-        cwd=REPO, capture_output=True, text=True, timeout=120, env={**os.environ, "PYTHONPATH": str(REPO)},
+        [sys.executable, "-c", "from beamtune_cli import main; main()", *args], cwd=REPO, capture_output=True,
+        text=True, timeout=120, env={**os.environ, "PYTHONPATH": str(REPO), **(env or {})},
     )

@@ -11,7 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from tests.control_systems import EPICS_ENV, EpicsIOC, beamtune_cli, toml_file
+from beamtune_cli.correct import ONLY_WRITER_FLAG
+from tests.control_systems import EPICS_ENV, NO_DATABASE, EpicsIOC, beamtune_cli, toml_file
 
 # caproto reads its search back-off when first imported: set it before any test imports caproto.
 for _key, _value in EPICS_ENV.items():
@@ -44,7 +45,7 @@ def test_correct_cli_on_epics_as_on_the_simulator(ioc: EpicsIOC, tmp_path: Path)
     machine.inner.close()
     machines = toml_file(tmp_path / "machines.toml", [ioc.machine_entry()])
     out = beamtune_cli("--machines", str(machines), "correct", "fermi-epics", "--local", "--optimizer", "cobyla",
-                       "--json")
+                       "--json", ONLY_WRITER_FLAG, env=NO_DATABASE)  # the test is the only writer
     assert out.returncode == 0, out.stderr
     result = json.loads(out.stdout)
     assert result["success"] and result["initial_intensity"] == pytest.approx(start_intensity, abs=0.01)

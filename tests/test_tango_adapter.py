@@ -13,10 +13,11 @@ import pytest
 
 pytest.importorskip("tango")
 
+from beamtune_cli.correct import ONLY_WRITER_FLAG
 from machine_interface.config import TangoConfig, make_env, open_machine
 from machine_interface.errors import LimitViolation, MachineError, ReadTimeout
 from machine_interface.fermi_sim import REFERENCE
-from tests.control_systems import TangoServer, beamtune_cli, toml_file
+from tests.control_systems import NO_DATABASE, TangoServer, beamtune_cli, toml_file
 
 OFFSET = np.array([-900.0, 700.0, 500.0, -400.0])  # a drifted setting (I ~ 0.3)
 
@@ -38,13 +39,62 @@ def test_correct_cli_on_tango_as_on_the_simulator(server: TangoServer, tmp_path:
     start_intensity = machine.read_objective().value
     machines = toml_file(tmp_path / "machines.toml", [server.machine_entry()])
     out = beamtune_cli("--machines", str(machines), "correct", "fermi-tango", "--local", "--optimizer", "cobyla",
-                       "--json")
+                       "--json", ONLY_WRITER_FLAG, env=NO_DATABASE)  # the test is the only writer
     assert out.returncode == 0, out.stderr
     result = json.loads(out.stdout)
     assert result["success"] and result["initial_intensity"] == pytest.approx(start_intensity, abs=0.01)
     assert result["final_intensity"] > 0.95
     final_state = np.asarray(result["trace"][-1]["state"])
     np.testing.assert_allclose(server.setpoints(), REFERENCE - 3000 + 6000 * final_state, atol=1.0)
+
+
+def test_correct_local_on_a_real_machine_without_a_database_is_refused(server: TangoServer, tmp_path: Path) -> None:
+    """No service database, no one-writer lock: `--local` writes a real machine only when told nothing else does."""
+    machines = toml_file(tmp_path / "machines.toml", [server.machine_entry()])
+    before = server.axis_writes()
+    out = beamtune_cli("--machines", str(machines), "correct", "fermi-tango", "--local", env=NO_DATABASE)
+    assert out.returncode == 2 and out.stdout == ""
+    line = out.stderr.strip()
+    assert "\n" not in line and "without the one-writer lock" in line
+    assert "BEAMTUNE_DATABASE_URL" in line and ONLY_WRITER_FLAG in line
+    assert server.axis_writes() == before  # the machine side: not one axis written
+
+
+def test_an_outside_move_stops_an_unlocked_correction_where_the_machine_is(
+    server: TangoServer, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """With the flag every step's read-back must be the correction's own command within the read-back tolerance: a
+    move by another writer of 40 counts (under the tenth of a step allowed beside the lock) stops it, and nothing
+    is written after it (no restore over the other writer's setting)."""
+    from typer.testing import CliRunner
+
+    from beamtune_cli import app
+    from machine_interface.tango_backend import TangoMachine
+
+    open_machine(config(server)).move_to(REFERENCE + OFFSET)
+    machines = toml_file(tmp_path / "machines.toml", [server.machine_entry()])
+    outsider = server.proxy("tt1")
+    ours: list[np.ndarray] = []
+    moved_to: list[float] = []
+    write = TangoMachine.write_actuators
+
+    def write_then_move(self: TangoMachine, values: np.ndarray) -> None:
+        write(self, values)
+        ours.append(np.asarray(values, dtype=np.float64).copy())
+        if len(ours) == 3:  # another writer, right after the correction's third write, away from its last two
+            away = 40.0 if ours[-1][0] >= ours[-2][0] else -40.0
+            moved_to.extend([float(ours[-1][0] + away), *ours[-1][1:]])
+            outsider.write_attribute("tip", moved_to[0])
+
+    monkeypatch.setattr(TangoMachine, "write_actuators", write_then_move)
+    for key, value in NO_DATABASE.items():
+        monkeypatch.setenv(key, value)
+    result = CliRunner().invoke(app, ["--machines", str(machines), "correct", "fermi-tango", "--local",
+                                      "--optimizer", "cobyla", ONLY_WRITER_FLAG])
+    assert result.exit_code == 2, result.output
+    assert "moved from outside" in result.output and "left the machine where it is" in result.output
+    assert len(ours) == 3
+    np.testing.assert_allclose(server.setpoints(), moved_to, atol=1e-6)
 
 
 def test_short_training_run_through_tango(server: TangoServer) -> None:

@@ -35,14 +35,15 @@ import gymnasium as gym
 import numpy as np
 import torch
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, model_validator
 from sb3_contrib import TRPO
 from stable_baselines3 import SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.logger import Logger
 
-from agents.aim import FinalApproachConfig, aimed_actions
+from agents.aim import AIM_POINTS, FinalApproachConfig, aimed_actions
 from agents.base import (
+    FLOAT_BYTES,
     MAX_BUFFER,
     MAX_LAYERS,
     MAX_STEPS,
@@ -51,7 +52,12 @@ from agents.base import (
     CommandTracker,
     CommandTrackingConfig,
     LayerWidth,
+    MemoryPart,
     Progress,
+    actuators_of,
+    check_memory,
+    mlp_parameters,
+    refused,
 )
 from agents.data import Transitions, commanded_setting
 from agents.dynamics import AnchoredEnsemble, EnsembleConfig, FloatArray
@@ -82,6 +88,32 @@ class AEDynaConfig(CommandTrackingConfig, FinalApproachConfig):
     validation_starts: int = Field(25, ge=1, le=10_000, description="synthetic validation episodes per member")
     terminate_above: float | None = Field(-0.05, description="reward ending an episode (I > 0.95); None: never")
     ensemble: EnsembleConfig = Field(default_factory=EnsembleConfig)
+
+    @model_validator(mode="after")
+    def _valid_as_a_whole(self, info: ValidationInfo) -> Self:
+        """The fields together, before a run is created: a config that would exhaust a worker or fail in its
+        first model fit is refused here, not after the random walk has moved the machine."""
+        check_memory(self, self.memory_estimate(actuators_of(info)))
+        self._check_fields()
+        return self
+
+    def _check_fields(self) -> None:
+        """The first fit sees the `initial_steps` rows of the random walk; the validation split of them must leave
+        every member a row to train on, or the fit has nothing to learn from."""
+        rows, fraction = self.initial_steps, self.ensemble.validation_fraction
+        held = self.ensemble.held_out(rows)
+        if held >= rows:
+            raise refused(type(self).__name__, ("ensemble", "validation_fraction"),
+                          f"ensemble.validation_fraction {fraction:g} of the first fit's initial_steps = {rows} rows "
+                          f"holds out {held}, leaving no row to train on; lower it below {1 - 0.5 / rows:g} or "
+                          "raise initial_steps", fraction)
+
+    def memory_estimate(self, actuators: int) -> list[MemoryPart]:
+        """float32 bytes of the dynamics model for observation = action width `actuators` (agents.dynamics);
+        the controllers add theirs. The largest batched prediction is the validation's (every member steps
+        every member's `validation_starts` at once), the synthetic env's `n_envs` or the final approach's."""
+        batch = max(self.ensemble.n_members * self.validation_starts, self.n_envs, AIM_POINTS)
+        return self.ensemble.memory_estimate(actuators, actuators, batch)
 
 
 class AEDynaSACConfig(AEDynaConfig):
@@ -115,13 +147,38 @@ class AEDynaSACConfig(AEDynaConfig):
         -2.0, ge=-100, le=100, description="SAC's entropy target (ent_coef 'auto') per action dimension; SB3: -1"
     )
 
-    @model_validator(mode="after")
-    def _buffer_fits(self) -> AEDynaSACConfig:
-        """SAC preallocates a replay buffer of epoch_steps * max_epochs synthetic transitions."""
-        if self.epoch_steps * self.max_epochs > MAX_BUFFER:
-            raise ValueError(f"epoch_steps * max_epochs = {self.epoch_steps * self.max_epochs:,} synthetic "
-                             f"transitions would be preallocated; at most {MAX_BUFFER:,}")
-        return self
+    def _check_fields(self) -> None:
+        """SAC preallocates a replay buffer of epoch_steps * max_epochs synthetic transitions.
+
+        Not refused: `learning_starts` at or above them (online SAC, reset after every refit, would never update,
+        but offline it trains for the whole budget in one go), nor an ME-TRPO epoch shorter than its rollout
+        (SB3 collects the whole rollout anyway)."""
+        super()._check_fields()
+        per_fit = self.epoch_steps * self.max_epochs
+        if per_fit > MAX_BUFFER:
+            raise refused(type(self).__name__, ("epoch_steps",),
+                          f"epoch_steps * max_epochs = {per_fit:,} synthetic transitions would be preallocated; "
+                          f"at most {MAX_BUFFER:,}", self.epoch_steps)
+
+    def memory_estimate(self, actuators: int) -> list[MemoryPart]:
+        """The model's parts plus SAC's, in float32 bytes: the replay buffer SB3 preallocates (obs, next obs,
+        action, reward, done, timeout per row), the actor, the two critics and their targets (parameters,
+        gradients and Adam's two moments; the targets once) and one update's activations (actor, critics and
+        targets forward, the actor and the critics backward): measured, a batch of 16,384 rows through 512 units
+        grew a first fit's peak memory by about 20 floats per unit and row; counted as 24
+        (benchmarks/decisions/043-configs-as-a-whole-and-local-writer.md)."""
+        n, arch = actuators, list(self.net_arch)
+        rows = max(max(self.epoch_steps * self.max_epochs, 1000) // self.n_envs, 1) * self.n_envs
+        actor, critics = mlp_parameters([n, *arch, 2 * n]), 2 * mlp_parameters([2 * n, *arch, 1])
+        return [
+            *super().memory_estimate(actuators),
+            MemoryPart("SAC's replay buffer", ("epoch_steps", "max_epochs"),
+                       f"{rows:,} rows * (3 obs + 3) * 4 B", rows * (3 * n + 3) * FLOAT_BYTES),
+            MemoryPart("SAC's networks", ("net_arch",), f"4 * {actor + critics:,} + {critics:,} parameters * 4 B",
+                       (4 * (actor + critics) + critics) * FLOAT_BYTES),
+            MemoryPart("one SAC update's activations", ("batch_size", "net_arch"),
+                       f"batch_size * {sum(arch):,} units * 24 * 4 B", 24 * self.batch_size * sum(arch) * FLOAT_BYTES),
+        ]
 
 
 class METRPOConfig(AEDynaConfig):
@@ -136,6 +193,33 @@ class METRPOConfig(AEDynaConfig):
     target_kl: float = Field(0.01, gt=0, le=1)
     gamma: float = Field(0.95, gt=0, le=1)
     log_std_init: float = Field(-1.0, ge=-5, le=2)
+
+    def memory_estimate(self, actuators: int) -> list[MemoryPart]:
+        """The model's parts plus TRPO's, in float32 bytes: SB3's rollout buffer of n_steps * n_envs rows (obs,
+        action, reward, return, episode start, value, log-probability, advantage), the rollout as the policy step
+        takes it (SB3's `get()` indexes a copy of obs, action, value, log-probability, advantage and return, then
+        copies that into tensors), the policy step on the whole rollout at once and the policy and value
+        networks (parameters, gradients, Adam's two moments).
+
+        The policy step's coefficients are measured, not derived (the forward, the KL's gradient graph kept for
+        the Hessian-vector products, the distributions and the line search's forwards): a first fit's peak memory
+        grew by about 12 floats per policy unit and 38 per observation dimension and row, over 16,000-256,000
+        rows and 16-512 units; counted here, with a margin, as 14 and 48
+        (benchmarks/decisions/043-configs-as-a-whole-and-local-writer.md)."""
+        n, arch = actuators, list(self.net_arch)
+        rollout = self.n_steps * self.n_envs
+        nets = mlp_parameters([n, *arch, n]) + mlp_parameters([n, *arch, 1]) + n  # + the action's log std
+        return [
+            *super().memory_estimate(actuators),
+            MemoryPart("TRPO's rollout buffer", ("n_steps", "n_envs"), "n_steps * n_envs * (2 obs + 6) * 4 B",
+                       rollout * (2 * n + 6) * FLOAT_BYTES),
+            MemoryPart("TRPO's rollout as one batch", ("n_steps", "n_envs"),
+                       "2 copies of n_steps * n_envs * (2 obs + 4) * 4 B", 2 * rollout * (2 * n + 4) * FLOAT_BYTES),
+            MemoryPart("TRPO's policy step on the whole rollout", ("n_steps", "n_envs", "net_arch"),
+                       f"n_steps * n_envs * (14 * {sum(arch):,} units + 48 * {n} obs) * 4 B",
+                       rollout * (14 * sum(arch) + 48 * n) * FLOAT_BYTES),
+            MemoryPart("TRPO's networks", ("net_arch",), f"4 * {nets:,} parameters * 4 B", 4 * nets * FLOAT_BYTES),
+        ]
 
 
 class _RealUnits:

@@ -21,6 +21,7 @@ Agents know nothing of HTTP or SQL.
 from __future__ import annotations
 
 import contextlib
+import itertools
 import time
 from abc import ABC, abstractmethod
 from collections.abc import Iterator, Mapping
@@ -31,7 +32,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo
 from pydantic_core import InitErrorDetails, PydanticCustomError, ValidationError
 
 from agents.data import Transitions, commanded_setting
@@ -42,6 +43,64 @@ LayerWidth = Annotated[int, Field(ge=1, le=4096, description="units of a hidden 
 MAX_LAYERS = 4
 MAX_STEPS = 10_000_000  # the API's largest budget
 MAX_BUFFER = 1_000_000  # transitions a replay buffer preallocates
+
+# The most memory one agent's config may ask for: its largest arrays, networks and buffers together, as the
+# config's `memory_estimate` counts them. A constant, not a service setting: the API that accepts a run, the
+# worker that builds its agent and every later load of its policy must agree, and a setting read by only some
+# of those processes would let the API accept what a worker then refuses. 2 GiB is ~600 times what the
+# defaults need and leaves a worker host room for several jobs.
+MAX_AGENT_BYTES = 2 * 1024**3
+# The width (observation = action dimensions) a config is sized for: the caller's machine when it says
+# (validation context {"actuators": n}), never less than FERMI's seed laser, so that a worker re-validating
+# without a context never refuses what the API accepted for a narrower machine.
+ESTIMATE_ACTUATORS = 4
+FLOAT_BYTES = 4  # every estimated array is float32 (torch's and SB3's default)
+
+
+def actuators_of(info: ValidationInfo | None) -> int:
+    """The width to size a config for (ESTIMATE_ACTUATORS at least)."""
+    context = info.context if info is not None else None
+    given = context.get("actuators") if isinstance(context, dict) else None
+    return max(int(given), ESTIMATE_ACTUATORS) if isinstance(given, int) else ESTIMATE_ACTUATORS
+
+
+def refused(title: str, loc: tuple[str, ...], message: str, value: Any) -> ValidationError:
+    """A cross-field refusal raised from a config's after-validator with `loc` its field (pydantic prefixes a
+    nested config's path), so that the service answers 422 at ["body", "params", *loc], not at the config."""
+    return ValidationError.from_exception_data(
+        title, [InitErrorDetails(type=PydanticCustomError("config_conflict", message), loc=loc, input=value)])
+
+
+@dataclass(frozen=True)
+class MemoryPart:
+    """One array, network or buffer of an agent: what it is, the fields that size it, its formula, its bytes."""
+
+    what: str
+    fields: tuple[str, ...]
+    formula: str
+    nbytes: int
+
+
+def mlp_parameters(sizes: list[int]) -> int:
+    """Weights and biases of a dense network with these layer sizes (inputs first)."""
+    return sum(fan_in * fan_out + fan_out for fan_in, fan_out in itertools.pairwise(sizes))
+
+
+def check_memory(config: BaseModel, parts: list[MemoryPart]) -> None:
+    """Refuse a config whose estimate is above MAX_AGENT_BYTES, at the fields of its largest part."""
+    total = sum(part.nbytes for part in parts)
+    if total <= MAX_AGENT_BYTES:
+        return
+    top = max(parts, key=lambda part: part.nbytes)
+    gib = 1024**3
+    loc = tuple(top.fields[0].split("."))
+    value: Any = config
+    for name in loc:
+        value = getattr(value, name, None)
+    raise refused(type(config).__name__, loc,
+                  f"{', '.join(top.fields)}: {top.what} ({top.formula}) would take about {top.nbytes / gib:.1f} GiB, "
+                  f"the agent {total / gib:.1f} GiB in all, above the {MAX_AGENT_BYTES / gib:g} GiB an agent may "
+                  "take (agents.base.MAX_AGENT_BYTES)", value)
 
 
 @dataclass(frozen=True)

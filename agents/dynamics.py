@@ -41,6 +41,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 from scipy.optimize import nnls
 from torch import nn
 
+from agents.base import FLOAT_BYTES, MemoryPart, mlp_parameters
 from machine_interface.fermi_twin import fit_landscape, ridge_intensity, ridge_size
 
 FloatArray = NDArray[np.float64]
@@ -109,6 +110,40 @@ class EnsembleConfig(BaseModel):
         if self.model == "physics-residual" and self.reward_input != "next_state":
             raise ValueError("model 'physics-residual' is a reward model of the next state: reward_input 'next_state'")
         return self
+
+    def held_out(self, n: int) -> int:
+        """Rows of `n` the fraction asks to hold out for early stopping: at least one (below 5 rows, none)."""
+        return max(1, round(self.validation_fraction * n)) if n >= 5 else 0
+
+    def validation_rows(self, n: int) -> int:
+        """Rows of `n` held out: `held_out`, but always one fewer than `n`, so that a fit on fewer rows than
+        its config was checked for (agents.ae_dyna: `initial_steps`) still has a row to train on."""
+        return min(self.held_out(n), max(n - 1, 0))
+
+    def memory_estimate(self, obs_dim: int, act_dim: int, validation_batch: int, prefix: str = "ensemble."
+                        ) -> list[MemoryPart]:
+        """What the ensemble allocates, in float32 bytes, apart from the data it is fitted on (that grows with a
+        run's budget, not with the config): the networks (weights, anchors, gradient, Adam's two moments and the
+        best weights kept for early stopping: 6 copies), one fit minibatch's activations (forward and gradient)
+        and one batched prediction of `validation_batch` states by every member (two layers alive at a time)."""
+        m, h, layers = self.n_members, self.hidden_units, self.hidden_layers
+        joint = self.reward_input == "joint"
+        params = mlp_parameters([obs_dim + act_dim, *([h] * layers), obs_dim + (1 if joint else 0)])
+        if self.model == "physics-residual":
+            params += mlp_parameters([obs_dim, *([self.residual_units] * layers), 1]) if self.residual_units else 0
+        elif not joint:
+            params += mlp_parameters([obs_dim, *([h] * layers), 1])
+        width = max(h, self.residual_units, obs_dim + act_dim)
+        return [
+            MemoryPart("the model's networks", (prefix + "n_members", prefix + "hidden_units"),
+                       f"6 copies of n_members * {params:,} parameters * 4 B", 6 * m * params * FLOAT_BYTES),
+            MemoryPart("a model fit's minibatch", (prefix + "batch_size", prefix + "n_members"),
+                       "n_members * batch_size * hidden_units * hidden_layers * 2 * 4 B",
+                       2 * m * self.batch_size * h * layers * FLOAT_BYTES),
+            MemoryPart("a batched prediction by every member", (prefix + "n_members",),
+                       f"n_members * {validation_batch:,} states * 2 * {width} units * 4 B",
+                       2 * m * validation_batch * width * FLOAT_BYTES),
+        ]
 
 
 class BatchedMLP(nn.Module):
@@ -359,7 +394,7 @@ def _fit_batched(
     `weights` (per row, mean 1: inverse noise variances) weight the squared errors."""
     m = net.n_members
     n = len(x)
-    n_val = max(1, round(config.validation_fraction * n)) if n >= 5 else 0
+    n_val = config.validation_rows(n)  # a budget below `initial_steps` or paused steps: fewer rows than planned
     n_tr = n - n_val
     perms = np.stack([rng.permutation(n) for _ in range(m)])
     tr_idx = torch.as_tensor(perms[:, :n_tr])

@@ -28,11 +28,12 @@ import numpy as np
 import torch
 from gymnasium import spaces
 from numpy.typing import NDArray
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, model_validator
 from torch import nn
 
 from agents.aim import AimAbove, FinalApproachConfig, aimed_actions
 from agents.base import (
+    FLOAT_BYTES,
     MAX_BUFFER,
     MAX_LAYERS,
     MAX_STEPS,
@@ -41,9 +42,13 @@ from agents.base import (
     CommandTracker,
     CommandTrackingConfig,
     LayerWidth,
+    MemoryPart,
     Progress,
     RemovedOption,
     TrackCommands,
+    actuators_of,
+    check_memory,
+    mlp_parameters,
     without_removed_options,
 )
 from agents.data import Transitions
@@ -152,11 +157,38 @@ class NAFBaseConfig(CommandTrackingConfig, FinalApproachConfig):
     # acts on mu.
 
     removed_options: ClassVar[dict[str, RemovedOption]] = NAF_REMOVED_OPTIONS
+    network_members: ClassVar[int] = 1  # NAF2: the twins
 
     @model_validator(mode="before")
     @classmethod
     def _drop_removed_options(cls, data: Any) -> Any:
         return without_removed_options(cls.__name__, data, cls.removed_options)
+
+    @model_validator(mode="after")
+    def _fits_in_memory(self, info: ValidationInfo) -> Self:
+        """Refused here, before a run is created, rather than when the worker allocates it. NAF samples its
+        minibatches with replacement and clips its recent window to the buffer, so no other combination of
+        fields breaks it."""
+        check_memory(self, self.memory_estimate(actuators_of(info)))
+        return self
+
+    def memory_estimate(self, actuators: int) -> list[MemoryPart]:
+        """What NAF allocates, in float32 bytes, for observation = action width `actuators` (FERMI's convention):
+        the replay buffer (obs, action, reward, next obs, terminated per row), the networks (online, target,
+        gradient and Adam's two moments: 5 copies of every member) and one update's activations (the online
+        forward kept for the backward pass, its gradients and the target's forward: 3 per unit and row)."""
+        n, m = actuators, self.network_members
+        head = 1 + n + n * (n + 1) // 2  # V | mu | entries of L
+        params = mlp_parameters([n, *self.hidden_sizes, head])
+        units = sum(self.hidden_sizes) + head
+        return [
+            MemoryPart("the replay buffer", ("buffer_size",), "buffer_size * (2 obs + act + 2) * 4 B",
+                       self.buffer_size * (3 * n + 2) * FLOAT_BYTES),
+            MemoryPart("the networks", ("hidden_sizes",),
+                       f"5 copies of {m} network(s) of {params:,} parameters * 4 B", 5 * m * params * FLOAT_BYTES),
+            MemoryPart("one update's activations", ("batch_size", "hidden_sizes"),
+                       f"batch_size * {m} * {units:,} units * 3 * 4 B", 3 * self.batch_size * m * units * FLOAT_BYTES),
+        ]
 
     def noise_at(self, steps: int, episodes: int) -> float:
         if self.noise_schedule == "constant":
@@ -191,6 +223,7 @@ class NAF2Config(NAFBaseConfig):
     smoothing_sigma: float = Field(0.2, ge=0, le=100, description="smoothing noise std, units of the half action range")
     smoothing_clip: float = Field(0.5, ge=0, le=100, description="the smoothing noise is clipped to +-this")
     removed_options: ClassVar[dict[str, RemovedOption]] = NAF2_REMOVED_OPTIONS
+    network_members: ClassVar[int] = 2
 
 
 class EnsembleLinear(nn.Module):

@@ -85,7 +85,7 @@ def _train(request: TrainRun, context: _Context) -> _RowFields:
         if session.get(Dataset, request.dataset) is None:
             raise RunSpecError(("body", "dataset"), f"no dataset with id {request.dataset}")
         _check_dataset_fits(session, request.dataset, machine, context.actuators)
-    params = validate_params(request.algorithm, request.params)
+    params = validate_params(request.algorithm, request.params, actuators=context.actuators)
     pinned: int | None = None
     if request.warm_start is not None:
         if request.dataset is not None:
@@ -140,14 +140,15 @@ def _policy_of(context: _Context, policy_id: int) -> PolicyRow:
     return row
 
 
-def validate_params(algorithm: str, params: dict[str, Any]) -> dict[str, Any]:
-    """The algorithm's config validates the params; the first bad field is named in the error."""
+def validate_params(algorithm: str, params: dict[str, Any], actuators: int | None = None) -> dict[str, Any]:
+    """The algorithm's config validates the params as a whole (its cross-field checks and its memory bound, sized
+    for the machine's `actuators` when known), before any run exists; the first bad field is named in the error."""
     if algorithm not in ALGORITHMS:
         known = ", ".join(sorted(ALGORITHMS)) or "none installed"
         raise RunSpecError(("body", "algorithm"), f"unknown algorithm '{algorithm}'; known: {known}")
     model = config_class(algorithm)
     try:
-        config = model.model_validate(params)
+        config = model.model_validate(params, context={"actuators": actuators} if actuators else None)
     except ValidationError as exc:
         loc, msg = config_error(model, exc.errors())
         raise RunSpecError(("body", "params", *loc), msg) from None

@@ -315,7 +315,8 @@ def test_widths_are_checked_against_the_machine(client: TestClient) -> None:
     ({"algorithm": "naf2", "params": {"buffer_size": 1e15}}, ["body", "params", "buffer_size"]),
     ({"algorithm": "naf", "params": {"batch_size": 10**9}}, ["body", "params", "batch_size"]),
     ({"algorithm": "ae-dyna-sac", "params": {"net_arch": [10**7]}}, ["body", "params", "net_arch", 0]),
-    ({"algorithm": "ae-dyna-sac", "params": {"epoch_steps": 10**7, "max_epochs": 1000}}, ["body", "params"]),
+    ({"algorithm": "ae-dyna-sac", "params": {"epoch_steps": 10**7, "max_epochs": 1000}},
+     ["body", "params", "epoch_steps"]),
     ({"algorithm": "me-trpo", "params": {"net_arch": [0, 64]}}, ["body", "params", "net_arch", 0]),
 ])
 def test_agent_params_are_range_checked_before_a_run_is_queued(
@@ -326,6 +327,23 @@ def test_agent_params_are_range_checked_before_a_run_is_queued(
     assert r.status_code == 422, r.text
     assert _loc(r) == field, r.text
     assert _counts(client) == before
+
+
+@pytest.mark.parametrize(("algorithm", "params", "field", "words"), [
+    ("ae-dyna-sac", {"initial_steps": 20, "ensemble": {"validation_fraction": 0.99}},
+     ["body", "params", "ensemble", "validation_fraction"], "no row to train on"),
+    ("me-trpo", {"n_steps": 100_000, "n_envs": 4096}, ["body", "params", "n_steps"], "GiB"),
+])
+def test_a_config_that_would_fail_in_its_job_is_refused_before_a_run_exists(
+    client: TestClient, algorithm: str, params: dict[str, Any], field: list[Any], words: str
+) -> None:
+    """Each field in its range, the config as a whole not: one failed in its first model fit after 49 real writes,
+    the other allocated 6.1 GiB per rollout array. Refused at the API: no run, no job, no write to the machine."""
+    before, writes = _counts(client), client.get(f"{API}/audit").json()["total"]
+    r = client.post(f"{API}/runs", json={**TRAIN, "algorithm": algorithm, "params": params})
+    assert r.status_code == 422 and _loc(r) == field, r.text
+    assert words in r.json()["detail"][0]["msg"] and len(r.content) < 4096, r.text
+    assert _counts(client) == before and client.get(f"{API}/audit").json()["total"] == writes
 
 
 def test_the_bounds_admit_every_default() -> None:

@@ -24,9 +24,10 @@ def create(body: ScheduleCreate, state: StateDep, session: SessionDep, principal
     problem = cron_problem(body.cron)
     if problem is not None:
         raise RunSpecError(("body", "cron"), problem)
-    if body.machine not in known_machines(state.settings):
+    machines = known_machines(state.settings)
+    if body.machine not in machines:
         raise RunSpecError(("body", "machine"), f"unknown machine '{body.machine}'")
-    params = validate_params(body.algorithm, body.params)
+    params = validate_params(body.algorithm, body.params, actuators=len(machines[body.machine].reference))
     if session.scalar(select(Schedule.id).where(Schedule.name == body.name)) is not None:
         raise HTTPException(409, detail=f"a schedule named '{body.name}' exists already")
     if body.stored_data_last is not None and body.warm_start == "none":

@@ -338,11 +338,15 @@ def test_a_config_that_would_fail_in_its_job_is_refused_before_a_run_exists(
     client: TestClient, algorithm: str, params: dict[str, Any], field: list[Any], words: str
 ) -> None:
     """Each field in its range, the config as a whole not: one failed in its first model fit after 49 real writes,
-    the other allocated 6.1 GiB per rollout array. Refused at the API: no run, no job, no write to the machine."""
+    the other allocated 6.1 GiB per rollout array. Refused at the API: no run, no job, no write to the machine;
+    and as a schedule's params, before the schedule could create such runs."""
     before, writes = _counts(client), client.get(f"{API}/audit").json()["total"]
     r = client.post(f"{API}/runs", json={**TRAIN, "algorithm": algorithm, "params": params})
     assert r.status_code == 422 and _loc(r) == field, r.text
     assert words in r.json()["detail"][0]["msg"] and len(r.content) < 4096, r.text
+    r = client.post(f"{API}/schedules", json={"name": "nightly", "machine": "fermi-sim", "algorithm": algorithm,
+                                              "budget": 5, "cron": "0 3 * * *", "params": params})
+    assert r.status_code == 422 and _loc(r) == field, r.text
     assert _counts(client) == before and client.get(f"{API}/audit").json()["total"] == writes
 
 

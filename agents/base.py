@@ -47,7 +47,7 @@ MAX_BUFFER = 1_000_000  # transitions a replay buffer preallocates
 # The most memory one agent's config may ask for: its largest arrays, networks and buffers together, as the
 # config's `memory_estimate` counts them. A constant, not a service setting: the API that accepts a run, the
 # worker that builds its agent and every later load of its policy must agree, and a setting read by only some
-# of those processes would let the API accept what a worker then refuses. 2 GiB is ~600 times what the
+# of those processes would let the API accept what a worker then refuses. 2 GiB is 245-790 times what the
 # defaults need and leaves a worker host room for several jobs.
 MAX_AGENT_BYTES = 2 * 1024**3
 # The width (observation = action dimensions) a config is sized for: the caller's machine when it says

@@ -10,6 +10,7 @@ import sys
 
 from beamtune_cli import (  # noqa: F401  (registers commands)
     bench,
+    bench_chaos,
     bench_model,
     bench_pendulum,
     bench_sample_efficiency,

@@ -29,6 +29,7 @@ import json
 import os
 import platform
 import random
+import re
 import shutil
 import signal
 import socket
@@ -65,6 +66,7 @@ TRAIN = {"algorithm": "naf2", "budget": 30, "verify_episodes": 0, "checkpoint_ev
 CORRECT = {"algorithm": "cobyla", "budget": 12}
 VERIFY_EPISODES = 2
 MAX_ACTIVE_PER_MACHINE = 4  # the client waits rather than queue without bound
+EXCEPTION_LINE = re.compile(r"^[A-Za-z_][\w.]*(Error|Exception|Exit|Interrupt)\b[^ ]*:? ")
 
 
 def free_port() -> int:
@@ -104,12 +106,14 @@ class Processes:
         return proc
 
     def last_error(self, proc: subprocess.Popen[bytes]) -> str | None:
-        """The last line of a process's log that is not a traceback's frame: why it exited, as it said."""
+        """Why a process exited, as its log says: the last exception line (`SomeError: ...`), else its last
+        line that is not a traceback's frame."""
         with contextlib.suppress(OSError):
             lines = (self.logs / f"{self.labels[proc.pid]}.log").read_text(errors="replace").splitlines()
-            for line in reversed(lines):
-                if line.strip() and not line.startswith((" ", "\t")):
-                    return line[:300]
+            plain = [line for line in lines if line.strip() and not line.startswith((" ", "\t", "(Background"))]
+            errors = [line for line in plain if EXCEPTION_LINE.match(line)]
+            found = errors or plain
+            return found[-1][:300] if found else None
         return None
 
     @staticmethod
@@ -352,6 +356,8 @@ class Soak:
         self.tracked_lock = threading.Lock()
         self.kills_by_machine = {m: 0 for m in MACHINES}
         self.killed: set[int] = set()  # workers the soak killed (the others should live to the end)
+        self.unprompted: list[dict[str, Any]] = []  # workers that exited by themselves, restarted as compose would
+        self.workers_lock = threading.Lock()
         self.stop_client = threading.Event()
 
     # -- the stack -----------------------------------------------------------------------------------
@@ -475,6 +481,19 @@ class Soak:
                 with self.tracked_lock:
                     self.tracked[run_id].update(status=run["status"], policy=run.get("result_policy_id"))
 
+    def supervise(self, stop: threading.Event) -> None:
+        """A worker that exits by itself is started again after a second, as compose's restart policy does
+        (each one is a finding: counted, with the last line of its log). The scheduler is not: whether it
+        stays alive is a target of its own."""
+        while not stop.wait(1.0):
+            with self.workers_lock:
+                for proc in [w for w in self.workers if w.poll() is not None and w.pid not in self.killed]:
+                    self.unprompted.append({"pid": proc.pid, "code": proc.returncode,
+                                            "t_s": round(time.monotonic() - self.t_start, 1),
+                                            "last_line": self.procs.last_error(proc)})
+                    self.workers = [w for w in self.workers if w is not proc] + [self._worker()]
+                    self.say(f"worker {proc.pid} exited by itself ({proc.returncode}); started another")
+
     # -- the faults ------------------------------------------------------------------------------------------
     def _busy_worker(self, timeout: float) -> tuple[subprocess.Popen[bytes], int, str] | None:
         """A live worker of ours with a running run: (its process, the run, the run's machine)."""
@@ -508,10 +527,11 @@ class Soak:
                     os.kill(proc.pid, signal.SIGCONT)
                     entry["paused_s"] = pause
                 else:
-                    self.killed.add(proc.pid)
-                    Processes.kill(proc)
-                    self.kills_by_machine[machine] += 1
-                    self.workers = [w for w in self.workers if w is not proc] + [self._worker()]
+                    with self.workers_lock:
+                        self.killed.add(proc.pid)
+                        Processes.kill(proc)
+                        self.kills_by_machine[machine] += 1
+                        self.workers = [w for w in self.workers if w is not proc] + [self._worker()]
         elif kind == "redis":
             self.redis.kill()
             down = self.rng.uniform(2.0, 4.0)
@@ -585,6 +605,10 @@ class Soak:
         client = threading.Thread(target=self.client_loop, args=(self.t_start + window_s,), name="chaos-client",
                                   daemon=True)
         client.start()
+        supervisor_stop = threading.Event()
+        supervisor = threading.Thread(target=self.supervise, args=(supervisor_stop,), name="chaos-supervisor",
+                                      daemon=True)
+        supervisor.start()
         try:
             for at, kind in self.plan(window_s):
                 delay = self.t_start + at - time.monotonic()
@@ -599,6 +623,8 @@ class Soak:
         drain_t0 = time.monotonic()
         drained = self._drain(self.drain_s)
         time.sleep(3.0)  # a woken, fenced-out job gets every chance to write
+        supervisor_stop.set()
+        supervisor.join(10)
         monitor.stop.set()
         monitor.join(10)
         t_end = time.monotonic()
@@ -616,9 +642,8 @@ class Soak:
             "scheduler_exit": None if self.scheduler.poll() is None else {
                 "code": self.scheduler.poll(), "last_line": self.procs.last_error(self.scheduler)},
             "workers": {"started": self.workers_started, "killed_by_the_soak": len(self.killed),
-                        "alive_at_end": sum(1 for w in self.workers if w.poll() is None),
-                        "exited_unprompted": [{"pid": w.pid, "code": w.poll(), "last_line": self.procs.last_error(w)}
-                                              for w in self.workers if w.poll() is not None]},
+                        "exited_unprompted": self.unprompted,
+                        "alive_at_end": sum(1 for w in self.workers if w.poll() is None)},
             "http": self.traffic.summary(self.outages, grace_s=2.0),
         }
         report.update(self._database_view(schedule))

@@ -346,7 +346,8 @@ class Soak:
         self.pg = PrivatePostgres(self.procs, folder)
         self.redis = PrivateRedis(self.procs)
         self.tango = TangoDevice(self.procs, folder)
-        self.rng = random.Random(seed)
+        self.rng = random.Random(seed)  # the plan and the outages' lengths: the same for a seed, whatever runs
+        self.victims = random.Random(seed + 2)  # which busy worker (the choice depends on how many are busy)
         self.traffic = Traffic()
         self.fault_log: list[dict[str, Any]] = []
         self.outages: list[tuple[str, float, float]] = []
@@ -506,7 +507,7 @@ class Soak:
                 busy = [(by_pid[pid], run_id, machine) for run_id, machine, worker in rows
                         if (pid := _pid_of(worker)) in by_pid]
                 if busy:
-                    return self.rng.choice(busy)
+                    return self.victims.choice(busy)
             time.sleep(0.5)
         return None
 
@@ -665,6 +666,7 @@ class Soak:
         with psycopg.connect(self.pg.dsn, connect_timeout=5) as conn:
             runs = conn.execute("SELECT id, kind, machine, status, schedule_id FROM runs").fetchall()
             fired = conn.execute("SELECT last_fired_at FROM schedules WHERE name = 'chaos'").fetchone()
+            errors = [e for (e,) in conn.execute("SELECT error FROM runs WHERE status = 'failed'").fetchall()]
         with self.tracked_lock:
             asked = {i: r for i, r in self.tracked.items()}
         corrections = [i for i, r in asked.items() if r["kind"] == "correct"]
@@ -680,6 +682,7 @@ class Soak:
                             "by_status": _count(status_of.get(i, "missing") for i in corrections)},
             "runs_requested": _count(r["kind"] for r in asked.values()),
             "run_statuses_at_end": statuses,
+            "failure_reasons": _count(re.sub(r"\d+", "N", (e or "none").splitlines()[0])[:120] for e in errors),
             "schedule_fired": fired is not None and fired[0] is not None,
             "schedule_runs": sum(1 for *_, s in runs if s is not None),
             "schedule_last_fired_at": None if fired is None or fired[0] is None else fired[0].isoformat(),
@@ -697,16 +700,27 @@ class Soak:
             groups[-1].append(value)
         written = [tuple(g) for g in groups if len(g) == 4]
         with psycopg.connect(self.pg.dsn, connect_timeout=5) as conn:
-            rows = conn.execute("SELECT new_raw FROM audit_events WHERE machine = %s AND event = 'write' "
+            rows = conn.execute("SELECT new_raw, run_id FROM audit_events WHERE machine = %s AND event = 'write' "
                                 "ORDER BY id", (TANGO,)).fetchall()
+            kinds: dict[Any, str] = dict(conn.execute("SELECT id, kind FROM runs").fetchall())
         audited = [tuple(float(x) for x in (json.loads(r[0]) if isinstance(r[0], str) else r[0])) for r in rows]
-        missing, unmatched = _match_in_order(written, audited)
+        missing, unmatched, matched = _match_in_order(written, audited)
+
+        def neighbours(i: int) -> dict[str, Any]:
+            """The runs whose audited writes came just before and just after an unaudited one."""
+            before = max((j for w, j in matched.items() if w < i), default=None)
+            after = min((j for w, j in matched.items() if w > i), default=None)
+            run_before = None if before is None else rows[before][1]
+            run_after = None if after is None else rows[after][1]
+            return {"machine_write": i, "run_before": run_before, "kind_before": kinds.get(run_before),
+                    "run_after": run_after, "kind_after": kinds.get(run_after)}
+
         kills = self.kills_by_machine[TANGO]
         partial = len(groups) - len(written)
         return {"machine_axis_writes": len(machine_log), "machine_writes": len(written),
                 "machine_partial_writes": partial, "audited_writes": len(audited),
                 "machine_writes_not_audited": len(missing), "audit_rows_not_in_machine_log": unmatched,
-                "kills_of_tango_runs": kills,
+                "kills_of_tango_runs": kills, "not_audited": [neighbours(i) for i in missing[:20]],
                 "equal_except_cut_by_kill": unmatched == 0 and len(missing) + partial <= kills}
 
 
@@ -727,16 +741,18 @@ def _count(items: Iterator[str] | Any) -> dict[str, int]:
     return dict(sorted(out.items()))
 
 
-def _match_in_order(written: list[tuple[float, ...]], audited: list[tuple[float, ...]]) -> tuple[list[int], int]:
-    """Machine writes the audit log lacks (audit rows matched in the machine's order), and audit rows left
-    unmatched (each one a write the machine never saw: never expected)."""
-    missing, j = [], 0
+def _match_in_order(written: list[tuple[float, ...]], audited: list[tuple[float, ...]]
+                    ) -> tuple[list[int], int, dict[int, int]]:
+    """Machine writes the audit log lacks (audit rows matched in the machine's order), the number of audit
+    rows left unmatched (each one a write the machine never saw: never expected), and machine write -> row."""
+    missing, matched, j = [], {}, 0
     for i, write in enumerate(written):
         if j < len(audited) and np.allclose(write, audited[j], atol=0.5):
+            matched[i] = j
             j += 1
         else:
             missing.append(i)
-    return missing, len(audited) - j
+    return missing, len(audited) - j, matched
 
 
 def _git_commit() -> str | None:

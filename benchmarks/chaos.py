@@ -712,7 +712,9 @@ class Soak:
             after = min((j for w, j in matched.items() if w > i), default=None)
             run_before = None if before is None else rows[before][1]
             run_after = None if after is None else rows[after][1]
-            return {"machine_write": i, "run_before": run_before, "kind_before": kinds.get(run_before),
+            return {"machine_write": i, "values": list(written[i]),
+                    "repeats_the_previous_write": i > 0 and written[i] == written[i - 1],
+                    "run_before": run_before, "kind_before": kinds.get(run_before),
                     "run_after": run_after, "kind_after": kinds.get(run_after)}
 
         kills = self.kills_by_machine[TANGO]

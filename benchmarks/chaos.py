@@ -558,8 +558,10 @@ class Soak:
     def _resume_storm(self, rounds: int = 3, most: int = 8) -> dict[str, Any]:
         """Trainings cancelled, a correction queued on each machine, the trainings resumed: in quick turns,
         through both APIs (a resumed training is older than the correction queued before it)."""
-        with self.tracked_lock:
-            trainings = [i for i, r in self.tracked.items() if r["kind"] == "train"][-most:]
+        with self.tracked_lock:  # live trainings first (cancelled while queued, resumed behind newer runs)
+            order = {"queued": 0, "running": 0, "paused": 0, "failed": 1, "cancelled": 1}
+            trainings = sorted((i for i, r in self.tracked.items() if r["kind"] == "train"),
+                               key=lambda i: (order.get(self.tracked[i]["status"], 2), -i))[:most]
         answers: dict[str, int] = {}
 
         def call(i: int, path: str, **kwargs: Any) -> httpx.Response | None:

@@ -724,6 +724,8 @@ class Soak:
         return {"machine_axis_writes": len(machine_log), "machine_writes": len(written),
                 "machine_partial_writes": partial, "audited_writes": len(audited),
                 "machine_writes_not_audited": len(missing), "audit_rows_not_in_machine_log": unmatched,
+                "machine_writes_not_audited_repeating_the_previous": sum(
+                    1 for i in missing if i > 0 and written[i] == written[i - 1]),
                 "kills_of_tango_runs": kills, "not_audited": [neighbours(i) for i in missing[:20]],
                 "equal_except_cut_by_kill": unmatched == 0 and len(missing) + partial <= kills}
 

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -16,9 +15,7 @@ import pytest
 
 from tests.ux.conftest import ROOT
 
-pytestmark = [pytest.mark.slow,
-              pytest.mark.skipif(not (shutil.which("redis-server") and shutil.which("initdb")),
-                                 reason="needs redis-server and PostgreSQL's initdb")]
+pytestmark = pytest.mark.slow  # a private PostgreSQL (initdb) and Redis (redis-server), a whole stack
 
 KEYS = {"command", "seed", "cpu_model", "load_avg_before", "load_avg_after", "git_commit", "lease_s", "faults",
         "corrections", "stalls_after_last_outage", "scheduler_alive_at_end", "schedule_fired",

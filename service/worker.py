@@ -121,6 +121,19 @@ class BeamtuneWorker(SimpleWorker):
         except REDIS_DOWN as exc:
             self._wait_for_redis("heartbeat", exc)
 
+    def set_state(self, state: str, pipeline: Any = None) -> None:
+        """rq marks the worker idle before its dequeue's own wait for Redis: a Redis that was down there ended
+        the process ("could not register its death", exit 0). The state is kept here and written with the
+        registration once Redis is back."""
+        if pipeline is not None:
+            super().set_state(state, pipeline)
+            return
+        try:
+            super().set_state(state)
+        except REDIS_DOWN as exc:
+            self._state = state
+            self._wait_for_redis(f"state {state_name(state)}", exc)
+
     def check_for_suspension(self, burst: bool) -> None:
         try:
             super().check_for_suspension(burst)

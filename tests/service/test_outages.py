@@ -253,3 +253,28 @@ def test_a_job_writes_its_own_end_once_the_database_is_back(own_database: tuple[
         run = session.get_one(Run, run_id)
         assert (run.status, run.metrics, run.error) == (RunStatus.SUCCEEDED, {"steps": 3}, None)
     engine.dispose()
+
+
+def test_a_worker_lives_through_a_redis_outage_idle_or_ending_a_job(pg_clean: str, own_redis: OwnRedis,
+                                                                     tmp_path: Path) -> None:
+    """All three workers of a chaos soak exited at its first Redis restart ("could not register its death",
+    exit 0): rq marks a worker idle before its dequeue's own wait for Redis, and with Redis down that write
+    ended the worker whose job had just stopped (its lease was lost with Redis)."""
+    stack = Stack(pg_clean, tmp_path, redis_url=own_redis.url, workers=1)
+    try:
+        worker = f"{stack.prefix}:{stack.workers[0].pid}"
+        training = stack.train(5000, step_delay_s=0.01)
+        stack.wait(training, until=("running",))
+        for busy in (True, False):  # the outage ends the training's job; the next finds the worker listening
+            own_redis.kill()
+            if busy:
+                _until(lambda: stack.run(training)["status"] == "failed", 60, "the training stopped by the lost lease")
+            time.sleep(3)  # Redis stays down past the job's end: the worker goes back to its queue meanwhile
+            own_redis.start()
+            _until(lambda: [w["name"] for w in stack.http.get("/health").json()["workers"]] == [worker], 30,
+                   "the worker listed again after the Redis restart")
+            assert stack.workers[0].poll() is None, "the worker exited in the outage"
+        run_id = stack.train(5)
+        assert stack.wait(run_id, timeout=60)["status"] == "succeeded"
+    finally:
+        stack.close()

@@ -13,6 +13,7 @@ Redis calls of its work loop that would end the process on a connection error wa
 
 from __future__ import annotations
 
+import contextlib
 import os
 import socket
 import threading
@@ -28,11 +29,17 @@ from rq.worker import SimpleWorker
 from service.db.engine import make_sessionmaker
 from service.db.migrate import check_current
 from service.locks import redis_client
+from service.loops import TickGuard
 from service.runs.lifecycle import engine_for, reap_stale_runs
 from service.settings import Settings
 
 QUEUE_KINDS = ("machine", "offline")
 REGISTRATION_CHECK_S = 1.0
+
+
+def state_name(state: Any) -> str:
+    """RQ's WorkerStatus as its value ("idle", "busy"): str() of the enum gives "WorkerStatus.IDLE"."""
+    return str(getattr(state, "value", state))
 REDIS_DOWN = (redis.exceptions.ConnectionError, redis.exceptions.TimeoutError)
 
 
@@ -63,7 +70,7 @@ class BeamtuneWorker(SimpleWorker):
         self.birth_date = self.birth_date or now()
         self.last_heartbeat = now()
         with self.connection.pipeline() as pipe:
-            pipe.hset(self.key, mapping={**self.serialize(), "state": str(self.get_state())})
+            pipe.hset(self.key, mapping={**self.serialize(), "state": state_name(self.get_state())})
             worker_registration.register(self, pipe)
             pipe.expire(self.key, self.worker_ttl + 60)
             pipe.execute()
@@ -72,13 +79,18 @@ class BeamtuneWorker(SimpleWorker):
         return True
 
     def _keep_registered(self) -> None:
-        while not self._registration_stop.wait(REGISTRATION_CHECK_S):
-            try:
-                self.ensure_registered()
-            except REDIS_DOWN:
-                pass  # Redis is down: try again next period
-            except Exception:  # never let the check end the thread: it is what /health relies on
-                self.log.exception("Worker %s: registration check failed", self.name)
+        # never let the check end the thread, it is what /health relies on: Redis down is tried again next
+        # period (to register again within a period of its return), anything else is logged and backed off
+        guard = TickGuard(f"Worker {self.name}: registration check", self.log)
+        while not self._registration_stop.wait(guard.delay(REGISTRATION_CHECK_S)):
+            guard.run(self._check_registration)
+
+    def _check_registration(self) -> None:
+        with contextlib.suppress(*REDIS_DOWN):  # Redis is down: tried again next period
+            if not self.ensure_registered():
+                # RQ beats only between jobs (a SimpleWorker runs its job in the loop): this thread beats
+                # during them too, so `/health` tells a busy worker from a killed one
+                self.connection.hset(self.key, "last_heartbeat", utcformat(now()))
 
     def bootstrap(self, *args: Any, **kwargs: Any) -> None:
         super().bootstrap(*args, **kwargs)
@@ -108,6 +120,19 @@ class BeamtuneWorker(SimpleWorker):
             super().heartbeat(timeout)
         except REDIS_DOWN as exc:
             self._wait_for_redis("heartbeat", exc)
+
+    def set_state(self, state: str, pipeline: Any = None) -> None:
+        """rq marks the worker idle before its dequeue's own wait for Redis: a Redis that was down there ended
+        the process ("could not register its death", exit 0). The state is kept here and written with the
+        registration once Redis is back."""
+        if pipeline is not None:
+            super().set_state(state, pipeline)
+            return
+        try:
+            super().set_state(state)
+        except REDIS_DOWN as exc:
+            self._state = state
+            self._wait_for_redis(f"state {state_name(state)}", exc)
 
     def check_for_suspension(self, burst: bool) -> None:
         try:

@@ -19,12 +19,14 @@ from service.api import errors, robust, web
 from service.api.deps import AppState, current_principal
 from service.api.polled_views import PolledViews
 from service.api.routers import audit, datasets, health, keys, live, machines, policies, runs, schedules
-from service.db.engine import make_sessionmaker
+from service.db.deadline import DatabaseDeadline, DatabaseWatch
+from service.db.engine import make_engine, make_sessionmaker
 from service.db.migrate import check_current
 from service.live_machines import MachineSampler, RedisShare, Samplers
 from service.locks import redis_client
-from service.runs.dispatch import make_dispatcher, reconcile_queued
+from service.loops import TickGuard, run_every
 from service.runs.lifecycle import engine_for, reap_stale_runs
+from service.runs.reconcile import make_dispatcher, reconcile_queued
 from service.settings import Settings, get_settings, known_machines
 
 API_PREFIX = "/api/v1"
@@ -37,6 +39,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     check_current(engine)  # raises DatabaseBehind before anything listens
     state = AppState(settings=settings, engine=engine, sessions=make_sessionmaker(engine),
                      dispatcher=make_dispatcher(settings), views=PolledViews(settings.poll_cache_s))
+    if engine.dialect.name != "sqlite" and settings.db_deadline_s > 0:  # SQLite is a local file: it answers
+        probe = make_engine(settings.database_url, pool_size=1, max_overflow=0, pool_pre_ping=False)
+        state.db_watch = DatabaseWatch(engine, probe, settings.db_deadline_s)
     live_redis = redis_client(settings.redis_url, socket_timeout=2) if settings.redis_url else None
 
     def sampler(name: str) -> MachineSampler:
@@ -47,23 +52,30 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                               period_s=settings.live_period_s, share=share)
 
     state.samplers = Samplers(sampler)
+    # the reaper re-enqueues what an outage stranded: back within half a machine lease of the outage's end
+    reaper_period = min(2.0, settings.stale_after_s / 2)
+    state.reaper = reaper_ticks = TickGuard("reaper", log, max_backoff_s=max(reaper_period, settings.lock_lease_s / 2))
     stop = threading.Event()
 
+    def reap() -> None:
+        reap_stale_runs(state.sessions, settings.stale_after_s)
+        reconcile_queued(state.sessions, state.dispatcher)
+
     def reaper() -> None:
-        period = min(2.0, settings.stale_after_s / 2)
-        while not stop.wait(period):
-            try:
-                reap_stale_runs(state.sessions, settings.stale_after_s)
-                reconcile_queued(state.sessions, state.dispatcher)
-            except Exception as exc:  # a database or Redis hiccup must not end the reaper
-                print(f"beamtune: reaper: {str(exc).splitlines()[0] if str(exc) else type(exc).__name__}")
+        # a database or Redis outage costs ticks, backed off, never the reaper (service.loops)
+        if not stop.wait(reaper_period):
+            run_every(reaper_ticks, reap, reaper_period, stop)
 
     @asynccontextmanager
     async def lifespan(_: FastAPI) -> AsyncIterator[None]:
         thread = threading.Thread(target=reaper, name="reaper", daemon=True)
         thread.start()
+        if state.db_watch is not None:
+            state.db_watch.start()
         yield
         stop.set()
+        if state.db_watch is not None:
+            state.db_watch.stop()
         thread.join(timeout=5)
         if state.samplers is not None:
             state.samplers.stop()
@@ -74,6 +86,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     )
     app.state.beamtune = state
     errors.install(app)
+    if state.db_watch is not None:  # innermost of the middlewares: the latency histogram sees its 503s
+        app.add_middleware(DatabaseDeadline, watch=state.db_watch, exempt=("/health", f"{API_PREFIX}/health"))
     if settings.auth.disabled:
         log.warning("authentication is DISABLED (BEAMTUNE_AUTH_DISABLED): every caller is an anonymous admin")
     protected = [Depends(current_principal)]  # every route but /health needs a key (roles: deps.required_role)

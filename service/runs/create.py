@@ -23,7 +23,7 @@ from machine_interface.suggest import config_error, unknown_name
 from service.db.models import ACTIVE_STATUSES, Dataset, Run, RunStatus, utcnow
 from service.db.models import Policy as PolicyRow
 from service.runs.dispatch import Dispatcher
-from service.runs.lifecycle import uses_machine
+from service.runs.line import uses_machine
 from service.runs.requests import (
     DEFAULT_BUDGET,
     CorrectRun,
@@ -85,7 +85,7 @@ def _train(request: TrainRun, context: _Context) -> _RowFields:
         if session.get(Dataset, request.dataset) is None:
             raise RunSpecError(("body", "dataset"), f"no dataset with id {request.dataset}")
         _check_dataset_fits(session, request.dataset, machine, context.actuators)
-    params = validate_params(request.algorithm, request.params)
+    params = validate_params(request.algorithm, request.params, actuators=context.actuators)
     pinned: int | None = None
     if request.warm_start is not None:
         if request.dataset is not None:
@@ -140,14 +140,15 @@ def _policy_of(context: _Context, policy_id: int) -> PolicyRow:
     return row
 
 
-def validate_params(algorithm: str, params: dict[str, Any]) -> dict[str, Any]:
-    """The algorithm's config validates the params; the first bad field is named in the error."""
+def validate_params(algorithm: str, params: dict[str, Any], actuators: int | None = None) -> dict[str, Any]:
+    """The algorithm's config validates the params as a whole (its cross-field checks and its memory bound, sized
+    for the machine's `actuators` when known), before any run exists; the first bad field is named in the error."""
     if algorithm not in ALGORITHMS:
         known = ", ".join(sorted(ALGORITHMS)) or "none installed"
         raise RunSpecError(("body", "algorithm"), f"unknown algorithm '{algorithm}'; known: {known}")
     model = config_class(algorithm)
     try:
-        config = model.model_validate(params)
+        config = model.model_validate(params, context={"actuators": actuators} if actuators else None)
     except ValidationError as exc:
         loc, msg = config_error(model, exc.errors())
         raise RunSpecError(("body", "params", *loc), msg) from None
@@ -193,7 +194,7 @@ def submit(session: Session, dispatcher: Dispatcher, run: Run) -> Run:
     Either both happen or the run ends `failed` at once with the reason (and the caller answers
     503): a queued row that no worker will ever see would block its machine for ever. A
     process that dies between the commit and the enqueue leaves a queued run that the
-    reconciler (`service.runs.dispatch.reconcile_queued`) enqueues again."""
+    reconciler (`service.runs.reconcile.reconcile_queued`) enqueues again."""
     session.commit()
     try:
         dispatcher.enqueue(run)

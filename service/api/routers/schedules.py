@@ -12,7 +12,7 @@ from service.api.schemas import DbId, ScheduleCreate, ScheduleOut
 from service.db.models import Run, Schedule
 from service.runs.create import validate_params
 from service.runs.requests import RunSpecError, ScheduleOptions, TriggerRule
-from service.scheduler import cron_problem, initial_due
+from service.scheduler import cron_problem, initial_due, schedule_problems
 from service.settings import known_machines
 from service.store import audit_event
 
@@ -24,9 +24,10 @@ def create(body: ScheduleCreate, state: StateDep, session: SessionDep, principal
     problem = cron_problem(body.cron)
     if problem is not None:
         raise RunSpecError(("body", "cron"), problem)
-    if body.machine not in known_machines(state.settings):
+    machines = known_machines(state.settings)
+    if body.machine not in machines:
         raise RunSpecError(("body", "machine"), f"unknown machine '{body.machine}'")
-    params = validate_params(body.algorithm, body.params)
+    params = validate_params(body.algorithm, body.params, actuators=len(machines[body.machine].reference))
     if session.scalar(select(Schedule.id).where(Schedule.name == body.name)) is not None:
         raise HTTPException(409, detail=f"a schedule named '{body.name}' exists already")
     if body.stored_data_last is not None and body.warm_start == "none":
@@ -50,8 +51,10 @@ def create(body: ScheduleCreate, state: StateDep, session: SessionDep, principal
 
 
 @router.get("")
-def list_schedules(session: SessionDep) -> list[ScheduleOut]:
-    return [ScheduleOut.model_validate(s) for s in session.scalars(select(Schedule).order_by(Schedule.id)).all()]
+def list_schedules(state: StateDep, session: SessionDep) -> list[ScheduleOut]:
+    schedules = session.scalars(select(Schedule).order_by(Schedule.id)).all()
+    problems = schedule_problems(state.settings, schedules)
+    return [ScheduleOut.model_validate(s).model_copy(update={"problem": problems.get(s.id)}) for s in schedules]
 
 
 @router.delete("/{schedule_id}", status_code=204)

@@ -177,10 +177,11 @@ def test_a_correction_starts_and_ends_where_the_state_says_across_apis_and_worke
     stack.wait(train, until=("running",))
     correction = other.post("/machines/fermi-sim/correct", params={"queue": "true"},
                             json={"optimizer": "cobyla", "max_steps": 80, "seed": 1})
-    assert correction.status_code == 202, correction.text  # queued behind the training, on the other worker
+    assert correction.status_code == 202, correction.text  # queued behind the training, in the machine's line
     trained, corrected = stack.wait(train, timeout=90), stack.wait(correction.json()["run"]["id"], timeout=90)
     assert trained["status"] == "succeeded" and corrected["status"] in ("succeeded", "not_reached"), corrected
-    assert trained["worker"] != corrected["worker"]
+    # no worker held the correction while the training ran: it started once the training had ended
+    assert dt.datetime.fromisoformat(corrected["started_at"]) >= dt.datetime.fromisoformat(trained["finished_at"])
     after = stack.http.get("/machines/fermi-sim/state").json()
     assert other.get("/machines/fermi-sim/state").json()["raw_actuators"] == after["raw_actuators"]
     train_writes, correct_writes = _writes(stack, train), _writes(stack, corrected["id"])

@@ -221,7 +221,7 @@ def test_a_resumed_training_no_longer_deadlocks_the_machine(pg_url: str, tmp_pat
     _truncate(engine)
     stack = Stack(pg_url, tmp_path, workers=1)
     try:
-        a = stack.train(200, step_delay_s=0.02)
+        a = stack.train(120, step_delay_s=0.02)
         stack.wait(a, until=("running",))
         assert stack.post(f"/runs/{a}/cancel").status_code == 202
         assert stack.wait(a)["status"] == "cancelled"
@@ -240,7 +240,7 @@ def test_a_resumed_training_no_longer_deadlocks_the_machine(pg_url: str, tmp_pat
         engine.dispose()
     assert done[b]["status"] == "succeeded" and done[a]["status"] == "succeeded", done
     assert done[c]["status"] in ("succeeded", "not_reached"), done[c]
-    assert steps_of_a == 200
+    assert steps_of_a == 120
     started = {run: dt.datetime.fromisoformat(done[run]["started_at"]) for run in done}
     ended = {run: dt.datetime.fromisoformat(done[run]["finished_at"]) for run in done}
     assert ended[b] <= started[c] and ended[c] <= started[a], (started, ended)

@@ -89,7 +89,8 @@ def test_an_earlier_queued_run_makes_the_machine_busy(client: TestClient, db_url
     assert queued.status_code == 202 and queued.json()["run"]["queued_behind"]["id"] == waiting_id, queued.text
     for run_id in (waiting_id, queued.json()["run"]["id"]):
         assert client.post(f"{API}/runs/{run_id}/cancel").status_code == 202
-    # the second one's ticket may have started the first, the machine's next in line: both end cancelled
+    # the second one's ticket may have started the first, the machine's next in line, and a 5-step correction
+    # may end before its cancel: each ends, and nothing holds the machine after them
     for run_id in (waiting_id, queued.json()["run"]["id"]):
-        assert wait_run(client, run_id)["status"] == "cancelled"
+        assert wait_run(client, run_id)["status"] in ("cancelled", "succeeded", "not_reached")
     assert not next(m for m in client.get(f"{API}/machines").json() if m["name"] == "fermi-sim")["busy"]

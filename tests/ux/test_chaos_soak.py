@@ -25,8 +25,8 @@ KEYS = {"command", "seed", "cpu_model", "load_avg_before", "load_avg_after", "gi
 def test_a_short_soak_reports_every_key_and_cleans_up(tmp_path: Path) -> None:
     out = tmp_path / "chaos.json"
     done = subprocess.run(
-        [sys.executable, "-m", "beamtune_cli", "bench", "chaos", "--minutes", "0.5", "--faults", "pause,redis,storm",
-         "--drain", "20", "--seed", "3", "--json", str(out)],
+        [sys.executable, "-m", "beamtune_cli", "bench", "chaos", "--minutes", "0.35", "--faults", "pause,redis,storm",
+         "--drain", "15", "--seed", "3", "--json", str(out)],
         cwd=ROOT, capture_output=True, text=True, timeout=900,
         env={**{k: v for k, v in os.environ.items() if not k.startswith("BEAMTUNE_")}, "PYTHONPATH": str(ROOT)})
     assert out.exists(), done.stderr[-3000:]

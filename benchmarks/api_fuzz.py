@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import subprocess
 import sys
 import tempfile
@@ -24,13 +23,9 @@ import xml.etree.ElementTree as ET
 from pathlib import Path
 from typing import Any
 
+from benchmarks.machine_facts import cpu_model
+
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _cpu() -> str:
-    with open("/proc/cpuinfo") as f:
-        return next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")),
-                    platform.processor())
 
 
 def _round(seed: int, examples: int, role: str, out: Path) -> dict[str, Any]:
@@ -73,7 +68,7 @@ def main() -> None:
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout
     result = {
         "command": " ".join(["python -m benchmarks.api_fuzz", *sys.argv[1:]]),
-        "commit": commit.strip(), "cpu": _cpu(), "load_before": load_before, "load_after": os.getloadavg()[0],
+        "commit": commit.strip(), "cpu": cpu_model(), "load_before": load_before, "load_after": os.getloadavg()[0],
         "minutes": args.minutes, "role": args.role, "examples_per_operation": args.examples,
         "rounds": len(rounds), "operations_run": sum(r["operations"] for r in rounds),
         "cases_generated_at_most": sum(r["operations"] for r in rounds) * args.examples,

@@ -32,7 +32,6 @@ import random
 import re
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -47,6 +46,8 @@ from typing import Any
 import httpx
 import numpy as np
 import psycopg
+
+from benchmarks.machine_facts import cpu_model, free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 API = "/api/v1"
@@ -67,12 +68,6 @@ CORRECT = {"algorithm": "cobyla", "budget": 12}
 VERIFY_EPISODES = 2
 MAX_ACTIVE_PER_MACHINE = 4  # the client waits rather than queue without bound
 EXCEPTION_LINE = re.compile(r"^[A-Za-z_][\w.]*(Error|Exception|Exit|Interrupt)\b[^ ]*:? ")
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def until(condition: Callable[[], Any], timeout: float, what: str, every: float = 0.2) -> Any:
@@ -770,14 +765,6 @@ def _git_commit() -> str | None:
     return None
 
 
-def _cpu_model() -> str:
-    with contextlib.suppress(OSError):
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    return platform.processor() or "unknown"
-
-
 def targets(report: dict[str, Any]) -> dict[str, bool]:
     """The soak's targets, each true or false (a false one is the finding, not an error of the soak)."""
     corrections = report["corrections"]
@@ -803,7 +790,7 @@ def run(minutes: float, seed: int = 0, faults: tuple[str, ...] = FAULTS, drain_s
     report: dict[str, Any] = {
         "command": command or f"beamtune bench chaos --minutes {minutes:g} --seed {seed} --faults "
                               f"{','.join(faults)} --drain {drain_s:g}",
-        "seed": seed, "minutes": minutes, "cpu_model": _cpu_model(), "cpu_count": os.cpu_count(),
+        "seed": seed, "minutes": minutes, "cpu_model": cpu_model(), "cpu_count": os.cpu_count(),
         "python": platform.python_version(), "git_commit": _git_commit(), "load_avg_before": os.getloadavg(),
         "started_at": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
     }

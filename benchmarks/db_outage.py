@@ -26,7 +26,6 @@ import platform
 import pwd
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -40,15 +39,11 @@ import httpx
 import psutil
 import psycopg
 
+from benchmarks.machine_facts import cpu_model, free_port
+
 ROOT = Path(__file__).resolve().parents[1]
 TARGET_S = 2.0
 CSV = b"obs_0,action_0,reward,next_obs_0,terminated,truncated\n0.5,0.1,-0.2,0.6,0,0\n"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def pg_bin(name: str) -> str | None:
@@ -237,14 +232,6 @@ def outage(pg: PrivatePostgres, deadline_on: bool, client_timeout_s: float) -> d
         served.close()
 
 
-def _cpu_model() -> str:
-    with contextlib.suppress(OSError):
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    return platform.processor() or platform.machine()
-
-
 def _commit() -> str:
     out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True)
     return out.stdout.strip() or "unknown"
@@ -265,7 +252,7 @@ def run(baseline: bool, client_timeout_s: float) -> dict[str, Any]:
     return {
         "command": "python -m benchmarks.db_outage" + (" --baseline" if baseline else "")
                    + f" --client-timeout-s {client_timeout_s:g}",
-        "commit": _commit(), "cpu_model": _cpu_model(), "cpu_count": os.cpu_count(),
+        "commit": _commit(), "cpu_model": cpu_model(), "cpu_count": os.cpu_count(),
         "python": platform.python_version(), "load_avg_before": load_before, "load_avg_after": list(os.getloadavg()),
         "target_s": TARGET_S, "results": results, "met": met,
     }

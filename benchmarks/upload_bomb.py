@@ -20,7 +20,6 @@ import json
 import os
 import pickle
 import platform
-import socket
 import subprocess
 import sys
 import tempfile
@@ -33,6 +32,8 @@ from typing import Any
 import httpx
 import numpy as np
 import psutil
+
+from benchmarks.machine_facts import cpu_model, free_port
 
 ROOT = Path(__file__).resolve().parents[1]
 TARGETS = {"rss_growth_mb": 100.0, "answer_s": 2.0, "body_bytes": 4096}
@@ -60,12 +61,6 @@ def pickle_with_big_value(value_bytes: int) -> bytes:
     """A FERMI pickle whose `obs1` is `value_bytes` of zero bytes instead of numbers."""
     return pickle.dumps({"obs1": bytes(value_bytes), "acts": np.zeros((1, 4)), "rews": np.zeros(1),
                          "obs2": np.zeros((1, 4)), "done": np.zeros(1)})
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _tree_rss(proc: psutil.Process) -> int:
@@ -102,16 +97,6 @@ def _post(base: str, key: str, filename: str, content: bytes, server: psutil.Pro
             "rss_growth_mb": round((peak - before) / 1e6, 1)}
 
 
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
 def _commit() -> str:
     out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True)
     return out.stdout.strip() or "unknown"
@@ -132,7 +117,7 @@ def run(raw_mib: int = 600, pickle_mb: int = 5) -> dict[str, Any]:
         with make_sessionmaker(engine)() as session:
             _, key = auth.create_key(session, "bench", "operator")
         engine.dispose()
-        port = _free_port()
+        port = free_port()
         base = f"http://127.0.0.1:{port}"
         env = {k: v for k, v in os.environ.items() if not k.startswith("BEAMTUNE_")}
         env.update(PYTHONPATH=str(ROOT), BEAMTUNE_DATABASE_URL=url, OMP_NUM_THREADS="1")
@@ -154,7 +139,7 @@ def run(raw_mib: int = 600, pickle_mb: int = 5) -> dict[str, Any]:
         result["met"] = all(result[name] < limit for name, limit in TARGETS.items())
     return {
         "command": f"python -m benchmarks.upload_bomb --raw-mib {raw_mib} --pickle-mb {pickle_mb}",
-        "commit": _commit(), "cpu_model": _cpu_model(), "cpu_count": os.cpu_count(),
+        "commit": _commit(), "cpu_model": cpu_model(), "cpu_count": os.cpu_count(),
         "python": platform.python_version(), "load_avg_before": load_before, "load_avg_after": list(os.getloadavg()),
         "targets": TARGETS, "npz_raw_member_mib": raw_mib, "pickle_value_mb": pickle_mb, "results": results,
         "met": all(result["met"] for result in results),

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import psycopg
 import pytest
+import sqlalchemy as sa
 from sqlalchemy import Engine, text
 from sqlalchemy.exc import OperationalError
 
@@ -106,3 +107,13 @@ def database_at_0006(request: pytest.FixtureRequest, tmp_path: Path) -> Iterator
     yield _pg_url(name)
     with psycopg.connect(PG_ADMIN, autocommit=True) as conn:
         conn.execute(f"DROP DATABASE IF EXISTS {name} WITH (FORCE)")
+
+
+def runs_at_0007() -> sa.TableClause:
+    """The runs table's columns a migration test writes before revision 0008 (no ORM model: it has changed since)."""
+    return sa.table("runs", sa.column("id", sa.Integer), sa.column("kind", sa.String),
+                    sa.column("machine", sa.String), sa.column("algorithm", sa.String),
+                    sa.column("status", sa.String), sa.column("options", sa.JSON), sa.column("budget", sa.Integer),
+                    sa.column("params", sa.JSON), sa.column("progress", sa.JSON), sa.column("metrics", sa.JSON),
+                    sa.column("attempts", sa.Integer), sa.column("cancel_requested", sa.Boolean),
+                    sa.column("created_at", sa.DateTime(timezone=True)))

@@ -23,7 +23,7 @@ from service.db.engine import make_engine, make_sessionmaker
 from service.db.models import Run, RunStatus, utcnow
 from service.runs.line import claim_turn, first_in_line, machine_line, stalled_machines
 from service.settings import Settings
-from tests.service.conftest import REDIS_URL
+from tests.service.conftest import REDIS_URL, runs_at_0007
 
 API = "/api/v1"
 T0 = dt.datetime(2026, 12, 25, 12, 0, tzinfo=dt.UTC)
@@ -254,12 +254,7 @@ def test_the_migration_gives_stored_runs_their_created_time_as_queued_time_and_b
     url = database_at_0006
     migrate.upgrade(url, "0007")
     engine = make_engine(url)
-    runs = sa.table("runs", sa.column("id", sa.Integer), sa.column("kind", sa.String),
-                    sa.column("machine", sa.String), sa.column("algorithm", sa.String),
-                    sa.column("status", sa.String), sa.column("options", sa.JSON), sa.column("budget", sa.Integer),
-                    sa.column("params", sa.JSON), sa.column("progress", sa.JSON), sa.column("metrics", sa.JSON),
-                    sa.column("attempts", sa.Integer), sa.column("cancel_requested", sa.Boolean),
-                    sa.column("created_at", sa.DateTime(timezone=True)))
+    runs = runs_at_0007()
     created = [T0 + dt.timedelta(seconds=s) for s in (5, 1)]
     with engine.begin() as conn:
         for when in created:

@@ -29,6 +29,7 @@ from service.runs.requests import (
     verify_options,
 )
 from service.settings import Settings
+from tests.service.conftest import runs_at_0007
 
 REPO = Path(__file__).resolve().parents[2]
 PARSER = REPO / "service" / "runs" / "requests.py"
@@ -134,12 +135,7 @@ def test_the_migration_types_the_stored_options_and_back(database_at_0006: str) 
     url = database_at_0006
     migrate.upgrade(url, "0006")
     engine = make_engine(url)
-    runs = sa.table("runs", sa.column("id", sa.Integer), sa.column("kind", sa.String),
-                    sa.column("machine", sa.String), sa.column("algorithm", sa.String),
-                    sa.column("status", sa.String), sa.column("options", sa.JSON), sa.column("budget", sa.Integer),
-                    sa.column("params", sa.JSON), sa.column("progress", sa.JSON), sa.column("metrics", sa.JSON),
-                    sa.column("attempts", sa.Integer), sa.column("cancel_requested", sa.Boolean),
-                    sa.column("created_at", sa.DateTime(timezone=True)))
+    runs = runs_at_0007()
     with engine.begin() as conn:
         for kind, old, _ in OLD_OPTIONS:
             conn.execute(runs.insert().values(kind=kind, machine="fermi-sim", algorithm="x", status="succeeded",

@@ -38,12 +38,13 @@ def server(tmp_path: Path) -> Iterator[tuple[str, dict[str, str]]]:
         yield base, {role: tokens[f"{role}-key"] for role in roles}
 
 
+CLIENT_TIMEOUT_S = 30  # httpx's 5 s default timed out a POST /runs on a loaded 2-core CI machine
 SMALL_NAF2 = {"hidden_sizes": [16, 16], "gradient_steps": 1, "batch_size": 16, "warmup_steps": 10}
 
 
 def _train(base: str, key: str, budget: int, **extra: Any) -> dict[str, Any]:
     """A real NAF2 training through the API (the server process has no test agents)."""
-    r = httpx.post(f"{base}/api/v1/runs", headers={"X-API-Key": key}, json={
+    r = httpx.post(f"{base}/api/v1/runs", headers={"X-API-Key": key}, timeout=CLIENT_TIMEOUT_S, json={
         "kind": "train", "machine": "fermi-sim", "algorithm": "naf2", "budget": budget, "params": SMALL_NAF2,
         "seed": 0, "verify_episodes": 0, **extra})
     assert r.status_code == 202, r.text
@@ -54,7 +55,8 @@ def _train(base: str, key: str, budget: int, **extra: Any) -> dict[str, Any]:
 def _wait(base: str, key: str, run_id: int, until: tuple[str, ...], timeout: float = 60) -> dict[str, Any]:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
-        run: dict[str, Any] = httpx.get(f"{base}/api/v1/runs/{run_id}", headers={"X-API-Key": key}).json()
+        run: dict[str, Any] = httpx.get(f"{base}/api/v1/runs/{run_id}", headers={"X-API-Key": key},
+                                        timeout=CLIENT_TIMEOUT_S).json()
         if run["status"] in until and (run["status"] != "running" or run["progress"].get("machine_steps")):
             return run
         time.sleep(0.1)

@@ -11,6 +11,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import redis
 import sqlalchemy as sa
@@ -20,7 +21,9 @@ from sqlalchemy import Engine, select, update
 from service.api.app import create_app
 from service.api.polled_views import PolledViews
 from service.db.engine import make_engine, make_sessionmaker
-from service.db.models import Run, RunStatus, utcnow
+from service.db.models import AuditEvent, Run, RunStatus, utcnow
+from service.fencing import SqlWriteGuard, claim_machine
+from service.runs.lifecycle import reap_stale_runs
 from service.runs.line import claim_turn, first_in_line, machine_line, stalled_machines
 from service.settings import Settings
 from tests.service.conftest import REDIS_URL, runs_at_0007
@@ -210,6 +213,33 @@ def test_ones_own_cancel_and_resume_are_seen_at_once_beside_pollers(db_url: str,
 
 # -- the deadlock, with the service as deployed ---------------------------------------------------
 @pytest.mark.slow
+def test_a_holder_frozen_inside_a_write_is_ended_by_the_reaper_and_the_line_moves_on(pg_clean: str) -> None:
+    """A worker stopped inside a write keeps its machine's lease row locked: no claim of the machine
+    can pass. Once the reaper declares its run dead it ends that write's connection; the next run is
+    claimed, and the frozen write, woken, commits nothing."""
+    engine = make_engine(pg_clean)
+    holder = _add(engine, "train", "running", 0, heartbeat_at=utcnow(), started_at=utcnow())
+    waiting = _add(engine, "correct", "queued", 1)
+    token = claim_machine(engine, "fermi-sim", holder, "frozen worker")
+    assert token is not None
+    guard = SqlWriteGuard(engine, "fermi-sim", holder, token, None, lambda: None)
+    frozen = guard.guarded(np.zeros(4), np.ones(4))
+    frozen.__enter__()  # the worker stops here: the lease row is locked, the audit row not yet written
+    try:
+        assert claim_turn(engine, waiting, "other worker") is None  # the claim waits out its lock timeout
+        later = utcnow() + dt.timedelta(seconds=60)
+        assert reap_stale_runs(make_sessionmaker(engine), stale_after_s=3, now=later) == [holder]
+        claim = claim_turn(engine, waiting, "other worker")
+        assert claim is not None and claim.run_id == waiting
+        with pytest.raises(sa.exc.DBAPIError):  # woken: its connection is gone
+            frozen.__exit__(None, None, None)
+    finally:
+        guard.close()
+    with engine.connect() as connection:
+        assert connection.scalar(select(sa.func.count()).select_from(AuditEvent)) == 0
+    engine.dispose()
+
+
 def test_a_resumed_training_no_longer_deadlocks_the_machine(pg_url: str, tmp_path: Path) -> None:
     """One worker, no outage: train A and cancel it; train B; queue a correction C; resume A. The worker
     used to take C's job after B, wait for A (earlier, queued behind C in Redis) for ever, and leave A

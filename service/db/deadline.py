@@ -19,6 +19,7 @@ import contextlib
 import logging
 import threading
 import time
+from collections.abc import Callable, Coroutine
 from contextvars import ContextVar
 from dataclasses import dataclass, field
 from typing import Any
@@ -132,27 +133,59 @@ def unavailable(reason: str, setting: str = "BEAMTUNE_DB_DEADLINE_S") -> JSONRes
                         content={"detail": f"{reason}; try again shortly ({setting})"})
 
 
+@dataclass(eq=False)
+class _Unanswered:
+    """A request in flight, as the deadline's sweep sees it."""
+
+    ticket: Ticket
+    since: float
+    answer: Callable[[str], Coroutine[Any, Any, None]]
+    started: bool = False
+
+
 class DatabaseDeadline:
     """ASGI middleware: a request not yet answered while the database is silent past the watch's deadline is
     answered 503 at once, and its ticket is marked abandoned (its later messages to the client are dropped).
 
-    The app runs inline (no task per request); a timer checks the watch first after `first_check_s` and
-    then every `tick_s` until the answer starts, so a request is cut within a tick of the deadline. A
-    response that has started (an event stream) is never cut, nor an `exempt` path."""
+    The app runs inline (no task per request). One sweep per event loop looks at the requests in flight
+    every `tick_s` and, while the watch says the database is silent, cuts those older than `first_check_s`
+    whose answer has not started; a request costs a set entry, not a timer of its own. A response that
+    has started (an event stream) is never cut, nor an `exempt` path."""
 
     def __init__(self, app: ASGIApp, watch: DatabaseWatch, first_check_s: float = 0.2, tick_s: float = 0.1,
                  exempt: tuple[str, ...] = ()) -> None:
         self.app, self.watch, self.first_check_s, self.tick_s = app, watch, first_check_s, tick_s
         self.exempt = exempt  # paths that bound their own waits and answer 200 with what is down (/health)
+        self._in_flight: set[_Unanswered] = set()
+        self._sweep: asyncio.Task[None] | None = None
+
+    def _ensure_sweep(self, loop: asyncio.AbstractEventLoop) -> None:
+        if self._sweep is None or self._sweep.done() or self._sweep.get_loop() is not loop:
+            self._sweep = loop.create_task(self._sweep_forever(), name="db-deadline-sweep")
+
+    async def _sweep_forever(self) -> None:
+        loop = asyncio.get_running_loop()
+        while True:
+            await asyncio.sleep(self.tick_s)
+            if not self._in_flight:
+                continue
+            reason = self.watch.down_reason()
+            if reason is None:
+                continue
+            now = loop.time()
+            for request in list(self._in_flight):
+                if request.started or request.ticket.abandoned or now - request.since < self.first_check_s:
+                    continue
+                request.ticket.abandoned = True
+                request.ticket.answer = loop.create_task(request.answer(reason))
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http" or scope["path"] in self.exempt:
             await self.app(scope, receive, send)
             return
         loop = asyncio.get_running_loop()
+        self._ensure_sweep(loop)
         ticket = Ticket()
-        started = False
-        timer: asyncio.TimerHandle | None = None
 
         async def answer(reason: str) -> None:
             async def nothing() -> Message:
@@ -160,22 +193,14 @@ class DatabaseDeadline:
 
             await unavailable(reason)(scope, nothing, send)
 
-        def check() -> None:
-            nonlocal timer
-            if started or ticket.abandoned:
-                return
-            reason = self.watch.down_reason()
-            if reason is None:
-                timer = loop.call_later(self.tick_s, check)
-                return
-            ticket.abandoned = True
-            ticket.answer = loop.create_task(answer(reason))
+        request = _Unanswered(ticket, loop.time(), answer)
 
         async def guarded_send(message: Message) -> None:
-            nonlocal started
             if ticket.abandoned:
                 return
-            started = started or message["type"] == "http.response.start"
+            if message["type"] == "http.response.start":
+                request.started = True
+                self._in_flight.discard(request)
             await send(message)
 
         async def guarded_receive() -> Message:
@@ -183,7 +208,7 @@ class DatabaseDeadline:
                 return {"type": "http.disconnect"}
             return await receive()
 
-        timer = loop.call_later(self.first_check_s, check)
+        self._in_flight.add(request)
         token = CURRENT.set(ticket)
         try:
             await self.app(scope, guarded_receive, guarded_send)
@@ -193,8 +218,7 @@ class DatabaseDeadline:
             log.info("a request answered 503 at the database deadline ended later with %s", type(exc).__name__)
         finally:
             CURRENT.reset(token)
-            if timer is not None:
-                timer.cancel()
+            self._in_flight.discard(request)
             if ticket.answer is not None:
                 with contextlib.suppress(Exception):  # the client may have gone: the 503 had nowhere to go
                     await ticket.answer

@@ -23,7 +23,7 @@ import xml.etree.ElementTree as ET
 from pathlib import Path
 from typing import Any
 
-from benchmarks.machine_facts import cpu_model
+from benchmarks.machine_facts import cpu_model, git_commit
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -65,10 +65,9 @@ def main() -> None:
             print(f"round {len(rounds)}: {rounds[-1]['operations']} operations, "
                   f"{len(rounds[-1]['failures'])} failed, {rounds[-1]['seconds']} s", flush=True)
     failures = [f for r in rounds for f in r["failures"]]
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=ROOT, capture_output=True, text=True).stdout
     result = {
         "command": " ".join(["python -m benchmarks.api_fuzz", *sys.argv[1:]]),
-        "commit": commit.strip(), "cpu": cpu_model(), "load_before": load_before, "load_after": os.getloadavg()[0],
+        "commit": git_commit(), "cpu": cpu_model(), "load_before": load_before, "load_after": os.getloadavg()[0],
         "minutes": args.minutes, "role": args.role, "examples_per_operation": args.examples,
         "rounds": len(rounds), "operations_run": sum(r["operations"] for r in rounds),
         "cases_generated_at_most": sum(r["operations"] for r in rounds) * args.examples,

@@ -47,7 +47,7 @@ import httpx
 import numpy as np
 import psycopg
 
-from benchmarks.machine_facts import cpu_model, free_port
+from benchmarks.machine_facts import cpu_model, free_port, git_commit
 
 ROOT = Path(__file__).resolve().parents[1]
 API = "/api/v1"
@@ -756,15 +756,6 @@ def _match_in_order(written: list[tuple[float, ...]], audited: list[tuple[float,
     return missing, len(audited) - j, matched
 
 
-def _git_commit() -> str | None:
-    with contextlib.suppress(OSError, subprocess.SubprocessError):
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True, timeout=10)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=ROOT,
-                               capture_output=True, text=True, timeout=10).stdout.strip()
-        return out.stdout.strip() + ("+dirty" if dirty else "") if out.returncode == 0 else None
-    return None
-
-
 def targets(report: dict[str, Any]) -> dict[str, bool]:
     """The soak's targets, each true or false (a false one is the finding, not an error of the soak)."""
     corrections = report["corrections"]
@@ -791,7 +782,7 @@ def run(minutes: float, seed: int = 0, faults: tuple[str, ...] = FAULTS, drain_s
         "command": command or f"beamtune bench chaos --minutes {minutes:g} --seed {seed} --faults "
                               f"{','.join(faults)} --drain {drain_s:g}",
         "seed": seed, "minutes": minutes, "cpu_model": cpu_model(), "cpu_count": os.cpu_count(),
-        "python": platform.python_version(), "git_commit": _git_commit(), "load_avg_before": os.getloadavg(),
+        "python": platform.python_version(), "git_commit": git_commit(), "load_avg_before": os.getloadavg(),
         "started_at": dt.datetime.now(dt.UTC).isoformat(timespec="seconds"),
     }
     try:

@@ -39,7 +39,7 @@ import httpx
 import psutil
 import psycopg
 
-from benchmarks.machine_facts import cpu_model, free_port
+from benchmarks.machine_facts import cpu_model, free_port, git_commit
 
 ROOT = Path(__file__).resolve().parents[1]
 TARGET_S = 2.0
@@ -232,11 +232,6 @@ def outage(pg: PrivatePostgres, deadline_on: bool, client_timeout_s: float) -> d
         served.close()
 
 
-def _commit() -> str:
-    out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True)
-    return out.stdout.strip() or "unknown"
-
-
 def run(baseline: bool, client_timeout_s: float) -> dict[str, Any]:
     load_before = list(os.getloadavg())
     pg = PrivatePostgres().start()
@@ -252,7 +247,7 @@ def run(baseline: bool, client_timeout_s: float) -> dict[str, Any]:
     return {
         "command": "python -m benchmarks.db_outage" + (" --baseline" if baseline else "")
                    + f" --client-timeout-s {client_timeout_s:g}",
-        "commit": _commit(), "cpu_model": cpu_model(), "cpu_count": os.cpu_count(),
+        "commit": git_commit(), "cpu_model": cpu_model(), "cpu_count": os.cpu_count(),
         "python": platform.python_version(), "load_avg_before": load_before, "load_avg_after": list(os.getloadavg()),
         "target_s": TARGET_S, "results": results, "met": met,
     }

@@ -21,7 +21,6 @@ from __future__ import annotations
 import json
 import os
 import platform
-import socket
 import statistics
 import subprocess
 import sys
@@ -36,6 +35,7 @@ import psycopg
 from sqlalchemy import insert, update
 
 from agents.data import Transitions
+from benchmarks.machine_facts import cpu_model, free_port, git_commit
 from machine_interface.config import get_machine_config, make_env
 from service.auth import create_key
 from service.db import migrate
@@ -146,12 +146,6 @@ def bench_bulk_and_load(url: str, n: int, seed: int) -> dict[str, Any]:
             "load_median_s": statistics.median(loads), "round_trip_exact": exact}
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
-
-
 class CpuMeter:
     """CPU seconds each named group of processes used between `start` and `stop`, as cores (1.0 = one core).
 
@@ -225,7 +219,7 @@ def _service_env(url: str, redis_url: str, prefix: str) -> dict[str, str]:
 
 def _serve(env: dict[str, str], workers: int) -> tuple[subprocess.Popen[bytes], int]:
     """`beamtune serve --workers N`, as an operator starts it."""
-    port = _free_port()
+    port = free_port()
     server = subprocess.Popen([sys.executable, "-m", "beamtune_cli", "serve", "--port", str(port), "--workers",
                                str(workers)], env=env, cwd=ROOT, stderr=subprocess.DEVNULL)
     _wait_healthy(f"http://127.0.0.1:{port}")
@@ -375,7 +369,8 @@ def run(admin_url: str, *, online: int = 2000, bulk: int = 100_000, workers: tup
                         f"--open-seconds {open_seconds:g} --endpoints {','.join(endpoints)} --seed {seed}"
                         + ("" if store else " --no-store")),
             "database": "postgresql " + admin_url.split("@")[-1].rsplit("/", 1)[0],
-            "cpu_count": os.cpu_count(), "python": platform.python_version(), "load_avg_before": load_before,
+            "commit": git_commit(), "cpu_model": cpu_model(), "cpu_count": os.cpu_count(),
+            "python": platform.python_version(), "load_avg_before": load_before,
             "targets": TARGETS,
         }
         if store:

@@ -33,7 +33,7 @@ import httpx
 import numpy as np
 import psutil
 
-from benchmarks.machine_facts import cpu_model, free_port
+from benchmarks.machine_facts import cpu_model, free_port, git_commit
 
 ROOT = Path(__file__).resolve().parents[1]
 TARGETS = {"rss_growth_mb": 100.0, "answer_s": 2.0, "body_bytes": 4096}
@@ -97,11 +97,6 @@ def _post(base: str, key: str, filename: str, content: bytes, server: psutil.Pro
             "rss_growth_mb": round((peak - before) / 1e6, 1)}
 
 
-def _commit() -> str:
-    out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=ROOT, capture_output=True, text=True)
-    return out.stdout.strip() or "unknown"
-
-
 def run(raw_mib: int = 600, pickle_mb: int = 5) -> dict[str, Any]:
     from service import auth
     from service.db import migrate
@@ -139,7 +134,7 @@ def run(raw_mib: int = 600, pickle_mb: int = 5) -> dict[str, Any]:
         result["met"] = all(result[name] < limit for name, limit in TARGETS.items())
     return {
         "command": f"python -m benchmarks.upload_bomb --raw-mib {raw_mib} --pickle-mb {pickle_mb}",
-        "commit": _commit(), "cpu_model": cpu_model(), "cpu_count": os.cpu_count(),
+        "commit": git_commit(), "cpu_model": cpu_model(), "cpu_count": os.cpu_count(),
         "python": platform.python_version(), "load_avg_before": load_before, "load_avg_after": list(os.getloadavg()),
         "targets": TARGETS, "npz_raw_member_mib": raw_mib, "pickle_value_mb": pickle_mb, "results": results,
         "met": all(result["met"] for result in results),

@@ -22,9 +22,12 @@ lint: install
 	$(BIN)/mypy
 
 # The suite includes the cernml-coi bridge check, which runs in its own small venv (see below).
-# Tests run in one process per core (pytest-xdist); the slowest 25 are listed at the end. mypy runs
-# beside them (a cold mypy is a minute of one core), and its report follows theirs; either failing fails.
-PYTEST := $(BIN)/python -m pytest -q -n auto --durations=25
+# Tests run in two processes per core, at most 8 (pytest-xdist): most service tests wait on the processes
+# they start, so a second test per core fills those waits; work stealing evens out the long tail
+# (benchmarks/decisions/040-test-suite-time.md). The slowest 25 are listed at the end. mypy runs beside
+# them (a cold mypy is a minute of one core), and its report follows theirs; either failing fails.
+TEST_PROCESSES ?= $(shell n=$$(nproc 2>/dev/null || echo 2); echo $$(( 2 * n < 8 ? 2 * n : 8 )))
+PYTEST := $(BIN)/python -m pytest -q -n $(TEST_PROCESSES) --dist worksteal --durations=25
 define TYPES_BESIDE_TESTS
 $(BIN)/ruff check $(LINTED)
 $(BIN)/mypy > $(VENV)/mypy.log 2>&1 & types=$$!; $(PYTEST) $(1); tests=$$?; wait $$types; typed=$$?; \

@@ -270,23 +270,26 @@ def policies(
         return
     from rich.table import Table
 
+    # one figure: the verification run that the promotion rule judges by (the training's own closing check is
+    # not counted, and is not shown beside it)
     table = Table("id", "machine", "algorithm", "kind", "steps", "active", "verified (promotable)",
-                  "last verification", "mean length")
+                  "success of that run", "verification run")
     for p in page["items"]:
-        v = p["metrics"].get("verification") or {}
+        v = p.get("verification") or {}
         active = "yes" if p["active"] else ""
+        rate = v.get("success_rate")
         table.add_row(str(p["id"]), p["machine"], p["algorithm"], p["kind"], str(p["steps"]), active,
-                      _verified(p.get("verification")), str(v.get("success_rate", "")),
-                      str(v.get("mean_episode_length", "")))
+                      _verified(v or None), "" if rate is None else f"{rate:.2f}",
+                      "" if v.get("run") is None else str(v["run"]))
     console().print(table)
 
 
 def _verified(verification: dict[str, Any] | None) -> str:
-    """The rule that `promote` applies, from the server: 'yes (23/20 confirmed)', 'no (5/20 confirmed)'."""
+    """The rule that `promote` applies, from the server: 'yes (20/20 confirmed in one run)', 'no (5/20 ...)'."""
     if not verification:
         return ""
     head = "[green]yes[/]" if verification["verified"] else "[yellow]no[/]"
-    return f"{head} ({verification['confirmed']}/{verification['needed']} confirmed)"
+    return f"{head} ({verification['confirmed']}/{verification['needed']} confirmed in one run)"
 
 
 @app.command()

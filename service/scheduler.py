@@ -239,11 +239,11 @@ class Scheduler:
                 incumbent = active_policy(session, train.machine)
                 step: tuple[Literal["candidate", "incumbent"], int, int, int | None] | None = None
                 if "candidate" not in roles:
-                    # stops once it can no longer reach the confirmed episodes that verify it: the verdict is
-                    # known, the rest (and the incumbent's episodes) would only cost machine time
-                    so_far = verification(session, candidate)
-                    missing = so_far.needed - so_far.confirmed
-                    stop = episodes - missing + 1 if 0 < missing <= episodes else None
+                    # stops once it can no longer reach the confirmed episodes that verify it (one run's: earlier
+                    # verifications do not count towards it): the verdict is known, the rest (and the
+                    # incumbent's episodes) would only cost machine time
+                    needed = verification(session, candidate).needed
+                    stop = episodes - needed + 1 if needed <= episodes else None
                     step = ("candidate", candidate.id, episodes, stop)
                 elif (incumbent is not None and incumbent.id != candidate.id and "incumbent" not in roles
                       and roles["candidate"].status in MEASURED and verification(session, candidate).verified):

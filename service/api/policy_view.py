@@ -13,7 +13,7 @@ from service.store import Verification, verifications
 
 def verification_out(v: Verification) -> VerificationOut:
     return VerificationOut(verified=v.verified, confirmed=v.confirmed, episodes=v.episodes, needed=v.needed,
-                           success_rate=v.success_rate, runs=list(v.runs), text=v.words())
+                           success_rate=v.success_rate, run=v.run, runs=list(v.runs), text=v.words())
 
 
 def policies_out(session: Session, policies: Sequence[Policy]) -> list[PolicyOut]:

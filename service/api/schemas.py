@@ -109,14 +109,16 @@ class TransitionOut(BaseModel):
 
 
 class VerificationOut(BaseModel):
-    """A policy's standing for promotion: confirmed verification episodes on its machine since its training."""
+    """A policy's standing for promotion: its best verification run on its machine since its training ended
+    (one run's episodes, never pooled across runs)."""
 
-    verified: bool = Field(description="at least `needed` confirmed episodes: promotion needs no force")
-    confirmed: int = Field(description="verification episodes whose success the success rule confirmed")
-    episodes: int = Field(description="verification episodes counted (finished verification runs since the training)")
+    verified: bool = Field(description="`needed` confirmed episodes in one verification run: promotion needs no force")
+    confirmed: int = Field(description="episodes of that run whose success the success rule confirmed")
+    episodes: int = Field(description="episodes of that run")
     needed: int
-    success_rate: float | None
-    runs: list[int] = Field(description="the verification runs counted")
+    success_rate: float | None = Field(description="confirmed / episodes of that run")
+    run: int | None = Field(None, description="that run: the finished verification with the most confirmed episodes")
+    runs: list[int] = Field(description="every finished verification run since the training ended")
     text: str
 
 

@@ -65,22 +65,26 @@ def active_policy(session: Session, machine: str) -> Policy | None:
     return session.scalar(select(Policy).where(Policy.machine == machine, Policy.active.is_(True)))
 
 
-VERIFIED_EPISODES = 20  # confirmed verification episodes on the machine that make a policy "verified"
+VERIFIED_EPISODES = 20  # confirmed episodes of one verification run on the machine that make a policy "verified"
 
 
 @dataclass(frozen=True)
 class Verification:
-    """A policy's confirmed verification episodes on its machine since its training ended.
+    """A policy's standing for promotion: its best verification run on its machine since its training ended.
 
     Only verification runs count (not the training's own closing verification: that ran inside the
     training), on the policy's machine, that ran to their end after the training ended; an episode
     counts when the success rule confirmed its success (repeated readings, machine_interface.success).
+    The evidence is one run's: `needed` confirmed episodes in a single verification. Runs are never
+    pooled, since a second run of the same seeded starts repeats the first rather than adding to it;
+    the figures are those of the run with the most confirmed episodes (the latest on a tie), `run`.
     A policy whose training is still running has none."""
 
     confirmed: int
     episodes: int
     runs: tuple[int, ...]
     since: dt.datetime | None
+    run: int | None = None
     needed: int = VERIFIED_EPISODES
 
     @property
@@ -96,10 +100,11 @@ class Verification:
             return "not verified: its training has not ended"
         if not self.episodes:
             return f"not verified: no verification on the machine since its training ended ({self.needed} " \
-                   "confirmed episodes needed)"
+                   "confirmed episodes of one run needed)"
         head = "verified" if self.verified else "not verified"
-        return (f"{head}: {self.confirmed} confirmed of {self.episodes} verification episodes since its training "
-                f"ended ({self.needed} needed)")
+        others = len(self.runs) - 1
+        return (f"{head}: {self.confirmed} confirmed of {self.episodes} episodes in verification run {self.run} "
+                f"({self.needed} needed in one run" + (f"; its best of {len(self.runs)} runs" if others else "") + ")")
 
 
 def verifications(session: Session, policies: Sequence[Policy]) -> dict[int, Verification]:
@@ -121,11 +126,15 @@ def verifications(session: Session, policies: Sequence[Policy]) -> dict[int, Ver
         # from the end of its training (None: still running); imported weights, or a training run deleted
         # since: from when the weights were stored
         since = _utc(ended.get(policy.run_id, policy.created_at))
-        mine = [(run_id, success) for policy_id, run_id, machine, started, success in rows
-                if policy_id == policy.id and machine == policy.machine and since is not None
-                and started is not None and _utc(started) >= since]  # type: ignore[operator]
-        out[policy.id] = Verification(confirmed=sum(1 for _, success in mine if success), episodes=len(mine),
-                                      runs=tuple(sorted({run_id for run_id, _ in mine})), since=since)
+        by_run: dict[int, list[bool]] = {}
+        for policy_id, run_id, machine, started, success in rows:
+            if (policy_id == policy.id and machine == policy.machine and since is not None
+                    and started is not None and _utc(started) >= since):  # type: ignore[operator]
+                by_run.setdefault(int(run_id), []).append(bool(success))
+        best = max(by_run, key=lambda run_id: (sum(by_run[run_id]), run_id)) if by_run else None
+        episodes = by_run[best] if best is not None else []
+        out[policy.id] = Verification(confirmed=sum(episodes), episodes=len(episodes), runs=tuple(sorted(by_run)),
+                                      since=since, run=best)
     return out
 
 

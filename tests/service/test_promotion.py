@@ -63,7 +63,8 @@ def _promote(client: TestClient, policy: int, **extra: Any) -> Any:
 def test_only_a_verified_policy_is_promoted_without_force(client: TestClient) -> None:
     policy = _policy(client)
     assert policy["verification"] == {"verified": False, "confirmed": 0, "episodes": 0, "needed": 20,
-                                      "success_rate": None, "runs": [], "text": policy["verification"]["text"]}
+                                      "success_rate": None, "run": None, "runs": [],
+                                      "text": policy["verification"]["text"]}
     refused = _promote(client, policy["id"])
     assert refused.status_code == 409, refused.text
     assert "not verified: no verification on the machine since its training ended" in refused.json()["detail"]
@@ -71,13 +72,20 @@ def test_only_a_verified_policy_is_promoted_without_force(client: TestClient) ->
 
     first = _verify(client, policy["id"], 10)
     refused = _promote(client, policy["id"])
-    assert refused.status_code == 409 and "10 confirmed of 10 verification episodes" in refused.json()["detail"]
-    second = _verify(client, policy["id"], 10)
+    assert refused.status_code == 409 and f"10 confirmed of 10 episodes in verification run {first['id']}" in \
+        refused.json()["detail"]
+    second = _verify(client, policy["id"], 10)  # the same 10 starts again: 20 confirmed, but never pooled
+    refused = _promote(client, policy["id"])
+    assert refused.status_code == 409 and "its best of 2 runs" in refused.json()["detail"], refused.text
+    listed = client.get(f"{API}/policies/{policy['id']}").json()["verification"]
+    assert (listed["confirmed"], listed["episodes"], listed["run"], listed["verified"]) == (10, 10, second["id"], False)
+    third = _verify(client, policy["id"], 20)
     promoted = _promote(client, policy["id"])
     assert promoted.status_code == 200, promoted.text
     body = promoted.json()
     assert body["active"] and body["verification"]["verified"] and body["verification"]["confirmed"] == 20
-    assert body["verification"]["runs"] == [first["id"], second["id"]]
+    assert body["verification"]["run"] == third["id"]
+    assert body["verification"]["runs"] == [first["id"], second["id"], third["id"]]
 
     # an unverified one: refused, then promoted with force, audited as forced
     other = _policy(client)

@@ -187,7 +187,7 @@ def test_promotion_asks_and_refuses_an_unverified_policy_without_force(server: t
         toggle.click()
         expect(rows).to_have_count(1)
         row = page.locator(f"#policies tr[data-policy='{final}']")
-        expect(row.locator(".verification")).to_have_text("not verified (0/20 confirmed)")
+        expect(row.locator(".verification")).to_have_text("not verified (0/20 confirmed in one run)")
         # promote asks first; cancelling changes nothing
         row.locator("button[data-action=promote]").click()
         dialog = page.locator("#promote-dialog")

@@ -153,11 +153,12 @@ def test_promote_refuses_an_unverified_policy_in_one_line_unless_forced(server: 
     unverified = _policy(database_url, machine, confirmed=5)
     refused = beamtune("promote", machine, str(unverified), *key)
     assert refused.returncode == 2 and "Traceback" not in refused.stderr and refused.stderr.count("\n") == 1
-    assert f"policy {unverified} is not verified: 5 confirmed of 5 verification episodes" in refused.stderr
-    assert "(20 needed)" in refused.stderr and "--force" in refused.stderr, refused.stderr
+    assert f"policy {unverified} is not verified: 5 confirmed of 5 episodes in verification run" in refused.stderr
+    assert "(20 needed in one run)" in refused.stderr and "--force" in refused.stderr, refused.stderr
     assert _promotions(database_url, unverified) == []
     listed = beamtune("policies", "--machine", machine, *key, env={"COLUMNS": "400"})
-    assert "no (5/20 confirmed)" in listed.stdout, listed.stdout  # the rule promote applies, not a closing rate
+    # the rule promote applies and the figure of the run it judges by, not the training's closing rate
+    assert "no (5/20 confirmed in one run)" in listed.stdout and " 1.00 " in listed.stdout, listed.stdout
 
     forced = beamtune("promote", machine, str(unverified), "--force", *key)
     assert forced.returncode == 0, forced.stderr
@@ -166,7 +167,7 @@ def test_promote_refuses_an_unverified_policy_in_one_line_unless_forced(server: 
 
     verified = _policy(database_url, machine, confirmed=20)
     promoted = beamtune("promote", machine, str(verified), *key)  # no --force: no force sent
-    assert promoted.returncode == 0 and "(verified: 20 confirmed of 20" in promoted.stdout, promoted.stderr
+    assert promoted.returncode == 0 and "(verified: 20 confirmed of 20 episodes" in promoted.stdout, promoted.stderr
     assert _promotions(database_url, verified) == ["promote"]
     operator = beamtune("promote", machine, str(verified), "--force", "--url", base, "--api-key", tokens["operator"])
     assert operator.returncode == 2 and operator.stderr.count("\n") == 1 and "403" in operator.stderr

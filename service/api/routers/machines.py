@@ -195,7 +195,7 @@ def inject(name: str, body: FaultRequest, state: StateDep, session: SessionDep, 
 def promote(name: str, body: PromoteRequest, state: StateDep, session: SessionDep,
             principal: PrincipalDep) -> PolicyOut:
     """Make a policy the machine's active one (admin). Only a verified policy (VERIFIED_EPISODES
-    confirmed verification episodes on this machine since its training ended) is promoted unless
+    confirmed episodes in one verification run on this machine since its training ended) is promoted unless
     the body says `"force": true`; every promotion, forced or not, is audited."""
     if name not in known_machines(state.settings):
         raise not_found("machine", name)

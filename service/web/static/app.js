@@ -330,7 +330,7 @@ let showCheckpoints = false, policies = [];
 
 function verificationText(v) {
   if (!v) return "–";
-  return v.verified ? `verified (${v.confirmed}/${v.episodes} confirmed)` : `not verified (${v.confirmed}/${v.needed} confirmed)`;
+  return v.verified ? `verified (${v.confirmed}/${v.episodes} confirmed in run ${v.run})` : `not verified (${v.confirmed}/${v.needed} confirmed in one run)`;
 }
 
 async function loadPolicies() {

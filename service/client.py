@@ -18,7 +18,7 @@ if TYPE_CHECKING:
 API = "/api/v1"
 DEFAULT_URL = "http://127.0.0.1:8000"
 KEY_ENV_VAR = "BEAMTUNE_API_KEY"
-FINISHED = ("succeeded", "not_reached", "failed", "cancelled")  # service.db.models.FINISHED_STATUSES
+FINISHED = ("succeeded", "not_reached", "not_verified", "failed", "cancelled")  # service.db.models.FINISHED_STATUSES
 
 
 class ApiError(RuntimeError):

@@ -28,7 +28,7 @@ from machine_interface.config import AnyMachineConfig, EpicsConfig, TangoConfig,
 from service import auth
 from service.api.app import create_app
 from service.db.engine import make_engine, make_sessionmaker
-from service.db.models import AuditEvent, MachineStateRow, Policy, TransitionRow
+from service.db.models import FINISHED_STATUSES, AuditEvent, MachineStateRow, Policy, TransitionRow
 from service.settings import Settings
 from service.store import activate_policy, save_policy
 from tests.control_systems import EPICS_ENV, EpicsIOC, TangoServer, toml_file
@@ -41,7 +41,7 @@ pytest.importorskip("tango")
 pytest.importorskip("caproto")
 
 API = "/api/v1"
-FINISHED = ("succeeded", "not_reached", "failed", "cancelled")
+FINISHED = tuple(FINISHED_STATUSES)
 REF = 131072.0
 LIMITS = [[REF - 2000, REF + 2000]] * 4  # narrower than the window (+-3000): clipping must bite
 MAX_STEP = 300.0

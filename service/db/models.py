@@ -50,20 +50,23 @@ class RunStatus(enum.StrEnum):
 
     `succeeded` means the run did what it was asked (a training whose verification reached its
     target, a verification that met it, a correction that reached the target, confirmed);
-    `not_reached` is a clean run that missed its target."""
+    `not_reached` is a clean run that missed its target; `not_verified` a training on a dataset that used its
+    budget: nothing on the machine has checked its policy yet, so it did not do what a training is for."""
 
     QUEUED = "queued"
     RUNNING = "running"
     PAUSED = "paused"  # the safety layer waits for the beam
     SUCCEEDED = "succeeded"
     NOT_REACHED = "not_reached"
+    NOT_VERIFIED = "not_verified"
     FAILED = "failed"
     CANCELLED = "cancelled"
 
 
 LIVE_STATUSES = (RunStatus.RUNNING, RunStatus.PAUSED)  # claimed, and its job is alive
 ACTIVE_STATUSES = (RunStatus.QUEUED, *LIVE_STATUSES)
-FINISHED_STATUSES = (RunStatus.SUCCEEDED, RunStatus.NOT_REACHED, RunStatus.FAILED, RunStatus.CANCELLED)
+FINISHED_STATUSES = (RunStatus.SUCCEEDED, RunStatus.NOT_REACHED, RunStatus.NOT_VERIFIED, RunStatus.FAILED,
+                     RunStatus.CANCELLED)
 RUN_STATUSES = tuple(RunStatus)
 
 

@@ -8,7 +8,8 @@ fencing token while it drives a machine (every write is checked against the toke
 service.fencing), and hands the run to its kind's handler (service.runs.handlers), which
 records every real transition through the replay store and checkpoints the agent. The run
 ends as succeeded (it did what it was asked), not_reached (a clean run that missed its
-target), failed (with the reason) or cancelled. A run that lost its lease or was fenced out
+target), not_verified (a training on a dataset: no verification on the machine has tried its
+policy), failed (with the reason) or cancelled. A run that lost its lease or was fenced out
 writes nothing more, restores nothing and saves no policy.
 """
 
@@ -35,6 +36,7 @@ from machine_interface.errors import FencedOut
 from service.db.engine import make_engine, make_sessionmaker
 from service.db.models import (
     LIVE_STATUSES,
+    AuditEvent,
     Run,
     RunStatus,
     TransitionRow,
@@ -222,6 +224,7 @@ class RunJob:
         self.guards: list[SqlWriteGuard] = []
         self.token: int | None = None  # the machine's fencing token while this job holds it
         self._lent_lock: MachineLock | None = None  # the lock while a pre-empting correction has the machine
+        self.claimed_at = utcnow()  # when this attempt claimed the run (`adopt`)
 
     # state helpers
     @property
@@ -261,6 +264,18 @@ class RunJob:
         """This job's claim of the run (service.runs.line.claim_turn made it): what its beats and its end
         must still match, so a reaped attempt never writes over a later one."""
         self.heartbeat.claim = (claim.worker, claim.attempt)
+        self.claimed_at = utcnow()
+
+    def leave_as_found(self, run: Run, env: Recorder) -> None:
+        """A verification's or training's end: the machine back where this attempt found it (the safety
+        layer's `on_end`), unless the audit log shows another writer on it since (a fault, another run)."""
+        with self.sessions() as session:
+            other = session.execute(select(AuditEvent.run_id, AuditEvent.event).where(
+                AuditEvent.machine == run.machine, AuditEvent.time >= self.claimed_at, AuditEvent.new_raw.is_not(None),
+                or_(AuditEvent.run_id.is_(None), AuditEvent.run_id != run.id)).limit(1)).first()
+        moved_by = None if other is None else (
+            f"run {other.run_id} wrote the machine since" if other.run_id is not None else f"a {other.event} since")
+        env.machine.leave_as_found(moved_by)
 
     def finish(self, status: RunStatus, error: str | None = None, **values: Any) -> None:
         """End this job's claim of the run, waiting out a database that does not answer (up to
@@ -469,7 +484,8 @@ class RunJob:
 def final_status(run: Run, metrics: dict[str, Any]) -> RunStatus:
     """Did a clean run do what it was asked? A correction: reach the target (confirmed); a
     verification: meet its target success rate; a training: pass its closing verification
-    (without one, use its whole budget)."""
+    (without one, use its whole budget; on a dataset, where no verification on the machine can
+    follow, the budget used is `not_verified`: an untried policy is not a success)."""
     if run.kind == "correct":
         reached = bool(metrics.get("success"))
     elif run.kind == "verify":
@@ -480,4 +496,6 @@ def final_status(run: Run, metrics: dict[str, Any]) -> RunStatus:
             reached = float(verification["success_rate"]) >= float(verification["target"])
         else:
             reached = int(metrics.get("steps", 0)) >= run.budget
+            if reached and run.dataset_id is not None:
+                return RunStatus.NOT_VERIFIED
     return RunStatus.SUCCEEDED if reached else RunStatus.NOT_REACHED

@@ -104,6 +104,9 @@ def outcome(run: Run) -> tuple[str, Tone] | None:
         return f"failed: {(run.error or 'no reason recorded').splitlines()[0]}", "bad"
     if run.status == RunStatus.CANCELLED:
         return "cancelled", "neutral"
+    if run.status == RunStatus.NOT_VERIFIED:
+        return (f"budget used ({int(m.get('steps', run.budget))} updates on dataset {run.dataset_id}), not verified "
+                "on the machine: verify the policy before promoting it"), "warn"
     if run.status not in (RunStatus.SUCCEEDED, RunStatus.NOT_REACHED):
         return None
     reached = run.status == RunStatus.SUCCEEDED

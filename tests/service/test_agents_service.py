@@ -115,7 +115,7 @@ def test_real_agents_train_offline_resume_after_kill_and_retrain_from_the_store(
                                   "budget": OFFLINE_BUDGET[algorithm], "dataset": upload.json()["id"], "seed": 0})
     assert r.status_code == 202, r.text
     offline = stack.wait(r.json()["id"], timeout=120)
-    assert offline["status"] == "succeeded" and offline["progress"]["steps"] == OFFLINE_BUDGET[algorithm], offline
+    assert offline["status"] == "not_verified" and offline["progress"]["steps"] == OFFLINE_BUDGET[algorithm], offline
     assert stack.transitions(offline["id"]) == 0 and _writes(stack, offline["id"]) == []  # the machine untouched
     agent = _agent(stack, offline["result_policy_id"], algorithm)
     np.testing.assert_allclose(held_states(agent)[: len(data)], data.command, atol=1e-6)

@@ -14,6 +14,7 @@ from fastapi.testclient import TestClient
 
 from service.api.app import create_app
 from service.db.migrate import DatabaseBehind
+from service.db.models import FINISHED_STATUSES
 from service.settings import Settings
 from service.store import from_npz
 from tests.service import toy_agent
@@ -34,7 +35,7 @@ def wait_run(client: TestClient, run_id: int, timeout: float = 60) -> dict[str, 
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         run = client.get(f"{API}/runs/{run_id}").json()
-        if run["status"] in ("succeeded", "not_reached", "failed", "cancelled"):
+        if run["status"] in FINISHED_STATUSES:
             return run
         time.sleep(0.05)
     raise AssertionError(f"run {run_id} did not finish: {run}")
@@ -158,8 +159,11 @@ def test_dataset_upload_offline_train_export(client: TestClient) -> None:
     r = client.post(f"{API}/runs", json={"kind": "train", "machine": "fermi-sim", "algorithm": "quadfit",
                                           "budget": 5, "dataset": dataset["id"]})
     run = wait_run(client, r.json()["id"])
-    assert run["status"] == "succeeded", run
-    assert client.get(f"{API}/runs/{run['id']}/transitions").json()["total"] == 0  # offline: nothing touched
+    # offline: nothing touched, and nothing on the machine has tried the policy
+    assert run["status"] == "not_verified" and run["outcome_tone"] == "warn", run
+    assert run["outcome"] == (f"budget used (5 updates on dataset {dataset['id']}), not verified on the machine: "
+                              "verify the policy before promoting it")
+    assert client.get(f"{API}/runs/{run['id']}/transitions").json()["total"] == 0
     csv_bytes = client.get(f"{API}/datasets/{dataset['id']}/export", params={"format": "csv"}).content
     again = client.post(f"{API}/datasets", files={"file": ("again.csv", io.BytesIO(csv_bytes))}).json()
     np.testing.assert_array_equal(

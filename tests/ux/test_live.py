@@ -13,6 +13,7 @@ from fastapi.testclient import TestClient
 from prometheus_client.parser import text_string_to_metric_families
 
 from service import logs
+from service.db.models import FINISHED_STATUSES
 
 API = "/api/v1"
 
@@ -20,7 +21,7 @@ API = "/api/v1"
 def wait(api: TestClient, headers: dict[str, str], run_id: int) -> dict[str, Any]:
     for _ in range(600):
         run: dict[str, Any] = api.get(f"{API}/runs/{run_id}", headers=headers).json()
-        if run["status"] in ("succeeded", "not_reached", "failed", "cancelled"):
+        if run["status"] in FINISHED_STATUSES:
             return run
         time.sleep(0.05)
     raise AssertionError(run)

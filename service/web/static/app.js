@@ -4,7 +4,7 @@
 "use strict";
 const API = "/api/v1";
 const KEY = "beamtune-key";
-const FINISHED = ["succeeded", "not_reached", "failed", "cancelled"];
+const FINISHED = ["succeeded", "not_reached", "not_verified", "failed", "cancelled"];
 const $ = (sel) => document.querySelector(sel);
 let chart = null, stream = null, currentRun = null;
 

@@ -22,11 +22,12 @@ lint: install
 	$(BIN)/mypy
 
 # The suite includes the cernml-coi bridge check, which runs in its own small venv (see below).
-# Tests run in two processes per core, at most 8 (pytest-xdist): most service tests wait on the processes
-# they start, so a second test per core fills those waits; work stealing evens out the long tail
+# Tests run in three processes per two cores, at most 8 (pytest-xdist): many service tests wait on the
+# processes they start, and a third test fills those waits (two per core, with other work beside them, made
+# heartbeats and database answers late enough to fail two tests); work stealing evens out the long tail
 # (benchmarks/decisions/040-test-suite-time.md). The slowest 25 are listed at the end. mypy runs beside
 # them (a cold mypy is a minute of one core), and its report follows theirs; either failing fails.
-TEST_PROCESSES ?= $(shell n=$$(nproc 2>/dev/null || echo 2); echo $$(( 2 * n < 8 ? 2 * n : 8 )))
+TEST_PROCESSES ?= $(shell n=$$(nproc 2>/dev/null || echo 2); echo $$(( 3 * n / 2 < 8 ? 3 * n / 2 : 8 )))
 PYTEST := $(BIN)/python -m pytest -q -n $(TEST_PROCESSES) --dist worksteal --durations=25
 define TYPES_BESIDE_TESTS
 $(BIN)/ruff check $(LINTED)

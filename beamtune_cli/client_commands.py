@@ -218,7 +218,8 @@ def runs(
     kind: Annotated[str | None, typer.Option(help="Only runs of this kind: train, verify or correct.")] = None,
     machine: Annotated[str | None, typer.Option(help="Only runs on this machine.")] = None,
     status: Annotated[str | None, typer.Option(
-        help="Only runs in this status: queued, running, paused, succeeded, not_reached, not_verified, failed, cancelled.")] = None,
+        help="Only runs in this status: queued, running, paused, succeeded, not_reached, not_verified, failed, "
+             "cancelled.")] = None,
     limit: Annotated[int, typer.Option(min=1, max=1000, help="At most this many runs, newest first.")] = 20,
     cancel: Annotated[bool, typer.Option("--cancel", help="Cancel RUN_ID.")] = False,
     resume: Annotated[bool, typer.Option("--resume", help="Resume RUN_ID (failed or cancelled training).")] = False,

@@ -14,6 +14,10 @@ On top of that, for every backend alike (`SafetyPolicy` holds the settings):
   limit, and every such event is counted;
 - at the end of a correction, `dial_in()` returns to the best setting if the final one
   is worse by more than a tolerance, and measures once more;
+- a verification or training that ran to its end leaves the machine as it found it
+  (`leave_as_found`, `on_end`: its start setting by default, or its best confirmed setting),
+  unless another writer had the machine meanwhile (a pre-empting correction: the setting it
+  left is not this run's to undo);
 - every write passes the run's `WriteGuard` (the service's fencing token) immediately
   before it reaches the backend; a refused write ends the run without any restoring move;
 - each write stays within `max_step` of the last command *and* of the latest read-back that
@@ -45,6 +49,7 @@ WriteListener = Callable[[FloatArray, FloatArray], None]
 StateListener = Callable[[str, "str | None"], None]
 WindowMode = Literal["reference", "current"]
 OnAbort = Literal["restore_start", "go_to_best", "hold"]
+OnEnd = Literal["restore_start", "go_to_best", "stay"]
 OutsideLimits = Literal["ramp_in", "refuse"]
 RECENT_COMMANDS = 64  # commands a stale read-back may still repeat (an episode and its reset ramp)
 # Errors after which the run must not move the machine again (no restore, no dial-in).
@@ -70,6 +75,8 @@ class SafetyPolicy(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     on_abort: OnAbort = Field("restore_start", description="what an aborted, cancelled or failed run leaves behind")
+    on_end: OnEnd = Field("restore_start", description="what a verification or training that ran to its end leaves "
+                          "behind: its start setting, its best confirmed setting (go_to_best), or its last (stay)")
     floor: float | None = Field(None, ge=0, lt=1, description="abort when I < floor * the run's starting I")
     beam_wait_timeout_s: float = Field(600.0, ge=0, description="abort when the beam stays off this long")
     beam_poll_s: float = Field(1.0, ge=0, description="interval of beam-availability polls while paused")
@@ -104,7 +111,9 @@ class RunRecord:
     aborted_with: OnAbort | None = None
     restore_error: str | None = None
     start_outside_limits: bool = False
-    restored_to: FloatArray | None = None  # where an abort's restore left the machine
+    restored_to: FloatArray | None = None  # where an abort's restore, or the end's (`left_with`), left the machine
+    left_with: str | None = None  # what `leave_as_found` did at the run's end ("restore_start", ... or why not)
+    lent: bool = False  # another run had the machine during this one (a pre-empting correction)
     # The best setting judged on confirmed readings (several readings at one setting, or one exact
     # reading), not on the single highest noisy one: what dial-in goes back to.
     best_confirmed_intensity: float | None = None
@@ -120,6 +129,8 @@ class RunRecord:
             "start_setting": self.start_setting.tolist(),
             "start_outside_limits": self.start_outside_limits,
             "restored_to": None if self.restored_to is None else self.restored_to.tolist(),
+            "left_with": self.left_with,
+            "lent": self.lent,
             "start_intensity": self.start_intensity,
             "best_intensity": None if self.best_setting is None else float(self.best_intensity),
             "best_setting": None if self.best_setting is None else self.best_setting.tolist(),
@@ -283,6 +294,7 @@ class SafeMachine:
         if self.run_record is not None:
             self.run_record.start_setting = current.copy()
             self.run_record.best_setting = None
+            self.run_record.lent = True
         return current
 
     def reseed(self, seed: int | None) -> None:
@@ -569,6 +581,28 @@ class SafeMachine:
                 run.restore_error = f"{type(exc).__name__}: {exc}"
             finally:
                 self._restoring = False
+        return run
+
+    def leave_as_found(self, moved_by: str | None = None) -> RunRecord | None:
+        """End of a verification or a training that ran to its end: back to the setting it started from
+        (or its best confirmed one, `on_end`), ramped, guarded and audited like any write. Nothing moves when
+        the run was lent to another (the machine is that run's result now), when the caller knows of another
+        writer since the run began (`moved_by`, e.g. from the audit log), or when `on_end` is "stay"."""
+        run = self.run_record
+        if run is None or run.state != "running":
+            return run
+        if run.lent or moved_by:
+            run.left_with = f"stay: {'another run had the machine during this one' if run.lent else moved_by}"
+            return run
+        action = self.policy.on_end
+        if action == "stay":
+            run.left_with = "stay"
+            return run
+        goal = run.start_setting
+        if action == "go_to_best":
+            goal = next((s for s in (run.best_confirmed_setting, run.best_setting) if s is not None), run.start_setting)
+        self.move_to(goal)  # clipped to the limits: a start outside them is not restored outside
+        run.restored_to, run.left_with = self.current_command(), action
         return run
 
     def dial_in(

@@ -45,6 +45,39 @@ def test_go_to_best_and_hold() -> None:
     np.testing.assert_allclose(held.inner.setting, start + 300)
 
 
+def test_a_run_that_ends_leaves_the_machine_as_found_unless_another_had_it() -> None:
+    machine = safe()
+    start = machine.current_command()
+    with machine.run() as run:
+        machine.write_actuators(start + 400)
+        machine.write_actuators(start + 800)
+        machine.leave_as_found()
+    assert run.state == "finished" and run.left_with == "restore_start"
+    np.testing.assert_allclose(machine.inner.setting, start)
+    best = safe(SafetyPolicy(on_end="go_to_best", beam_poll_s=0.0, success=EXACT))
+    with best.run() as run:
+        best.write_actuators(start + 300)
+        best.read_objective()  # the best reading of this run: 300 counts away from the reference
+        best.write_actuators(start + 700)
+        best.read_objective()
+        best.leave_as_found()
+    assert run.left_with == "go_to_best"
+    np.testing.assert_allclose(best.inner.setting, start + 300)
+    for stays, kwargs in ((safe(SafetyPolicy(on_end="stay", success=EXACT)), {}), (safe(), {"moved_by": "a fault"})):
+        with stays.run() as run:
+            stays.write_actuators(start + 400)
+            stays.leave_as_found(**kwargs)
+        assert run.left_with is not None and run.left_with.startswith("stay")
+        np.testing.assert_allclose(stays.inner.setting, start + 400)
+    lent = safe()
+    with lent.run() as run:
+        lent.write_actuators(start + 400)
+        lent.adopt_current()  # a pre-empting correction had the machine: its result is not this run's to undo
+        lent.leave_as_found()
+    assert run.left_with == "stay: another run had the machine during this one"
+    np.testing.assert_allclose(lent.inner.setting, start + 400)
+
+
 def test_beam_loss_pauses_and_resumes_and_the_step_is_not_learnable() -> None:
     config = FermiSimConfig(name="s")
     env = make_env(config)

@@ -68,8 +68,9 @@ def new_agent(run: Run) -> Agent[Any]:
 def train_on_machine(job: RunJob, run: Run, agent: Agent[Any], env: Recorder, steps_done: int) -> dict[str, Any]:
     """Online training for the rest of the budget, then the closing verification, then the final policy.
 
-    Failure or cancel inside the run applies the machine's on_abort (default: back to the start). A
-    correction may pre-empt it between two steps (service.runs.preemption)."""
+    Failure or cancel inside the run applies the machine's on_abort (default: back to the start); its
+    end, the machine's on_end (the same by default). A correction may pre-empt it between two steps
+    (service.runs.preemption); a training that was pre-empted leaves the machine where it is."""
     job.agent, job.steps_offset = agent, steps_done
     options = train_options(run)
     verify_episodes, target = options.verify_episodes, options.target_success_rate
@@ -85,11 +86,13 @@ def train_on_machine(job: RunJob, run: Run, agent: Agent[Any], env: Recorder, st
                 agent.learn(env, remaining, callback)
             if job.cancel_requested():
                 env.machine.abort("cancelled on request")
-            elif verify_episodes and not job.heartbeat.lost:
-                job.set_progress(phase="verifying", verify_episodes=verify_episodes)
-                summary = evaluate(agent, env, n_episodes=verify_episodes, seed=FINAL_SEED).summary()
-                verification = {**summary, "n_episodes": verify_episodes, "target": target}
-                job.set_progress(verification_success_rate=verification["success_rate"])
+            else:
+                if verify_episodes and not job.heartbeat.lost:
+                    job.set_progress(phase="verifying", verify_episodes=verify_episodes)
+                    summary = evaluate(agent, env, n_episodes=verify_episodes, seed=FINAL_SEED).summary()
+                    verification = {**summary, "n_episodes": verify_episodes, "target": target}
+                    job.set_progress(verification_success_rate=verification["success_rate"])
+                job.leave_as_found(run, env)  # not after a pre-emption: the correction's result stays
         safety = job.safety_report(env)
     finally:
         env.machine.close()

@@ -41,6 +41,7 @@ class Verify:
                 result = evaluate(agent, env, n_episodes=episodes,
                                   seed=options.seed if options.seed is not None else FINAL_SEED,
                                   stop_after_failures=stop_after)
+                job.leave_as_found(run, env)  # verification starts from seeded random settings: undo them
             safety = job.safety_report(env)
         finally:
             env.machine.close()

@@ -82,6 +82,8 @@ def test_a_correction_preempts_a_training_which_resumes_without_learning_from_it
     assert status in ("succeeded", "not_reached") and "paused" in seen, (status, seen)
     done = wait_run(client, train)
     assert done["status"] == "succeeded" and done["progress"]["preemptions"] == 1, done
+    # a training that was pre-empted does not put the machine back at its start at its end
+    assert done["metrics"]["safety"]["run"]["left_with"] == "stay: another run had the machine during this one"
 
     # the machine's writes: the training's, then the correction's (all of them, together), then the training's
     writes = [e for e in _all(client, "/audit") if e["event"] == "write"]

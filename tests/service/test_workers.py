@@ -28,7 +28,7 @@ import redis
 from sqlalchemy import select, update
 
 from service.db.engine import make_engine, make_sessionmaker
-from service.db.models import AuditEvent, Episode, Policy, Schedule
+from service.db.models import FINISHED_STATUSES, AuditEvent, Episode, Policy, Schedule
 from service.runs.dispatch import RQDispatcher
 from service.scheduler import Scheduler
 from service.settings import Settings
@@ -41,7 +41,7 @@ pytestmark = pytest.mark.slow  # servers, workers or a whole shift: `make check`
 toy_agent.register()
 ROOT = Path(__file__).resolve().parents[2]
 API = "/api/v1"
-FINISHED = ("succeeded", "not_reached", "failed", "cancelled")
+FINISHED = tuple(FINISHED_STATUSES)
 
 
 def _free_port() -> int:
@@ -63,7 +63,11 @@ class Stack:
         self.env = {
             **os.environ, "PYTHONPATH": str(ROOT), "BEAMTUNE_DATABASE_URL": db_url, "BEAMTUNE_REDIS_URL": redis_url,
             "BEAMTUNE_QUEUE_PREFIX": self.prefix, "BEAMTUNE_HEARTBEAT_S": "0.5", "BEAMTUNE_STALE_AFTER_S": "3",
-            "BEAMTUNE_LOCK_LEASE_S": "3", "OMP_NUM_THREADS": "1", **(env or {}),
+            "BEAMTUNE_LOCK_LEASE_S": "3", "OMP_NUM_THREADS": "1",
+            # the API's database deadline (1.5 s by default) is not what these tests are about: a shared
+            # PostgreSQL on a loaded test machine may take that long to answer (tests/service/test_db_deadline.py
+            # tests the deadline on a cluster of its own)
+            "BEAMTUNE_DB_DEADLINE_S": "10", **(env or {}),
         }
         self.settings = Settings(database_url=db_url, redis_url=redis_url, queue_prefix=self.prefix,
                                  stale_after_s=3, heartbeat_s=0.5, lock_lease_s=3)
@@ -256,7 +260,7 @@ def test_offline_jobs_run_in_parallel_on_two_workers(stack: Stack) -> None:
                                       "dataset": dataset["id"], "seed": 0})
         runs.append(r.json()["id"])
     done = [stack.wait(run_id) for run_id in runs]
-    assert all(d["status"] == "succeeded" for d in done), [(d["status"], d["error"]) for d in done]
+    assert all(d["status"] == "not_verified" for d in done), [(d["status"], d["error"]) for d in done]
     (a, b) = [(dt.datetime.fromisoformat(d["started_at"]), dt.datetime.fromisoformat(d["finished_at"])) for d in done]
     assert a[0] < b[1] and b[0] < a[1], f"offline runs did not overlap: {a} {b}"
     assert done[0]["worker"] != done[1]["worker"]
@@ -387,7 +391,7 @@ def test_naf2_end_to_end_online_and_offline(stack: Stack) -> None:
     r = stack.post("/runs", json={"kind": "train", "machine": "fermi-sim", "algorithm": "naf2", "budget": 60,
                                   "params": small, "dataset": dataset["id"]})
     offline = stack.wait(r.json()["id"], timeout=90)
-    assert offline["status"] == "succeeded" and offline["progress"]["steps"] == 60, offline
+    assert offline["status"] == "not_verified" and offline["progress"]["steps"] == 60, offline
     assert stack.transitions(offline["id"]) == 0
     import pickle
 
@@ -449,3 +453,26 @@ def test_cli_client_commands(stack: Stack, tmp_path: Path) -> None:
     assert remote["success"] and remote["final_intensity"] > 0.95
     result = runner.invoke(app, ["correct", "no-such-machine", "--wait"], env=env)
     assert result.exit_code == 2 and "no-such-machine" in result.output and "Traceback" not in result.output
+
+
+def test_a_verification_of_a_failing_policy_leaves_the_machine_where_it_found_it(stack: Stack) -> None:
+    """Verification episodes start from seeded random settings; a policy that never succeeds would leave
+    the machine at the last of them. The run puts it back where it started, within a count, audited."""
+    r = stack.post("/runs", json={"kind": "train", "machine": "fermi-sim", "algorithm": "quadfit", "budget": 60,
+                                  "params": {"target_offset": 1.0}, "seed": 0, "verify_episodes": 0})
+    trained = stack.wait(r.json()["id"], timeout=60)
+    assert trained["status"] == "succeeded", trained
+    assert stack.post("/machines/fermi-sim/faults", json={"kind": "setting", "seed": 5}).status_code == 200
+    start = stack.http.get("/machines/fermi-sim/state").json()["raw_actuators"]
+    r = stack.post("/runs", json={"kind": "verify", "machine": "fermi-sim", "policy": trained["result_policy_id"],
+                                  "budget": 5})
+    done = stack.wait(r.json()["id"], timeout=90)
+    assert done["status"] == "not_reached" and done["metrics"]["success_rate"] == 0.0, done
+    after = stack.http.get("/machines/fermi-sim/state").json()["raw_actuators"]
+    assert max(abs(a - s) for a, s in zip(after, start, strict=True)) <= 1.0, (start, after)
+    assert done["metrics"]["safety"]["run"]["left_with"] == "restore_start"
+    with make_sessionmaker(make_engine(stack.settings.database_url))() as session:
+        writes = session.scalars(select(AuditEvent).where(AuditEvent.run_id == done["id"])
+                                 .order_by(AuditEvent.id)).all()
+    assert len(writes) > 5 and writes[-1].new_raw is not None  # the episodes moved it; the last write put it back
+    assert max(abs(a - s) for a, s in zip(writes[-1].new_raw, start, strict=True)) <= 1.0

@@ -6,7 +6,9 @@ import pytest
 from sqlalchemy import func, insert, select
 
 from service.db.engine import make_engine, make_sessionmaker
+from machine_interface.config import get_machine_config
 from service.db.models import AuditEvent, Policy, Run, TransitionRow
+from service.machine_state import FaultRequest, inject_fault
 from service.runs.handlers import execute_run
 from service.runs.lifecycle import reap_stale_runs
 from service.store import activate_policy
@@ -59,8 +61,14 @@ def test_clean_runs_that_miss_their_target_end_not_reached(db_url: str) -> None:
     sessions = make_sessionmaker(make_engine(db_url))
     # 5 steps of training cannot pass a 100 % closing verification; nor can 2 evaluations correct
     train = _run(sessions, kind="train", algorithm="quadfit", budget=5, options={"seed": 0, "verify_episodes": 5})
-    correct = _run(sessions, kind="correct", algorithm="cobyla", budget=2, options={"seed": 2})
     assert execute_run(train, db_url) == "not_reached"
+    with sessions() as s:  # the training put the machine back where it found it, after its verification's starts
+        left = s.get_one(Run, train).metrics["safety"]["run"]
+        assert left["left_with"] == "restore_start" and left["restored_to"] == left["start_setting"], left
+    # the correction starts far from the target (a fault puts the machine there), where 2 evaluations cannot reach
+    inject_fault(make_engine(db_url), get_machine_config("fermi-sim"),
+                 FaultRequest(kind="setting", state=[0.1, 0.9, 0.1, 0.9]), "test")
+    correct = _run(sessions, kind="correct", algorithm="cobyla", budget=2, options={"seed": 2})
     assert execute_run(correct, db_url) == "not_reached"
     with sessions() as s:
         run = s.get_one(Run, train)

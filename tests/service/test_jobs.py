@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 from sqlalchemy import func, insert, select
 
-from service.db.engine import make_engine, make_sessionmaker
 from machine_interface.config import get_machine_config
+from service.db.engine import make_engine, make_sessionmaker
 from service.db.models import AuditEvent, Policy, Run, TransitionRow
 from service.machine_state import FaultRequest, inject_fault
 from service.runs.handlers import execute_run

@@ -44,6 +44,7 @@ from service.db.models import (
 )
 from service.fencing import LeaseLost, SqlWriteGuard, claim_machine, end_writers
 from service.locks import LocalMachineLock, MachineLock, RedisMachineLock, redis_client
+from service.logs import job_context
 from service.machine_state import make_shared_env
 from service.runs.line import Claim, run_by, uses_machine
 from service.settings import Settings
@@ -225,6 +226,7 @@ class RunJob:
         self.token: int | None = None  # the machine's fencing token while this job holds it
         self._lent_lock: MachineLock | None = None  # the lock while a pre-empting correction has the machine
         self.claimed_at = utcnow()  # when this attempt claimed the run (`adopt`)
+        self.handler_for: HandlerChooser | None = None  # what `execute` was given (`run_here` runs others with it)
 
     # state helpers
     @property
@@ -313,6 +315,7 @@ class RunJob:
 
     def execute(self, claim: Claim, handler_for: HandlerChooser) -> str:
         """Take the machine the claim gave this run, let the handler `handler_for` picks do the work, finish."""
+        self.handler_for = handler_for
         self.adopt(claim)
         run = self.run()
         lock: MachineLock | None = None
@@ -391,6 +394,25 @@ class RunJob:
                             durable=self.settings.durable_commits)
         self.recorders.append(recorder)
         return recorder
+
+    @property
+    def worker(self) -> str:
+        """The worker (host, process, thread) that claimed this run."""
+        return self.heartbeat.claim[0] if self.heartbeat.claim else worker_name()
+
+    def run_here(self, claim: Claim) -> str:
+        """Run another claimed run to its end in this job's thread: a correction that pre-empts this training
+        when no other worker is free to take it (service.runs.preemption). Its own job: its own heartbeat,
+        lock, fencing token and end; its final status."""
+        assert self.handler_for is not None, "run_here is for a job that is executing"
+        job = RunJob(claim.run_id, self.engine, self.settings)
+        with job.sessions() as session:
+            machine = session.scalar(select(Run.machine).where(Run.id == claim.run_id))
+        with job_context(claim.run_id, machine):
+            log.info("run started in the worker of the training it pre-empts", extra={"worker": claim.worker})
+            status = job.execute(claim, self.handler_for)
+            log.info("run ended: %s", status, extra={"status": status})
+        return status
 
     # lending the machine (service.runs.preemption): give it up whole, then take it back
     def release_machine(self) -> None:

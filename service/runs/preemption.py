@@ -1,6 +1,11 @@
 """Pre-emption: a training lends the machine to a correction that asked for it now
 (POST /machines/{name}/correct?preempt=true), waits for the correction's end, and takes it back.
 
+The correction waits for no worker: when no other worker has claimed it by the training's next
+step (all are busy), the training's own worker claims it and runs it in its thread while the
+training waits, then goes on with the training. A correction never waits for the training's end,
+only for its next step.
+
 Only a training can be pre-empted (a verification or a correction would be skewed), and only between
 two recorded steps outside its closing verification. The training's episode ends at that step (the
 recorder returns it truncated), so it never learns from the correction's steps; it goes on from the
@@ -15,10 +20,11 @@ import time
 from collections.abc import Sequence
 from typing import Any, Protocol
 
-from sqlalchemy import select
+from sqlalchemy import Engine, select
 from sqlalchemy.orm import Session, sessionmaker
 
 from service.db.models import FINISHED_STATUSES, LIVE_STATUSES, Run, RunStatus
+from service.runs.line import Claim, claim_turn
 from service.runs.requests import preempted_run
 from service.store import Recorder, RunCancelled
 
@@ -28,8 +34,14 @@ log = logging.getLogger("beamtune.jobs")
 class MachineHolder(Protocol):
     """What pre-emption needs of the job that holds the machine (service.runs.lifecycle.RunJob)."""
 
+    engine: Engine
     sessions: sessionmaker[Session]
     recorders: list[Recorder]
+
+    @property
+    def worker(self) -> str: ...
+
+    def run_here(self, claim: Claim) -> str: ...
 
     @property
     def progress(self) -> dict[str, Any]: ...
@@ -59,29 +71,45 @@ class Preemption:
         if self.job.progress.get("phase") == "verifying" or self.job.lease_lost:
             return False
         preemptor = self.preemptor()
-        if preemptor is None:
+        if preemptor is not None:
+            self._lend(preemptor)
+            return True
+        claim = self.claim_waiting()  # no other worker took it: this one runs it
+        if claim is None:
             return False
-        self._lend(preemptor)
+        self._lend(claim.run_id, run_here=claim)
         return True
 
-    def preemptor(self) -> int | None:
-        """A correction that pre-empts this training and is claimed by a worker, waiting for the machine.
-
-        One still queued (no worker free: with one worker, the training's own) is not waited for: the
-        training would wait for ever for a correction that cannot start."""
+    def _preempting(self, statuses: Sequence[RunStatus]) -> list[int]:
         with self.job.sessions() as session:
             waiting: Sequence[Run] = session.scalars(select(Run).where(
                 Run.machine == self.run.machine, Run.kind == "correct", Run.id > self.run.id,
-                Run.status.in_(LIVE_STATUSES))).all()
-            return next((r.id for r in waiting if preempted_run(r) == self.run.id), None)
+                Run.status.in_(statuses)).order_by(Run.id)).all()
+            return [int(r.id) for r in waiting if preempted_run(r) == self.run.id]
 
-    def _lend(self, preemptor: int) -> None:
+    def preemptor(self) -> int | None:
+        """A correction that pre-empts this training and is claimed by another worker, waiting for the machine."""
+        return next(iter(self._preempting(LIVE_STATUSES)), None)
+
+    def claim_waiting(self) -> Claim | None:
+        """A queued correction that pre-empts this training, claimed for this training's worker (None: none,
+        or another worker claimed it first: `preemptor` finds it at the next step)."""
+        for run_id in self._preempting((RunStatus.QUEUED,)):
+            claim = claim_turn(self.job.engine, run_id, self.job.worker, only=True)
+            if claim is not None:
+                return claim
+        return None
+
+    def _lend(self, preemptor: int, run_here: Claim | None = None) -> None:
         job = self.job
-        log.info("pausing for run %s, which pre-empts this training", preemptor)
+        log.info("pausing for run %s, which pre-empts this training%s", preemptor,
+                 " (run in this worker)" if run_here else "")
         job.set_progress(phase="paused", paused_reason=f"pre-empted by run {preemptor} (correction)",
                          preempted_by=preemptor)
         job.set_status(RunStatus.PAUSED, RunStatus.RUNNING)
         job.release_machine()
+        if run_here is not None:
+            job.run_here(run_here)  # to its end: the loop below finds it finished
         while True:
             # a cancel first, even if the correction has just ended: the training ends without taking the machine
             # back, so it never writes over the correction's result

@@ -4,6 +4,7 @@ the deadlock it removes, shown with a real `rq` worker; and one's own cancel or 
 from __future__ import annotations
 
 import datetime as dt
+import itertools
 import os
 import threading
 import time
@@ -274,6 +275,44 @@ def test_a_resumed_training_no_longer_deadlocks_the_machine(pg_url: str, tmp_pat
     started = {run: dt.datetime.fromisoformat(done[run]["started_at"]) for run in done}
     ended = {run: dt.datetime.fromisoformat(done[run]["finished_at"]) for run in done}
     assert ended[b] <= started[c] and ended[c] <= started[a], (started, ended)
+
+
+def test_a_preempting_correction_waits_for_no_worker(pg_url: str, tmp_path: Path) -> None:
+    """One worker, busy with a training: a correction that pre-empts it is not left queued until the
+    training ends. The training's own worker claims it at the training's next step, runs it to its end
+    and goes on with the training; the machine's writes are the training's, the correction's, the
+    training's."""
+    from tests.service.conftest import _truncate
+    from tests.service.test_workers import Stack
+
+    engine = make_engine(pg_url)
+    _truncate(engine)
+    stack = Stack(pg_url, tmp_path, workers=1)
+    try:
+        train = stack.train(2000, step_delay_s=0.02)
+        deadline = time.monotonic() + 60
+        while stack.transitions(train) < 10:
+            assert time.monotonic() < deadline, stack.run(train)
+            time.sleep(0.05)
+        r = stack.post("/machines/fermi-sim/correct", params={"preempt": "true"},
+                       json={"optimizer": "cobyla", "max_steps": 10, "seed": 1})
+        assert r.status_code == 202, r.text
+        correction = stack.wait(r.json()["run"]["id"], timeout=120)
+        during = stack.run(train)  # the training has not used its budget: it waited for the correction only
+        assert stack.post(f"/runs/{train}/cancel").status_code == 202
+        trained = stack.wait(train, timeout=60)
+        with make_sessionmaker(engine)() as session:
+            writers = session.scalars(select(AuditEvent.run_id).where(AuditEvent.machine == "fermi-sim")
+                                      .order_by(AuditEvent.id)).all()
+    finally:
+        stack.close()
+        engine.dispose()
+    assert correction["status"] in ("succeeded", "not_reached"), correction
+    assert during["status"] in ("running", "paused") and during["progress"]["steps"] < 2000, during
+    assert correction["worker"] == trained["worker"]  # the training's worker ran it: no other was free
+    assert trained["status"] == "cancelled" and trained["progress"]["preemptions"] == 1, trained
+    order = [run for run, _ in itertools.groupby(writers)]
+    assert order[:3] == [train, correction["id"], train], order
 
 
 def test_the_migration_gives_stored_runs_their_created_time_as_queued_time_and_back(database_at_0006: str) -> None:

@@ -72,7 +72,10 @@ def serve_api(workdir: Path, keys: dict[str, str], database_url: str | None = No
         port = int(s.getsockname()[1])
     settings = dict(env or {})
     env = {k: v for k, v in os.environ.items() if not k.startswith("BEAMTUNE_")}
-    env.update(PYTHONPATH=str(ROOT), BEAMTUNE_DATABASE_URL=url, OMP_NUM_THREADS="1", **settings)
+    # the 1.5 s database deadline is tested on a cluster of its own (tests/service/test_db_deadline.py); here a
+    # shared PostgreSQL on a loaded test machine may take that long to answer
+    env.update(PYTHONPATH=str(ROOT), BEAMTUNE_DATABASE_URL=url, OMP_NUM_THREADS="1", BEAMTUNE_DB_DEADLINE_S="10")
+    env.update(settings)
     log_path = workdir / "server.log"
     with log_path.open("wb") as log:
         proc = subprocess.Popen([sys.executable, "-m", "uvicorn", "--factory", "service.api.app:create_app",

@@ -38,7 +38,8 @@ def test_two_uvicorn_workers_and_the_load_generator(tmp_path: Path) -> None:
         run_id = run.id
     env = {k: v for k, v in os.environ.items() if not k.startswith("BEAMTUNE_")}
     env.update(PYTHONPATH=str(ROOT), BEAMTUNE_DATABASE_URL=url, BEAMTUNE_REDIS_URL="redis://127.0.0.1:6379/0",
-               BEAMTUNE_QUEUE_PREFIX=f"load-{os.getpid()}", BEAMTUNE_STALE_AFTER_S="3600")
+               BEAMTUNE_QUEUE_PREFIX=f"load-{os.getpid()}", BEAMTUNE_STALE_AFTER_S="3600",
+               BEAMTUNE_DB_DEADLINE_S="10")  # a loaded shared PostgreSQL, not the deadline, is tested here
     port = _free_port()
     server = subprocess.Popen([sys.executable, "-m", "beamtune_cli", "serve", "--port", str(port), "--workers", "2"],
                               env=env, cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)

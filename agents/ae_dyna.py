@@ -29,6 +29,7 @@ import io
 import json
 import time
 import zipfile
+from collections.abc import Callable
 from typing import Annotated, Any, ClassVar, Literal, Self, cast
 
 import gymnasium as gym
@@ -39,6 +40,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, model_validat
 from sb3_contrib import TRPO
 from stable_baselines3 import SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import Logger
 
 from agents.aim import AIM_POINTS, FinalApproachConfig, aimed_actions
@@ -70,6 +72,18 @@ def quiet(controller: BaseAlgorithm) -> BaseAlgorithm:
     controller.set_logger(Logger(folder=None, output_formats=[]))
     return controller
 
+
+
+class _Ticks(BaseCallback):
+    """SB3's hook at every step of the controller's training on the model: the agent's `tick`."""
+
+    def __init__(self, tick: Callable[[], None]) -> None:
+        super().__init__()
+        self._tick = tick
+
+    def _on_step(self) -> bool:
+        self._tick()
+        return True
 
 class AEDynaConfig(CommandTrackingConfig, FinalApproachConfig):
     """What both variants share: data acquisition, the synthetic env, the validation rule, the tracked commands
@@ -348,7 +362,7 @@ class AEDyna(CommandTracker, Agent[AEDynaConfig]):
             d = self._all_data()
             if len(d) < 2:
                 raise ValueError(f"{self.algorithm} needs at least 2 transitions to fit its model, has {len(d)}")
-            reports = self.model.fit(d.obs, d.actions, d.rewards, d.next_obs)
+            reports = self.model.fit(d.obs, d.actions, d.rewards, d.next_obs, tick=lambda: self.tick("model_fit"))
             starts = np.concatenate([d.obs, d.next_obs])
             if self.model_env is None:
                 self.model_env = ModelVecEnv(self.model, starts, observation_space, action_space,
@@ -364,6 +378,10 @@ class AEDyna(CommandTracker, Agent[AEDynaConfig]):
                 self.controller = quiet(self._new_controller(self.model_env, int(self.rng.integers(2**31))))
         return {"data": float(len(d)), "fit_seconds": time.perf_counter() - t0,
                 "model_val_mse": float(np.mean([np.mean(r.val_mse) for r in reports.values()]))}
+
+    def _controller_ticks(self) -> BaseCallback | None:
+        """The controller's training on the model reports its phase and stops on request (`Agent.tick`)."""
+        return None if self.interrupt_hook is None else _Ticks(lambda: self.tick("controller"))
 
     def _validate(self, val_starts: FloatArray) -> FloatArray:
         """The controller's mean return on every member separately (the paper's validation)."""
@@ -391,7 +409,8 @@ class AEDyna(CommandTracker, Agent[AEDynaConfig]):
             majority = self.model.config.n_members // 2 + 1
             epochs = 0
             for _ in range(max_epochs or c.max_epochs):
-                self.controller.learn(total_timesteps=c.epoch_steps, reset_num_timesteps=False)
+                self.controller.learn(total_timesteps=c.epoch_steps, reset_num_timesteps=False,
+                                      callback=self._controller_ticks())
                 self.updates += c.epoch_steps
                 epochs += 1
                 scores = self._validate(val_starts)
@@ -519,7 +538,7 @@ class AEDyna(CommandTracker, Agent[AEDynaConfig]):
         while done < budget:
             n = min(self.config.epoch_steps, budget - done)
             with self.computing():
-                self.controller.learn(total_timesteps=n, reset_num_timesteps=False)
+                self.controller.learn(total_timesteps=n, reset_num_timesteps=False, callback=self._controller_ticks())
                 scores = self._validate(val_starts)
             done += n
             self.updates += n

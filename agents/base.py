@@ -24,7 +24,7 @@ import contextlib
 import itertools
 import time
 from abc import ABC, abstractmethod
-from collections.abc import Iterator, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 from typing import Annotated, Any, ClassVar, Generic, Protocol, Self, TypeVar, cast, runtime_checkable
 
@@ -272,6 +272,13 @@ class CommandTrackingConfig(BaseModel):
 
 ConfigT = TypeVar("ConfigT", bound=BaseModel)
 
+INTERRUPT_CHECK_S = 0.5  # how often a long computation asks its owner's hook (`Agent.tick`), at most
+
+
+class Interrupted(Exception):
+    """A long computation (a model fit, a controller's training) stopped between two of its steps because
+    the agent's owner asked (`Agent.interrupt_hook`: a cancel)."""
+
 
 class Agent(ABC, Generic[ConfigT]):
     """Base class of the trainable algorithms (NAF, NAF2, AE-DYNA-SAC, ME-TRPO)."""
@@ -291,6 +298,9 @@ class Agent(ABC, Generic[ConfigT]):
         self.steps = 0  # real environment steps learned from, over the agent's life
         self.updates = 0  # learning updates (the unit of an offline budget), over the agent's life
         self.compute_seconds = 0.0  # wall time spent fitting, updating and choosing actions
+        # The owner's hook for long computations (`tick`): told the phase, True stops it. Not saved.
+        self.interrupt_hook: Callable[[str], bool] | None = None
+        self._asked_at = -float("inf")
 
     # -- spaces ---------------------------------------------------------------------------------
     @property
@@ -335,6 +345,20 @@ class Agent(ABC, Generic[ConfigT]):
             yield
         finally:
             self.compute_seconds += time.perf_counter() - tick
+
+    def tick(self, phase: str) -> None:
+        """Inside a long computation ("model_fit", "controller"): tell the owner's hook the phase, at most every
+        INTERRUPT_CHECK_S, and raise `Interrupted` when it says stop. A fit of minutes between two real steps
+        would otherwise show nothing and ignore a cancel until it ends."""
+        hook = self.interrupt_hook
+        if hook is None:
+            return
+        now = time.monotonic()
+        if now - self._asked_at < INTERRUPT_CHECK_S:
+            return
+        self._asked_at = now
+        if hook(phase):
+            raise Interrupted(f"{self.algorithm} stopped during its {phase.replace('_', ' ')}")
 
     def accounting(self) -> dict[str, float]:
         """What this agent has cost so far: real steps, updates and compute seconds."""

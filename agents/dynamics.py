@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from typing import Any, Literal, Protocol
 
@@ -388,10 +388,11 @@ def recency_weights(n: int, half_life: int) -> FloatArray | None:
 
 def _fit_batched(
     net: Anchored, x: FloatArray, y: FloatArray, config: EnsembleConfig, rng: np.random.Generator,
-    weights: FloatArray | None = None,
+    weights: FloatArray | None = None, tick: Callable[[], None] | None = None,
 ) -> FitReport:
     """Minibatch Adam on all members at once, each with its own 80/20 split and early stopping;
-    `weights` (per row, mean 1: inverse noise variances) weight the squared errors."""
+    `weights` (per row, mean 1: inverse noise variances) weight the squared errors; `tick` is called after
+    every epoch (the owner's progress and stop: agents.base.Agent.tick)."""
     m = net.n_members
     n = len(x)
     n_val = config.validation_rows(n)  # a budget below `initial_steps` or paused steps: fewer rows than planned
@@ -433,6 +434,8 @@ def _fit_batched(
             active &= (waited < config.patience) & (best > config.loss_threshold)
         if not bool(active.any()):
             break
+        if tick is not None:
+            tick()
     with torch.no_grad():
         for p, saved in zip(net.parameters(), best_state, strict=True):
             p.copy_(saved)
@@ -517,9 +520,11 @@ class AnchoredEnsemble:
 
     # -- fitting -----------------------------------------------------------------------------
     def fit(
-        self, obs: FloatArray, actions: FloatArray, rewards: FloatArray, next_obs: FloatArray
+        self, obs: FloatArray, actions: FloatArray, rewards: FloatArray, next_obs: FloatArray,
+        tick: Callable[[], None] | None = None,
     ) -> dict[str, FitReport]:
-        """Refit every member from its anchor on all the data (targets: ds = s' - s and r)."""
+        """Refit every member from its anchor on all the data (targets: ds = s' - s and r); `tick` after each
+        epoch of each fit (see `_fit_batched`)."""
         obs, actions, next_obs = (np.asarray(a, dtype=np.float64) for a in (obs, actions, next_obs))
         rewards = np.asarray(rewards, dtype=np.float64).reshape(-1, 1)
         if len(obs) < 2:
@@ -533,16 +538,16 @@ class AnchoredEnsemble:
         reports = {}
         recent = recency_weights(len(obs), self.config.recency_half_life)
         if self.reward_net is None:
-            reports["joint"] = _fit_batched(self.dynamics, x, y, self.config, self.rng, recent)
+            reports["joint"] = _fit_batched(self.dynamics, x, y, self.config, self.rng, recent, tick)
         else:
-            reports["dynamics"] = _fit_batched(self.dynamics, x, y[:, :-1], self.config, self.rng, recent)
+            reports["dynamics"] = _fit_batched(self.dynamics, x, y[:, :-1], self.config, self.rng, recent, tick)
             weights = recent
             if isinstance(self.reward_net, RidgeResidual):
                 weights = self._set_ridge_prior(self.reward_net, next_obs, rewards[:, 0])
                 if recent is not None:
                     weights = weights * recent / float(np.mean(weights * recent))
             reports["reward"] = _fit_batched(self.reward_net, self._obs_inputs(next_obs), y[:, -1:], self.config,
-                                             self.rng, weights)
+                                             self.rng, weights, tick)
         self.fitted = True
         self.last_fit = reports
         return reports

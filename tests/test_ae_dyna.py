@@ -350,3 +350,35 @@ def test_refits_follow_real_steps_when_frozen_readings_are_not_learned_from(tmp_
     assert frozen >= 4
     assert [steps for steps, _ in fitted_at] == [20, 30, 40]
     assert all(rows <= steps for steps, rows in fitted_at) and fitted_at[-1][1] == 40 - unlearnable
+
+
+@pytest.mark.parametrize("algorithm", ["ae-dyna-sac", "me-trpo"])
+def test_a_long_computation_reports_its_phase_and_stops_when_its_owner_asks(
+        algorithm: str, monkeypatch: pytest.MonkeyPatch) -> None:
+    """The owner's hook hears the model fit and the controller's training between two real steps and can stop
+    them there (a cancel); a hook that never stops changes nothing in a seeded run."""
+    import agents.base
+
+    monkeypatch.setattr(agents.base, "INTERRUPT_CHECK_S", 0.0)  # every tick asks: the test counts, not times
+    data = load_fermi_pickle(BUFFER).slice(0, 100)
+    config = {"net_arch": [16, 16], "epoch_steps": 128, "max_epochs": 1, "n_envs": 4, "n_steps": 32,
+              "ensemble": {"model": "ensemble", "max_epochs": 20}}
+
+    def agent() -> AEDynaSAC | METRPO:
+        return make_agent(algorithm, config if algorithm == "me-trpo" else
+                          {k: v for k, v in config.items() if k not in ("n_envs", "n_steps")}, seed=0)
+
+    asked: list[str] = []
+    stopped = agent()
+    stopped.interrupt_hook = lambda phase: asked.append(phase) or phase == "controller"
+    with pytest.raises(agents.base.Interrupted, match="controller"):
+        stopped.learn_offline(data, budget=256)
+    assert asked[0] == "model_fit" and asked[-1] == "controller" and asked.count("controller") == 1, asked
+    assert stopped.updates == 0  # stopped inside its first controller epoch
+
+    quiet, heard = agent(), agent()
+    heard.interrupt_hook = lambda phase: False
+    quiet.learn_offline(data, budget=256)
+    heard.learn_offline(data, budget=256)
+    obs = data.obs[:10].astype(np.float32)
+    np.testing.assert_allclose(heard.predict(obs)[0], quiet.predict(obs)[0], atol=1e-6)

@@ -30,7 +30,7 @@ from sqlalchemy import Engine, func, or_, select, update
 from sqlalchemy.exc import DBAPIError
 from sqlalchemy.orm import Session, sessionmaker
 
-from agents.base import Agent
+from agents.base import Agent, Interrupted
 from machine_interface.config import AnyMachineConfig, get_machine_config
 from machine_interface.errors import FencedOut
 from service.db.engine import make_engine, make_sessionmaker
@@ -249,6 +249,15 @@ class RunJob:
         """Cancelled, or the lease is gone: a handler's loop ends before its next step."""
         return self.heartbeat.lost or self.cancel_requested()
 
+    def interruptible(self, agent: Agent[Any]) -> None:
+        """The agent's long computations (model fits, controller training) report their phase to the run row
+        and stop within agents.base.INTERRUPT_CHECK_S of a cancel, not at their end."""
+        def hook(phase: str) -> bool:
+            self.set_progress(phase=phase)
+            return self.heartbeat.lost or self.cancel_requested()
+
+        agent.interrupt_hook = hook
+
     def check_lease(self) -> None:
         if self.heartbeat.lost:
             raise LeaseLost(f"run stopped: {self.heartbeat.lost_reason}")
@@ -341,6 +350,14 @@ class RunJob:
         except FencedOut as exc:  # incl. a lost lease: hands off, no policy, no restore (the safety layer held)
             self.finish(RunStatus.FAILED, error=f"{type(exc).__name__}: {exc}")
             return RunStatus.FAILED
+        except Interrupted as exc:  # the agent's long computation stopped for a cancel, or for the lost lease
+            if self.heartbeat.lost:
+                self.finish(RunStatus.FAILED, error=f"LeaseLost: run stopped: {self.heartbeat.lost_reason}")
+                return RunStatus.FAILED
+            self.set_progress(stopped_in=str(exc))
+            self._last_checkpoint(run)
+            self.finish(RunStatus.CANCELLED, error=None, metrics=self._stopped_metrics())
+            return RunStatus.CANCELLED
         except (RunCancelled, InterruptedError):
             self._last_checkpoint(run)
             self.finish(RunStatus.CANCELLED, error=None, metrics=self._stopped_metrics())

@@ -41,6 +41,9 @@ if TYPE_CHECKING:
     from service.runs.lifecycle import RunJob
 
 
+COMPUTING_PHASES = ("model_fit", "controller")  # what agents.base.Agent.tick reports between real steps
+
+
 class TrainingCallback:
     """Progress to the run row, checkpoints every `checkpoint_every` units, and the stop signal."""
 
@@ -52,7 +55,9 @@ class TrainingCallback:
 
     def __call__(self, agent: Policy, progress: Progress) -> bool:
         steps = self.steps_done + progress.steps
-        metrics = {**{k: float(v) for k, v in progress.metrics.items()}, **self.agent.accounting()}
+        metrics: dict[str, Any] = {**{k: float(v) for k, v in progress.metrics.items()}, **self.agent.accounting()}
+        if self.job.progress.get("phase") in COMPUTING_PHASES:
+            metrics["phase"] = "running"  # back from a model fit or a controller's training
         self.job.set_progress(**metrics, steps=steps, budget=self.run.budget,
                               episodes=self.episodes_done + progress.episodes, last_reward=float(progress.last_reward))
         if self.every and steps // self.every > self.last // self.every and steps < self.run.budget:
@@ -72,6 +77,7 @@ def train_on_machine(job: RunJob, run: Run, agent: Agent[Any], env: Recorder, st
     end, the machine's on_end (the same by default). A correction may pre-empt it between two steps
     (service.runs.preemption); a training that was pre-empted leaves the machine where it is."""
     job.agent, job.steps_offset = agent, steps_done
+    job.interruptible(agent)
     options = train_options(run)
     verify_episodes, target = options.verify_episodes, options.target_success_rate
     allow_preemption(job, run, env)
@@ -261,6 +267,7 @@ class TrainOffline:
             data = load_transitions(job.engine, dataset_ids=[run.dataset_id])
         agent.setup(observation_space, action_space)
         job.agent, job.steps_offset = agent, done
+        job.interruptible(agent)
         job.set_progress(steps=done, budget=run.budget, dataset_transitions=len(data) if checkpoint is None else None)
         remaining = max(0, run.budget - done)
         if remaining:

@@ -195,3 +195,25 @@ def test_a_correction_starts_and_ends_where_the_state_says_across_apis_and_worke
     assert corrected["metrics"]["final_setting"] == correct_writes[-1].new_raw
     assert corrected["metrics"]["trace"][0]["state"] == pytest.approx(
         [(v - 128072.0) / 6000.0 for v in start])  # the first reading is at the start: nothing moved before it
+
+
+@pytest.mark.parametrize("algorithm", ["ae-dyna-sac", "me-trpo"])
+def test_a_cancel_in_the_model_phase_stops_the_training_there(stack: Stack, algorithm: str) -> None:
+    """A model fit of many epochs between two real steps: the run shows the phase while it fits, and a cancel
+    stops it inside the fit (or the controller's training after it), with no real step after the cancel."""
+    long_fit = {"model": "ensemble", "max_epochs": 100_000, "patience": 10_000}
+    params = {**SMALL[algorithm], "ensemble": long_fit}
+    r = stack.post("/runs", json={"kind": "train", "machine": "fermi-sim", "algorithm": algorithm, "params": params,
+                                  "budget": 200, "seed": 0, "verify_episodes": 0})
+    assert r.status_code == 202, r.text
+    run_id = r.json()["id"]
+    deadline = time.monotonic() + 120
+    while (run := stack.run(run_id))["progress"].get("phase") not in ("model_fit", "controller"):
+        assert run["status"] in ("queued", "running") and time.monotonic() < deadline, run
+        time.sleep(0.1)
+    steps_at_cancel = stack.transitions(run_id)
+    assert stack.post(f"/runs/{run_id}/cancel").status_code == 202
+    done = stack.wait(run_id, timeout=120)
+    assert done["status"] == "cancelled", done
+    assert "stopped during its" in done["progress"]["stopped_in"], done["progress"]
+    assert stack.transitions(run_id) == steps_at_cancel == SMALL[algorithm]["initial_steps"]

@@ -29,7 +29,9 @@ def _run(sessions, **values) -> int:  # type: ignore[no-untyped-def]
 def test_train_verify_correct_in_process(db_url: str) -> None:
     sessions = make_sessionmaker(make_engine(db_url))
     train = _run(sessions, kind="train", algorithm="quadfit", budget=100, options={"seed": 0, "checkpoint_every": 40})
-    assert execute_run(train, db_url) == "succeeded"
+    status = execute_run(train, db_url)
+    with sessions() as s:
+        assert status == "succeeded", s.get_one(Run, train).error
     with sessions() as s:
         run = s.get_one(Run, train)
         assert run.progress["steps"] == 100 and run.result_policy_id

@@ -11,14 +11,6 @@ backend write. The row lock it holds makes a concurrent claim wait until that wr
 and audited, so the window between the check and the hardware write is closed against other
 Beamtune writers; what remains is a database that fails after the hardware write and before
 the commit (the write happened, its audit row is lost, the run fails).
-
-That row lock is also what a frozen holder keeps: a worker stopped inside a write holds the lease
-row, and no claim of the machine (service.runs.line) can go through until its transaction ends. On
-PostgreSQL each writer's connection carries its run in `application_name`, and the reaper, once it
-has declared the run dead, ends that connection's backend (`end_writers`): the transaction rolls
-back, the machine's line moves on, and a holder that wakes finds its connection gone and writes
-nothing. SQLite has no such handle: a process frozen inside a write there holds the database's
-write lock until it is woken or killed.
 """
 
 from __future__ import annotations
@@ -28,7 +20,7 @@ from collections.abc import Callable, Iterator
 
 import numpy as np
 from numpy.typing import NDArray
-from sqlalchemy import Connection, Engine, insert, select, text, update
+from sqlalchemy import Connection, Engine, insert, select, update
 from sqlalchemy.exc import IntegrityError, OperationalError, SQLAlchemyError
 
 from machine_interface.errors import FencedOut
@@ -36,23 +28,6 @@ from service.db.ambient import Ambient, within
 from service.db.models import AuditEvent, MachineLease, utcnow
 
 CLAIM_LOCK_TIMEOUT_MS = 1000  # a claim waits this long behind a writer's open transaction, then retries
-
-
-def writer_name(run_id: int) -> str:
-    """The `application_name` of run `run_id`'s write connection on PostgreSQL (what `end_writers` ends)."""
-    return f"beamtune-writer-run-{run_id}"
-
-
-def end_writers(connection: Connection, run_ids: list[int]) -> list[int]:
-    """End the PostgreSQL backends of these (dead) runs' write connections, rolling back any write
-    they sat in; the backends' pids. Nothing on SQLite."""
-    if connection.dialect.name != "postgresql" or not run_ids:
-        return []
-    rows = connection.execute(text(
-        "SELECT pid FROM pg_stat_activity WHERE datname = current_database() AND pid <> pg_backend_pid() "
-        "AND application_name = ANY(:names) AND pg_terminate_backend(pid)"),
-        {"names": [writer_name(r) for r in run_ids]}).all()
-    return [int(row[0]) for row in rows]
 
 
 class LeaseLost(FencedOut):
@@ -104,9 +79,6 @@ class SqlWriteGuard:
     def _connect(self) -> Connection:
         if self._connection is None or self._connection.closed:
             self._connection = self.engine.connect()
-            if self.engine.dialect.name == "postgresql":  # what the reaper ends if this run is declared dead
-                self._connection.exec_driver_sql(f"SET application_name = '{writer_name(self.run_id)}'")
-                self._connection.commit()
         return self._connection
 
     @contextlib.contextmanager
@@ -156,10 +128,6 @@ class SqlWriteGuard:
 
     def close(self) -> None:
         if self._connection is not None:
-            if self.engine.dialect.name == "postgresql" and not self._connection.invalidated:
-                with contextlib.suppress(SQLAlchemyError):  # the pool's next user is not this run's writer
-                    self._connection.exec_driver_sql("RESET application_name")
-                    self._connection.commit()
             self._connection.close()
             self._connection = None
 

@@ -42,7 +42,7 @@ from service.db.models import (
     TransitionRow,
     utcnow,
 )
-from service.fencing import LeaseLost, SqlWriteGuard, claim_machine, end_writers
+from service.fencing import LeaseLost, SqlWriteGuard, claim_machine
 from service.locks import LocalMachineLock, MachineLock, RedisMachineLock, redis_client
 from service.logs import job_context
 from service.machine_state import make_shared_env
@@ -185,17 +185,6 @@ def _reap(sessions: sessionmaker[Session], stale_after_s: float, now: dt.datetim
             run.error = (f"{run_by(run)}, which was to run it, stopped waiting for its turn (no sign of it since "
                          f"{(run.heartbeat_at or run.queued_at).isoformat()}); nothing was written")
         session.commit()
-        dead = [int(run.id) for run in stale]
-        if dead:
-            try:  # a dead run's worker may be frozen inside a write, holding its machine's lease row
-                ended = end_writers(session.connection(), dead)
-                session.commit()
-            except DBAPIError as exc:
-                session.rollback()
-                log.warning("could not end the write connections of reaped runs %s: %s", dead, exc)
-            else:
-                if ended:
-                    log.warning("ended %d write connection(s) of reaped runs %s", len(ended), dead)
         return [run.id for run in [*stale, *abandoned]]
 
 

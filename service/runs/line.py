@@ -17,9 +17,13 @@ corrections asked for before it. Nothing is claimed while a run holds the machin
 paused: it keeps its place), so a worker never holds a run that waits for one it cannot see start,
 and the line cannot deadlock whatever the number of workers.
 
-The claim takes the machine's lease row first (service.fencing's table): PostgreSQL serialises
-two claims of one machine on that row lock, SQLite on its write lock, so two workers can never both
-see the machine free.
+Two claims of one machine are serialised, so two workers can never both see the machine free: on
+PostgreSQL by a transaction-scoped advisory lock named after the machine, on SQLite by its write lock.
+Not by the machine's lease row (service.fencing): a writer holds that row for the length of each write,
+and a worker frozen inside a write (SIGSTOP) would then stop every claim of the machine until it woke.
+With the advisory lock the line moves on past a dead holder at once; the next run's fencing token still
+waits for the frozen write's transaction to end (the woken writer finishes that write, audited, and is
+fenced out of its next), so no write of two runs can interleave.
 """
 
 from __future__ import annotations
@@ -29,7 +33,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import Engine, insert, select, update
+from sqlalchemy import Engine, func, insert, select, update
 from sqlalchemy.exc import IntegrityError, OperationalError
 from sqlalchemy.orm import Session
 
@@ -103,11 +107,13 @@ def claim_turn(engine: Engine, run_id: int, worker: str, *, only: bool = False) 
         _ensure_lease_row(connection, row.machine)
         try:
             with connection.begin():
+                # the machine's claim lock until the commit: an advisory lock on PostgreSQL, SQLite's write lock
                 if engine.dialect.name == "postgresql":
                     connection.exec_driver_sql(f"SET LOCAL lock_timeout = {CLAIM_LOCK_TIMEOUT_MS}")
-                # the machine's claim lock: a row lock on PostgreSQL, SQLite's write lock, until the commit
-                connection.execute(update(MachineLease).where(MachineLease.machine == row.machine)
-                                   .values(machine=MachineLease.machine))
+                    connection.execute(select(func.pg_advisory_xact_lock(func.hashtext(f"beamtune-line:{row.machine}"))))
+                else:
+                    connection.execute(update(MachineLease).where(MachineLease.machine == row.machine)
+                                       .values(machine=MachineLease.machine))
                 with Session(bind=connection) as session:
                     active = [r for r in session.scalars(select(Run).where(
                         Run.machine == row.machine, Run.status.in_(ACTIVE_STATUSES))).all() if uses_machine(r)]

@@ -19,6 +19,7 @@ import sqlalchemy as sa
 from fastapi.testclient import TestClient
 from sqlalchemy import Engine, select, update
 
+from machine_interface.errors import FencedOut
 from service.api.app import create_app
 from service.api.polled_views import PolledViews
 from service.db.engine import make_engine, make_sessionmaker
@@ -214,10 +215,10 @@ def test_ones_own_cancel_and_resume_are_seen_at_once_beside_pollers(db_url: str,
 
 # -- the deadlock, with the service as deployed ---------------------------------------------------
 @pytest.mark.slow
-def test_a_holder_frozen_inside_a_write_is_ended_by_the_reaper_and_the_line_moves_on(pg_clean: str) -> None:
-    """A worker stopped inside a write keeps its machine's lease row locked: no claim of the machine
-    can pass. Once the reaper declares its run dead it ends that write's connection; the next run is
-    claimed, and the frozen write, woken, commits nothing."""
+def test_the_line_moves_past_a_holder_frozen_inside_a_write_and_its_write_stays_alone(pg_clean: str) -> None:
+    """A worker stopped inside a write holds its machine's lease row. Once the reaper has declared its run
+    dead the next run is claimed at once, but its fencing token waits for the frozen write's transaction:
+    the woken writer finishes that one write, audited, and is fenced out of its next."""
     engine = make_engine(pg_clean)
     holder = _add(engine, "train", "running", 0, heartbeat_at=utcnow(), started_at=utcnow())
     waiting = _add(engine, "correct", "queued", 1)
@@ -225,19 +226,22 @@ def test_a_holder_frozen_inside_a_write_is_ended_by_the_reaper_and_the_line_move
     assert token is not None
     guard = SqlWriteGuard(engine, "fermi-sim", holder, token, None, lambda: None)
     frozen = guard.guarded(np.zeros(4), np.ones(4))
-    frozen.__enter__()  # the worker stops here: the lease row is locked, the audit row not yet written
+    frozen.__enter__()  # the worker stops here: the lease row is locked, its audit row not yet written
     try:
-        assert claim_turn(engine, waiting, "other worker") is None  # the claim waits out its lock timeout
+        assert claim_turn(engine, waiting, "other worker") is None  # the machine is held: not its turn yet
         later = utcnow() + dt.timedelta(seconds=60)
         assert reap_stale_runs(make_sessionmaker(engine), stale_after_s=3, now=later) == [holder]
-        claim = claim_turn(engine, waiting, "other worker")
+        claim = claim_turn(engine, waiting, "other worker")  # the line moves on while the holder sleeps
         assert claim is not None and claim.run_id == waiting
-        with pytest.raises(sa.exc.DBAPIError):  # woken: its connection is gone
-            frozen.__exit__(None, None, None)
+        assert claim_machine(engine, "fermi-sim", waiting, "other worker") is None  # its token waits for the write
+        frozen.__exit__(None, None, None)  # woken: its write ends, audited
+        assert claim_machine(engine, "fermi-sim", waiting, "other worker") == token + 1
+        with pytest.raises(FencedOut), guard.guarded(np.ones(4), np.zeros(4)):
+            pass  # its next write is refused before it reaches the machine
     finally:
         guard.close()
     with engine.connect() as connection:
-        assert connection.scalar(select(sa.func.count()).select_from(AuditEvent)) == 0
+        assert connection.scalar(select(sa.func.count()).select_from(AuditEvent)) == 1
     engine.dispose()
 
 

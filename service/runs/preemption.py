@@ -70,31 +70,29 @@ class Preemption:
     def __call__(self) -> bool:
         if self.job.progress.get("phase") == "verifying" or self.job.lease_lost:
             return False
-        preemptor = self.preemptor()
-        if preemptor is not None:
-            self._lend(preemptor)
+        preempting = self._preempting()  # one query per step
+        claimed = next((run_id for run_id, status in preempting if status in LIVE_STATUSES), None)
+        if claimed is not None:  # another worker claimed it and waits for the machine
+            self._lend(claimed)
             return True
-        claim = self.claim_waiting()  # no other worker took it: this one runs it
+        claim = self.claim_waiting([run_id for run_id, status in preempting if status == RunStatus.QUEUED])
         if claim is None:
             return False
-        self._lend(claim.run_id, run_here=claim)
+        self._lend(claim.run_id, run_here=claim)  # no other worker took it: this one runs it
         return True
 
-    def _preempting(self, statuses: Sequence[RunStatus]) -> list[int]:
+    def _preempting(self) -> list[tuple[int, str]]:
+        """The corrections that pre-empt this training and have not ended: (id, status), oldest first."""
         with self.job.sessions() as session:
-            waiting: Sequence[Run] = session.scalars(select(Run).where(
+            found: Sequence[Run] = session.scalars(select(Run).where(
                 Run.machine == self.run.machine, Run.kind == "correct", Run.id > self.run.id,
-                Run.status.in_(statuses)).order_by(Run.id)).all()
-            return [int(r.id) for r in waiting if preempted_run(r) == self.run.id]
+                Run.status.in_((RunStatus.QUEUED, *LIVE_STATUSES))).order_by(Run.id)).all()
+            return [(int(r.id), str(r.status)) for r in found if preempted_run(r) == self.run.id]
 
-    def preemptor(self) -> int | None:
-        """A correction that pre-empts this training and is claimed by another worker, waiting for the machine."""
-        return next(iter(self._preempting(LIVE_STATUSES)), None)
-
-    def claim_waiting(self) -> Claim | None:
-        """A queued correction that pre-empts this training, claimed for this training's worker (None: none,
-        or another worker claimed it first: `preemptor` finds it at the next step)."""
-        for run_id in self._preempting((RunStatus.QUEUED,)):
+    def claim_waiting(self, queued: list[int]) -> Claim | None:
+        """One of these queued corrections, claimed for this training's worker (None: another worker claimed
+        it first, and the next step finds it claimed)."""
+        for run_id in queued:
             claim = claim_turn(self.job.engine, run_id, self.job.worker, only=True)
             if claim is not None:
                 return claim

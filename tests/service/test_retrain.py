@@ -7,12 +7,14 @@ from __future__ import annotations
 
 import datetime as dt
 import re
+import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
+from sqlalchemy import select
 from sqlalchemy.orm import Session, sessionmaker
 
 from agents.registry import load_agent
@@ -216,15 +218,21 @@ def _schedule(sessions: sessionmaker[Session], **options: Any) -> Schedule:
 
 
 def _drive(scheduler: Scheduler, now: dt.datetime) -> dict[str, Any]:
+    """Tick until the pipeline decides: three ticks when every claim goes through; a run whose claim met a
+    database that did not answer in time stays queued until the tick's reconciler runs it (after 5 s)."""
     fired = scheduler.tick(now)["fired"]
     assert len(fired) == 1
-    for _ in range(4):
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline:
         decided = scheduler.tick(now)["decided"]
         if decided:
             with scheduler.sessions() as s:
                 promotion: dict[str, Any] = s.get_one(Run, decided[0]).metrics["promotion"]
                 return promotion
-    raise AssertionError("the pipeline did not decide")
+        time.sleep(0.5)
+    with scheduler.sessions() as s:
+        left = s.execute(select(Run.id, Run.kind, Run.status).order_by(Run.id)).all()
+    raise AssertionError(f"the pipeline did not decide: {left}")
 
 
 @pytest.mark.slow

@@ -211,8 +211,8 @@ def _correct_as_a_run(settings: Settings, machine: str, optimizer: str, max_step
     from service.db.migrate import DatabaseBehind, check_current
     from service.db.models import Run, RunStatus, utcnow
     from service.runs.create import create_run
-    from service.runs.handlers import hand_on, run_claimed
-    from service.runs.lifecycle import engine_for, reap_stale_runs, worker_name
+    from service.runs.handlers import hand_on, handler_for
+    from service.runs.lifecycle import engine_for, reap_stale_runs, run_claimed, worker_name
     from service.runs.line import claim_turn
     from service.runs.read import describe, queued_behind
     from service.runs.requests import CorrectRun, RunSpecError
@@ -251,7 +251,7 @@ def _correct_as_a_run(settings: Settings, machine: str, optimizer: str, max_step
                 typer.echo(f"beamtune: error: run {run_id} is {row.status} before its turn came", err=True)
                 raise typer.Exit(2)
         time.sleep(0.2)
-    status = run_claimed(claim, engine, settings)
+    status = run_claimed(claim, engine, settings, handler_for)
     hand_on(engine, settings, machine, None)
     with sessions() as session:
         row = session.get_one(Run, run_id)

@@ -11,10 +11,9 @@ from sqlalchemy.exc import DBAPIError
 
 from service.db.engine import make_sessionmaker
 from service.db.models import Run
-from service.logs import job_context
 from service.runs.correction import Correct
 from service.runs.dispatch import Dispatcher, RQDispatcher
-from service.runs.lifecycle import Handler, RunJob, engine_for, worker_name
+from service.runs.lifecycle import Handler, RunJob, engine_for, run_claimed, worker_name
 from service.runs.line import Claim, claim_turn, first_in_line, uses_machine
 from service.runs.requests import train_options
 from service.runs.training import Resume, TrainFromStore, TrainOffline, TrainOnline
@@ -71,25 +70,12 @@ def execute_run(run_id: int, database_url: str | None = None, settings: Settings
         return str(status) if status is not None else "missing"
     ended: dict[int, str] = {}
     while claim is not None:  # the machine's line, for as long as a run is next when this worker frees it
-        ended[claim.run_id] = run_claimed(claim, engine, settings)
+        ended[claim.run_id] = run_claimed(claim, engine, settings, handler_for)
         claim = _claim_next(engine, claim.run_id, me)
     if run_id in ended:
         return ended[run_id]
     with make_sessionmaker(engine)() as session:
         return str(session.scalar(select(Run.status).where(Run.id == run_id)))
-
-
-def run_claimed(claim: Claim, engine: Engine, settings: Settings) -> str:
-    """The lifecycle of a claimed run, with its log context; its final status."""
-    job = RunJob(claim.run_id, engine, settings)
-    with job.sessions() as session:
-        row = session.get(Run, claim.run_id)
-        machine, kind = (row.machine, row.kind) if row is not None else (None, None)
-    with job_context(claim.run_id, machine):
-        log.info("run started", extra={"kind": kind, "worker": claim.worker})
-        status = job.execute(claim, handler_for)
-        log.info("run ended: %s", status, extra={"kind": kind, "status": status})
-        return status
 
 
 def _claim_next(engine: Engine, ended_run: int, worker: str) -> Claim | None:

@@ -411,14 +411,7 @@ class RunJob:
         when no other worker is free to take it (service.runs.preemption). Its own job: its own heartbeat,
         lock, fencing token and end; its final status."""
         assert self.handler_for is not None, "run_here is for a job that is executing"
-        job = RunJob(claim.run_id, self.engine, self.settings)
-        with job.sessions() as session:
-            machine = session.scalar(select(Run.machine).where(Run.id == claim.run_id))
-        with job_context(claim.run_id, machine):
-            log.info("run started in the worker of the training it pre-empts", extra={"worker": claim.worker})
-            status = job.execute(claim, self.handler_for)
-            log.info("run ended: %s", status, extra={"status": status})
-        return status
+        return run_claimed(claim, self.engine, self.settings, self.handler_for)
 
     # lending the machine (service.runs.preemption): give it up whole, then take it back
     def release_machine(self) -> None:
@@ -507,6 +500,19 @@ class RunJob:
             session.execute(update(Run).where(Run.id == run.id).values(result_policy_id=policy.id))
             session.commit()
             return policy.id
+
+
+def run_claimed(claim: Claim, engine: Engine, settings: Settings, handler_for: HandlerChooser) -> str:
+    """The lifecycle of a claimed run, with its log context; its final status."""
+    job = RunJob(claim.run_id, engine, settings)
+    with job.sessions() as session:
+        row = session.get(Run, claim.run_id)
+        machine, kind = (row.machine, row.kind) if row is not None else (None, None)
+    with job_context(claim.run_id, machine):
+        log.info("run started", extra={"kind": kind, "worker": claim.worker})
+        status = job.execute(claim, handler_for)
+        log.info("run ended: %s", status, extra={"kind": kind, "status": status})
+        return status
 
 
 def final_status(run: Run, metrics: dict[str, Any]) -> RunStatus:

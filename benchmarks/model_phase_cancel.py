@@ -7,7 +7,7 @@ ensemble fit of many epochs, so that the model phase lasts far longer than the m
 run: how far apart the run's `progress.updated_at` moved while it ran (polled every 0.1 s), and,
 `--in-phase` seconds into the model phase, the seconds from `POST /runs/{id}/cancel` to the run's
 `cancelled` status.
-Targets (the issue's): cancel <= 5 s, progress <= 5 s apart.
+Targets: cancel <= 5 s, progress <= 5 s apart.
 """
 
 from __future__ import annotations
